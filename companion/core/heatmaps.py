@@ -1,0 +1,276 @@
+"""Skeleton heatmaps: the CNN's labels (sigma 5 px) and priors (sigma 20 px), the paper's recipe.
+
+A heatmap stack is a float32 array of shape (7, H, W), values in 0..1, channels in the order
+:data:`CHANNEL_NAMES`: 3 line classes (tower, tower-to-hub, blade) then 4 point classes
+(base, top, hub, tip). Each channel is: a 1 at each landmark / along each line, Gaussian blur,
+renormalised so its maximum is 1 (an empty channel stays all zero).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.camera import DEFAULT_NEAR_M, CameraIntrinsics, project_points, project_segment
+from companion.core.frames import FloatArray, Pose, so3_exp
+from companion.core.skeleton import (
+    LINE_CLASSES,
+    LINES,
+    N_LINE_CLASSES,
+    N_POINT_CLASSES,
+    POINT_CLASSES,
+    LineClass,
+    PointClass,
+    Skeleton,
+)
+from companion.errors import ValidationError
+
+CHANNEL_NAMES: tuple[str, ...] = tuple(f"line_{c.name.lower()}" for c in LineClass) + tuple(
+    f"point_{c.name.lower()}" for c in PointClass
+)
+N_CHANNELS = N_LINE_CLASSES + N_POINT_CLASSES
+LABEL_SIGMA_PX = 5.0
+PRIOR_SIGMA_PX = 20.0
+
+_SHIFT = 4  # OpenCV fixed-point bits for sub-pixel line drawing
+
+
+def line_channel(c: LineClass) -> int:
+    return int(c)
+
+
+def point_channel(c: PointClass) -> int:
+    return N_LINE_CLASSES + int(c)
+
+
+@dataclass(frozen=True)
+class ProjectedSkeleton:
+    """The skeleton as seen in one image.
+
+    ``points_uv_px`` (6, 2) pixel positions (NaN when behind the camera); ``points_in_image`` (6,) bool;
+    ``lines_uv_px``: for each of the 5 lines, its visible part as an (K, 2) polyline or None.
+    ``width_px``/``height_px``: the image these coordinates refer to.
+    """
+
+    points_uv_px: FloatArray
+    points_in_image: NDArray[np.bool_]
+    lines_uv_px: tuple[FloatArray | None, ...]
+    width_px: int
+    height_px: int
+
+    def visible_fraction(self) -> float:
+        """Fraction of lines with a visible part (0 = turbine out of view)."""
+        return sum(seg is not None for seg in self.lines_uv_px) / len(self.lines_uv_px)
+
+    def scaled(self, width_px: int, height_px: int) -> ProjectedSkeleton:
+        """The same projection in an image resized to ``width_px`` x ``height_px``."""
+        s = np.array([width_px / self.width_px, height_px / self.height_px])
+
+        def f(uv: FloatArray) -> FloatArray:
+            return (uv + 0.5) * s - 0.5
+
+        return ProjectedSkeleton(
+            f(self.points_uv_px),
+            self.points_in_image.copy(),
+            tuple(None if seg is None else f(seg) for seg in self.lines_uv_px),
+            width_px,
+            height_px,
+        )
+
+
+def project_skeleton(
+    cam: CameraIntrinsics, T_world_cam: Pose, skeleton: Skeleton, near_m: float = DEFAULT_NEAR_M
+) -> ProjectedSkeleton:
+    """Project the 6 points and 5 lines through the camera pose (near-plane and image clipping)."""
+    T_cam_world = T_world_cam.inverse()
+    pr = project_points(cam, T_cam_world, skeleton.points_ned_m, near_m)
+    lines = tuple(
+        project_segment(cam, T_cam_world, skeleton.points_ned_m[i], skeleton.points_ned_m[j], near_m)
+        for i, j in LINES
+    )
+    return ProjectedSkeleton(pr.uv_px, pr.in_image, lines, cam.width_px, cam.height_px)
+
+
+def projected_from_landmarks(
+    points_uv_px: FloatArray, points_visible: NDArray[np.bool_], width_px: int, height_px: int
+) -> ProjectedSkeleton:
+    """A :class:`ProjectedSkeleton` from 2D landmarks (e.g. labelled photos): lines join the landmarks.
+
+    A line is drawn when both its end landmarks are known (not NaN), even if off-image; it is clipped
+    to the image. Landmarks with ``points_visible`` False leave their point channel empty.
+    """
+    from companion.core.camera import clip_segment_rect
+
+    uv = np.asarray(points_uv_px, dtype=np.float64).reshape(6, 2)
+    vis = np.asarray(points_visible, dtype=bool).reshape(6)
+    lines: list[FloatArray | None] = []
+    for i, j in LINES:
+        if np.all(np.isfinite(uv[[i, j]])):
+            seg = clip_segment_rect(uv[i], uv[j], -0.5, -0.5, width_px - 0.5, height_px - 0.5)
+            lines.append(None if seg is None else np.stack(seg))
+        else:
+            lines.append(None)
+    inside = (
+        vis
+        & np.all(np.isfinite(uv), axis=1)
+        & (np.nan_to_num(uv[:, 0], nan=-1) >= -0.5)
+        & (np.nan_to_num(uv[:, 0], nan=-1) <= width_px - 0.5)
+        & (np.nan_to_num(uv[:, 1], nan=-1) >= -0.5)
+        & (np.nan_to_num(uv[:, 1], nan=-1) <= height_px - 0.5)
+    )
+    return ProjectedSkeleton(uv, inside, tuple(lines), width_px, height_px)
+
+
+def _splat(img: NDArray[np.float32], u: float, v: float) -> None:
+    """Bilinear splat of a unit impulse at sub-pixel (u, v)."""
+    h, w = img.shape
+    u0, v0 = int(np.floor(u)), int(np.floor(v))
+    fu, fv = u - u0, v - v0
+    for du, dv, wgt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+        x, y = u0 + du, v0 + dv
+        if 0 <= x < w and 0 <= y < h:
+            img[y, x] = max(img[y, x], wgt)
+
+
+def _blur_normalise(img: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
+    m = float(img.max())
+    if m <= 0.0:
+        return img
+    if sigma_px > 0:
+        k = int(2 * np.ceil(3.0 * sigma_px) + 1)
+        img = cv2.GaussianBlur(img, (k, k), sigmaX=sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_CONSTANT)
+        m = float(img.max())
+    return img / m if m > 0 else img
+
+
+def render_heatmaps(
+    proj: ProjectedSkeleton,
+    sigma_px: float = LABEL_SIGMA_PX,
+    width_px: int | None = None,
+    height_px: int | None = None,
+    fast_downsample: int | None = None,
+) -> NDArray[np.float32]:
+    """Render the (7, H, W) heatmap stack of a projected skeleton.
+
+    Args:
+        proj: the projected skeleton (coordinates refer to ``proj.width_px`` x ``proj.height_px``).
+        sigma_px: Gaussian blur sigma in pixels of the output image (5 labels, 20 priors).
+        width_px, height_px: output size; default the projection's image size.
+        fast_downsample: render at 1/N resolution and upsample (for wide priors; None picks N
+            automatically so the blur works on sigma >= 4 px). Labels are always rendered at full size.
+    Returns:
+        float32 array (7, H, W) in 0..1.
+    """
+    W = proj.width_px if width_px is None else int(width_px)
+    H = proj.height_px if height_px is None else int(height_px)
+    if W <= 0 or H <= 0:
+        raise ValidationError(f"heatmap size must be positive, got {W}x{H}")
+    if sigma_px < 0:
+        raise ValidationError(f"sigma_px must be >= 0, got {sigma_px}")
+    if (W, H) != (proj.width_px, proj.height_px):
+        proj = proj.scaled(W, H)
+    n = fast_downsample if fast_downsample is not None else max(1, int(sigma_px // 4))
+    n = max(1, min(n, W // 8, H // 8))
+    if n > 1:
+        small = proj.scaled(W // n, H // n)
+        low = render_heatmaps(small, sigma_px / n, fast_downsample=1)
+        out = np.empty((N_CHANNELS, H, W), dtype=np.float32)
+        for c in range(N_CHANNELS):
+            up = cv2.resize(low[c], (W, H), interpolation=cv2.INTER_LINEAR)
+            m = float(up.max())
+            out[c] = up / m if m > 0 else up
+        return out
+
+    out = np.zeros((N_CHANNELS, H, W), dtype=np.float32)
+    scale = float(1 << _SHIFT)
+    for seg, cls in zip(proj.lines_uv_px, LINE_CLASSES, strict=True):
+        if seg is None or len(seg) < 2:
+            continue
+        ch = out[line_channel(cls)]
+        pts = np.round(seg * scale).astype(np.int64)
+        pts = np.clip(pts, -(1 << 28), 1 << 28)
+        cv2.polylines(ch, [pts.reshape(-1, 1, 2).astype(np.int32)], False, 1.0, 1, cv2.LINE_8, _SHIFT)
+    for uv, vis, cls in zip(proj.points_uv_px, proj.points_in_image, POINT_CLASSES, strict=True):
+        if vis:
+            _splat(out[point_channel(cls)], float(uv[0]), float(uv[1]))
+    for c in range(N_CHANNELS):
+        out[c] = _blur_normalise(out[c], sigma_px)
+    return out
+
+
+def affine_perturb(
+    proj: ProjectedSkeleton,
+    rng: np.random.Generator,
+    max_translation_frac: float = 0.06,
+    max_rotation_deg: float = 6.0,
+    max_log_scale: float = 0.08,
+    max_shear: float = 0.03,
+) -> ProjectedSkeleton:
+    """Apply one random 2D affine map (about the image centre) to every landmark and line.
+
+    This is how the paper makes training priors: GPS/IMU-like errors applied to the true landmarks.
+    Translation is a fraction of the image width. Visibility is re-evaluated against the image.
+    """
+    W, H = proj.width_px, proj.height_px
+    ang = np.radians(rng.uniform(-max_rotation_deg, max_rotation_deg))
+    s = float(np.exp(rng.uniform(-max_log_scale, max_log_scale)))
+    sh = rng.uniform(-max_shear, max_shear)
+    A = s * np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]) @ np.array([[1.0, sh], [0.0, 1.0]])
+    t = rng.uniform(-max_translation_frac, max_translation_frac, size=2) * W
+    c = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+    return apply_affine(proj, A, c + t - A @ c)
+
+
+def apply_affine(proj: ProjectedSkeleton, A: FloatArray, b: FloatArray) -> ProjectedSkeleton:
+    """Map every landmark and line through ``x -> A x + b`` (lines re-clipped to the image)."""
+    from companion.core.camera import clip_segment_rect
+
+    W, H = proj.width_px, proj.height_px
+
+    def f(uv: FloatArray) -> FloatArray:
+        return uv @ A.T + b
+
+    pts = f(proj.points_uv_px)
+    was_front = np.all(np.isfinite(proj.points_uv_px), axis=1)
+    inside = was_front & np.nan_to_num(
+        (pts[:, 0] >= -0.5) & (pts[:, 0] <= W - 0.5) & (pts[:, 1] >= -0.5) & (pts[:, 1] <= H - 0.5), nan=False
+    ).astype(bool)
+    lines: list[FloatArray | None] = []
+    for seg in proj.lines_uv_px:
+        if seg is None:
+            lines.append(None)
+            continue
+        g = f(seg)
+        pieces: list[FloatArray] = []
+        for k in range(len(g) - 1):
+            c = clip_segment_rect(g[k], g[k + 1], -0.5, -0.5, W - 0.5, H - 0.5)
+            if c is not None:
+                pieces.extend([c[0], c[1]])
+        lines.append(np.stack(pieces) if pieces else None)
+    return replace(proj, points_uv_px=pts, points_in_image=inside, lines_uv_px=tuple(lines))
+
+
+def perturb_pose(
+    T_world_cam: Pose, rng: np.random.Generator, sigma_translation_m: float, sigma_rotation_deg: float
+) -> Pose:
+    """A GPS/IMU-like 6-DoF error: Gaussian translation (m) and an axis-angle rotation (deg) about the camera."""
+    dt = rng.normal(0.0, sigma_translation_m, size=3)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = np.radians(rng.normal(0.0, sigma_rotation_deg))
+    return Pose(T_world_cam.R @ so3_exp(axis * ang), T_world_cam.t + dt)
+
+
+def prior_from_pose(
+    cam: CameraIntrinsics,
+    T_world_cam: Pose,
+    skeleton: Skeleton,
+    sigma_px: float = PRIOR_SIGMA_PX,
+    width_px: int | None = None,
+    height_px: int | None = None,
+) -> NDArray[np.float32]:
+    """Prior heatmaps (7, H, W) from a (GPS/IMU) camera pose, as they arise in flight."""
+    return render_heatmaps(project_skeleton(cam, T_world_cam, skeleton), sigma_px, width_px, height_px)

@@ -1,0 +1,1 @@
+"""sitl: the simulated world (renderer, flights, mock autopilot, scoring)."""
