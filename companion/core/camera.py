@@ -119,7 +119,12 @@ def _max_radius(cam: CameraIntrinsics) -> float:
     if cam in _RADIUS_CACHE:
         return _RADIUS_CACHE[cam]
     corners = np.array(
-        [[-0.5, -0.5], [cam.width_px - 0.5, -0.5], [-0.5, cam.height_px - 0.5], [cam.width_px - 0.5, cam.height_px - 0.5]]
+        [
+            [-0.5, -0.5],
+            [cam.width_px - 0.5, -0.5],
+            [-0.5, cam.height_px - 0.5],
+            [cam.width_px - 0.5, cam.height_px - 0.5],
+        ]
     )
     if cam.has_distortion:
         r_img = float(np.max(np.linalg.norm(cam.undistort_pixels(corners), axis=1)))
@@ -178,7 +183,9 @@ def project_camera_points(cam: CameraIntrinsics, points_cam: ArrayLike, near_m: 
     return Projection(uv, z, front, inside)
 
 
-def clip_segment_near(a_cam: FloatArray, b_cam: FloatArray, near_m: float = DEFAULT_NEAR_M) -> tuple[FloatArray, FloatArray] | None:
+def clip_segment_near(
+    a_cam: FloatArray, b_cam: FloatArray, near_m: float = DEFAULT_NEAR_M
+) -> tuple[FloatArray, FloatArray] | None:
     """Clip a camera-frame 3D segment to ``z >= near_m``; None when entirely behind."""
     za, zb = float(a_cam[2]), float(b_cam[2])
     if za < near_m and zb < near_m:

@@ -15,6 +15,7 @@ Conventions (used by every other module):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -22,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from companion.errors import ValidationError, require_finite
 
-FloatArray = NDArray[np.float64]
+FloatArray: TypeAlias = NDArray[np.float64]
 
 #: Rotation taking camera-optical vectors to FRD body vectors for a camera looking straight ahead
 #: (optical z = body forward, optical x = body right, optical y = body down).
@@ -63,15 +64,14 @@ def quat_angle_rad(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> float:
     """Angle of the rotation between two quaternions, in radians, in [0, pi]; sign-invariant."""
     a = quat_wxyz_normalized(q1_wxyz)
     b = quat_wxyz_normalized(q2_wxyz)
-    d = min(1.0, abs(float(np.dot(a, b))))
-    return 2.0 * float(np.arccos(d))
+    return rotation_angle_rad(rotation_from_quat_wxyz(a), rotation_from_quat_wxyz(b))
 
 
 def rotation_angle_rad(R_a: ArrayLike, R_b: ArrayLike) -> float:
     """Angle of ``R_a^T R_b`` in radians, in [0, pi]."""
     Rd = _as_rotation_matrix(R_a).T @ _as_rotation_matrix(R_b)
-    c = (np.trace(Rd) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    # via the rotation vector: accurate near 0, unlike arccos((trace - 1) / 2)
+    return float(Rotation.from_matrix(Rd).magnitude())
 
 
 def euler_rpy_from_rotation(R: ArrayLike) -> FloatArray:
@@ -268,9 +268,7 @@ def geodetic_to_ned(point: GeodeticPoint, home: GeodeticPoint) -> FloatArray:
     """Local NED coordinates in metres of ``point`` about ``home`` (pymap3d, WGS-84)."""
     import pymap3d
 
-    n, e, d = pymap3d.geodetic2ned(
-        point.lat_deg, point.lon_deg, point.alt_m, home.lat_deg, home.lon_deg, home.alt_m
-    )
+    n, e, d = pymap3d.geodetic2ned(point.lat_deg, point.lon_deg, point.alt_m, home.lat_deg, home.lon_deg, home.alt_m)
     return np.array([n, e, d], dtype=np.float64)
 
 

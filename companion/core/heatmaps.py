@@ -88,8 +88,7 @@ def project_skeleton(
     T_cam_world = T_world_cam.inverse()
     pr = project_points(cam, T_cam_world, skeleton.points_ned_m, near_m)
     lines = tuple(
-        project_segment(cam, T_cam_world, skeleton.points_ned_m[i], skeleton.points_ned_m[j], near_m)
-        for i, j in LINES
+        project_segment(cam, T_cam_world, skeleton.points_ned_m[i], skeleton.points_ned_m[j], near_m) for i, j in LINES
     )
     return ProjectedSkeleton(pr.uv_px, pr.in_image, lines, cam.width_px, cam.height_px)
 
@@ -170,7 +169,7 @@ def render_heatmaps(
         raise ValidationError(f"heatmap size must be positive, got {W}x{H}")
     if sigma_px < 0:
         raise ValidationError(f"sigma_px must be >= 0, got {sigma_px}")
-    if (W, H) != (proj.width_px, proj.height_px):
+    if (proj.width_px, proj.height_px) != (W, H):
         proj = proj.scaled(W, H)
     n = fast_downsample if fast_downsample is not None else max(1, int(sigma_px // 4))
     n = max(1, min(n, W // 8, H // 8))
@@ -193,9 +192,9 @@ def render_heatmaps(
         pts = np.round(seg * scale).astype(np.int64)
         pts = np.clip(pts, -(1 << 28), 1 << 28)
         cv2.polylines(ch, [pts.reshape(-1, 1, 2).astype(np.int32)], False, 1.0, 1, cv2.LINE_8, _SHIFT)
-    for uv, vis, cls in zip(proj.points_uv_px, proj.points_in_image, POINT_CLASSES, strict=True):
+    for uv, vis, pcls in zip(proj.points_uv_px, proj.points_in_image, POINT_CLASSES, strict=True):
         if vis:
-            _splat(out[point_channel(cls)], float(uv[0]), float(uv[1]))
+            _splat(out[point_channel(pcls)], float(uv[0]), float(uv[1]))
     for c in range(N_CHANNELS):
         out[c] = _blur_normalise(out[c], sigma_px)
     return out
