@@ -1,0 +1,422 @@
+"""GTSAM factors of the pose graph (paper III-C): GPS/IMU relative motion, first-keyframe prior, image factors.
+
+Variables are ``gtsam.Pose3`` = ``T_world_body`` (world NED, body FRD). GTSAM's Pose3 tangent is
+``xi = [omega (3, rad), v (3, m)]``, both in the **body** frame, with ``T (+) xi = T * Exp(xi)``: to first
+order ``R' = R (I + [omega]x)`` and ``t' = t + R v``. Every Jacobian here is with respect to that ``xi``.
+
+**Relative-motion and prior factors** are GTSAM built-ins (``BetweenFactorPose3``, ``PriorFactorPose3``) with a
+diagonal noise model: sigmas ``[rot x3 (rad), trans x3 (m)]`` (the paper's ``beta^q`` / ``beta^t`` as standard
+deviations). The paper's relative pose (eq. 2) is ``T_i^-1 T_{i-1}``; the between factor measures its inverse
+``T_{i-1}^-1 T_i`` (same information) and its error ``Log(measured^-1 T_{i-1}^-1 T_i)`` is, to first order, the
+paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``.
+
+**Image factor** (one ``gtsam.CustomFactor`` per keyframe, holding all its point and line correspondences).
+For a correspondence with model point ``P`` (world) and measurement ``m`` (pixels)::
+
+    p_b = R^T (P - t)                  point in body FRD
+    p_c = R_bc^T (p_b - t_bc)          point in the camera (OpenCV optical), T_body_cam = (R_bc, t_bc)
+    u_hat = (fx X/Z + cx, fy Y/Z + cy) pinhole projection
+    e = (u_hat - m) / sigma_px         point-to-point residual (2,): the paper's eq. 5 for points and lines
+    e = n . (u_hat - m) / sigma_px     point-to-line residual (1,) along the search normal ``n`` (lines only)
+
+With lens distortion, the measurements (and the normals) are first undistorted to normalised coordinates
+and re-expressed as *ideal pinhole pixels* ``K [x_n, y_n, 1]`` (:func:`prepare_measurements`), so the
+residual is a pure pinhole one and ``sigma_px`` keeps its meaning near the image centre.
+
+Why one bundled CustomFactor per keyframe rather than one built-in factor per correspondence: GTSAM has no
+built-in projection factor of a *known* 3D point onto a pose with a body-camera offset (``GenericProjectionFactor``
+needs a landmark variable, which would join every keyframe through shared landmarks and destroy the chain
+structure iSAM2 relies on), and none for the point-to-line residual. Bundling keeps the Python cost at one
+vectorised call per linearisation instead of ~40. GTSAM's robust noise models act on a factor's whole residual
+norm, which for a bundle would down-weight a whole frame for one bad match; so the robust loss is applied **per
+correspondence** inside the factor, exactly as GTSAM's ``noiseModel.Robust`` does for one factor: the Jacobian rows
+of a correspondence with whitened residual norm ``s`` are scaled by ``sqrt(w(s))`` (iteratively reweighted least
+squares) and its residual by ``sqrt(2 rho(s)) / s``, so the factor's ``error()`` is exactly ``sum rho(s_k)``.
+The loss functions match ``gtsam.noiseModel.mEstimator`` (tested). Thresholds ``k`` are in sigmas.
+
+A correspondence whose point lies closer than ``min_depth_m`` in front of the camera at the linearisation
+point contributes nothing (zero residual and Jacobian) rather than a meaningless, exploding residual.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.camera import CameraIntrinsics
+from companion.core.frames import FloatArray, Pose
+from companion.errors import ValidationError, require_finite
+
+if TYPE_CHECKING:  # gtsam is imported lazily at run time (heavy); only for annotations here
+    import gtsam
+
+
+class RobustLoss(str, Enum):
+    """Robust loss applied per correspondence to the whitened residual norm."""
+
+    NONE = "none"
+    HUBER = "huber"
+    CAUCHY = "cauchy"
+    TUKEY = "tukey"
+
+
+class LineResidual(str, Enum):
+    """How a line correspondence is measured: the paper's 2D point-to-point, or along the search normal only."""
+
+    POINT_TO_POINT = "point_to_point"
+    POINT_TO_LINE = "point_to_line"
+
+
+#: Default thresholds (in sigmas): the usual 95 %-efficiency constants (also GTSAM's examples).
+DEFAULT_ROBUST_K: dict[RobustLoss, float] = {
+    RobustLoss.NONE: float("inf"),
+    RobustLoss.HUBER: 1.345,
+    RobustLoss.CAUCHY: 2.3849,
+    RobustLoss.TUKEY: 4.6851,
+}
+
+
+def robust_rho_weight(loss: RobustLoss, k: float, s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Loss ``rho(s)`` and IRLS weight ``w(s) = rho'(s) / s`` of whitened residual norms ``s`` (>= 0).
+
+    Same definitions as ``gtsam.noiseModel.mEstimator`` (Huber, Cauchy, Tukey); ``NONE`` is ``s^2 / 2``.
+    """
+    s = np.abs(np.asarray(s, dtype=np.float64))
+    if loss is RobustLoss.NONE:
+        return 0.5 * s * s, np.ones_like(s)
+    if not k > 0.0:
+        raise ValidationError(f"robust loss threshold k must be positive, got {k}")
+    if loss is RobustLoss.HUBER:
+        inside = s <= k
+        rho = np.where(inside, 0.5 * s * s, k * s - 0.5 * k * k)
+        w = np.where(inside, 1.0, k / np.maximum(s, 1e-300))
+        return rho, w
+    if loss is RobustLoss.CAUCHY:
+        k2 = k * k
+        return 0.5 * k2 * np.log1p(s * s / k2), k2 / (k2 + s * s)
+    if loss is RobustLoss.TUKEY:
+        k2 = k * k
+        inside = s <= k
+        a = 1.0 - np.minimum(s * s / k2, 1.0)
+        rho = np.where(inside, k2 / 6.0 * (1.0 - a**3), k2 / 6.0)
+        return rho, np.where(inside, a * a, 0.0)
+    raise ValidationError(f"unknown robust loss {loss!r}")
+
+
+# ---- conversions ----------------------------------------------------------------------------------
+def to_gtsam_pose(T: Pose) -> gtsam.Pose3:
+    import gtsam
+
+    return gtsam.Pose3(gtsam.Rot3(np.asarray(T.R)), np.asarray(T.t, dtype=np.float64))
+
+
+def from_gtsam_pose(P: gtsam.Pose3) -> Pose:
+    R = np.asarray(P.rotation().matrix(), dtype=np.float64)
+    # Re-orthonormalise (GTSAM keeps R orthonormal to ~1e-15; Pose validates to 1e-6).
+    U, _, Vt = np.linalg.svd(R)
+    return Pose(U @ Vt, np.asarray(P.translation(), dtype=np.float64))
+
+
+# ---- built-in factors -----------------------------------------------------------------------------
+def pose_sigmas(sigma_translation_m: float, sigma_rotation_rad: float) -> FloatArray:
+    """GTSAM Pose3 sigma vector ``[rot x3 (rad), trans x3 (m)]``."""
+    require_finite("pose sigmas", [sigma_translation_m, sigma_rotation_rad])
+    if sigma_translation_m <= 0.0 or sigma_rotation_rad <= 0.0:
+        raise ValidationError(
+            f"pose sigmas must be positive, got translation {sigma_translation_m} m, rotation {sigma_rotation_rad} rad"
+        )
+    return np.array([sigma_rotation_rad] * 3 + [sigma_translation_m] * 3, dtype=np.float64)
+
+
+def relative_motion_factor(
+    key_prev: int, key: int, T_prev_cur: Pose, sigma_translation_m: float, sigma_rotation_rad: float
+) -> gtsam.NonlinearFactor:
+    """Between factor on ``T_prev^-1 T_cur`` measured by the GPS/IMU (paper eq. 2-3)."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas(sigma_translation_m, sigma_rotation_rad))
+    return gtsam.BetweenFactorPose3(key_prev, key, to_gtsam_pose(T_prev_cur), noise)
+
+
+def pose_prior_factor(
+    key: int, T_world_body: Pose, sigma_translation_m: float, sigma_rotation_rad: float
+) -> gtsam.NonlinearFactor:
+    """Prior on one keyframe pose (the first keyframe's GPS/IMU pose)."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas(sigma_translation_m, sigma_rotation_rad))
+    return gtsam.PriorFactorPose3(key, to_gtsam_pose(T_world_body), noise)
+
+
+# ---- image measurements ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ImageMeasurements:
+    """The correspondences of one keyframe, ready for the image factor (ideal pinhole pixel units).
+
+    ``world_ned_m`` (K, 3) model points; ``uv_px`` (K, 2) measurements in ideal pinhole pixels (undistorted);
+    ``normal_px`` (K, 2) unit search normals (used for line rows with point-to-line residuals; zeros for points);
+    ``sigma_px`` (K,); ``is_line`` (K,) bool; ``line_residual`` applies to the line rows.
+    ``fx_px, fy_px, cx_px, cy_px``: the pinhole the residual uses; ``T_body_cam``: the camera extrinsic.
+    """
+
+    world_ned_m: FloatArray
+    uv_px: FloatArray
+    normal_px: FloatArray
+    sigma_px: FloatArray
+    is_line: NDArray[np.bool_]
+    line_residual: LineResidual
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    T_body_cam: Pose
+    min_depth_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        K = len(self.world_ned_m)
+        for name, arr, shape in (
+            ("world_ned_m", self.world_ned_m, (K, 3)),
+            ("uv_px", self.uv_px, (K, 2)),
+            ("normal_px", self.normal_px, (K, 2)),
+            ("sigma_px", self.sigma_px, (K,)),
+        ):
+            a = np.asarray(arr)
+            if a.shape != shape:
+                raise ValidationError(f"image measurements {name} must have shape {shape}, got {a.shape}")
+            require_finite(f"image measurements {name}", a)
+        if np.asarray(self.is_line).shape != (K,):
+            raise ValidationError(f"image measurements is_line must have shape ({K},)")
+        if K and np.min(self.sigma_px) <= 0.0:
+            raise ValidationError("image measurements sigma_px must be positive")
+
+    @property
+    def n(self) -> int:
+        return int(len(self.world_ned_m))
+
+    @property
+    def n_lines(self) -> int:
+        return int(np.count_nonzero(self.is_line))
+
+    @property
+    def n_points(self) -> int:
+        return self.n - self.n_lines
+
+    @property
+    def one_d(self) -> NDArray[np.bool_]:
+        """Rows measured along the normal only (point-to-line lines)."""
+        return np.asarray(self.is_line) & (self.line_residual is LineResidual.POINT_TO_LINE)
+
+    @property
+    def dim(self) -> int:
+        """Residual dimension: 2 per correspondence, 1 per point-to-line line correspondence."""
+        return 2 * self.n - int(np.count_nonzero(self.one_d))
+
+    def subset(self, keep: NDArray[np.bool_]) -> ImageMeasurements:
+        from dataclasses import replace
+
+        k = np.asarray(keep, dtype=bool)
+        return replace(
+            self,
+            world_ned_m=self.world_ned_m[k],
+            uv_px=self.uv_px[k],
+            normal_px=self.normal_px[k],
+            sigma_px=self.sigma_px[k],
+            is_line=np.asarray(self.is_line)[k],
+        )
+
+
+def prepare_measurements(
+    cam: CameraIntrinsics,
+    T_body_cam: Pose,
+    point_world_ned_m: FloatArray,
+    point_uv_px: FloatArray,
+    line_world_ned_m: FloatArray,
+    line_uv_px: FloatArray,
+    line_normal_px: FloatArray,
+    point_sigma_px: float,
+    line_sigma_px: float,
+    line_residual: LineResidual,
+    min_depth_m: float = 0.2,
+) -> ImageMeasurements:
+    """Validate raw correspondences (image pixels of ``cam``) and convert them for the image factor.
+
+    Points (N, 3)/(N, 2); lines (M, 3)/(M, 2)/(M, 2) with unit search normals. With distortion, measured pixels
+    are undistorted (OpenCV) to normalised coordinates and mapped through ``K`` to ideal pixels; a normal is
+    carried over by undistorting a second point 0.5 px along the line tangent (perpendicular to the normal).
+    Raises ValidationError on wrong shapes, NaN/inf or zero normals.
+    """
+    P = np.asarray(point_world_ned_m, dtype=np.float64).reshape(-1, 3)
+    up = np.asarray(point_uv_px, dtype=np.float64).reshape(-1, 2)
+    L = np.asarray(line_world_ned_m, dtype=np.float64).reshape(-1, 3)
+    ul = np.asarray(line_uv_px, dtype=np.float64).reshape(-1, 2)
+    nl = np.asarray(line_normal_px, dtype=np.float64).reshape(-1, 2)
+    if len(P) != len(up):
+        raise ValidationError(f"correspondences: {len(P)} point world positions but {len(up)} point pixels")
+    if not len(L) == len(ul) == len(nl):
+        raise ValidationError(
+            f"correspondences: line arrays disagree in length ({len(L)} world, {len(ul)} pixels, {len(nl)} normals)"
+        )
+    for name, a in (
+        ("point_world_ned_m", P),
+        ("point_uv_px", up),
+        ("line_world_ned_m", L),
+        ("line_uv_px", ul),
+        ("line_normal_px", nl),
+    ):
+        require_finite(f"correspondences {name}", a)
+    require_finite("image sigmas", [point_sigma_px, line_sigma_px])
+    if point_sigma_px <= 0.0 or line_sigma_px <= 0.0:
+        raise ValidationError(f"image sigmas must be positive, got {point_sigma_px}, {line_sigma_px} px")
+    norms = np.linalg.norm(nl, axis=1)
+    if len(nl) and np.min(norms) < 1e-9:
+        raise ValidationError("correspondences line_normal_px contains a zero vector")
+    nl = nl / norms[:, None] if len(nl) else nl
+    if cam.has_distortion:
+        up = _ideal_pixels(cam, up)
+        tangent = np.stack([-nl[:, 1], nl[:, 0]], axis=1)
+        a = _ideal_pixels(cam, ul)
+        b = _ideal_pixels(cam, ul + 0.5 * tangent)
+        t_ideal = b - a
+        t_norm = np.linalg.norm(t_ideal, axis=1)
+        t_ideal = t_ideal / np.maximum(t_norm, 1e-12)[:, None]
+        n_new = np.stack([t_ideal[:, 1], -t_ideal[:, 0]], axis=1)
+        # Keep the original orientation of the normal (sign is irrelevant to the residual, but be tidy).
+        n_new *= np.where(np.sum(n_new * nl, axis=1) < 0.0, -1.0, 1.0)[:, None]
+        ul, nl = a, n_new
+    world = np.concatenate([P, L])
+    uv = np.concatenate([up, ul])
+    normal = np.concatenate([np.zeros((len(P), 2)), nl])
+    sigma = np.concatenate([np.full(len(P), float(point_sigma_px)), np.full(len(L), float(line_sigma_px))])
+    is_line = np.concatenate([np.zeros(len(P), dtype=bool), np.ones(len(L), dtype=bool)])
+    return ImageMeasurements(
+        world, uv, normal, sigma, is_line, line_residual, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, T_body_cam,
+        min_depth_m,
+    )
+
+
+def _ideal_pixels(cam: CameraIntrinsics, uv_px: FloatArray) -> FloatArray:
+    if len(uv_px) == 0:
+        return np.zeros((0, 2))
+    xy = cam.undistort_pixels(uv_px)
+    return np.stack([cam.fx_px * xy[:, 0] + cam.cx_px, cam.fy_px * xy[:, 1] + cam.cy_px], axis=1)
+
+
+# ---- residuals and Jacobians ----------------------------------------------------------------------
+def _skew(v: FloatArray) -> FloatArray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
+            np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
+            np.stack([-v[..., 1], v[..., 0], z], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def reprojection_errors(
+    meas: ImageMeasurements, R_world_body: FloatArray, t_world_body: FloatArray, jacobian: bool = True
+) -> tuple[FloatArray, FloatArray | None, NDArray[np.bool_]]:
+    """Whitened 2D reprojection errors of every correspondence at pose ``(R, t)``, before any robust loss.
+
+    Returns ``e`` (K, 2) = ``(u_hat - m) / sigma``, ``J`` (K, 2, 6) = ``de / dxi`` in GTSAM's Pose3 tangent
+    ``[omega, v]`` (body frame) or None, and ``valid`` (K,) (depth above ``min_depth_m``; invalid rows are zero).
+    """
+    R = np.asarray(R_world_body, dtype=np.float64)
+    t = np.asarray(t_world_body, dtype=np.float64)
+    Rbc, tbc = meas.T_body_cam.R, meas.T_body_cam.t
+    p_b = (meas.world_ned_m - t) @ R  # rows R^T (P - t)
+    p_c = (p_b - tbc) @ Rbc
+    Z = p_c[:, 2]
+    valid = Z > meas.min_depth_m
+    Zs = np.where(valid, Z, 1.0)
+    x, y = p_c[:, 0] / Zs, p_c[:, 1] / Zs
+    inv_s = 1.0 / meas.sigma_px
+    e = np.stack([(meas.fx_px * x + meas.cx_px - meas.uv_px[:, 0]), (meas.fy_px * y + meas.cy_px - meas.uv_px[:, 1])], 1)
+    e = np.where(valid[:, None], e * inv_s[:, None], 0.0)
+    if not jacobian:
+        return e, None, valid
+    K = len(Z)
+    # d(e)/d(p_c): (K, 2, 3)
+    dpc = np.zeros((K, 2, 3))
+    dpc[:, 0, 0] = meas.fx_px / Zs
+    dpc[:, 0, 2] = -meas.fx_px * x / Zs
+    dpc[:, 1, 1] = meas.fy_px / Zs
+    dpc[:, 1, 2] = -meas.fy_px * y / Zs
+    dpc *= (inv_s * valid)[:, None, None]
+    # d(p_b)/d(xi) = [ [p_b]x , -I ]  (K, 3, 6);  d(p_c) = Rbc^T d(p_b)
+    dpb = np.concatenate([_skew(p_b), np.broadcast_to(-np.eye(3), (K, 3, 3))], axis=2)
+    J = np.einsum("kij,jl,klm->kim", dpc, Rbc.T, dpb)
+    return e, J, valid
+
+
+def image_residual(
+    meas: ImageMeasurements,
+    R_world_body: FloatArray,
+    t_world_body: FloatArray,
+    loss: RobustLoss = RobustLoss.HUBER,
+    k: float | None = None,
+    jacobian: bool = True,
+) -> tuple[FloatArray, FloatArray | None]:
+    """The image factor's residual vector (``meas.dim``,) and Jacobian (``meas.dim``, 6), robust loss applied.
+
+    Rows: first the 2D rows (points, and lines when point-to-point) in correspondence order, then the 1D
+    point-to-line rows. With ``loss`` NONE the Jacobian is the exact derivative of the residual.
+    """
+    e, J, _ = reprojection_errors(meas, R_world_body, t_world_body, jacobian)
+    one_d = meas.one_d
+    two = ~one_d
+    r1 = np.sum(meas.normal_px[one_d] * e[one_d], axis=1)
+    s = np.where(two, np.linalg.norm(e, axis=1), 0.0)
+    s[one_d] = np.abs(r1)
+    kk = DEFAULT_ROBUST_K[loss] if k is None else float(k)
+    if loss is RobustLoss.NONE:
+        scale_r = scale_j = np.ones(len(s))
+    else:
+        rho, w = robust_rho_weight(loss, kk, s)
+        scale_j = np.sqrt(w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale_r = np.where(s > 1e-9, np.sqrt(2.0 * rho) / np.where(s > 1e-9, s, 1.0), 1.0)
+    r = np.concatenate([(e[two] * scale_r[two, None]).ravel(), r1 * scale_r[one_d]])
+    if J is None:
+        return r, None
+    J1 = np.einsum("ki,kij->kj", meas.normal_px[one_d], J[one_d])
+    H = np.concatenate([(J[two] * scale_j[two, None, None]).reshape(-1, 6), J1 * scale_j[one_d, None]])
+    return r, H
+
+
+def image_information(
+    meas: ImageMeasurements,
+    R_world_body: FloatArray,
+    t_world_body: FloatArray,
+    loss: RobustLoss = RobustLoss.HUBER,
+    k: float | None = None,
+) -> FloatArray:
+    """Gauss-Newton information ``J^T J`` (6, 6) of the image factor at a pose (tangent ``[omega, v]``)."""
+    _, H = image_residual(meas, R_world_body, t_world_body, loss, k, jacobian=True)
+    assert H is not None
+    return H.T @ H
+
+
+def image_factor(
+    key: int, meas: ImageMeasurements, loss: RobustLoss = RobustLoss.HUBER, k: float | None = None
+) -> gtsam.CustomFactor:
+    """One ``gtsam.CustomFactor`` on ``key`` (a Pose3 ``T_world_body``) for all of a keyframe's correspondences."""
+    import gtsam
+
+    if meas.n == 0:
+        raise ValidationError("image factor needs at least one correspondence")
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: Any) -> FloatArray:
+        P = values.atPose3(this.keys()[0])
+        r, J = image_residual(meas, P.rotation().matrix(), P.translation(), loss, k, jacobian=H is not None)
+        if H is not None:
+            H[0] = J
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(meas.dim), [key], error_func)
