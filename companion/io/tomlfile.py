@@ -33,6 +33,16 @@ class Table:
         self._prefix = prefix
         self._used: set[str] = set()
 
+    @property
+    def source(self) -> str:
+        """The file this table came from."""
+        return self._source
+
+    @property
+    def section(self) -> str:
+        """Dotted name of this table (empty for the file's root)."""
+        return self._prefix.rstrip(".")
+
     def key(self, name: str) -> str:
         return f"{self._prefix}{name}"
 

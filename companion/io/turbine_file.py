@@ -90,4 +90,4 @@ def parse_turbine(t: Table, home: GeodeticPoint | None = None) -> TurbineModel:
     try:
         return TurbineModel(**kwargs)  # type: ignore[arg-type]
     except ValidationError as exc:
-        raise ConfigError(f"{t._source}: [{t._prefix.rstrip('.')}] {exc}") from None
+        raise ConfigError(f"{t.source}: [{t.section}] {exc}") from None
