@@ -1,0 +1,891 @@
+"""Session recorder: one MCAP file per flight, Foxglove-ready, written off the caller's thread.
+
+Usage::
+
+    with SessionRecorder("flight.mcap", RecorderConfig()) as rec:
+        rec.add_metadata("config", {"camera.hfov_deg": "70", ...})
+        rec.log_pose(TOPIC_POSE_TELEMETRY, t_usec, T_world_body)
+        rec.log_image(TOPIC_CAMERA_IMAGE, t_usec, rgb_uint8)
+        ...
+    print(rec.stats())
+
+Threading and back-pressure
+    Every ``log_*`` call validates its arguments, copies arrays and puts one job on a bounded queue
+    (``queue_max_messages`` jobs / ``queue_max_bytes`` bytes); it never waits for the disk. All
+    encoding (JPEG/PNG, heatmap colourisation, protobuf/JSON serialisation, compression) and all
+    writes run in one writer thread. When the queue is full (slow or stalled disk) the new message
+    is dropped and counted per topic (:meth:`SessionRecorder.stats`); metadata is never dropped.
+    If the disk fails (``OSError``, e.g. disk full) the recorder stops writing, counts every later
+    message as dropped and reports the error in ``stats().error``; it never raises into the caller.
+    Residual coupling: the writer thread shares the GIL; its pure-Python parts run in short slices
+    (the interpreter switch interval, 5 ms), the heavy parts (OpenCV, zstd, file writes) release it.
+
+Crash safety (``kill -9``, power loss)
+    Messages go into MCAP chunks (zstd by default). The writer finishes a chunk, writes it and its
+    message index and flushes (and by default fsyncs) the file whenever the chunk holds
+    ``flush_interval_s`` (0.5 s) of data, by log time *or* by wall time, or reaches
+    ``chunk_size_bytes``. After a crash every finished chunk is readable
+    (:func:`companion.io.mcap_read.recover` / ``companion log-recover``); the loss is the chunk in
+    progress plus what was still queued: at most ``flush_interval_s`` of data plus the queue's
+    backlog (normally a few ms; measured <= 0.5 s + 1 message period in tests).
+    Without a clean :meth:`close` the file has no summary/index; the recovery rebuilds one.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import json
+import logging
+import math
+import os
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum, StrEnum
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion import __version__
+from companion.core.frames import Pose
+from companion.core.heatmaps import N_CHANNELS
+from companion.core.skeleton import LINES
+from companion.errors import LogError, ValidationError
+from companion.io import log_schema as ls
+
+log = logging.getLogger(__name__)
+
+#: One colour (RGB 0..255) per heatmap channel, in CHANNEL_NAMES order: 3 lines then 4 points.
+HEATMAP_PALETTE: tuple[tuple[int, int, int], ...] = (
+    (255, 40, 40),  # line_tower: red
+    (255, 150, 0),  # line_tower_hub: orange
+    (255, 240, 0),  # line_blade: yellow
+    (0, 230, 255),  # point_base: cyan
+    (40, 255, 40),  # point_top: green
+    (60, 90, 255),  # point_hub: blue
+    (255, 0, 255),  # point_tip: magenta
+)
+
+_RGBA_PREDICTED = (0.2, 0.6, 1.0, 1.0)
+_RGBA_MEASURED = (0.1, 1.0, 0.2, 1.0)
+_RGBA_RESIDUAL = (1.0, 0.9, 0.1, 1.0)
+_RGBA_POLYLINE = (1.0, 0.2, 1.0, 0.8)
+_RGBA_TURBINE = (0.92, 0.93, 0.94, 1.0)
+_RGBA_PATH = (0.1, 0.8, 1.0, 1.0)
+
+
+class ImageFormat(StrEnum):
+    JPEG = "jpeg"
+    PNG = "png"  # lossless: for bit-exact replay of synthetic frames (about 5-10x the size of JPEG)
+
+
+class Compression(StrEnum):
+    ZSTD = "zstd"
+    LZ4 = "lz4"
+    NONE = "none"
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recorder settings (defaults are the flight defaults).
+
+    chunk_size_bytes: a chunk is finished when its uncompressed size passes this.
+    flush_interval_s: ... or when it holds this much data (log time or wall time): the crash-loss bound.
+    fsync: fsync the file after each finished chunk (survives power loss, not only process death).
+    queue_max_messages / queue_max_bytes: queue bounds; beyond them new messages are dropped.
+    image_format / jpeg_quality: encoding of raw camera frames (JPEG input is passed through).
+    image_scale: camera frames (``log_image``) are resized by this factor (0 < s <= 1); annotations
+        follow so they stay aligned in Foxglove. Heatmaps are logged at their own resolution.
+    image_decimation / heatmap_decimation: log every n-th call per topic (1 = all).
+    heatmap_format: encoding of the colourised heatmap images.
+    display_frame: parent frame of ``ned`` published once on /tf (``enu``: z up for Foxglove); None = off.
+    """
+
+    chunk_size_bytes: int = 512 * 1024
+    flush_interval_s: float = 0.5
+    compression: Compression = Compression.ZSTD
+    fsync: bool = True
+    queue_max_messages: int = 2000
+    queue_max_bytes: int = 64 * 1024 * 1024
+    image_format: ImageFormat = ImageFormat.JPEG
+    jpeg_quality: int = 85
+    image_scale: float = 1.0
+    image_decimation: int = 1
+    heatmap_decimation: int = 1
+    heatmap_format: ImageFormat = ImageFormat.JPEG
+    display_frame: str | None = ls.FRAME_ENU
+
+    def __post_init__(self) -> None:
+        if self.chunk_size_bytes < 1024:
+            raise ValidationError(f"chunk_size_bytes must be >= 1024, got {self.chunk_size_bytes}")
+        if not (0.0 < self.flush_interval_s <= 60.0):
+            raise ValidationError(f"flush_interval_s must be in (0, 60], got {self.flush_interval_s}")
+        if self.queue_max_messages < 1 or self.queue_max_bytes < 1024:
+            raise ValidationError("queue_max_messages must be >= 1 and queue_max_bytes >= 1024")
+        if not (1 <= self.jpeg_quality <= 100):
+            raise ValidationError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+        if not (0.0 < self.image_scale <= 1.0):
+            raise ValidationError(f"image_scale must be in (0, 1], got {self.image_scale}")
+        if self.image_decimation < 1 or self.heatmap_decimation < 1:
+            raise ValidationError("image_decimation and heatmap_decimation must be >= 1")
+        object.__setattr__(self, "compression", Compression(self.compression))
+        object.__setattr__(self, "image_format", ImageFormat(self.image_format))
+        object.__setattr__(self, "heatmap_format", ImageFormat(self.heatmap_format))
+
+
+@dataclass(frozen=True)
+class RecorderStats:
+    """Counts per topic: ``written`` (in the file or in the chunk in progress), ``dropped`` (queue
+    full, encode failure, disk error or after close), ``decimated`` (skipped on purpose by config)."""
+
+    written: Mapping[str, int]
+    dropped: Mapping[str, int]
+    decimated: Mapping[str, int]
+    bytes_written: int
+    chunks_flushed: int
+    queue_depth: int
+    error: str | None = None
+
+    @property
+    def total_written(self) -> int:
+        return sum(self.written.values())
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+
+# ---- jobs and the bounded queue ------------------------------------------------------------------
+class _Kind(Enum):
+    MESSAGE = 1
+    METADATA = 2
+    STOP = 3
+
+
+@dataclass
+class _Job:
+    kind: _Kind
+    topic: str = ""
+    schema: str = ""
+    log_time_ns: int = 0
+    encode: Callable[[], bytes] | None = None
+    nbytes: int = 0
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+class _JobQueue:
+    """Bounded FIFO (by count and bytes); ``put`` never blocks, it refuses when full."""
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self._dq: deque[_Job] = deque()
+        self._bytes = 0
+        self._max_items = max_items
+        self._max_bytes = max_bytes
+        self._cv = threading.Condition(threading.Lock())
+
+    def put(self, job: _Job, force: bool = False) -> bool:
+        with self._cv:
+            if not force and (len(self._dq) >= self._max_items or self._bytes + job.nbytes > self._max_bytes):
+                return False
+            self._dq.append(job)
+            self._bytes += job.nbytes
+            self._cv.notify()
+            return True
+
+    def get(self, timeout_s: float | None) -> _Job | None:
+        with self._cv:
+            if not self._dq:
+                self._cv.wait(timeout_s)
+                if not self._dq:
+                    return None
+            job = self._dq.popleft()
+            self._bytes -= job.nbytes
+            return job
+
+    def __len__(self) -> int:
+        return len(self._dq)
+
+
+# ---- schema registry ------------------------------------------------------------------------------
+def _protobuf_classes() -> dict[str, Any]:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    return {
+        ls.SCHEMA_COMPRESSED_IMAGE: CompressedImage,
+        ls.SCHEMA_IMAGE_ANNOTATIONS: ImageAnnotations,
+        ls.SCHEMA_POSE_IN_FRAME: PoseInFrame,
+        ls.SCHEMA_FRAME_TRANSFORM: FrameTransform,
+        ls.SCHEMA_SCENE_UPDATE: SceneUpdate,
+    }
+
+
+def _schema_record(name: str) -> tuple[str, bytes, str]:
+    """(schema encoding, schema data, message encoding) of one of our schema names."""
+    if name in ls.JSON_SCHEMAS:
+        return "jsonschema", json.dumps(ls.JSON_SCHEMAS[name]).encode(), "json"
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    cls = _protobuf_classes()[name]
+    return "protobuf", build_file_descriptor_set(cls).SerializeToString(), "protobuf"
+
+
+# ---- protobuf builders (run in the writer thread) -----------------------------------------------
+def _timestamp(time_usec: int) -> Any:
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    return Timestamp(seconds=time_usec // 1_000_000, nanos=(time_usec % 1_000_000) * 1000)
+
+
+def _fg_pose(T: Pose) -> Any:
+    from foxglove_schemas_protobuf.Pose_pb2 import Pose as FgPose
+    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+    w, x, y, z = (float(v) for v in T.q_wxyz)
+    tx, ty, tz = (float(v) for v in T.t)
+    return FgPose(position=Vector3(x=tx, y=ty, z=tz), orientation=Quaternion(x=x, y=y, z=z, w=w))
+
+
+def _fg_color(rgba: tuple[float, float, float, float]) -> Any:
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+
+    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def _kv(pairs: Mapping[str, str]) -> list[Any]:
+    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+
+    return [KeyValuePair(key=k, value=v) for k, v in pairs.items()]
+
+
+def _encode_rgb(rgb: NDArray[np.uint8], fmt: ImageFormat, jpeg_quality: int) -> bytes:
+    import cv2
+
+    bgr = rgb[:, :, ::-1] if rgb.ndim == 3 else rgb
+    if fmt is ImageFormat.JPEG:
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    else:
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {fmt.value} image of shape {rgb.shape}")
+    return bytes(buf)
+
+
+def _sniff_format(data: bytes) -> str:
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return ""
+
+
+def colourise_heatmaps(stack: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
+    """One RGB image (H, W, 3) uint8 from a heatmap stack (7, H, W) in 0..1: each channel painted in its
+    :data:`HEATMAP_PALETTE` colour, overlapping channels combined by maximum (no saturation)."""
+    if stack.ndim != 3 or stack.shape[0] != len(HEATMAP_PALETTE):
+        raise ValidationError(f"heatmap stack must be ({len(HEATMAP_PALETTE)}, H, W), got {stack.shape}")
+    s = np.clip(np.nan_to_num(stack.astype(np.float32, copy=False)), 0.0, 1.0)
+    palette = np.asarray(HEATMAP_PALETTE, dtype=np.float32)  # (7, 3)
+    rgb = (s[:, :, :, None] * palette[:, None, None, :]).max(axis=0)  # (H, W, 3)
+    return np.round(rgb).astype(np.uint8)
+
+
+def _json_clean(v: Any) -> Any:
+    """JSON-safe copy: numpy scalars/arrays to Python, NaN/inf to None (JSON has no NaN)."""
+    if isinstance(v, Mapping):
+        return {str(k): _json_clean(x) for k, x in v.items()}
+    if isinstance(v, np.ndarray):
+        return [_json_clean(x) for x in v.tolist()]
+    if isinstance(v, list | tuple):
+        return [_json_clean(x) for x in v]
+    if isinstance(v, bool | np.bool_):
+        return bool(v)
+    if isinstance(v, int | np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, Enum):
+        return str(v.name)
+    return v if v is None or isinstance(v, str) else str(v)
+
+
+def _json_bytes(d: Mapping[str, Any]) -> bytes:
+    return json.dumps(_json_clean(d), allow_nan=False, separators=(",", ":")).encode()
+
+
+def _points_array(a: ArrayLike, cols: int, name: str) -> NDArray[np.float64]:
+    arr = np.array(a, dtype=np.float64)  # always a copy
+    if arr.size == 0:
+        return arr.reshape(0, cols)
+    if arr.ndim != 2 or arr.shape[1] != cols:
+        raise ValidationError(f"{name} must have shape (N, {cols}), got {arr.shape}")
+    return arr
+
+
+# ---- the recorder ---------------------------------------------------------------------------------
+class SessionRecorder:
+    """Writes one session MCAP file; see the module docstring for threading and crash safety.
+
+    ``path`` is a file path (created/truncated) or a binary file-like object with ``write``, ``tell``
+    and ``flush`` (left open on close). All ``log_*`` methods take integer microseconds, return True
+    if the message was queued and False if it was dropped or decimated, and never block on I/O.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | IO[bytes],
+        config: RecorderConfig | None = None,
+        *,
+        session: Mapping[str, str] | None = None,
+    ) -> None:
+        self.config = config or RecorderConfig()
+        self._owns_stream = isinstance(path, str | os.PathLike)
+        self.name = str(path) if self._owns_stream else getattr(path, "name", "<stream>")
+        if isinstance(path, str | os.PathLike):
+            try:
+                Path(path).parent.mkdir(parents=True, exist_ok=True)
+                self._stream: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed by the writer thread)
+            except OSError as exc:
+                raise LogError(f"{path}: cannot create session log: {exc.strerror}") from None
+        else:
+            self._stream = path
+        self._queue = _JobQueue(self.config.queue_max_messages, self.config.queue_max_bytes)
+        self._topic_schema: dict[str, str] = {}
+        self._decimation_counter: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._written: Counter[str] = Counter()
+        self._dropped: Counter[str] = Counter()
+        self._decimated: Counter[str] = Counter()
+        self._bytes_written = 0
+        self._chunks_flushed = 0
+        self._error: str | None = None
+        self._closed = False
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        atexit.register(self.close)
+        meta = {
+            "format": ls.SESSION_FORMAT,
+            "format_version": ls.FORMAT_VERSION,
+            "recorder": f"turbine-loc {__version__}",
+            "created_unix_s": f"{time.time():.3f}",
+        }
+        meta.update(session or {})
+        self.add_metadata(ls.SESSION_METADATA_NAME, meta)
+
+    # ---- context manager -------------------------------------------------------------------------
+    def __enter__(self) -> SessionRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- public API ------------------------------------------------------------------------------
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Add an MCAP metadata record (e.g. ``"config"``, ``"model"``); never dropped while open."""
+        if not isinstance(name, str) or not name:
+            raise ValidationError("metadata name must be a non-empty string")
+        bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise ValidationError(f"metadata {name!r}: keys and values must be str (bad key {bad[0]!r})")
+        if self._closed:
+            log.warning("%s: metadata %r after close ignored", self.name, name)
+            return
+        self._queue.put(_Job(_Kind.METADATA, topic=name, metadata=dict(data)), force=True)
+
+    def log_image(
+        self,
+        topic: str,
+        time_usec: int,
+        image: bytes | NDArray[np.uint8],
+        frame_id: str = ls.FRAME_CAMERA,
+    ) -> bool:
+        """A camera frame: JPEG/PNG bytes (passed through unless ``image_scale`` < 1) or an RGB uint8
+        array (H, W, 3) / grey (H, W), encoded per ``image_format``."""
+        if not self._take(topic, self.config.image_decimation):
+            return False
+        cfg = self.config
+        if isinstance(image, bytes | bytearray | memoryview):
+            data = bytes(image)
+            fmt = _sniff_format(data)
+            if not fmt:
+                raise ValidationError(f"{topic}: image bytes are neither JPEG nor PNG")
+            if cfg.image_scale == 1.0:
+
+                def encode() -> bytes:
+                    return self._image_message(time_usec, frame_id, data, fmt)
+
+                return self._submit(topic, ls.SCHEMA_COMPRESSED_IMAGE, time_usec, encode, len(data))
+
+            def encode_scaled() -> bytes:
+                import cv2
+
+                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                if bgr is None:
+                    raise ValueError(f"undecodable {fmt} image")
+                rgb = bgr[:, :, ::-1] if bgr.ndim == 3 else bgr
+                out = _encode_rgb(self._scale(rgb), cfg.image_format, cfg.jpeg_quality)
+                return self._image_message(time_usec, frame_id, out, cfg.image_format.value)
+
+            return self._submit(topic, ls.SCHEMA_COMPRESSED_IMAGE, time_usec, encode_scaled, len(data))
+        arr = np.asarray(image)
+        if arr.dtype != np.uint8 or not (arr.ndim == 2 or (arr.ndim == 3 and arr.shape[2] == 3)):
+            raise ValidationError(f"{topic}: image array must be uint8 (H, W, 3) RGB or (H, W), got "
+                                  f"{arr.dtype} {arr.shape}")
+        rgb = arr.copy()
+
+        def encode_raw() -> bytes:
+            out = _encode_rgb(self._scale(rgb), cfg.image_format, cfg.jpeg_quality)
+            return self._image_message(time_usec, frame_id, out, cfg.image_format.value)
+
+        return self._submit(topic, ls.SCHEMA_COMPRESSED_IMAGE, time_usec, encode_raw, rgb.nbytes)
+
+    def log_heatmaps(
+        self,
+        topic: str,
+        time_usec: int,
+        stack: NDArray[np.floating[Any]],
+        frame_id: str = ls.FRAME_CAMERA,
+    ) -> bool:
+        """A heatmap stack (7, H, W) float in 0..1 (CNN output or prior) as one colourised image
+        (one colour per channel, :data:`HEATMAP_PALETTE`; legend in the channel metadata)."""
+        arr = np.asarray(stack)
+        if arr.ndim != 3 or arr.shape[0] != N_CHANNELS:
+            raise ValidationError(f"{topic}: heatmap stack must be ({N_CHANNELS}, H, W), got {arr.shape}")
+        if not self._take(topic, self.config.heatmap_decimation):
+            return False
+        s = arr.astype(np.float32, copy=True)
+        cfg = self.config
+
+        def encode() -> bytes:
+            out = _encode_rgb(colourise_heatmaps(s), cfg.heatmap_format, cfg.jpeg_quality)
+            return self._image_message(time_usec, frame_id, out, cfg.heatmap_format.value)
+
+        return self._submit(topic, ls.SCHEMA_COMPRESSED_IMAGE, time_usec, encode, s.nbytes)
+
+    def log_annotations(
+        self,
+        topic: str,
+        time_usec: int,
+        predicted_uv_px: ArrayLike,
+        measured_uv_px: ArrayLike,
+        polylines_uv_px: Sequence[ArrayLike] = (),
+        text: str | None = None,
+    ) -> bool:
+        """Correspondences over the camera image: predicted (N, 2) and measured (N, 2) ``uv_px`` paired
+        by row (drawn as blue / green points joined by yellow residual lines), optional polylines
+        (each (K, 2), e.g. the projected prior skeleton, magenta) and a caption."""
+        pred = _points_array(predicted_uv_px, 2, f"{topic}: predicted_uv_px")
+        meas = _points_array(measured_uv_px, 2, f"{topic}: measured_uv_px")
+        if pred.shape != meas.shape:
+            raise ValidationError(f"{topic}: predicted {pred.shape} and measured {meas.shape} must pair up")
+        polys = [_points_array(p, 2, f"{topic}: polyline") for p in polylines_uv_px]
+        scale = self.config.image_scale
+        caption = text if text is not None else f"{len(pred)} correspondences"
+
+        def encode() -> bytes:
+            from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+            from foxglove_schemas_protobuf.Point2_pb2 import Point2
+            from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+            from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+
+            ts = _timestamp(time_usec)
+
+            def pts(a: NDArray[np.float64]) -> list[Any]:
+                fg = (a + 0.5) * scale  # uv_px (centres at integers) -> Foxglove (corner origin)
+                return [Point2(x=float(x), y=float(y)) for x, y in fg]
+
+            def ann(kind: Any, p: NDArray[np.float64], rgba: Any, role: str, thick: float) -> Any:
+                meta = {ls.ROLE_KEY: role, ls.UV_SCALE_KEY: repr(scale)}
+                return PointsAnnotation(timestamp=ts, type=kind, points=pts(p), outline_color=_fg_color(rgba),
+                                        fill_color=_fg_color(rgba), thickness=thick, metadata=_kv(meta))
+
+            P = PointsAnnotation.Type
+            items = [
+                ann(P.POINTS, pred, _RGBA_PREDICTED, ls.ROLE_PREDICTED, 5.0),
+                ann(P.POINTS, meas, _RGBA_MEASURED, ls.ROLE_MEASURED, 5.0),
+                ann(P.LINE_LIST, np.stack([pred, meas], axis=1).reshape(-1, 2), _RGBA_RESIDUAL,
+                    ls.ROLE_RESIDUAL, 1.5),
+            ]
+            items += [ann(P.LINE_STRIP, p, _RGBA_POLYLINE, ls.ROLE_POLYLINE, 1.5) for p in polys]
+            texts = [TextAnnotation(timestamp=ts, position=Point2(x=4.0, y=14.0), text=caption, font_size=12.0,
+                                    text_color=_fg_color((1, 1, 1, 1)), background_color=_fg_color((0, 0, 0, 0.5)))]
+            msg = ImageAnnotations(points=items, texts=texts)
+            return bytes(msg.SerializeToString())
+
+        n = 16 * (2 * len(pred) + sum(len(p) for p in polys)) + 256
+        return self._submit(topic, ls.SCHEMA_IMAGE_ANNOTATIONS, time_usec, encode, n)
+
+    def log_pose(self, topic: str, time_usec: int, T_world_body: Pose, frame_id: str = ls.FRAME_NED) -> bool:
+        """A pose ``T_frame_body`` (foxglove.PoseInFrame): telemetry, optimised, published, ground truth."""
+        if not isinstance(T_world_body, Pose):
+            raise ValidationError(f"{topic}: pose must be a companion.core.frames.Pose")
+
+        def encode() -> bytes:
+            from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+            msg = PoseInFrame(timestamp=_timestamp(time_usec), frame_id=frame_id, pose=_fg_pose(T_world_body))
+            return bytes(msg.SerializeToString())
+
+        return self._submit(topic, ls.SCHEMA_POSE_IN_FRAME, time_usec, encode, 128)
+
+    def log_groundtruth(self, time_usec: int, T_world_body: Pose) -> bool:
+        """SITL ground truth body pose on :data:`~companion.io.log_schema.TOPIC_POSE_GROUNDTRUTH`."""
+        return self.log_pose(ls.TOPIC_POSE_GROUNDTRUTH, time_usec, T_world_body)
+
+    def log_transform(
+        self,
+        time_usec: int,
+        T_parent_child: Pose,
+        parent_frame_id: str = ls.FRAME_NED,
+        child_frame_id: str = ls.FRAME_BODY,
+        topic: str = ls.TOPIC_TF,
+    ) -> bool:
+        """A frame transform (foxglove.FrameTransform): the pose of ``child`` in ``parent``."""
+        if not isinstance(T_parent_child, Pose):
+            raise ValidationError(f"{topic}: transform must be a companion.core.frames.Pose")
+
+        def encode() -> bytes:
+            return self._transform_message(time_usec, T_parent_child, parent_frame_id, child_frame_id)
+
+        return self._submit(topic, ls.SCHEMA_FRAME_TRANSFORM, time_usec, encode, 160)
+
+    def log_scene(
+        self,
+        topic: str,
+        time_usec: int,
+        skeleton_points_m: ArrayLike | None = None,
+        skeleton_lines: Sequence[tuple[int, int]] = LINES,
+        path_m: ArrayLike | None = None,
+        frame_id: str = ls.FRAME_NED,
+        line_thickness_m: float = 1.5,
+    ) -> bool:
+        """A 3D scene update (foxglove.SceneUpdate): the turbine skeleton (K, 3) drawn as thick lines
+        with spheres at the landmarks, and/or the keyframe path (M, 3) as a line strip.
+
+        Entities persist in Foxglove until replaced, so log the skeleton once (or when it changes) and
+        the path every few keyframes: each message carries the whole path."""
+        skel = None if skeleton_points_m is None else _points_array(skeleton_points_m, 3, f"{topic}: skeleton")
+        path = None if path_m is None else _points_array(path_m, 3, f"{topic}: path")
+        if skel is None and path is None:
+            raise ValidationError(f"{topic}: log_scene needs skeleton_points_m and/or path_m")
+        lines = tuple((int(i), int(j)) for i, j in skeleton_lines)
+        if skel is not None and any(not (0 <= k < len(skel)) for ij in lines for k in ij):
+            raise ValidationError(f"{topic}: skeleton_lines index out of range for {len(skel)} points")
+
+        def encode() -> bytes:
+            from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+            from foxglove_schemas_protobuf.Point3_pb2 import Point3
+            from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+            from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+            from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+            from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+            ts = _timestamp(time_usec)
+            ident = _fg_pose(Pose())
+            entities = []
+            if skel is not None:
+                p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in skel]
+                line = LinePrimitive(type=LinePrimitive.Type.LINE_LIST, pose=ident, thickness=line_thickness_m,
+                                     scale_invariant=False, points=p3, color=_fg_color(_RGBA_TURBINE),
+                                     indices=[k for ij in lines for k in ij])
+                d = 2.0 * line_thickness_m
+                spheres = [SpherePrimitive(pose=_fg_pose(Pose(np.eye(3), p)), size=Vector3(x=d, y=d, z=d),
+                                           color=_fg_color((1.0, 0.5, 0.0, 1.0))) for p in skel]
+                entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=ls.ENTITY_TURBINE, lines=[line],
+                                            spheres=spheres, metadata=_kv({ls.ROLE_KEY: ls.ENTITY_TURBINE})))
+            if path is not None:
+                p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in path]
+                line = LinePrimitive(type=LinePrimitive.Type.LINE_STRIP, pose=ident, thickness=3.0,
+                                     scale_invariant=True, points=p3, color=_fg_color(_RGBA_PATH))
+                entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=ls.ENTITY_PATH, lines=[line],
+                                            metadata=_kv({ls.ROLE_KEY: ls.ENTITY_PATH})))
+            return bytes(SceneUpdate(entities=entities).SerializeToString())
+
+        n = 40 * ((0 if skel is None else len(skel)) + (0 if path is None else len(path))) + 256
+        return self._submit(topic, ls.SCHEMA_SCENE_UPDATE, time_usec, encode, n)
+
+    def log_health(self, time_usec: int, state: str | Enum, quality_percent: float, reason: str = "") -> bool:
+        """Localisation health (JSON): state (an enum logs its name), quality 0..100, reason."""
+        d = {"time_usec": int(time_usec), "state": state.name if isinstance(state, Enum) else str(state),
+             "quality_percent": float(quality_percent), "reason": str(reason)}
+        return self._submit_json(ls.TOPIC_HEALTH, ls.SCHEMA_HEALTH, time_usec, d)
+
+    def log_diagnostics(
+        self, time_usec: int, name: str, values: Mapping[str, float | int | str | bool | None]
+    ) -> bool:
+        """Named key/value diagnostics (JSON): stage timings, queue depths, counters."""
+        d = {"time_usec": int(time_usec), "name": str(name), "values": dict(values)}
+        return self._submit_json(ls.TOPIC_DIAGNOSTICS, ls.SCHEMA_DIAGNOSTICS, time_usec, d)
+
+    def log_estimate_sent(
+        self, time_usec: int, pos_ned_m: ArrayLike, rpy_rad: ArrayLike, covariance: ArrayLike, reset_counter: int
+    ) -> bool:
+        """One VISION_POSITION_ESTIMATE as sent: pos (3,) NED m, rpy (3,) rad, covariance (21,)."""
+        pos = np.array(pos_ned_m, dtype=float).reshape(-1)
+        rpy = np.array(rpy_rad, dtype=float).reshape(-1)
+        cov = np.array(covariance, dtype=float).reshape(-1)
+        if pos.shape != (3,) or rpy.shape != (3,) or cov.shape != (21,):
+            raise ValidationError(f"estimate_sent: shapes pos {pos.shape}, rpy {rpy.shape}, cov {cov.shape}; "
+                                  "expected (3,), (3,), (21,)")
+        d = {"time_usec": int(time_usec), "pos_ned_m": pos, "rpy_rad": rpy, "covariance": cov,
+             "reset_counter": int(reset_counter)}
+        return self._submit_json(ls.TOPIC_ESTIMATE_SENT, ls.SCHEMA_ESTIMATE_SENT, time_usec, d)
+
+    def log_keyframe(
+        self,
+        time_usec: int,
+        index: int,
+        T_world_body_telemetry: Pose,
+        T_world_body_optimised: Pose | None,
+        counts: Mapping[str, int] | None = None,
+        latency_ms: float = float("nan"),
+        timings_ms: Mapping[str, float] | None = None,
+    ) -> bool:
+        """One keyframe record (JSON): telemetry and optimised pose, match counts, latency and timings."""
+        d = {
+            "time_usec": int(time_usec),
+            "index": int(index),
+            "telemetry": ls.pose_to_json(T_world_body_telemetry),
+            "optimised": None if T_world_body_optimised is None else ls.pose_to_json(T_world_body_optimised),
+            "counts": {str(k): int(v) for k, v in (counts or {}).items()},
+            "latency_ms": float(latency_ms),
+            "timings_ms": {str(k): float(v) for k, v in (timings_ms or {}).items()},
+        }
+        return self._submit_json(ls.TOPIC_KEYFRAME, ls.SCHEMA_KEYFRAME, time_usec, d)
+
+    def stats(self) -> RecorderStats:
+        with self._lock:
+            return RecorderStats(
+                written=dict(self._written),
+                dropped=dict(self._dropped),
+                decimated=dict(self._decimated),
+                bytes_written=self._bytes_written,
+                chunks_flushed=self._chunks_flushed,
+                queue_depth=len(self._queue),
+                error=self._error,
+            )
+
+    def close(self, timeout_s: float = 30.0) -> RecorderStats:
+        """Write everything queued, the summary and index, and close the file. Idempotent.
+
+        If the writer cannot finish within ``timeout_s`` (stalled disk) the file is left without a
+        summary (readable after ``companion log-recover``) and a warning is logged."""
+        if not self._closed:
+            self._closed = True
+            atexit.unregister(self.close)
+            self._queue.put(_Job(_Kind.STOP), force=True)
+        if not self._done.wait(timeout_s):
+            log.warning("%s: writer did not finish within %.0f s; the file lacks its index", self.name, timeout_s)
+        return self.stats()
+
+    # ---- caller-side helpers ---------------------------------------------------------------------
+    def _take(self, topic: str, every: int) -> bool:
+        """Decimation: True for the 1st, (n+1)th, ... call on ``topic``."""
+        if every <= 1:
+            return True
+        k = self._decimation_counter[topic]
+        self._decimation_counter[topic] = k + 1
+        if k % every == 0:
+            return True
+        with self._lock:
+            self._decimated[topic] += 1
+        return False
+
+    def _submit(self, topic: str, schema: str, time_usec: int, encode: Callable[[], bytes], nbytes: int) -> bool:
+        t = int(time_usec)
+        if t < 0 or t != time_usec:
+            raise ValidationError(f"{topic}: time_usec must be a non-negative integer, got {time_usec!r}")
+        known = self._topic_schema.setdefault(topic, schema)
+        if known != schema:
+            raise ValidationError(f"{topic}: topic carries {known}, cannot log a {schema} on it")
+        if self._closed or not self._queue.put(_Job(_Kind.MESSAGE, topic, schema, t * 1000, encode, nbytes)):
+            with self._lock:
+                self._dropped[topic] += 1
+            return False
+        return True
+
+    def _submit_json(self, topic: str, schema: str, time_usec: int, d: dict[str, Any]) -> bool:
+        return self._submit(topic, schema, time_usec, lambda: _json_bytes(d), 256)
+
+    def _scale(self, img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        s = self.config.image_scale
+        if s == 1.0:
+            return img
+        import cv2
+
+        h, w = img.shape[:2]
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        return np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+    @staticmethod
+    def _image_message(time_usec: int, frame_id: str, data: bytes, fmt: str) -> bytes:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        msg = CompressedImage(timestamp=_timestamp(time_usec), frame_id=frame_id, data=data, format=fmt)
+        return bytes(msg.SerializeToString())
+
+    @staticmethod
+    def _transform_message(time_usec: int, T: Pose, parent: str, child: str) -> bytes:
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+        p = _fg_pose(T)
+        msg = FrameTransform(timestamp=_timestamp(time_usec), parent_frame_id=parent, child_frame_id=child,
+                             translation=p.position, rotation=p.orientation)
+        return bytes(msg.SerializeToString())
+
+    # ---- writer thread ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+        from mcap.writer import Writer as McapWriter
+
+        cfg = self.config
+        comp = {Compression.ZSTD: CompressionType.ZSTD, Compression.LZ4: CompressionType.LZ4,
+                Compression.NONE: CompressionType.NONE}[cfg.compression]
+        writer = McapWriter(self._stream, chunk_size=cfg.chunk_size_bytes, compression=comp)
+        channels: dict[str, int] = {}
+        schemas: dict[str, int] = {}
+        sequence: Counter[int] = Counter()
+        interval_ns = int(cfg.flush_interval_s * 1e9)
+        chunk_t0_ns: int | None = None  # min/max log time and wall time of the chunk in progress
+        chunk_t1_ns = 0
+        chunk_wall0 = 0.0
+        static_tf_done = cfg.display_frame is None
+
+        def fail(exc: BaseException) -> None:
+            with self._lock:
+                if self._error is None:
+                    msg = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+                    self._error = f"{self.name}: write failed: {msg}"
+                    log.error("%s; logging stops, messages are dropped", self._error)
+
+        def flush() -> None:
+            nonlocal chunk_t0_ns
+            writer.flush()
+            if cfg.fsync:
+                # not a real file (test stream, pipe): flush() is all there is
+                with contextlib.suppress(AttributeError, OSError, ValueError):
+                    os.fsync(self._stream.fileno())
+            chunk_t0_ns = None
+            with self._lock:
+                self._chunks_flushed += 1
+                self._bytes_written = _tell(self._stream, self._bytes_written)
+
+        def channel_for(topic: str, schema: str) -> int:
+            cid = channels.get(topic)
+            if cid is None:
+                if schema not in schemas:
+                    enc, data, _ = _schema_record(schema)
+                    schemas[schema] = writer.register_schema(schema, enc, data)
+                meta = {}
+                if schema == ls.SCHEMA_COMPRESSED_IMAGE and topic in (ls.TOPIC_CNN_HEATMAPS, ls.TOPIC_CNN_PRIOR):
+                    meta["turbine_loc.palette"] = _palette_legend()
+                cid = writer.register_channel(topic, _schema_record(schema)[2], schemas[schema], meta)
+                channels[topic] = cid
+            return cid
+
+        def add(topic: str, schema: str, log_time_ns: int, data: bytes) -> None:
+            nonlocal chunk_t0_ns, chunk_t1_ns, chunk_wall0
+            cid = channel_for(topic, schema)
+            writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                               sequence=sequence[cid])
+            sequence[cid] += 1
+            with self._lock:
+                self._written[topic] += 1
+            if chunk_t0_ns is None:
+                chunk_t0_ns, chunk_t1_ns, chunk_wall0 = log_time_ns, log_time_ns, time.monotonic()
+            else:
+                chunk_t0_ns, chunk_t1_ns = min(chunk_t0_ns, log_time_ns), max(chunk_t1_ns, log_time_ns)
+
+        try:
+            writer.start(profile="", library=f"turbine-loc/{__version__} {LIBRARY_IDENTIFIER}")
+        except Exception as exc:  # noqa: BLE001 - any failure here is reported, never raised
+            fail(exc)
+        while True:
+            timeout = None if chunk_t0_ns is None else max(0.0, chunk_wall0 + cfg.flush_interval_s - time.monotonic())
+            job = self._queue.get(timeout)
+            if job is None or job.kind is _Kind.STOP:
+                if chunk_t0_ns is not None and self._error is None:
+                    try:
+                        flush()
+                    except Exception as exc:  # noqa: BLE001
+                        fail(exc)
+                if job is None:
+                    continue
+                break
+            if self._error is not None:
+                if job.kind is _Kind.MESSAGE:
+                    with self._lock:
+                        self._dropped[job.topic] += 1
+                continue
+            try:
+                if job.kind is _Kind.METADATA:
+                    writer.add_metadata(job.topic, job.metadata)
+                    continue
+                assert job.encode is not None
+                try:
+                    data = job.encode()
+                except Exception as exc:  # noqa: BLE001 - a bad message is dropped, the session goes on
+                    log.warning("%s: cannot encode a message on %s: %s", self.name, job.topic, exc)
+                    with self._lock:
+                        self._dropped[job.topic] += 1
+                    continue
+                if not static_tf_done:
+                    static_tf_done = True
+                    tf = self._transform_message(job.log_time_ns // 1000, Pose(ls.R_ENU_NED, np.zeros(3)),
+                                                 str(cfg.display_frame), ls.FRAME_NED)
+                    add(ls.TOPIC_TF, ls.SCHEMA_FRAME_TRANSFORM, job.log_time_ns, tf)
+                add(job.topic, job.schema, job.log_time_ns, data)
+                if (chunk_t1_ns - (chunk_t0_ns or chunk_t1_ns) >= interval_ns
+                        or time.monotonic() - chunk_wall0 >= cfg.flush_interval_s):
+                    flush()
+            except Exception as exc:  # noqa: BLE001 - disk errors etc.: stop writing, keep counting
+                fail(exc)
+                if job.kind is _Kind.MESSAGE:
+                    with self._lock:
+                        self._dropped[job.topic] += 1
+        while (late := self._queue.get(0.0)) is not None:  # raced with close(): counted, not written
+            if late.kind is _Kind.MESSAGE:
+                with self._lock:
+                    self._dropped[late.topic] += 1
+        try:
+            if self._error is None:
+                writer.finish()
+                self._stream.flush()
+                if self.config.fsync:
+                    with contextlib.suppress(AttributeError, OSError, ValueError):
+                        os.fsync(self._stream.fileno())
+                with self._lock:
+                    self._bytes_written = _tell(self._stream, self._bytes_written)
+        except Exception as exc:  # noqa: BLE001
+            fail(exc)
+        finally:
+            if self._owns_stream:
+                try:
+                    self._stream.close()
+                except OSError as exc:
+                    fail(exc)
+            self._done.set()
+
+
+def _tell(stream: IO[bytes], default: int) -> int:
+    try:
+        return int(stream.tell())
+    except (OSError, ValueError, AttributeError):
+        return default
+
+
+def _palette_legend() -> str:
+    from companion.core.heatmaps import CHANNEL_NAMES
+
+    return ",".join(f"{n}:#{r:02x}{g:02x}{b:02x}" for n, (r, g, b) in zip(CHANNEL_NAMES, HEATMAP_PALETTE, strict=True))
