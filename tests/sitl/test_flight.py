@@ -16,10 +16,11 @@ from sitl.inspection_plan import InspectionPlan, PlanOptions, plan_inspection
 TURBINE = TurbineModel(base_ned_m=(60.0, 20.0, 0.0), nacelle_yaw_deg=200.0, rotor_phase_deg=60.0)
 MOUNT = CameraMount(pitch_deg=15.0)
 DT_US = 10_000
+Flown = tuple[InspectionPlan, Trajectory]
 
 
 @pytest.fixture(scope="module")
-def plan_and_traj() -> tuple[InspectionPlan, Trajectory]:
+def plan_and_traj() -> Flown:
     plan = plan_inspection(TURBINE, PlanOptions())
     return plan, build_trajectory(plan, FlightOptions(cruise_speed_m_s=3.0), MOUNT)
 
@@ -28,7 +29,7 @@ def _grid(traj: Trajectory) -> np.ndarray:
     return np.arange(0, traj.duration_usec + 1, DT_US, dtype=np.int64)
 
 
-def test_flight_starts_and_ends_at_rest_on_the_ground(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_flight_starts_and_ends_at_rest_on_the_ground(plan_and_traj: Flown) -> None:
     plan, traj = plan_and_traj
     s0, s1 = traj.state_at(0), traj.state_at(traj.duration_usec)
     for st in (s0, s1):
@@ -42,7 +43,7 @@ def test_flight_starts_and_ends_at_rest_on_the_ground(plan_and_traj: tuple[Inspe
     assert not before.armed and not before.in_air
 
 
-def test_speed_acceleration_and_rates_respect_the_limits(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_speed_acceleration_and_rates_respect_the_limits(plan_and_traj: Flown) -> None:
     _, traj = plan_and_traj
     sm = traj.sample(_grid(traj))
     speed = np.linalg.norm(sm.vel_ned_m_s, axis=1)
@@ -56,7 +57,7 @@ def test_speed_acceleration_and_rates_respect_the_limits(plan_and_traj: tuple[In
     assert 150.0 < traj.duration_usec / 1e6 < 300.0
 
 
-def test_trajectory_is_continuous_and_kinematically_consistent(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_trajectory_is_continuous_and_kinematically_consistent(plan_and_traj: Flown) -> None:
     _, traj = plan_and_traj
     dt = DT_US / 1e6
     sm = traj.sample(_grid(traj))
@@ -77,7 +78,7 @@ def test_trajectory_is_continuous_and_kinematically_consistent(plan_and_traj: tu
     assert jerk[5:-5].max() < 5.0
 
 
-def test_duration_compresses_time(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_duration_compresses_time(plan_and_traj: Flown) -> None:
     plan, slow = plan_and_traj
     fast = build_trajectory(plan, FlightOptions(cruise_speed_m_s=3.0, duration_s=90.0), MOUNT)
     assert fast.duration_usec == 90_000_000
@@ -90,7 +91,7 @@ def test_duration_compresses_time(plan_and_traj: tuple[InspectionPlan, Trajector
         assert np.linalg.norm(slow.state_at(ts).pos_ned_m - fast.state_at(tf).pos_ned_m) < 1.0
 
 
-def test_camera_keeps_the_turbine_in_view(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_camera_keeps_the_turbine_in_view(plan_and_traj: Flown) -> None:
     _, traj = plan_and_traj
     cam = CameraIntrinsics.from_fov(640, 480, 90.0)
     sk = TURBINE.skeleton()
@@ -117,7 +118,7 @@ def test_view_gap_turns_the_camera_away() -> None:
     assert np.degrees(np.abs(sm.ang_vel_frd_rad_s[:, 2])).max() < 200.0
 
 
-def test_segment_names_follow_the_plan(plan_and_traj: tuple[InspectionPlan, Trajectory]) -> None:
+def test_segment_names_follow_the_plan(plan_and_traj: Flown) -> None:
     plan, traj = plan_and_traj
     seen: list[str] = []
     for t in range(0, traj.duration_usec, 250_000):
