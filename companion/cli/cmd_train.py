@@ -38,6 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("W", "H"),
         help="random training crop (0 0 = full frames)",
     )
+    parser.add_argument(
+        "--size",
+        type=int,
+        nargs=2,
+        default=(320, 240),
+        metavar=("W", "H"),
+        help="network input size every image is resized to",
+    )
     parser.add_argument("--widths", type=int, nargs="+", help="channels per level (default 8 16 32 64 96)")
     parser.add_argument("--depths", type=int, nargs="+", help="convs per level (default 1 1 2 2 2)")
     parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this time budget")
@@ -63,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
         use_prior=not args.no_prior,
         widths=tuple(args.widths) if args.widths else base.widths,
         depths=tuple(args.depths) if args.depths else base.depths,
+        input_width_px=int(args.size[0]),
+        input_height_px=int(args.size[1]),
     )
     crop = None if tuple(args.crop) == (0, 0) else (int(args.crop[0]), int(args.crop[1]))
     cfg = TrainConfig(

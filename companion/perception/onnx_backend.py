@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,9 @@ def export_bytes(ck: Checkpoint) -> bytes:
     model = ck.model.eval()
     x = torch.zeros(1, cfg.in_channels, cfg.input_height_px, cfg.input_width_px)
     buf = io.BytesIO()
-    with torch.inference_mode():
+    # The legacy TorchScript exporter: the torch.export-based one needs onnxscript (not a dependency).
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             model,
             (x,),
@@ -78,6 +81,8 @@ class OnnxSkeletonModel:
         opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # No busy-waiting between runs: the app shares 2 cores with the estimator and the other backend.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         name = "<bytes>" if isinstance(source, bytes) else str(source)
         if not isinstance(source, bytes):
             if not Path(source).is_file():
@@ -105,3 +110,19 @@ class OnnxSkeletonModel:
             raise ValidationError(f"ONNX model input must have shape {want}, got {tuple(x.shape)}")
         out = self.session.run(None, {self.input_name: np.ascontiguousarray(x)})[0]
         return np.asarray(out, dtype=np.float32)
+
+
+def check_agreement(model_path: Path | str, onnx_path: Path | str | bytes, seed: int = 0, tol: float = 1e-4) -> float:
+    """Max abs difference torch vs ONNX Runtime on a random input; :class:`ModelError` above ``tol``."""
+    import torch
+
+    ck = load_checkpoint(model_path)
+    c = ck.config
+    x = np.random.default_rng(seed).random((1, c.in_channels, c.input_height_px, c.input_width_px), dtype=np.float32)
+    with torch.inference_mode():
+        ref = ck.model(torch.from_numpy(x)).numpy()
+    got = OnnxSkeletonModel(onnx_path).run(x)
+    diff = float(np.abs(ref - got).max())
+    if diff > tol:
+        raise ModelError(f"ONNX output differs from torch by {diff:.2e} (> {tol:g})")
+    return diff

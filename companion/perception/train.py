@@ -345,6 +345,7 @@ def train(cfg: TrainConfig) -> TrainResult:
             history.append(rec)
             meta = {
                 "training": cfg.to_json(),
+                "world_size": world,
                 "data": desc,
                 "history": history,
                 "metrics": {"best_val_mse": best, "epochs": epoch + 1, "train_seconds": seconds},

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from companion.errors import ModelError, ValidationError
+from companion.perception.model import SkeletonCNN, SkeletonCNNConfig, count_macs, count_parameters
+
+
+@pytest.mark.parametrize("use_prior", [True, False])
+def test_shapes_and_range(use_prior: bool) -> None:
+    cfg = SkeletonCNNConfig(use_prior=use_prior, input_width_px=64, input_height_px=48)
+    m = SkeletonCNN(cfg).eval()
+    x = torch.rand(2, cfg.in_channels, 48, 64) * 3 - 1
+    with torch.inference_mode():
+        y = m(x)
+    assert y.shape == (2, 7, 48, 64)
+    assert y.dtype == torch.float32
+    assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+    assert cfg.in_channels == (10 if use_prior else 3)
+
+
+def test_default_model_is_small() -> None:
+    m = SkeletonCNN()
+    assert m.config.input_width_px == 320 and m.config.input_height_px == 240
+    assert count_parameters(m) < 1_000_000
+    assert 0.1e9 < count_macs(m) < 3e9
+
+
+def test_wrong_input_is_refused_clearly() -> None:
+    m = SkeletonCNN(SkeletonCNNConfig(input_width_px=64, input_height_px=48))
+    with pytest.raises(ValidationError, match=r"\(B, 10, H, W\)"):
+        m(torch.rand(1, 3, 48, 64))
+    with pytest.raises(ValidationError, match="float32"):
+        m(torch.rand(1, 10, 48, 64, dtype=torch.float64))
+    with pytest.raises(ValidationError, match="multiples of 16"):
+        m(torch.rand(1, 10, 50, 64))
+    no_prior = SkeletonCNN(SkeletonCNNConfig(use_prior=False, input_width_px=64, input_height_px=48))
+    with pytest.raises(ValidationError, match="RGB only"):
+        no_prior(torch.rand(1, 10, 48, 64))
+
+
+def test_config_validation_and_round_trip() -> None:
+    with pytest.raises(ValidationError):
+        SkeletonCNNConfig(input_width_px=100)
+    with pytest.raises(ValidationError):
+        SkeletonCNNConfig(widths=(8, 16), depths=(1,))
+    c = SkeletonCNNConfig(use_prior=False, widths=(8, 16, 24), depths=(1, 2, 2), input_width_px=64, input_height_px=48)
+    assert SkeletonCNNConfig.from_dict(c.to_dict()) == c
+    bad = c.to_dict() | {"architecture": "resnet"}
+    with pytest.raises(ModelError, match="architecture"):
+        SkeletonCNNConfig.from_dict(bad)
