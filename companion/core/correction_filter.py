@@ -1,0 +1,267 @@
+"""Kalman filter (filterpy) on the pose correction between telemetry and the pose graph.
+
+The graph's optimised body pose at a keyframe, ``T_opt`` (``T_world_body``), and the telemetry body pose
+at the same time, ``T_tel``, define the correction ``C = T_opt @ T_tel^-1``; between keyframes the
+corrected pose is ``C @ T_world_body_telemetry`` (:meth:`CorrectionFilter.apply`). GPS/compass errors
+change slowly, so ``C`` is modelled as a random walk and smoothed over keyframes.
+
+**Vector order.** ``C`` is represented by the 6-vector ``xi = (x, y, z, rx, ry, rz)``: its translation
+``C.t`` in metres (world NED) then the rotation vector of ``C.R`` in radians. Covariances are 6x6 in
+that order. GTSAM's Pose3 covariances are rotation-first and in the body frame:
+:func:`correction_measurement` converts them.
+
+Measurements whose squared Mahalanobis distance to the prediction exceeds ``gate_chi2`` (6 degrees of
+freedom) are rejected and counted; ``max_consecutive_rejections`` rejections in a row mean the filter
+is wrong, not the measurements: it re-initialises on the latest one and says so, so the caller can bump
+the estimate's ``reset_counter``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from companion.core.frames import FloatArray, Pose, so3_exp, so3_log
+from companion.errors import ValidationError, require_finite
+
+log = logging.getLogger(__name__)
+
+#: chi-square 99 % quantile for 6 degrees of freedom.
+CHI2_6DOF_99 = 16.8119
+
+
+@dataclass(frozen=True)
+class CorrectionFilterConfig:
+    """Random-walk strengths (per sqrt second), gate and re-initialisation rule."""
+
+    random_walk_translation_m_per_sqrt_s: float = 0.05
+    random_walk_rotation_deg_per_sqrt_s: float = 0.05
+    gate_chi2: float = CHI2_6DOF_99
+    max_consecutive_rejections: int = 5
+
+    def __post_init__(self) -> None:
+        vals = [
+            self.random_walk_translation_m_per_sqrt_s,
+            self.random_walk_rotation_deg_per_sqrt_s,
+            self.gate_chi2,
+        ]
+        require_finite("correction filter config", vals)
+        if min(vals) <= 0.0:
+            raise ValidationError("correction filter random walks and gate_chi2 must be positive")
+        if self.max_consecutive_rejections < 1:
+            raise ValidationError(
+                f"correction filter max_consecutive_rejections must be >= 1, got {self.max_consecutive_rejections}"
+            )
+
+
+class GateOutcome(Enum):
+    INITIALISED = "initialised"  # first measurement (filter was empty): taken as the state
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"
+    REINITIALISED = "reinitialised"  # too many rejections in a row: restarted on this measurement
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """Outcome of one :meth:`CorrectionFilter.update`.
+
+    ``mahalanobis_sq`` is NaN for INITIALISED. ``consecutive_rejections`` counts this one when rejected (for
+    REINITIALISED: the run of rejections that forced it). ``reset_required`` is True for REINITIALISED: the
+    correction jumped, the caller increments the estimate's reset_counter.
+    """
+
+    outcome: GateOutcome
+    mahalanobis_sq: float
+    consecutive_rejections: int
+    rejected_total: int
+    reinitialised_total: int
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome is not GateOutcome.REJECTED
+
+    @property
+    def reset_required(self) -> bool:
+        return self.outcome is GateOutcome.REINITIALISED
+
+
+def xi_from_pose(C: Pose) -> FloatArray:
+    """``(x, y, z, rx, ry, rz)`` of a correction pose."""
+    return np.concatenate([C.t, so3_log(C.R)])
+
+
+def pose_from_xi(xi: np.ndarray) -> Pose:
+    """Inverse of :func:`xi_from_pose`."""
+    v = np.asarray(xi, dtype=np.float64).reshape(6)
+    return Pose(so3_exp(v[3:]), v[:3])
+
+
+def correction_from_poses(T_opt: Pose, T_telemetry: Pose) -> Pose:
+    """``C = T_opt @ T_telemetry^-1`` (both ``T_world_body`` at the same time)."""
+    return T_opt @ T_telemetry.inverse()
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _so3_right_jacobian_inv(phi: FloatArray) -> FloatArray:
+    th = float(np.linalg.norm(phi))
+    W = _skew(phi)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * W + W @ W / 12.0
+    return np.eye(3) + 0.5 * W + (1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))) * W @ W
+
+
+def correction_measurement(
+    T_opt: Pose, cov_opt_rot_first: np.ndarray, T_telemetry: Pose
+) -> tuple[FloatArray, FloatArray]:
+    """``(xi, cov)`` of ``C = T_opt @ T_telemetry^-1`` for :meth:`CorrectionFilter.update`.
+
+    ``cov_opt_rot_first`` is the 6x6 marginal covariance of ``T_opt`` as GTSAM gives it: tangent order
+    (rotation rad, translation m), right (body-frame) perturbation ``T_opt exp(d)``. Telemetry is treated
+    as exact here (its noise is in the random walk). First order: ``C exp(Ad_Ttel d)``, then the Jacobian
+    of ``(C.t, log C.R)`` with respect to that perturbation.
+    """
+    cov = np.asarray(cov_opt_rot_first, dtype=np.float64)
+    if cov.shape != (6, 6):
+        raise ValidationError(f"pose covariance must be 6x6, got shape {cov.shape}")
+    require_finite("pose covariance", cov)
+    C = correction_from_poses(T_opt, T_telemetry)
+    R, t = T_telemetry.R, T_telemetry.t
+    Ad = np.zeros((6, 6))  # GTSAM Pose3 adjoint in (rot, trans) order
+    Ad[:3, :3] = R
+    Ad[3:, :3] = _skew(t) @ R
+    Ad[3:, 3:] = R
+    cov_c = Ad @ cov @ Ad.T  # right perturbation of C, (rot, trans)
+    phi = so3_log(C.R)
+    J = np.zeros((6, 6))  # d(x, y, z, rx, ry, rz) / d(rot, trans)
+    J[:3, 3:] = C.R
+    J[3:, :3] = _so3_right_jacobian_inv(phi)
+    return xi_from_pose(C), J @ cov_c @ J.T
+
+
+def _check_measurement(xi: np.ndarray, cov: np.ndarray) -> tuple[FloatArray, FloatArray]:
+    z = np.asarray(xi, dtype=np.float64)
+    if z.shape != (6,):
+        raise ValidationError(f"correction_xi must have shape (6,), got {z.shape}")
+    require_finite("correction_xi", z)
+    R = np.asarray(cov, dtype=np.float64)
+    if R.shape != (6, 6):
+        raise ValidationError(f"correction covariance must be 6x6, got shape {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValidationError("correction covariance must be finite")
+    R = 0.5 * (R + R.T)
+    try:
+        np.linalg.cholesky(R)
+    except np.linalg.LinAlgError:
+        raise ValidationError("correction covariance must be positive definite") from None
+    return z, R
+
+
+class CorrectionFilter:
+    """Random-walk Kalman filter on ``xi = (x, y, z, rx, ry, rz)`` of the correction (see module doc)."""
+
+    def __init__(self, config: CorrectionFilterConfig | None = None) -> None:
+        self.config = config or CorrectionFilterConfig()
+        self._kf = KalmanFilter(dim_x=6, dim_z=6)
+        self._kf.F = np.eye(6)
+        self._kf.H = np.eye(6)
+        self._initialised = False
+        self._consecutive = 0
+        self.rejected_total = 0
+        self.reinitialised_total = 0
+
+    # ---- state ------------------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def xi(self) -> FloatArray:
+        """Current state ``(x, y, z, rx, ry, rz)`` (zeros before the first measurement)."""
+        return (
+            np.asarray(self._kf.x, dtype=np.float64).reshape(6).copy() if self._initialised else np.zeros(6)
+        )
+
+    @property
+    def correction(self) -> Pose:
+        """The correction ``C`` (identity before the first measurement)."""
+        return pose_from_xi(self.xi)
+
+    @property
+    def covariance(self) -> FloatArray:
+        """6x6 state covariance, ``(x, y, z, rx, ry, rz)`` order (infinite diagonal before initialisation)."""
+        if not self._initialised:
+            return np.diag(np.full(6, np.inf))
+        return np.asarray(self._kf.P, dtype=np.float64).copy()
+
+    def apply(self, T_world_body_telemetry: Pose) -> Pose:
+        """``T_world_body_corrected = C @ T_world_body_telemetry``."""
+        return self.correction @ T_world_body_telemetry
+
+    # ---- filter steps -----------------------------------------------------------------------------
+    def reset(self, correction_xi: np.ndarray, cov: np.ndarray) -> None:
+        """Start again from ``correction_xi`` with covariance ``cov`` (6x6, xi order)."""
+        z, R = _check_measurement(correction_xi, cov)
+        self._kf.x = z.reshape(6, 1).copy()
+        self._kf.P = R.copy()
+        self._initialised = True
+        self._consecutive = 0
+
+    def predict(self, dt_s: float) -> None:
+        """Random-walk prediction over ``dt_s`` seconds (no-op before the first measurement)."""
+        require_finite("dt_s", dt_s)
+        if dt_s < 0.0:
+            raise ValidationError(f"correction filter dt_s must be >= 0, got {dt_s}")
+        if not self._initialised or dt_s == 0.0:
+            return
+        c = self.config
+        q = np.concatenate(
+            [
+                np.full(3, c.random_walk_translation_m_per_sqrt_s**2),
+                np.full(3, np.radians(c.random_walk_rotation_deg_per_sqrt_s) ** 2),
+            ]
+        )
+        self._kf.predict(Q=np.diag(q * dt_s))
+
+    def update(self, correction_xi: np.ndarray, cov: np.ndarray) -> GateResult:
+        """Fuse one keyframe's correction, gated by a chi-square test on the innovation."""
+        z, R = _check_measurement(correction_xi, cov)
+        if not self._initialised:
+            self.reset(z, R)
+            return self._result(GateOutcome.INITIALISED, float("nan"))
+        x = self.xi
+        # Innovation on the manifold for the rotation part, so large corrections subtract correctly.
+        y = np.concatenate([z[:3] - x[:3], so3_log(so3_exp(z[3:]) @ so3_exp(x[3:]).T)])
+        S = np.asarray(self._kf.P) + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > self.config.gate_chi2:
+            self._consecutive += 1
+            self.rejected_total += 1
+            if self._consecutive >= self.config.max_consecutive_rejections:
+                log.warning(
+                    "correction filter: %d consecutive rejections (last d2=%.1f): re-initialising",
+                    self._consecutive,
+                    d2,
+                )
+                n = self._consecutive
+                self.reset(z, R)
+                self.reinitialised_total += 1
+                return GateResult(
+                    GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total
+                )
+            return self._result(GateOutcome.REJECTED, d2)
+        self._consecutive = 0
+        self._kf.update((x + y).reshape(6, 1), R=R)
+        state = np.asarray(self._kf.x, dtype=np.float64).reshape(6)
+        state[3:] = so3_log(so3_exp(state[3:]))  # keep the rotation vector canonical (|r| <= pi)
+        self._kf.x = state.reshape(6, 1)
+        return self._result(GateOutcome.ACCEPTED, d2)
+
+    def _result(self, outcome: GateOutcome, d2: float) -> GateResult:
+        return GateResult(outcome, d2, self._consecutive, self.rejected_total, self.reinitialised_total)

@@ -1,0 +1,152 @@
+"""Correction Kalman filter: smoothing, Mahalanobis gate, forced re-initialisation, GTSAM covariance mapping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from companion.core.correction_filter import (
+    CorrectionFilter,
+    CorrectionFilterConfig,
+    GateOutcome,
+    correction_from_poses,
+    correction_measurement,
+    pose_from_xi,
+    xi_from_pose,
+)
+from companion.core.frames import Pose, so3_exp, so3_log
+from companion.errors import ValidationError
+
+TRUE_XI = np.array([2.0, -1.5, 0.8, 0.01, -0.02, 0.05])  # x, y, z (m), rx, ry, rz (rad)
+SIG = np.array([0.5, 0.5, 0.5, 0.01, 0.01, 0.01])
+COV = np.diag(SIG**2)
+
+
+def _noisy(rng: np.random.Generator) -> np.ndarray:
+    return TRUE_XI + rng.normal(0.0, SIG)
+
+
+def test_first_update_initialises_and_apply_composes():
+    f = CorrectionFilter()
+    assert not f.initialised and f.correction.is_close(Pose.identity())
+    r = f.update(TRUE_XI, COV)
+    assert r.outcome is GateOutcome.INITIALISED and r.accepted and not r.reset_required
+    assert np.allclose(f.xi, TRUE_XI) and np.allclose(f.covariance, COV)
+    T_tel = Pose(so3_exp([0.1, 0.2, -0.3]), [10.0, 20.0, -30.0])
+    C = pose_from_xi(TRUE_XI)
+    assert f.apply(T_tel).is_close(C @ T_tel, 1e-9, 1e-9)
+    assert np.allclose(C.t, TRUE_XI[:3]) and np.allclose(so3_log(C.R), TRUE_XI[3:])
+
+
+def test_smooths_noisy_corrections():
+    rng = np.random.default_rng(4)
+    f = CorrectionFilter()
+    single = []
+    for _ in range(40):
+        f.predict(0.5)
+        z = _noisy(rng)
+        single.append(np.abs(z - TRUE_XI))
+        assert f.update(z, COV).accepted
+    err = np.abs(f.xi - TRUE_XI)
+    assert np.all(err < 0.5 * np.mean(single, axis=0))
+    assert np.all(np.sqrt(np.diag(f.covariance)) < 0.5 * SIG)
+    assert f.rejected_total == 0
+
+
+def test_outlier_is_rejected_and_counted():
+    rng = np.random.default_rng(5)
+    f = CorrectionFilter()
+    for _ in range(10):
+        f.predict(0.5)
+        f.update(_noisy(rng), COV)
+    before = f.xi
+    jump = TRUE_XI + np.array([15.0, 0, 0, 0, 0, 0])
+    r = f.update(jump, COV)
+    assert r.outcome is GateOutcome.REJECTED and not r.accepted
+    assert r.mahalanobis_sq > CorrectionFilterConfig().gate_chi2
+    assert (r.consecutive_rejections, r.rejected_total) == (1, 1)
+    assert np.allclose(f.xi, before)
+    r = f.update(_noisy(rng), COV)
+    assert r.outcome is GateOutcome.ACCEPTED and r.consecutive_rejections == 0 and r.rejected_total == 1
+
+
+def test_consecutive_rejections_force_reinitialisation():
+    rng = np.random.default_rng(6)
+    f = CorrectionFilter(CorrectionFilterConfig(max_consecutive_rejections=3))
+    for _ in range(10):
+        f.predict(0.5)
+        f.update(_noisy(rng), COV)
+    moved = TRUE_XI + np.array([0.0, 12.0, 0.0, 0.0, 0.0, 0.2])  # e.g. the GPS re-converged elsewhere
+    outcomes = [f.update(moved, COV) for _ in range(3)]
+    assert [o.outcome for o in outcomes] == [
+        GateOutcome.REJECTED,
+        GateOutcome.REJECTED,
+        GateOutcome.REINITIALISED,
+    ]
+    last = outcomes[-1]
+    assert last.reset_required and last.consecutive_rejections == 3 and last.reinitialised_total == 1
+    assert np.allclose(f.xi, moved)
+    assert f.update(moved, COV).outcome is GateOutcome.ACCEPTED
+
+
+def test_predict_grows_covariance():
+    cfg = CorrectionFilterConfig(
+        random_walk_translation_m_per_sqrt_s=0.1, random_walk_rotation_deg_per_sqrt_s=0.2
+    )
+    f = CorrectionFilter(cfg)
+    f.predict(1.0)  # before initialisation: nothing to predict
+    assert not f.initialised
+    f.reset(TRUE_XI, COV)
+    f.predict(4.0)
+    expected = np.diag(COV) + 4.0 * np.array([0.01] * 3 + [np.radians(0.2) ** 2] * 3)
+    assert np.allclose(np.diag(f.covariance), expected)
+    assert np.allclose(f.xi, TRUE_XI)
+    with pytest.raises(ValidationError):
+        f.predict(-1.0)
+
+
+def test_rotation_innovation_wraps_around_pi():
+    f = CorrectionFilter()
+    cov = np.diag([0.25] * 3 + [np.radians(10.0) ** 2] * 3)
+    f.reset(np.array([0, 0, 0, 0, 0, np.radians(175.0)]), cov)
+    r = f.update(np.array([0, 0, 0, 0, 0, np.radians(-175.0)]), cov)  # 10 deg away, not 350
+    assert r.accepted and r.mahalanobis_sq < 2.0
+    yaw = so3_log(f.correction.R)[2]
+    assert abs(abs(np.degrees(yaw)) - 180.0) < 1.0
+
+
+def test_invalid_measurements_rejected():
+    f = CorrectionFilter()
+    with pytest.raises(ValidationError, match="shape"):
+        f.update(np.zeros(5), COV)
+    with pytest.raises(ValidationError, match="finite"):
+        f.update(np.array([np.nan, 0, 0, 0, 0, 0]), COV)
+    with pytest.raises(ValidationError, match="positive definite"):
+        f.update(TRUE_XI, -COV)
+    with pytest.raises(ValidationError, match="6x6"):
+        f.update(TRUE_XI, np.eye(3))
+    assert not f.initialised
+
+
+def test_correction_measurement_maps_gtsam_covariance():
+    rng = np.random.default_rng(7)
+    T_tel = Pose(so3_exp([0.05, -0.1, 1.2]), [40.0, -25.0, -60.0])
+    T_opt = Pose(so3_exp([0.06, -0.09, 1.23]), [41.0, -24.0, -59.5])
+    L = np.diag([0.01, 0.012, 0.02, 0.3, 0.4, 0.5])  # rot (rad), trans (m), GTSAM order
+    L[3, 0] = 0.002
+    cov_gtsam = L @ L.T
+    xi, cov = correction_measurement(T_opt, cov_gtsam, T_tel)
+    assert np.allclose(xi, xi_from_pose(correction_from_poses(T_opt, T_tel)))
+    # Monte Carlo: perturb T_opt on the right (body frame) as GTSAM does; empirical covariance of xi.
+    d = rng.multivariate_normal(np.zeros(6), cov_gtsam, size=20000)
+    R_opt = T_opt.R @ Rotation.from_rotvec(d[:, :3]).as_matrix()  # (n, 3, 3)
+    t_opt = T_opt.t + d[:, 3:] @ T_opt.R.T
+    R_c = R_opt @ T_tel.R.T
+    t_c = t_opt - R_c @ T_tel.t
+    samples = np.concatenate([t_c, Rotation.from_matrix(R_c).as_rotvec()], axis=1)
+    emp = np.cov(samples.T)
+    sd = np.sqrt(np.diag(cov))
+    assert np.allclose(np.sqrt(np.diag(emp)), sd, rtol=0.05)
+    corr, corr_emp = cov / np.outer(sd, sd), emp / np.outer(sd, sd)
+    assert np.abs(corr - corr_emp).max() < 0.05
