@@ -241,3 +241,24 @@ def test_empty_and_config_validation():
     ):
         with pytest.raises(ValidationError):
             SearchConfig(**bad)
+
+
+def test_line_with_one_end_behind_the_camera():
+    # Close view: the tower starts behind the camera; only its near-plane-clipped part is visible.
+    pts = np.array([[-3.0, 4.0, -6.0], [2.0, -1.0, 30.0], [0, 0, -10], [0, 0, -10], [0, 0, -10], [0, 0, -10]])
+    sk = Skeleton(pts)
+    proj = project_skeleton(CAM, Pose.identity(), sk)
+    poly = proj.lines_uv_px[0]
+    assert poly is not None and not proj.points_in_image[0]
+    heat = render_heatmaps(proj)
+    T = Pose(so3_exp([0.004, -0.006, 0.01]), [0.05, -0.05, 0.0])
+    c = find_correspondences(heat, CAM, T, sk, SearchConfig())
+    tower = c.line_index == 0
+    assert np.count_nonzero(tower) >= 3
+    depth = T.inverse().apply(c.line_world_ned_m)[:, 2]
+    assert np.all(depth >= SearchConfig().min_depth_m)
+    _, idx, _ = sk.line_samples()
+    assert np.count_nonzero(tower) < np.count_nonzero(idx == 0)  # samples behind the camera were skipped
+    for p, i in zip(c.line_uv_px, c.line_index, strict=True):  # the top-hub line is partly visible too
+        seg = proj.lines_uv_px[i]
+        assert seg is not None and _dist_to_segment(p, seg[0], seg[-1]) < 0.5
