@@ -140,8 +140,9 @@ class RecorderConfig:
 
 @dataclass(frozen=True)
 class RecorderStats:
-    """Counts per topic: ``written`` (in the file or in the chunk in progress), ``dropped`` (queue
-    full, encode failure, disk error or after close), ``decimated`` (skipped on purpose by config)."""
+    """Counts per topic: ``written`` (in a chunk handed to the file), ``dropped`` (queue full, encode
+    failure, disk error, or logged after close), ``decimated`` (skipped on purpose by config).
+    Messages in the chunk in progress are in neither ``written`` nor ``dropped`` yet."""
 
     written: Mapping[str, int]
     dropped: Mapping[str, int]
@@ -756,6 +757,7 @@ class SessionRecorder:
         channels: dict[str, int] = {}
         schemas: dict[str, int] = {}
         sequence: Counter[int] = Counter()
+        pending: Counter[str] = Counter()  # messages in the chunk in progress, per topic
         interval_ns = int(cfg.flush_interval_s * 1e9)
         chunk_t0_ns: int | None = None  # min/max log time and wall time of the chunk in progress
         chunk_t1_ns = 0
@@ -764,6 +766,8 @@ class SessionRecorder:
 
         def fail(exc: BaseException) -> None:
             with self._lock:
+                self._dropped.update(pending)  # the chunk in progress is lost with the disk
+                pending.clear()
                 if self._error is None:
                     msg = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
                     self._error = f"{self.name}: write failed: {msg}"
@@ -778,6 +782,8 @@ class SessionRecorder:
                     os.fsync(self._stream.fileno())
             chunk_t0_ns = None
             with self._lock:
+                self._written.update(pending)
+                pending.clear()
                 self._chunks_flushed += 1
                 self._bytes_written = _tell(self._stream, self._bytes_written)
 
@@ -800,8 +806,7 @@ class SessionRecorder:
             writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=log_time_ns,
                                sequence=sequence[cid])
             sequence[cid] += 1
-            with self._lock:
-                self._written[topic] += 1
+            pending[topic] += 1
             if chunk_t0_ns is None:
                 chunk_t0_ns, chunk_t1_ns, chunk_wall0 = log_time_ns, log_time_ns, time.monotonic()
             else:
@@ -828,6 +833,7 @@ class SessionRecorder:
                     with self._lock:
                         self._dropped[job.topic] += 1
                 continue
+            added = False
             try:
                 if job.kind is _Kind.METADATA:
                     writer.add_metadata(job.topic, job.metadata)
@@ -846,12 +852,13 @@ class SessionRecorder:
                                                  str(cfg.display_frame), ls.FRAME_NED)
                     add(ls.TOPIC_TF, ls.SCHEMA_FRAME_TRANSFORM, job.log_time_ns, tf)
                 add(job.topic, job.schema, job.log_time_ns, data)
+                added = True
                 if (chunk_t1_ns - (chunk_t0_ns or chunk_t1_ns) >= interval_ns
                         or time.monotonic() - chunk_wall0 >= cfg.flush_interval_s):
                     flush()
             except Exception as exc:  # noqa: BLE001 - disk errors etc.: stop writing, keep counting
-                fail(exc)
-                if job.kind is _Kind.MESSAGE:
+                fail(exc)  # counts the chunk in progress (with this message if it got there) as dropped
+                if job.kind is _Kind.MESSAGE and not added:
                     with self._lock:
                         self._dropped[job.topic] += 1
         while (late := self._queue.get(0.0)) is not None:  # raced with close(): counted, not written
@@ -866,6 +873,8 @@ class SessionRecorder:
                     with contextlib.suppress(AttributeError, OSError, ValueError):
                         os.fsync(self._stream.fileno())
                 with self._lock:
+                    self._written.update(pending)
+                    pending.clear()
                     self._bytes_written = _tell(self._stream, self._bytes_written)
         except Exception as exc:  # noqa: BLE001
             fail(exc)
