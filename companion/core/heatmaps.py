@@ -35,7 +35,6 @@ N_CHANNELS = N_LINE_CLASSES + N_POINT_CLASSES
 LABEL_SIGMA_PX = 5.0
 PRIOR_SIGMA_PX = 20.0
 
-_SHIFT = 4  # OpenCV fixed-point bits for sub-pixel line drawing
 
 
 def line_channel(c: LineClass) -> int:
@@ -123,26 +122,35 @@ def projected_from_landmarks(
     return ProjectedSkeleton(uv, inside, tuple(lines), width_px, height_px)
 
 
-def _splat(img: NDArray[np.float32], u: float, v: float) -> None:
-    """Bilinear splat of a unit impulse at sub-pixel (u, v)."""
-    h, w = img.shape
-    u0, v0 = int(np.floor(u)), int(np.floor(v))
-    fu, fv = u - u0, v - v0
-    for du, dv, wgt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
-        x, y = u0 + du, v0 + dv
-        if 0 <= x < w and 0 <= y < h:
-            img[y, x] = max(img[y, x], wgt)
+def _gaussian_max_segment(
+    ch: NDArray[np.float32], a: FloatArray, b: FloatArray, sigma_px: float, cutoff: float
+) -> None:
+    """``ch = max(ch, exp(-d^2 / 2 sigma^2))`` with d the distance to segment a-b, inside its bounding box."""
+    H, W = ch.shape
+    x0 = max(0, int(np.floor(min(a[0], b[0]) - cutoff)))
+    x1 = min(W, int(np.ceil(max(a[0], b[0]) + cutoff)) + 1)
+    y0 = max(0, int(np.floor(min(a[1], b[1]) - cutoff)))
+    y1 = min(H, int(np.ceil(max(a[1], b[1]) + cutoff)) + 1)
+    if x0 >= x1 or y0 >= y1:
+        return
+    u = np.arange(x0, x1, dtype=np.float32)[None, :]
+    v = np.arange(y0, y1, dtype=np.float32)[:, None]
+    d = (b - a).astype(np.float32)
+    L2 = float(d @ d)
+    du0, dv0 = u - np.float32(a[0]), v - np.float32(a[1])
+    if L2 > 1e-12:
+        t = np.clip((du0 * d[0] + dv0 * d[1]) / np.float32(L2), 0.0, 1.0)
+        du, dv = du0 - t * d[0], dv0 - t * d[1]
+    else:
+        du, dv = du0 + 0 * dv0, dv0 + 0 * du0
+    g = np.exp((du * du + dv * dv) * np.float32(-0.5 / (sigma_px * sigma_px)))
+    np.maximum(ch[y0:y1, x0:x1], g, out=ch[y0:y1, x0:x1])
 
 
-def _blur_normalise(img: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
-    m = float(img.max())
-    if m <= 0.0:
-        return img
-    if sigma_px > 0:
-        k = int(2 * np.ceil(3.0 * sigma_px) + 1)
-        img = cv2.GaussianBlur(img, (k, k), sigmaX=sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_CONSTANT)
-        m = float(img.max())
-    return img / m if m > 0 else img
+def _normalise(ch: NDArray[np.float32]) -> None:
+    m = float(ch.max())
+    if m > 0.0:
+        ch /= m
 
 
 def render_heatmaps(
@@ -154,12 +162,17 @@ def render_heatmaps(
 ) -> NDArray[np.float32]:
     """Render the (7, H, W) heatmap stack of a projected skeleton.
 
+    Each channel is the Gaussian-blurred image of its landmarks (points) or its visible line parts,
+    renormalised to a maximum of 1: computed exactly as ``exp(-d^2 / 2 sigma^2)`` of the distance ``d`` to
+    the nearest landmark / line segment of the class (the blur of an ideal, infinitely thin line), so labels
+    are sub-pixel accurate and equally bright in every direction.
+
     Args:
         proj: the projected skeleton (coordinates refer to ``proj.width_px`` x ``proj.height_px``).
-        sigma_px: Gaussian blur sigma in pixels of the output image (5 labels, 20 priors).
+        sigma_px: Gaussian sigma in pixels of the output image (5 labels, 20 priors).
         width_px, height_px: output size; default the projection's image size.
-        fast_downsample: render at 1/N resolution and upsample (for wide priors; None picks N
-            automatically so the blur works on sigma >= 4 px). Labels are always rendered at full size.
+        fast_downsample: evaluate at 1/N resolution and upsample bilinearly (for wide priors; None picks N
+            so that sigma stays >= 4 px at the lower resolution; 1 = exact).
     Returns:
         float32 array (7, H, W) in 0..1.
     """
@@ -167,36 +180,33 @@ def render_heatmaps(
     H = proj.height_px if height_px is None else int(height_px)
     if W <= 0 or H <= 0:
         raise ValidationError(f"heatmap size must be positive, got {W}x{H}")
-    if sigma_px < 0:
-        raise ValidationError(f"sigma_px must be >= 0, got {sigma_px}")
+    if not sigma_px > 0:
+        raise ValidationError(f"sigma_px must be > 0, got {sigma_px}")
     if (proj.width_px, proj.height_px) != (W, H):
         proj = proj.scaled(W, H)
     n = fast_downsample if fast_downsample is not None else max(1, int(sigma_px // 4))
     n = max(1, min(n, W // 8, H // 8))
     if n > 1:
-        small = proj.scaled(W // n, H // n)
-        low = render_heatmaps(small, sigma_px / n, fast_downsample=1)
+        low = render_heatmaps(proj.scaled(W // n, H // n), sigma_px / n, fast_downsample=1)
         out = np.empty((N_CHANNELS, H, W), dtype=np.float32)
         for c in range(N_CHANNELS):
-            up = cv2.resize(low[c], (W, H), interpolation=cv2.INTER_LINEAR)
-            m = float(up.max())
-            out[c] = up / m if m > 0 else up
+            out[c] = cv2.resize(low[c], (W, H), interpolation=cv2.INTER_LINEAR)
+            _normalise(out[c])
         return out
 
     out = np.zeros((N_CHANNELS, H, W), dtype=np.float32)
-    scale = float(1 << _SHIFT)
+    cutoff = 4.0 * sigma_px
     for seg, cls in zip(proj.lines_uv_px, LINE_CLASSES, strict=True):
         if seg is None or len(seg) < 2:
             continue
         ch = out[line_channel(cls)]
-        pts = np.round(seg * scale).astype(np.int64)
-        pts = np.clip(pts, -(1 << 28), 1 << 28)
-        cv2.polylines(ch, [pts.reshape(-1, 1, 2).astype(np.int32)], False, 1.0, 1, cv2.LINE_8, _SHIFT)
+        for k in range(len(seg) - 1):
+            _gaussian_max_segment(ch, seg[k], seg[k + 1], sigma_px, cutoff)
     for uv, vis, pcls in zip(proj.points_uv_px, proj.points_in_image, POINT_CLASSES, strict=True):
         if vis:
-            _splat(out[point_channel(pcls)], float(uv[0]), float(uv[1]))
+            _gaussian_max_segment(out[point_channel(pcls)], uv, uv, sigma_px, cutoff)
     for c in range(N_CHANNELS):
-        out[c] = _blur_normalise(out[c], sigma_px)
+        _normalise(out[c])
     return out
 
 

@@ -113,6 +113,8 @@ def test_sample_counts_come_from_config(truth):
 
 def test_thresholds_drop_weak_responses(truth):
     _, heat = truth
+    # A left-to-right brightness ramp gives responses of every strength.
+    heat = (heat * np.linspace(0.35, 1.0, heat.shape[2], dtype=np.float32)[None, None, :]).astype(np.float32)
     cfg = SearchConfig()
     full = find_correspondences(heat, CAM, T_SEARCH, SKELETON, cfg)
     # Scaling the heatmaps by 0.5 keeps exactly the matches whose score was above 2 x threshold.

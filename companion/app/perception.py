@@ -1,0 +1,110 @@
+"""Perception: a camera frame plus prior heatmaps -> skeleton heatmaps (7, H, W).
+
+``CNN`` (the default) runs the shipped skeleton network. ``ORACLE`` is for the simulator only: it renders
+error-free heatmaps from the ground-truth camera pose that the SITL frame stream attaches to each frame
+(``meta["T_world_cam"]``); it keeps the estimator testable without a network and is never the default.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from companion.core.camera import CameraIntrinsics
+from companion.core.frames import Pose
+from companion.core.heatmaps import LABEL_SIGMA_PX, project_skeleton, render_heatmaps
+from companion.core.skeleton import Skeleton
+from companion.errors import ConfigError, LinkError
+from companion.io.frame_source import Frame
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v1.pt"
+
+
+class PerceptionMode(Enum):
+    CNN = "cnn"
+    ORACLE = "oracle"
+
+
+class Backend(Enum):
+    TORCH = "torch"
+    ONNX = "onnx"
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """``mode`` cnn (default) or oracle (SITL only); ``model`` the checkpoint (``.pt``) or ONNX file;
+    ``threads`` intra-op threads for inference; ``heatmap_width_px``/``heatmap_height_px`` the
+    resolution of the oracle's heatmaps (the CNN uses its own input size)."""
+
+    mode: PerceptionMode = PerceptionMode.CNN
+    model: Path = DEFAULT_MODEL
+    backend: Backend = Backend.TORCH
+    threads: int = 2
+    heatmap_width_px: int = 320
+    heatmap_height_px: int = 240
+
+
+class Perception(Protocol):
+    """What the pipeline needs from perception."""
+
+    @property
+    def size_px(self) -> tuple[int, int]:
+        """(width, height) of the heatmaps it returns (and of the priors it takes)."""
+        ...
+
+    def heatmaps(self, frame: Frame, prior: np.ndarray) -> np.ndarray:
+        """Heatmaps (7, H, W) float32 in 0..1 for ``frame`` given ``prior`` (7, H, W)."""
+        ...
+
+
+class CnnPerception:
+    """The skeleton CNN (torch or ONNX Runtime backend)."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        from companion.perception.inference import Backend as NetBackend
+        from companion.perception.inference import SkeletonNet
+
+        if not config.model.is_file():
+            raise ConfigError(f"perception.model: file not found: {config.model}")
+        self.net = SkeletonNet(config.model, backend=NetBackend(config.backend.value), threads=config.threads)
+
+    @property
+    def size_px(self) -> tuple[int, int]:
+        w, h = self.net.input_size
+        return int(w), int(h)
+
+    def heatmaps(self, frame: Frame, prior: np.ndarray) -> np.ndarray:
+        return self.net.infer(frame.rgb, prior)
+
+
+class OraclePerception:
+    """Error-free heatmaps from the simulator's ground truth (``frame.meta['T_world_cam']``)."""
+
+    def __init__(self, config: PerceptionConfig, cam: CameraIntrinsics, skeleton: Skeleton) -> None:
+        self.cam = cam.scaled(config.heatmap_width_px, config.heatmap_height_px)
+        self.skeleton = skeleton
+
+    @property
+    def size_px(self) -> tuple[int, int]:
+        return self.cam.width_px, self.cam.height_px
+
+    def heatmaps(self, frame: Frame, prior: np.ndarray) -> np.ndarray:
+        M = frame.meta.get("T_world_cam")
+        if M is None:
+            raise LinkError(f"frame {frame.seq}: oracle perception needs the SITL ground truth (meta.T_world_cam)")
+        T = Pose.from_matrix(np.asarray(M, dtype=np.float64))
+        return render_heatmaps(project_skeleton(self.cam, T, self.skeleton), LABEL_SIGMA_PX)
+
+
+def make_perception(config: PerceptionConfig, cam: CameraIntrinsics, skeleton: Skeleton) -> Perception:
+    if config.mode is PerceptionMode.ORACLE:
+        log.warning("perception mode 'oracle': heatmaps come from the simulator's ground truth (SITL only)")
+        return OraclePerception(config, cam, skeleton)
+    return CnnPerception(config)

@@ -1,0 +1,181 @@
+"""The localisation pipeline: one object shared by the live app, the offline SITL runner and MCAP replay.
+
+Per camera frame (with the telemetry body pose interpolated at its capture time)::
+
+    predicted pose (last optimised keyframe composed with the GPS/IMU motion since)
+      -> keyframe decision (time/distance/rotation, prior in view, image usable)
+      -> prior heatmaps from the predicted pose -> perception (CNN) -> heatmaps
+      -> active search + iSAM2 update (re-association at the updated estimate)
+      -> KeyframeOutput (optimised pose + covariance, correspondences, timings)
+
+It holds no clock and does no I/O: the caller feeds frames and telemetry poses, so the same code runs on
+real or simulated time.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.core.camera import CameraIntrinsics
+from companion.core.frames import CameraMount, Pose
+from companion.core.graph import GraphConfig, KeyframeEstimator
+from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
+from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
+from companion.core.search import Correspondences, SearchConfig, find_correspondences
+from companion.core.skeleton import TurbineModel
+from companion.io.frame_source import Frame
+
+from .perception import Perception
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KeyframeTimings:
+    """Milliseconds spent per stage of one keyframe."""
+
+    prior_ms: float
+    cnn_ms: float
+    graph_ms: float
+    total_ms: float
+
+
+@dataclass(frozen=True)
+class KeyframeOutput:
+    """Everything one keyframe produced (published, logged and scored).
+
+    ``covariance_6x6`` is in PX4's VISION_POSITION_ESTIMATE order (x, y, z, roll, pitch, yaw), m^2 / rad^2.
+    ``prior`` and ``heatmaps`` are (7, H, W) float32 at the perception size.
+    """
+
+    index: int
+    time_usec: int
+    seq: int
+    T_world_body_telemetry: Pose
+    T_world_body_predicted: Pose
+    T_world_body: Pose
+    covariance_6x6: np.ndarray
+    n_points: int
+    n_lines: int
+    degenerate: bool
+    reinitialised: bool
+    prior: np.ndarray
+    heatmaps: np.ndarray
+    correspondences: Correspondences
+    timings: KeyframeTimings
+
+
+@dataclass(frozen=True)
+class FrameSkipped:
+    """A frame that did not become a keyframe, and why."""
+
+    time_usec: int
+    seq: int
+    decision: KeyframeDecision
+    prior_visible_fraction: float
+
+
+class LocalisationPipeline:
+    """Keyframe selection, priors, perception, search and the pose graph for one turbine and camera."""
+
+    def __init__(
+        self,
+        turbine: TurbineModel,
+        cam: CameraIntrinsics,
+        mount: CameraMount,
+        perception: Perception,
+        search: SearchConfig,
+        graph: GraphConfig,
+        keyframes: KeyframePolicy,
+    ) -> None:
+        self.turbine = turbine
+        self.search = search
+        self.skeleton = turbine.skeleton(search.s_tower, search.s_hub, search.s_blade)
+        self.cam = cam
+        self.T_body_cam = mount.T_body_cam
+        self.perception = perception
+        w, h = perception.size_px
+        self.cam_hm = cam.scaled(w, h)
+        self.graph_config = graph
+        self.keyframe_policy = keyframes
+        self.selector = KeyframeSelector(keyframes)
+        self.estimator = KeyframeEstimator(graph, self.cam_hm, self.T_body_cam)
+        self.n_keyframes = 0
+        self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
+        self._reinit_pending = False
+
+    # ---- state ------------------------------------------------------------------------------------
+    def predict(self, T_world_body_telemetry: Pose) -> Pose:
+        """Last optimised keyframe pose composed with the GPS/IMU motion since (telemetry if none yet)."""
+        if self._last is None:
+            return T_world_body_telemetry
+        T_tel_last, T_opt_last = self._last
+        return T_opt_last @ (T_tel_last.inverse() @ T_world_body_telemetry)
+
+    def reinitialise(self) -> None:
+        """Drop the graph: the next keyframe starts a new one from the GPS/IMU prior (after tracking loss)."""
+        log.info("pipeline re-initialised after %d keyframes", self.n_keyframes)
+        self.estimator = KeyframeEstimator(self.graph_config, self.cam_hm, self.T_body_cam)
+        self.selector.reset()
+        self._last = None
+        self._reinit_pending = True
+
+    def prior_visible_fraction(self, T_world_body: Pose) -> float:
+        proj = project_skeleton(self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton)
+        return proj.visible_fraction()
+
+    # ---- per frame --------------------------------------------------------------------------------
+    def process(self, frame: Frame, T_world_body_telemetry: Pose) -> KeyframeOutput | FrameSkipped:
+        t_start = time.perf_counter()
+        T_pred = self.predict(T_world_body_telemetry)
+        proj = project_skeleton(self.cam_hm, T_pred @ self.T_body_cam, self.skeleton)
+        visible = proj.visible_fraction()
+        w, h = self.cam_hm.width_px, self.cam_hm.height_px
+        gray = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)
+        if gray.shape != (h, w):
+            gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+        decision = self.selector.decide(frame.time_usec, T_world_body_telemetry, visible, image_quality(gray))
+        if not decision.take:
+            return FrameSkipped(frame.time_usec, frame.seq, decision, visible)
+
+        prior = render_heatmaps(proj, PRIOR_SIGMA_PX)
+        t_prior = time.perf_counter()
+        heatmaps = self.perception.heatmaps(frame, prior)
+        t_cnn = time.perf_counter()
+
+        def measure(T_world_body: Pose) -> Correspondences:
+            return find_correspondences(heatmaps, self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton, self.search)
+
+        result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
+        t_graph = time.perf_counter()
+        self._last = (T_world_body_telemetry, result.T_world_body)
+        reinit, self._reinit_pending = self._reinit_pending, False
+        out = KeyframeOutput(
+            index=self.n_keyframes,
+            time_usec=frame.time_usec,
+            seq=frame.seq,
+            T_world_body_telemetry=T_world_body_telemetry,
+            T_world_body_predicted=T_pred,
+            T_world_body=result.T_world_body,
+            covariance_6x6=result.covariance_6x6,
+            n_points=result.n_points,
+            n_lines=result.n_lines,
+            degenerate=result.degenerate,
+            reinitialised=reinit,
+            prior=prior,
+            heatmaps=heatmaps,
+            correspondences=result.correspondences,
+            timings=KeyframeTimings(
+                (t_prior - t_start) * 1e3,
+                (t_cnn - t_prior) * 1e3,
+                (t_graph - t_cnn) * 1e3,
+                (t_graph - t_start) * 1e3,
+            ),
+        )
+        self.n_keyframes += 1
+        return out
