@@ -41,7 +41,7 @@ point contributes nothing (zero residual and Jacobian) rather than a meaningless
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -55,7 +55,7 @@ if TYPE_CHECKING:  # gtsam is imported lazily at run time (heavy); only for anno
     import gtsam
 
 
-class RobustLoss(str, Enum):
+class RobustLoss(StrEnum):
     """Robust loss applied per correspondence to the whitened residual norm."""
 
     NONE = "none"
@@ -64,7 +64,7 @@ class RobustLoss(str, Enum):
     TUKEY = "tukey"
 
 
-class LineResidual(str, Enum):
+class LineResidual(StrEnum):
     """How a line correspondence is measured: the paper's 2D point-to-point, or along the search normal only."""
 
     POINT_TO_POINT = "point_to_point"
@@ -293,7 +293,17 @@ def prepare_measurements(
     sigma = np.concatenate([np.full(len(P), float(point_sigma_px)), np.full(len(L), float(line_sigma_px))])
     is_line = np.concatenate([np.zeros(len(P), dtype=bool), np.ones(len(L), dtype=bool)])
     return ImageMeasurements(
-        world, uv, normal, sigma, is_line, line_residual, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, T_body_cam,
+        world,
+        uv,
+        normal,
+        sigma,
+        is_line,
+        line_residual,
+        cam.fx_px,
+        cam.fy_px,
+        cam.cx_px,
+        cam.cy_px,
+        T_body_cam,
         min_depth_m,
     )
 
@@ -306,17 +316,88 @@ def _ideal_pixels(cam: CameraIntrinsics, uv_px: FloatArray) -> FloatArray:
 
 
 # ---- residuals and Jacobians ----------------------------------------------------------------------
-def _skew(v: FloatArray) -> FloatArray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
-            np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
-            np.stack([-v[..., 1], v[..., 0], z], axis=-1),
-        ],
-        axis=-2,
-    )
+class ImageKernel:
+    """Precomputed, vectorised residual/Jacobian evaluation of one :class:`ImageMeasurements`.
+
+    Built once per image factor so that each linearisation is a handful of numpy operations on (K,) arrays.
+    """
+
+    def __init__(self, meas: ImageMeasurements, loss: RobustLoss = RobustLoss.HUBER, k: float | None = None):
+        self.meas = meas
+        self.loss = loss
+        self.k = DEFAULT_ROBUST_K[loss] if k is None else float(k)
+        if loss is not RobustLoss.NONE and not self.k > 0.0:
+            raise ValidationError(f"robust loss threshold k must be positive, got {self.k}")
+        Rbc, tbc = meas.T_body_cam.R, meas.T_body_cam.t
+        self._M = np.ascontiguousarray(Rbc.T)  # p_c = M (p_b - t_bc)
+        # cross(m_i, p) = p @ skew(m_i)^T for the three rows m_i of M, side by side: (3, 9).
+        sk = [np.array([[0.0, -m[2], m[1]], [m[2], 0.0, -m[0]], [-m[1], m[0], 0.0]]) for m in self._M]
+        self._Xc = np.ascontiguousarray(np.concatenate([q.T for q in sk], axis=1))
+        self._c = Rbc.T @ tbc
+        self._P = np.ascontiguousarray(meas.world_ned_m)
+        self._uv = np.ascontiguousarray(meas.uv_px)
+        self._inv_s = 1.0 / np.asarray(meas.sigma_px, dtype=np.float64)
+        one_d = meas.one_d
+        self._two = np.nonzero(~one_d)[0]
+        self._one = np.nonzero(one_d)[0]
+        self._n1 = np.ascontiguousarray(meas.normal_px[self._one])
+        self.dim = 2 * len(self._two) + len(self._one)
+
+    def errors(
+        self, R: FloatArray, t: FloatArray, jacobian: bool
+    ) -> tuple[FloatArray, FloatArray | None, NDArray[np.bool_]]:
+        """Whitened 2D errors (K, 2), their Jacobians (K, 2, 6) or None, validity (K,): see reprojection_errors."""
+        meas = self.meas
+        p_b = (self._P - t) @ R  # rows: R^T (P - t)
+        p_c = p_b @ self._M.T - self._c
+        Z = p_c[:, 2]
+        valid = meas.min_depth_m < Z
+        iz = np.where(valid, 1.0 / np.where(valid, Z, 1.0), 0.0)
+        x, y = p_c[:, 0] * iz, p_c[:, 1] * iz
+        e = np.empty((len(Z), 2))
+        e[:, 0] = (meas.fx_px * x + meas.cx_px - self._uv[:, 0]) * self._inv_s
+        e[:, 1] = (meas.fy_px * y + meas.cy_px - self._uv[:, 1]) * self._inv_s
+        e[~valid] = 0.0
+        if not jacobian:
+            return e, None, valid
+        # d(p_c)/d(xi) row i = [m_i x p_b, -m_i] with m_i the rows of M = R_bc^T (d p_b = [p_b]x omega - v).
+        M = self._M
+        J = np.empty((len(Z), 2, 6))
+        a = (meas.fx_px * iz * self._inv_s)[:, None]
+        b = (meas.fy_px * iz * self._inv_s)[:, None]
+        cr = p_b @ self._Xc
+        c0, c1, c2 = cr[:, 0:3], cr[:, 3:6], cr[:, 6:9]
+        J[:, 0, :3] = a * (c0 - x[:, None] * c2)
+        J[:, 0, 3:] = -a * (M[0][None, :] - x[:, None] * M[2][None, :])
+        J[:, 1, :3] = b * (c1 - y[:, None] * c2)
+        J[:, 1, 3:] = -b * (M[1][None, :] - y[:, None] * M[2][None, :])
+        return e, J, valid
+
+    def residual(
+        self, R: FloatArray, t: FloatArray, jacobian: bool = True
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """Robust residual (dim,) and Jacobian (dim, 6): 2D rows first, then the 1D point-to-line rows."""
+        e, J, _ = self.errors(R, t, jacobian)
+        two, one = self._two, self._one
+        e2 = e[two]
+        r1 = np.einsum("ki,ki->k", self._n1, e[one])
+        if self.loss is RobustLoss.NONE:
+            r = np.concatenate([e2.ravel(), r1])
+            if J is None:
+                return r, None
+            J1 = np.einsum("ki,kij->kj", self._n1, J[one])
+            return r, np.concatenate([J[two].reshape(-1, 6), J1])
+        s2 = np.sqrt(e2[:, 0] ** 2 + e2[:, 1] ** 2)
+        s1 = np.abs(r1)
+        rho2, w2 = robust_rho_weight(self.loss, self.k, s2)
+        rho1, w1 = robust_rho_weight(self.loss, self.k, s1)
+        f2 = np.where(s2 > 1e-9, np.sqrt(2.0 * rho2) / np.maximum(s2, 1e-9), 1.0)
+        f1 = np.where(s1 > 1e-9, np.sqrt(2.0 * rho1) / np.maximum(s1, 1e-9), 1.0)
+        r = np.concatenate([(e2 * f2[:, None]).ravel(), r1 * f1])
+        if J is None:
+            return r, None
+        J1 = np.einsum("ki,kij->kj", self._n1, J[one]) * np.sqrt(w1)[:, None]
+        return r, np.concatenate([(J[two] * np.sqrt(w2)[:, None, None]).reshape(-1, 6), J1])
 
 
 def reprojection_errors(
@@ -325,34 +406,12 @@ def reprojection_errors(
     """Whitened 2D reprojection errors of every correspondence at pose ``(R, t)``, before any robust loss.
 
     Returns ``e`` (K, 2) = ``(u_hat - m) / sigma``, ``J`` (K, 2, 6) = ``de / dxi`` in GTSAM's Pose3 tangent
-    ``[omega, v]`` (body frame) or None, and ``valid`` (K,) (depth above ``min_depth_m``; invalid rows are zero).
+    ``[omega, v]`` (body frame) or None, and ``valid`` (K,) (depth above ``min_depth_m``; invalid rows are 0).
     """
-    R = np.asarray(R_world_body, dtype=np.float64)
-    t = np.asarray(t_world_body, dtype=np.float64)
-    Rbc, tbc = meas.T_body_cam.R, meas.T_body_cam.t
-    p_b = (meas.world_ned_m - t) @ R  # rows R^T (P - t)
-    p_c = (p_b - tbc) @ Rbc
-    Z = p_c[:, 2]
-    valid = Z > meas.min_depth_m
-    Zs = np.where(valid, Z, 1.0)
-    x, y = p_c[:, 0] / Zs, p_c[:, 1] / Zs
-    inv_s = 1.0 / meas.sigma_px
-    e = np.stack([(meas.fx_px * x + meas.cx_px - meas.uv_px[:, 0]), (meas.fy_px * y + meas.cy_px - meas.uv_px[:, 1])], 1)
-    e = np.where(valid[:, None], e * inv_s[:, None], 0.0)
-    if not jacobian:
-        return e, None, valid
-    K = len(Z)
-    # d(e)/d(p_c): (K, 2, 3)
-    dpc = np.zeros((K, 2, 3))
-    dpc[:, 0, 0] = meas.fx_px / Zs
-    dpc[:, 0, 2] = -meas.fx_px * x / Zs
-    dpc[:, 1, 1] = meas.fy_px / Zs
-    dpc[:, 1, 2] = -meas.fy_px * y / Zs
-    dpc *= (inv_s * valid)[:, None, None]
-    # d(p_b)/d(xi) = [ [p_b]x , -I ]  (K, 3, 6);  d(p_c) = Rbc^T d(p_b)
-    dpb = np.concatenate([_skew(p_b), np.broadcast_to(-np.eye(3), (K, 3, 3))], axis=2)
-    J = np.einsum("kij,jl,klm->kim", dpc, Rbc.T, dpb)
-    return e, J, valid
+    k = ImageKernel(meas, RobustLoss.NONE)
+    return k.errors(
+        np.asarray(R_world_body, dtype=np.float64), np.asarray(t_world_body, dtype=np.float64), jacobian
+    )
 
 
 def image_residual(
@@ -368,26 +427,10 @@ def image_residual(
     Rows: first the 2D rows (points, and lines when point-to-point) in correspondence order, then the 1D
     point-to-line rows. With ``loss`` NONE the Jacobian is the exact derivative of the residual.
     """
-    e, J, _ = reprojection_errors(meas, R_world_body, t_world_body, jacobian)
-    one_d = meas.one_d
-    two = ~one_d
-    r1 = np.sum(meas.normal_px[one_d] * e[one_d], axis=1)
-    s = np.where(two, np.linalg.norm(e, axis=1), 0.0)
-    s[one_d] = np.abs(r1)
-    kk = DEFAULT_ROBUST_K[loss] if k is None else float(k)
-    if loss is RobustLoss.NONE:
-        scale_r = scale_j = np.ones(len(s))
-    else:
-        rho, w = robust_rho_weight(loss, kk, s)
-        scale_j = np.sqrt(w)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale_r = np.where(s > 1e-9, np.sqrt(2.0 * rho) / np.where(s > 1e-9, s, 1.0), 1.0)
-    r = np.concatenate([(e[two] * scale_r[two, None]).ravel(), r1 * scale_r[one_d]])
-    if J is None:
-        return r, None
-    J1 = np.einsum("ki,kij->kj", meas.normal_px[one_d], J[one_d])
-    H = np.concatenate([(J[two] * scale_j[two, None, None]).reshape(-1, 6), J1 * scale_j[one_d, None]])
-    return r, H
+    kern = ImageKernel(meas, loss, k)
+    return kern.residual(
+        np.asarray(R_world_body, dtype=np.float64), np.asarray(t_world_body, dtype=np.float64), jacobian
+    )
 
 
 def image_information(
@@ -406,17 +449,18 @@ def image_information(
 def image_factor(
     key: int, meas: ImageMeasurements, loss: RobustLoss = RobustLoss.HUBER, k: float | None = None
 ) -> gtsam.CustomFactor:
-    """One ``gtsam.CustomFactor`` on ``key`` (a Pose3 ``T_world_body``) for all of a keyframe's correspondences."""
+    """One ``gtsam.CustomFactor`` on ``key`` (Pose3 ``T_world_body``) for all of a keyframe's correspondences."""
     import gtsam
 
     if meas.n == 0:
         raise ValidationError("image factor needs at least one correspondence")
+    kern = ImageKernel(meas, loss, k)
 
     def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: Any) -> FloatArray:
         P = values.atPose3(this.keys()[0])
-        r, J = image_residual(meas, P.rotation().matrix(), P.translation(), loss, k, jacobian=H is not None)
+        r, J = kern.residual(P.rotation().matrix(), P.translation(), jacobian=H is not None)
         if H is not None:
             H[0] = J
         return r
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(meas.dim), [key], error_func)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(kern.dim), [key], error_func)

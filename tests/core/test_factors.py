@@ -34,9 +34,8 @@ def _scene(rng: np.random.Generator, n_points: int = 6, n_lines: int = 12, cam: 
     """A body pose looking at random world points 20-40 m ahead, and their exact projections (+ jitter)."""
     T_world_cam = look_at([-30.0, 5.0, -40.0], [0.0, 0.0, -45.0])
     T_world_body = T_world_cam @ MOUNT.T_body_cam.inverse()
-    pts_cam = np.column_stack(
-        [rng.uniform(-8, 8, n_points + n_lines), rng.uniform(-6, 6, n_points + n_lines), rng.uniform(20, 40, n_points + n_lines)]
-    )
+    n = n_points + n_lines
+    pts_cam = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-6, 6, n), rng.uniform(20, 40, n)])
     world = T_world_cam.apply(pts_cam)
     uv = project_points(cam, T_world_cam.inverse(), world).uv_px + rng.normal(0, 1.5, (len(world), 2))
     normals = rng.normal(size=(n_lines, 2))
@@ -58,7 +57,9 @@ def test_image_jacobian_matches_numerical(line_residual: LineResidual, cam: Came
     P = to_gtsam_pose(T).retract(np.array([0.01, -0.02, 0.015, 0.3, -0.2, 0.1]))
 
     def h(p: gtsam.Pose3) -> np.ndarray:
-        return image_residual(meas, p.rotation().matrix(), p.translation(), RobustLoss.NONE, jacobian=False)[0]
+        return image_residual(meas, p.rotation().matrix(), p.translation(), RobustLoss.NONE, jacobian=False)[
+            0
+        ]
 
     r, H = image_residual(meas, P.rotation().matrix(), P.translation(), RobustLoss.NONE)
     assert r.shape == (meas.dim,) and H is not None and H.shape == (meas.dim, 6)
@@ -73,7 +74,9 @@ def test_reprojection_zero_at_exact_measurements_and_invalid_behind_camera() -> 
     T_world_cam = T @ MOUNT.T_body_cam
     exact_p = project_points(CAM, T_world_cam.inverse(), P).uv_px
     exact_l = project_points(CAM, T_world_cam.inverse(), L).uv_px
-    meas = prepare_measurements(CAM, MOUNT.T_body_cam, P, exact_p, L, exact_l, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT)
+    meas = prepare_measurements(
+        CAM, MOUNT.T_body_cam, P, exact_p, L, exact_l, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT
+    )
     e, _, valid = reprojection_errors(meas, T.R, T.t)
     assert valid.all()
     np.testing.assert_allclose(e, 0.0, atol=1e-9)
@@ -111,7 +114,9 @@ def test_robust_factor_error_is_sum_of_losses_and_downweights_outliers() -> None
     values.insert(0, P)
     f = image_factor(0, meas, RobustLoss.HUBER)
     e, _, _ = reprojection_errors(meas, T.R, T.t, jacobian=False)
-    rho, w = robust_rho_weight(RobustLoss.HUBER, DEFAULT_ROBUST_K[RobustLoss.HUBER], np.linalg.norm(e, axis=1))
+    rho, w = robust_rho_weight(
+        RobustLoss.HUBER, DEFAULT_ROBUST_K[RobustLoss.HUBER], np.linalg.norm(e, axis=1)
+    )
     assert f.error(values) == pytest.approx(float(rho.sum()), rel=1e-10)
     assert w[0] < 0.1 and w[0] == pytest.approx(DEFAULT_ROBUST_K[RobustLoss.HUBER] / np.linalg.norm(e[0]))
     # Its linearisation carries the IRLS weights: the outlier's rows are scaled by sqrt(w).
@@ -133,7 +138,9 @@ def test_between_and_prior_factor_errors_follow_gtsam_conventions() -> None:
     f = relative_motion_factor(0, 1, T0.inverse() @ T1, 0.1, 0.01)
     assert f.error(values) == pytest.approx(0.0, abs=1e-18)
     # A 0.2 m body-frame translation error with sigma 0.1 m gives a whitened error of 2 -> error() = 2.
-    f_off = relative_motion_factor(0, 1, T0.inverse() @ T1 @ Pose(np.eye(3), np.array([0.0, 0.2, 0.0])), 0.1, 0.01)
+    f_off = relative_motion_factor(
+        0, 1, T0.inverse() @ T1 @ Pose(np.eye(3), np.array([0.0, 0.2, 0.0])), 0.1, 0.01
+    )
     assert f_off.error(values) == pytest.approx(2.0, rel=1e-9)
     p = pose_prior_factor(0, T0, 0.5, 0.05)
     assert p.error(values) == pytest.approx(0.0, abs=1e-18)
@@ -152,9 +159,13 @@ def test_prepare_measurements_rejects_bad_input() -> None:
     with pytest.raises(ValidationError, match="line_world_ned_m"):
         prepare_measurements(CAM, MOUNT.T_body_cam, P, up, Lb, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT)
     with pytest.raises(ValidationError, match="zero vector"):
-        prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul, nl * 0.0, 2.0, 2.0, LineResidual.POINT_TO_LINE)
+        prepare_measurements(
+            CAM, MOUNT.T_body_cam, P, up, L, ul, nl * 0.0, 2.0, 2.0, LineResidual.POINT_TO_LINE
+        )
     with pytest.raises(ValidationError, match="length"):
-        prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul[:-1], nl, 2.0, 2.0, LineResidual.POINT_TO_LINE)
+        prepare_measurements(
+            CAM, MOUNT.T_body_cam, P, up, L, ul[:-1], nl, 2.0, 2.0, LineResidual.POINT_TO_LINE
+        )
     with pytest.raises(ValidationError, match="sigmas"):
         prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul, nl, 0.0, 2.0, LineResidual.POINT_TO_LINE)
 
@@ -165,7 +176,9 @@ def test_distorted_measurements_are_undistorted_to_ideal_pixels() -> None:
     T_cam_world = (T @ MOUNT.T_body_cam).inverse()
     up = project_points(CAM_DIST, T_cam_world, P).uv_px  # exact distorted projections
     ul = project_points(CAM_DIST, T_cam_world, L).uv_px
-    meas = prepare_measurements(CAM_DIST, MOUNT.T_body_cam, P, up, L, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT)
+    meas = prepare_measurements(
+        CAM_DIST, MOUNT.T_body_cam, P, up, L, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT
+    )
     e, _, _ = reprojection_errors(meas, T.R, T.t)
     np.testing.assert_allclose(e, 0.0, atol=1e-5)  # OpenCV's iterative undistortion converges to ~1e-5 px
     np.testing.assert_allclose(np.linalg.norm(meas.normal_px[meas.is_line], axis=1), 1.0, rtol=1e-12)

@@ -1,0 +1,642 @@
+"""The keyframe pose graph (paper III-C): GPS/IMU relative motion + image correspondences, solved by iSAM2.
+
+One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED). Keyframe ``i`` gets:
+
+- a prior from its GPS/IMU pose (first keyframe only), and a relative-motion factor to keyframe ``i - 1`` from
+  the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad);
+- one image factor holding its point and line correspondences (:mod:`companion.core.factors`).
+
+:class:`KeyframeEstimator` is the online estimator. :meth:`KeyframeEstimator.add_keyframe` predicts the pose
+(previous estimate composed with the GPS/IMU relative motion), calls ``measure(T_world_body_predicted)`` (the
+active search, :func:`companion.core.search.find_correspondences`) to associate, updates iSAM2, then
+``reassociation_iterations`` times re-associates at the updated estimate and replaces that keyframe's image
+factor (``removeFactorIndices``). With ``fixed_lag_keyframes`` or ``fixed_lag_s`` set it runs GTSAM's
+``IncrementalFixedLagSmoother`` instead (keyframes older than the window are marginalised out: bounded cost).
+:class:`BatchGaussNewton` is the paper's solver, the reference: the same factors, the whole graph re-solved by
+``GaussNewtonOptimizer`` after every update.
+
+**Degenerate geometry.** Correspondences are checked before they reach the graph: NaN/inf raise
+:class:`~companion.errors.ValidationError`; a line whose matched samples run within ``min_line_search_angle_deg``
+of its search direction (nearly parallel: positions along it are arbitrary) is dropped; fewer than
+``min_correspondences`` left means no image factor at all, so the keyframe follows the GPS/IMU chain exactly and
+its covariance grows by one relative-motion step. A keyframe is reported ``degenerate`` when the image cannot fix
+all 6 degrees of freedom: no image factor, or image information (``J^T J`` scaled by the relative-motion sigmas)
+whose weakest direction carries less than ``min_image_information`` of one GPS/IMU step (e.g. only the tower line
+in view: translation along it and the orbit about it are unobserved). Those directions then follow the GPS/IMU chain, and the covariance says so.
+
+**Covariance** (:func:`px4_pose_covariance`): GTSAM's marginal of a Pose3 is over the body-frame tangent
+``[omega_b, v_b]``. To first order the world position error is ``R v_b`` and the world-frame attitude error is
+``R omega_b``; that is mapped to roll/pitch/yaw (Z-Y-X, MAVLink) by the inverse of the Euler-rate matrix ``E`` with
+``omega_world = E [droll, dpitch, dyaw]``, ``E = [Rz Ry e_x, Rz e_y, e_z]``. Result in VISION_POSITION_ESTIMATE
+order: x, y, z (m, NED), roll, pitch, yaw (rad).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.camera import CameraIntrinsics
+from companion.core.factors import (
+    DEFAULT_ROBUST_K,
+    ImageMeasurements,
+    LineResidual,
+    RobustLoss,
+    from_gtsam_pose,
+    image_factor,
+    image_information,
+    pose_prior_factor,
+    pose_sigmas,
+    prepare_measurements,
+    relative_motion_factor,
+    to_gtsam_pose,
+)
+from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
+from companion.core.search import Correspondences
+from companion.errors import ConfigError, ValidationError, require_finite
+
+if TYPE_CHECKING:
+    import gtsam
+
+log = logging.getLogger(__name__)
+
+#: Keyframe ``i`` is the GTSAM variable ``Symbol('x', i)``.
+_KEY_CHAR = "x"
+
+
+def keyframe_key(index: int) -> int:
+    """GTSAM key of keyframe ``index``."""
+    import gtsam
+
+    return int(gtsam.symbol(_KEY_CHAR, index))
+
+
+def keyframe_index(key: int) -> int:
+    import gtsam
+
+    return int(gtsam.Symbol(key).index())
+
+
+#: ``measure(T_world_body) -> Correspondences``: the association step, called at the predicted/updated pose.
+MeasureFn = Callable[[Pose], Correspondences]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Pose-graph settings (the paper's symbols in comments). Sigmas are standard deviations."""
+
+    odom_sigma_translation_m: float = 0.1  # beta^t, per keyframe step
+    odom_sigma_rotation_rad: float = 0.035  # beta^q (~2 deg), per keyframe step
+    prior_sigma_translation_m: float = 1.0  # first keyframe, from its GPS/IMU pose
+    prior_sigma_rotation_rad: float = 0.1
+    point_sigma_px: float = 1.0  # beta^p
+    line_sigma_px: float = 1.0  # beta^q of the line correspondences
+    robust_loss: RobustLoss = RobustLoss.HUBER
+    #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
+    robust_k: float | None = None
+    line_residual: LineResidual = LineResidual.POINT_TO_POINT
+    reassociation_iterations: int = 2
+    min_correspondences: int = 3
+    #: Drop a line whose matched samples run within this angle of the search direction.
+    min_line_search_angle_deg: float = 30.0
+    #: Degenerate when, in some direction, the image gives less than this fraction of the information of one
+    #: GPS/IMU relative-motion step (eigenvalues of the image information scaled by the odometry sigmas).
+    min_image_information: float = 1e-3
+    #: Points nearer than this in front of the camera are ignored at a linearisation point.
+    min_depth_m: float = 0.2
+    #: iSAM2 relinearises a keyframe whose update exceeds these (rotation rad, translation m).
+    relinearize_threshold_rad: float = 2e-3
+    relinearize_threshold_m: float = 1e-2
+    relinearize_skip: int = 1
+    #: Fixed-lag smoothing window, in keyframes or seconds (at most one; neither = full iSAM2).
+    fixed_lag_keyframes: int | None = None
+    fixed_lag_s: float | None = None
+    #: Batch Gauss-Newton stopping rule.
+    batch_max_iterations: int = 50
+    batch_relative_error_tol: float = 1e-10
+
+    def __post_init__(self) -> None:
+        fields = {
+            "odom_sigma_translation_m": self.odom_sigma_translation_m,
+            "odom_sigma_rotation_rad": self.odom_sigma_rotation_rad,
+            "prior_sigma_translation_m": self.prior_sigma_translation_m,
+            "prior_sigma_rotation_rad": self.prior_sigma_rotation_rad,
+            "point_sigma_px": self.point_sigma_px,
+            "line_sigma_px": self.line_sigma_px,
+            "min_image_information": self.min_image_information,
+        }
+        for name, v in fields.items():
+            if not (np.isfinite(v) and v > 0.0):
+                raise ConfigError(f"graph config {name} must be positive and finite, got {v}")
+        if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
+            raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
+        if not 0 <= self.reassociation_iterations <= 20:
+            raise ConfigError(
+                f"graph config reassociation_iterations must be within [0, 20], got {self.reassociation_iterations}"
+            )
+        if self.min_correspondences < 1:
+            raise ConfigError(
+                f"graph config min_correspondences must be >= 1, got {self.min_correspondences}"
+            )
+        if not 0.0 <= self.min_line_search_angle_deg < 90.0:
+            raise ConfigError(
+                f"graph config min_line_search_angle_deg must be within [0, 90), got {self.min_line_search_angle_deg}"
+            )
+        for name, v in (
+            ("relinearize_threshold_rad", self.relinearize_threshold_rad),
+            ("relinearize_threshold_m", self.relinearize_threshold_m),
+        ):
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"graph config {name} must be >= 0, got {v}")
+        if self.relinearize_skip < 1:
+            raise ConfigError(f"graph config relinearize_skip must be >= 1, got {self.relinearize_skip}")
+        if self.fixed_lag_keyframes is not None and self.fixed_lag_s is not None:
+            raise ConfigError("graph config: set fixed_lag_keyframes or fixed_lag_s, not both")
+        if self.fixed_lag_keyframes is not None and self.fixed_lag_keyframes < 2:
+            raise ConfigError(
+                f"graph config fixed_lag_keyframes must be >= 2, got {self.fixed_lag_keyframes}"
+            )
+        if self.fixed_lag_s is not None and not (np.isfinite(self.fixed_lag_s) and self.fixed_lag_s > 0.0):
+            raise ConfigError(f"graph config fixed_lag_s must be positive, got {self.fixed_lag_s}")
+        if self.min_depth_m <= 0.0:
+            raise ConfigError(f"graph config min_depth_m must be positive, got {self.min_depth_m}")
+        if self.batch_max_iterations < 1:
+            raise ConfigError("graph config batch_max_iterations must be >= 1")
+
+    @property
+    def robust_threshold(self) -> float:
+        return DEFAULT_ROBUST_K[self.robust_loss] if self.robust_k is None else float(self.robust_k)
+
+    @property
+    def fixed_lag(self) -> bool:
+        return self.fixed_lag_keyframes is not None or self.fixed_lag_s is not None
+
+
+@dataclass(frozen=True)
+class KeyframeResult:
+    """The estimate of one keyframe right after it was added (what goes to the autopilot).
+
+    ``covariance_6x6``: x, y, z (m, NED), roll, pitch, yaw (rad) — VISION_POSITION_ESTIMATE order.
+    ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added).
+    ``solve_time_s``: time spent in the graph (factor building, updates, covariance), ``measure()`` excluded;
+    ``measure_time_s``: time spent in ``measure()``.
+    """
+
+    index: int
+    time_usec: int
+    T_world_body: Pose
+    T_world_body_predicted: Pose
+    covariance_6x6: FloatArray
+    n_points: int
+    n_lines: int
+    degenerate: bool
+    solve_time_s: float
+    measure_time_s: float
+    associations: int
+
+
+# ---- covariance -----------------------------------------------------------------------------------
+def px4_pose_covariance(T_world_body: Pose, marginal_rot_trans: FloatArray) -> FloatArray:
+    """GTSAM Pose3 marginal (``[omega_b, v_b]`` order) -> covariance of (x, y, z, roll, pitch, yaw).
+
+    See the module docstring. Pitch is clamped to +-89.9 deg for the Euler-rate inverse (gimbal lock).
+    """
+    S = np.asarray(marginal_rot_trans, dtype=np.float64).reshape(6, 6)
+    R = T_world_body.R
+    A = np.zeros((6, 6))
+    A[:3, 3:] = R  # world position error = R v_b
+    A[3:, :3] = R  # world attitude error = R omega_b
+    roll, pitch, yaw = euler_rpy_from_rotation(R)
+    pitch = float(np.clip(pitch, -np.radians(89.9), np.radians(89.9)))
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    # omega_world = E [droll, dpitch, dyaw]: columns Rz(yaw) Ry(pitch) e_x, Rz(yaw) e_y, e_z.
+    E = np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+    B = np.eye(6)
+    B[3:, 3:] = np.linalg.inv(E)
+    M = B @ A
+    C = M @ S @ M.T
+    return 0.5 * (C + C.T)
+
+
+# ---- backends -------------------------------------------------------------------------------------
+class _Backend:
+    def update(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        timestamp: float | None,
+    ) -> list[int]:
+        raise NotImplementedError
+
+    def estimate(self, key: int) -> gtsam.Pose3:
+        raise NotImplementedError
+
+    def estimates(self) -> dict[int, gtsam.Pose3]:
+        raise NotImplementedError
+
+    def marginal(self, key: int) -> FloatArray:
+        raise NotImplementedError
+
+    def iterate(self) -> None:
+        """One more relinearise-and-solve step (no new factors)."""
+        raise NotImplementedError
+
+
+def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
+    import gtsam
+
+    p = gtsam.ISAM2Params()
+    thr = gtsam.ISAM2ThresholdMap()
+    thr.insert(
+        (_KEY_CHAR, np.array([config.relinearize_threshold_rad] * 3 + [config.relinearize_threshold_m] * 3))
+    )
+    p.setRelinearizeThreshold(thr)
+    p.relinearizeSkip = config.relinearize_skip
+    p.findUnusedFactorSlots = False  # keep factor indices stable (they identify image factors to replace)
+    return p
+
+
+class _Isam2Backend(_Backend):
+    def __init__(self, config: GraphConfig) -> None:
+        import gtsam
+
+        self._isam = gtsam.ISAM2(_isam2_params(config))
+
+    def update(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        timestamp: float | None,
+    ) -> list[int]:
+        res = self._isam.update(factors, values, remove)
+        return [int(i) for i in res.getNewFactorsIndices()]
+
+    def estimate(self, key: int) -> gtsam.Pose3:
+        return self._isam.calculateEstimatePose3(key)
+
+    def estimates(self) -> dict[int, gtsam.Pose3]:
+        v = self._isam.calculateEstimate()
+        return {int(k): v.atPose3(k) for k in v.keys()}
+
+    def marginal(self, key: int) -> FloatArray:
+        return np.asarray(self._isam.marginalCovariance(key))
+
+    def iterate(self) -> None:
+        import gtsam
+
+        self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [])
+
+
+class _FixedLagBackend(_Backend):
+    def __init__(self, config: GraphConfig) -> None:
+        import gtsam
+
+        # Timestamps are keyframe indices (window in keyframes) or seconds. The smoother keeps keys whose
+        # timestamp is within ``lag`` of the newest; a window of N keyframes is a lag of N - 1 index steps.
+        lag = (
+            float(config.fixed_lag_keyframes - 1)
+            if config.fixed_lag_keyframes is not None
+            else float(config.fixed_lag_s or 0.0)
+        )
+        self._smoother = gtsam.IncrementalFixedLagSmoother(lag, _isam2_params(config))
+
+    def update(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        timestamp: float | None,
+    ) -> list[int]:
+        stamps = {int(k): float(timestamp) for k in values.keys()} if timestamp is not None else {}
+        self._smoother.update(factors, values, stamps, remove)
+        return [int(i) for i in self._smoother.getISAM2Result().getNewFactorsIndices()]
+
+    def estimate(self, key: int) -> gtsam.Pose3:
+        return self._smoother.calculateEstimatePose3(key)
+
+    def estimates(self) -> dict[int, gtsam.Pose3]:
+        v = self._smoother.calculateEstimate()
+        return {int(k): v.atPose3(k) for k in v.keys()}
+
+    def marginal(self, key: int) -> FloatArray:
+        return np.asarray(self._smoother.marginalCovariance(key))
+
+    def iterate(self) -> None:
+        import gtsam
+
+        self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
+
+
+class _BatchBackend(_Backend):
+    def __init__(self, config: GraphConfig) -> None:
+        import gtsam
+
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._params = gtsam.GaussNewtonParams()
+        self._params.setMaxIterations(config.batch_max_iterations)
+        self._params.setRelativeErrorTol(config.batch_relative_error_tol)
+        self._params.setAbsoluteErrorTol(1e-12)
+
+    def update(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        timestamp: float | None,
+    ) -> list[int]:
+        for i in remove:
+            self._graph.remove(i)
+        start = self._graph.size()
+        self._graph.push_back(factors)
+        self._values.insert(values)
+        self.iterate()
+        return list(range(start, start + factors.size()))
+
+    def iterate(self) -> None:
+        import gtsam
+
+        self._values = gtsam.GaussNewtonOptimizer(self._graph, self._values, self._params).optimize()
+
+    def estimate(self, key: int) -> gtsam.Pose3:
+        return self._values.atPose3(key)
+
+    def estimates(self) -> dict[int, gtsam.Pose3]:
+        return {int(k): self._values.atPose3(k) for k in self._values.keys()}
+
+    def marginal(self, key: int) -> FloatArray:
+        import gtsam
+
+        return np.asarray(gtsam.Marginals(self._graph, self._values).marginalCovariance(key))
+
+
+# ---- the estimator ------------------------------------------------------------------------------------
+class _PoseGraphEstimator:
+    """Front end shared by the incremental and batch estimators (same factors, same association loop)."""
+
+    def __init__(
+        self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig, backend: _Backend
+    ) -> None:
+        self.cam = cam
+        self.T_body_cam = T_body_cam
+        self.config = config
+        self._backend = backend
+        self._n = 0
+        self._last_time_usec: int | None = None
+        self._last_gps: Pose | None = None
+        self._last_estimate: Pose | None = None
+        self._times: list[int] = []
+        self._odom_scale = np.sqrt(
+            1.0 / pose_sigmas(config.odom_sigma_translation_m, config.odom_sigma_rotation_rad) ** 2
+        )
+
+    @property
+    def n_keyframes(self) -> int:
+        return self._n
+
+    # ---- measurements ---------------------------------------------------------------------------
+    def measurements(self, corr: Correspondences) -> ImageMeasurements:
+        """Validate and filter one keyframe's correspondences (raises ValidationError on NaN/inf or bad shapes)."""
+        if not isinstance(corr, Correspondences):
+            raise ValidationError(f"measure() must return Correspondences, got {type(corr).__name__}")
+        li = np.asarray(corr.line_index).reshape(-1)
+        ul = np.asarray(corr.line_uv_px, dtype=np.float64).reshape(-1, 2)
+        nl = np.asarray(corr.line_normal_px, dtype=np.float64).reshape(-1, 2)
+        if len(li) != len(ul):
+            raise ValidationError(f"correspondences: {len(li)} line indices but {len(ul)} line pixels")
+        meas = prepare_measurements(
+            self.cam,
+            self.T_body_cam,
+            corr.point_world_ned_m,
+            corr.point_uv_px,
+            corr.line_world_ned_m,
+            ul,
+            nl,
+            self.config.point_sigma_px,
+            self.config.line_sigma_px,
+            self.config.line_residual,
+            self.config.min_depth_m,
+        )
+        keep_line = _lines_not_along_search(li, ul, nl, self.config.min_line_search_angle_deg)
+        if not keep_line.all():
+            keep = np.concatenate([np.ones(meas.n_points, dtype=bool), keep_line])
+            meas = meas.subset(keep)
+        return meas
+
+    def _image_graph(self, key: int, meas: ImageMeasurements) -> gtsam.NonlinearFactorGraph:
+        import gtsam
+
+        g = gtsam.NonlinearFactorGraph()
+        if meas.n >= self.config.min_correspondences:
+            g.add(image_factor(key, meas, self.config.robust_loss, self.config.robust_threshold))
+        return g
+
+    def image_degenerate(self, meas: ImageMeasurements, T_world_body: Pose) -> bool:
+        """Whether the image measurements cannot fix all 6 DoF at this pose (see the module docstring)."""
+        if meas.n < self.config.min_correspondences:
+            return True
+        info = image_information(
+            meas, T_world_body.R, T_world_body.t, self.config.robust_loss, self.config.robust_threshold
+        )
+        # Dimensionless information relative to one relative-motion step: D^-1 J^T J D^-1 with D = odom information^1/2.
+        s = 1.0 / self._odom_scale
+        ev = np.linalg.eigvalsh(s[:, None] * info * s[None, :])
+        return bool(ev[0] < self.config.min_image_information)
+
+    # ---- the keyframe step -------------------------------------------------------------------------
+    def add_keyframe(self, time_usec: int, T_world_body_gps: Pose, measure: MeasureFn) -> KeyframeResult:
+        """Add one keyframe with its GPS/IMU pose; ``measure(T_world_body)`` associates at a pose estimate.
+
+        Raises ValidationError (before the graph is touched) for a non-increasing or non-integer ``time_usec``
+        or invalid correspondences from the first ``measure`` call. Invalid correspondences from a later
+        re-association stop the re-association (logged); the keyframe keeps its last valid image factor.
+        """
+        import gtsam
+
+        if isinstance(time_usec, bool) or not isinstance(time_usec, int | np.integer):
+            raise ValidationError(f"time_usec must be an integer (microseconds), got {time_usec!r}")
+        time_usec = int(time_usec)
+        if self._last_time_usec is not None and time_usec <= self._last_time_usec:
+            raise ValidationError(
+                f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}"
+            )
+        if not isinstance(T_world_body_gps, Pose):
+            raise ValidationError(f"T_world_body_gps must be a Pose, got {type(T_world_body_gps).__name__}")
+        cfg = self.config
+        t_start = time.perf_counter()
+        k = self._n
+        key = keyframe_key(k)
+        factors = gtsam.NonlinearFactorGraph()
+        if k == 0 or self._last_gps is None or self._last_estimate is None:
+            predicted = T_world_body_gps
+            factors.add(
+                pose_prior_factor(
+                    key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
+                )
+            )
+        else:
+            rel = self._last_gps.inverse() @ T_world_body_gps
+            predicted = self._last_estimate @ rel
+            factors.add(
+                relative_motion_factor(
+                    keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
+                )
+            )
+
+        t_m = time.perf_counter()
+        meas = self.measurements(measure(predicted))
+        measure_time = time.perf_counter() - t_m
+
+        img = self._image_graph(key, meas)
+        factors.push_back(img)
+        values = gtsam.Values()
+        values.insert(key, to_gtsam_pose(predicted))
+        stamp = self._timestamp(k, time_usec)
+        idx = self._backend.update(factors, values, [], stamp)
+        image_idx = idx[-1:] if img.size() else []
+        self._n = k + 1
+        self._last_time_usec = time_usec
+        self._last_gps = T_world_body_gps
+        self._times.append(time_usec)
+        estimate = from_gtsam_pose(self._backend.estimate(key))
+        associations = 1
+        for _ in range(cfg.reassociation_iterations):
+            t_m = time.perf_counter()
+            try:
+                new_meas = self.measurements(measure(estimate))
+            except ValidationError as exc:
+                measure_time += time.perf_counter() - t_m
+                log.warning(
+                    "keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc
+                )
+                break
+            measure_time += time.perf_counter() - t_m
+            associations += 1
+            meas = new_meas
+            img = self._image_graph(key, meas)
+            idx = self._backend.update(img, gtsam.Values(), image_idx, None)
+            image_idx = idx[-1:] if img.size() else []
+            estimate = from_gtsam_pose(self._backend.estimate(key))
+        self._last_estimate = estimate
+        degenerate = self.image_degenerate(meas, estimate) if image_idx else True
+        cov = px4_pose_covariance(estimate, self._backend.marginal(key))
+        solve_time = time.perf_counter() - t_start - measure_time
+        return KeyframeResult(
+            index=k,
+            time_usec=time_usec,
+            T_world_body=estimate,
+            T_world_body_predicted=predicted,
+            covariance_6x6=cov,
+            n_points=meas.n_points if image_idx else 0,
+            n_lines=meas.n_lines if image_idx else 0,
+            degenerate=degenerate,
+            solve_time_s=solve_time,
+            measure_time_s=measure_time,
+            associations=associations,
+        )
+
+    def _timestamp(self, k: int, time_usec: int) -> float | None:
+        if self.config.fixed_lag_keyframes is not None:
+            return float(k)
+        if self.config.fixed_lag_s is not None:
+            return (time_usec - self._times[0]) * 1e-6 if self._times else 0.0
+        return None
+
+    # ---- whole-trajectory access -----------------------------------------------------------------
+    def estimates(self) -> dict[int, Pose]:
+        """Current estimates of every keyframe still in the graph (all of them, unless fixed-lag)."""
+        return {keyframe_index(k): from_gtsam_pose(p) for k, p in sorted(self._backend.estimates().items())}
+
+    def covariance(self, index: int) -> FloatArray:
+        """Current marginal covariance (x, y, z, roll, pitch, yaw) of keyframe ``index`` (must be in the graph)."""
+        key = keyframe_key(index)
+        T = from_gtsam_pose(self._backend.estimate(key))
+        return px4_pose_covariance(T, self._backend.marginal(key))
+
+    def refine(self, max_iterations: int = 20, tol: float = 1e-10) -> int:
+        """Iterate the solver without new factors until no pose moves more than ``tol`` (m or rad).
+
+        Returns the iterations run. With iSAM2 the result is as converged as ``relinearize_threshold`` allows
+        (variables whose update is below it keep their linearisation point).
+        """
+        prev = self._backend.estimates()
+        for it in range(1, max_iterations + 1):
+            self._backend.iterate()
+            cur = self._backend.estimates()
+            change = max(
+                (float(np.max(np.abs(prev[k].localCoordinates(p)))) for k, p in cur.items() if k in prev),
+                default=0.0,
+            )
+            prev = cur
+            if change <= tol:
+                return it
+        return max_iterations
+
+
+class KeyframeEstimator(_PoseGraphEstimator):
+    """Online estimator: iSAM2, or GTSAM's IncrementalFixedLagSmoother when a fixed-lag window is configured."""
+
+    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
+        cfg = config or GraphConfig()
+        super().__init__(cam, T_body_cam, cfg, _FixedLagBackend(cfg) if cfg.fixed_lag else _Isam2Backend(cfg))
+
+
+class BatchGaussNewton(_PoseGraphEstimator):
+    """The paper's solver (reference): the whole graph re-solved by Gauss-Newton after every update."""
+
+    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
+        cfg = config or GraphConfig()
+        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg))
+
+
+def _lines_not_along_search(
+    line_index: NDArray[np.integer], uv_px: FloatArray, normal_px: FloatArray, min_angle_deg: float
+) -> NDArray[np.bool_]:
+    """Mask keeping the line correspondences whose line is not (nearly) parallel to its search direction.
+
+    Per line with >= 2 matches: the principal axis of the matched points (from their 2x2 scatter) against the
+    mean search normal; within ``min_angle_deg`` of it -> the whole line is dropped. Vectorised over lines.
+    """
+    n = len(line_index)
+    if min_angle_deg <= 0.0 or n < 2:
+        return np.ones(n, dtype=bool)
+    li = np.asarray(line_index, dtype=np.int64)
+    if li.min() < 0:
+        raise ValidationError("correspondences line_index must be non-negative")
+    m = int(li.max()) + 1
+    cnt = np.bincount(li, minlength=m).astype(np.float64)
+    u, v = uv_px[:, 0], uv_px[:, 1]
+    su, sv = np.bincount(li, u, m), np.bincount(li, v, m)
+    c = np.maximum(cnt, 1.0)
+    mu, mv = su / c, sv / c
+    du, dv = u - mu[li], v - mv[li]
+    suu, svv, suv = np.bincount(li, du * du, m), np.bincount(li, dv * dv, m), np.bincount(li, du * dv, m)
+    theta = 0.5 * np.arctan2(2.0 * suv, suu - svv)  # principal axis angle
+    d = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    nsum = np.stack([np.bincount(li, normal_px[:, 0], m), np.bincount(li, normal_px[:, 1], m)], axis=1)
+    nn = np.linalg.norm(nsum, axis=1)
+    spread = suu + svv
+    cosang = np.abs(np.sum(d * nsum, axis=1)) / np.maximum(nn, 1e-12)
+    bad = (cnt >= 2) & (spread > 1e-12) & (nn > 1e-9) & (cosang > np.cos(np.radians(min_angle_deg)))
+    return ~bad[li]
+
+
+__all__ = [
+    "BatchGaussNewton",
+    "GraphConfig",
+    "KeyframeEstimator",
+    "KeyframeResult",
+    "LineResidual",
+    "MeasureFn",
+    "RobustLoss",
+    "px4_pose_covariance",
+    "require_finite",
+]

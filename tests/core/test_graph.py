@@ -1,0 +1,337 @@
+"""Keyframe pose graph: iSAM2 = batch Gauss-Newton oracle, a simulated flight, degenerate geometry, bad input."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.factors import LineResidual
+from companion.core.frames import CameraMount, Pose, euler_rpy_from_rotation, look_at, so3_exp
+from companion.core.graph import (
+    BatchGaussNewton,
+    GraphConfig,
+    KeyframeEstimator,
+    px4_pose_covariance,
+)
+from companion.core.search import Correspondences
+from companion.core.skeleton import TurbineModel
+from companion.errors import ConfigError, ValidationError
+
+CAM = CameraIntrinsics.from_fov(320, 240, 70.0)
+MOUNT = CameraMount(offset_frd_m=(0.15, 0.0, 0.05), pitch_deg=5.0)
+TURBINE = TurbineModel()
+SKELETON = TURBINE.skeleton()
+DT_USEC = 500_000
+
+
+def _arc_path(n: int, radius_m: float = 45.0) -> list[Pose]:
+    """Keyframes on an arc in front of the rotor, ~0.75 m apart, camera looking at the hub area."""
+    poses = []
+    for i in range(n):
+        a = np.radians(-25.0 + 0.95 * i)
+        eye = np.array([radius_m * np.cos(a), radius_m * np.sin(a), -62.0 - 0.1 * i])
+        T_world_cam = look_at(eye, [0.0, 0.0, -62.0 - 0.1 * i])
+        poses.append(T_world_cam @ MOUNT.T_body_cam.inverse())
+    return poses
+
+
+def _gps_chain(gt: list[Pose], rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> list[Pose]:
+    """GPS/IMU poses: the ground-truth relative motions with a random error per step, accumulated."""
+    out = [gt[0]]
+    for i in range(1, len(gt)):
+        err = Pose(so3_exp(rng.normal(0.0, np.radians(sigma_deg), 3)), rng.normal(0.0, sigma_m, 3))
+        out.append(out[-1] @ (gt[i - 1].inverse() @ gt[i]) @ err)
+    return out
+
+
+def _exact_measure(T_gt: Pose, jitter_px: float = 0.0, seed: int = 0, skeleton=SKELETON):
+    """A measure() returning the ground-truth projections of the skeleton points and line samples.
+
+    The correspondences do not depend on the query pose (only their predicted pixels do), so every
+    solver sees the same factors. Search normals are perpendicular to each line's true image direction.
+    """
+    T_cam_world = (T_gt @ MOUNT.T_body_cam).inverse()
+    pts = skeleton.points_ned_m
+    ls, li, _ = skeleton.line_samples()
+    ends = skeleton.line_endpoints_ned_m
+    d_cam = (ends[:, 1] - ends[:, 0]) @ T_cam_world.R.T  # line directions in the camera
+    rng = np.random.default_rng(seed)
+    pp = project_points(CAM, T_cam_world, pts)
+    pl = project_points(CAM, T_cam_world, ls)
+    okp, okl = pp.in_image, pl.in_image
+    # Image direction of each sample's line: derivative of the projection along the 3D direction.
+    pc = T_cam_world.apply(ls)
+    dc = d_cam[li]
+    z = pc[:, 2:3]
+    tangent = (dc[:, :2] * z - pc[:, :2] * dc[:, 2:3]) / z**2 * [CAM.fx_px, CAM.fy_px]
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normals_all = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    up = pp.uv_px[okp] + rng.normal(0.0, jitter_px, (int(okp.sum()), 2))
+    ul = pl.uv_px[okl] + rng.normal(0.0, jitter_px, (int(okl.sum()), 2))
+
+    def measure(T_world_body: Pose) -> Correspondences:
+        Tq = (T_world_body @ MOUNT.T_body_cam).inverse()
+        pred_p = project_points(CAM, Tq, pts[okp]).uv_px
+        pred_l = project_points(CAM, Tq, ls[okl]).uv_px
+        normals = normals_all[okl]
+        return Correspondences(
+            np.nonzero(okp)[0],
+            pts[okp],
+            np.nan_to_num(pred_p),
+            up,
+            np.ones(int(okp.sum())),
+            li[okl],
+            ls[okl],
+            np.nan_to_num(pred_l),
+            ul,
+            normals,
+            np.ones(int(okl.sum())),
+        )
+
+    return measure
+
+
+def _empty_measure(_: Pose) -> Correspondences:
+    return Correspondences.empty()
+
+
+def _run(estimator, gt, gps, measures):
+    return [
+        estimator.add_keyframe(i * DT_USEC, g, m) for i, (g, m) in enumerate(zip(gps, measures, strict=True))
+    ]
+
+
+def _mean_errors(poses: list[Pose], gt: list[Pose]) -> tuple[float, float]:
+    d = np.array([p.distance_to(g) for p, g in zip(poses, gt, strict=True)])
+    return float(d[:, 0].mean()), float(np.degrees(d[:, 1].mean()))
+
+
+def test_isam2_agrees_with_batch_gauss_newton_on_the_same_graph() -> None:
+    gt = _arc_path(25)
+    gps = _gps_chain(gt, np.random.default_rng(11), 0.05, 1.0)
+    measures = [_exact_measure(T, jitter_px=0.7, seed=i) for i, T in enumerate(gt)]
+    cfg = GraphConfig(
+        relinearize_threshold_rad=1e-9, relinearize_threshold_m=1e-9, reassociation_iterations=3
+    )
+    isam = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
+    batch = BatchGaussNewton(CAM, MOUNT.T_body_cam, replace(cfg, batch_relative_error_tol=1e-14))
+    r_isam = _run(isam, gt, gps, measures)
+    r_batch = _run(batch, gt, gps, measures)
+    isam.refine(max_iterations=30, tol=1e-12)
+    batch.refine(max_iterations=5, tol=1e-12)
+    e_i, e_b = isam.estimates(), batch.estimates()
+    assert sorted(e_i) == sorted(e_b) == list(range(len(gt)))
+    for k in e_i:
+        dt, dr = e_i[k].distance_to(e_b[k])
+        assert dt < 1e-6 and dr < 1e-6, (k, dt, dr)
+    # Per-keyframe online outputs agree too: the batch re-solves to convergence, iSAM2 does one Gauss-Newton
+    # step per update (4 per keyframe here), so they match to the accuracy of those steps, not 1e-6.
+    online = [a.T_world_body.distance_to(b.T_world_body)[0] for a, b in zip(r_isam, r_batch, strict=True)]
+    assert max(online) < 3e-3
+    np.testing.assert_allclose(r_isam[-1].covariance_6x6, r_batch[-1].covariance_6x6, rtol=2e-2, atol=1e-10)
+    for k in (0, 12, len(gt) - 1):
+        np.testing.assert_allclose(isam.covariance(k), batch.covariance(k), rtol=1e-5, atol=1e-12)
+    # The solution is not trivial: it is neither the GPS/IMU chain nor the ground truth.
+    assert _mean_errors([e_i[k] for k in range(len(gt))], gt)[0] < 0.5 * _mean_errors(gps, gt)[0]
+
+
+@pytest.mark.parametrize("line_residual", list(LineResidual))
+def test_simulated_flight_error_far_below_input(line_residual: LineResidual) -> None:
+    gt = _arc_path(40)
+    gps = _gps_chain(gt, np.random.default_rng(5), 0.05, 2.0)
+    measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(line_residual=line_residual))
+    res = _run(est, gt, gps, measures)
+    in_t, in_r = _mean_errors(gps, gt)
+    out_t, out_r = _mean_errors([r.T_world_body for r in res], gt)
+    assert in_t > 0.3 and in_r > 2.0  # the input really drifts
+    assert out_t < in_t / 10.0 and out_r < in_r / 10.0, (in_t, out_t, in_r, out_r)
+    assert sum(r.degenerate for r in res) <= len(res) // 3
+    assert all(r.n_points >= 1 and r.n_lines >= 10 for r in res)
+    assert all(r.associations == 1 + est.config.reassociation_iterations for r in res)
+    cov = res[-1].covariance_6x6
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0.0)
+
+
+def test_turbine_out_of_view_follows_gps_chain_and_covariance_grows() -> None:
+    gt = _arc_path(30)
+    gps = _gps_chain(gt, np.random.default_rng(3), 0.05, 1.0)
+    measures = [_exact_measure(T) if not 10 <= i < 20 else _empty_measure for i, T in enumerate(gt)]
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    res = _run(est, gt, gps, measures)
+    for i in range(10, 20):
+        r = res[i]
+        assert r.degenerate and r.n_points == 0 and r.n_lines == 0
+        # No image: the new keyframe is exactly the previous estimate composed with the GPS/IMU motion.
+        expected = res[i - 1].T_world_body @ (gps[i - 1].inverse() @ gps[i])
+        assert r.T_world_body.is_close(expected, 1e-4, 1e-5)
+        assert r.T_world_body.is_close(r.T_world_body_predicted, 1e-4, 1e-5)
+        assert np.trace(r.covariance_6x6[:3, :3]) > np.trace(res[i - 1].covariance_6x6[:3, :3])
+        assert np.trace(r.covariance_6x6[3:, 3:]) > np.trace(res[i - 1].covariance_6x6[3:, 3:])
+    # Back in view: not degenerate, the covariance collapses again, no jump beyond the accumulated drift.
+    assert not res[20].degenerate
+    assert np.trace(res[20].covariance_6x6[:3, :3]) < 0.5 * np.trace(res[19].covariance_6x6[:3, :3])
+    assert res[20].T_world_body.distance_to(res[20].T_world_body_predicted)[0] < 1.0
+
+
+def test_one_correspondence_adds_no_image_factor() -> None:
+    gt = _arc_path(12)
+    gps = _gps_chain(gt, np.random.default_rng(4), 0.05, 1.0)
+
+    def one_point(T_gt: Pose):
+        full = _exact_measure(T_gt)
+
+        def measure(T: Pose) -> Correspondences:
+            c = full(T)
+            return replace(
+                Correspondences.empty(),
+                point_index=c.point_index[:1],
+                point_world_ned_m=c.point_world_ned_m[:1],
+                point_pred_uv_px=c.point_pred_uv_px[:1],
+                point_uv_px=c.point_uv_px[:1] + 15.0,  # and a wrong one at that
+                point_score=c.point_score[:1],
+            )
+
+        return measure
+
+    measures = [_exact_measure(T) if i < 8 else one_point(T) for i, T in enumerate(gt)]
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    for i in range(8, 12):
+        assert res[i].degenerate and res[i].n_points == 0
+        # Follows the chain: the prediction, up to the last Gauss-Newton steps of the keyframes before it.
+        assert res[i].T_world_body.is_close(res[i].T_world_body_predicted, 1e-4, 1e-5)
+
+
+def test_tower_line_only_is_degenerate_without_a_jump() -> None:
+    """Only the tower line in view, measured point-to-line: it fixes 2 of 6 DoF. Degenerate; no jump."""
+    gt = []
+    for i in range(15):
+        eye = np.array([-12.0, 0.3 * i, -30.0 - 0.5 * i])
+        gt.append(look_at(eye, [0.0, 0.3 * i, -30.0 - 0.5 * i]) @ MOUNT.T_body_cam.inverse())
+    gps = _gps_chain(gt, np.random.default_rng(8), 0.03, 0.5)
+    dense = TURBINE.skeleton(s_tower=60)
+    measures = [_exact_measure(T, jitter_px=0.2, seed=i, skeleton=dense) for i, T in enumerate(gt)]
+    cfg = GraphConfig(line_residual=LineResidual.POINT_TO_LINE)
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, measures)
+    chain = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, [_empty_measure] * len(gt))
+    assert all(r.n_points == 0 and r.n_lines >= 5 for r in res)
+    assert all(r.degenerate for r in res)
+    for r in res[1:]:
+        step_t, step_r = r.T_world_body.distance_to(r.T_world_body_predicted)
+        assert step_t < 0.2 and step_r < np.radians(2.0)
+    # Along the tower (z) and towards it (x) the covariance stays that of the GPS/IMU chain; across it (y,
+    # coupled with yaw) the image helps.
+    c, c0 = np.diag(res[-1].covariance_6x6), np.diag(chain[-1].covariance_6x6)
+    assert c[2] > 0.7 * c0[2] and c[0] > 0.7 * c0[0]
+    assert c[1] < 0.5 * c0[1] and c[5] < 0.5 * c0[5]
+
+
+def test_lines_running_along_their_search_direction_are_dropped() -> None:
+    gt = _arc_path(3)
+    full = _exact_measure(gt[0])
+
+    def measure(T: Pose) -> Correspondences:
+        c = full(T)
+        normals = c.line_normal_px.copy()
+        sel = c.line_index == 0  # the tower: make its search normals point along the tower's image direction
+        d = c.line_uv_px[sel][-1] - c.line_uv_px[sel][0]
+        normals[sel] = d / np.linalg.norm(d)
+        return replace(c, line_normal_px=normals)
+
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    r = est.add_keyframe(0, gt[0], measure)
+    n_tower = int(np.count_nonzero(full(gt[0]).line_index == 0))
+    assert n_tower >= 3
+    assert r.n_lines == full(gt[0]).n_lines - n_tower
+
+
+def test_nan_and_bad_input_are_rejected_before_the_graph() -> None:
+    gt = _arc_path(4)
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    good = _exact_measure(gt[0])
+
+    def nan_measure(T: Pose) -> Correspondences:
+        c = good(T)
+        uv = c.point_uv_px.copy()
+        uv[0, 1] = np.nan
+        return replace(c, point_uv_px=uv)
+
+    def inf_measure(T: Pose) -> Correspondences:
+        c = good(T)
+        w = c.line_world_ned_m.copy()
+        w[2, 0] = np.inf
+        return replace(c, line_world_ned_m=w)
+
+    with pytest.raises(ValidationError, match="point_uv_px"):
+        est.add_keyframe(0, gt[0], nan_measure)
+    with pytest.raises(ValidationError, match="line_world_ned_m"):
+        est.add_keyframe(0, gt[0], inf_measure)
+    assert est.n_keyframes == 0  # nothing reached the graph
+    with pytest.raises(ValidationError, match="time_usec"):
+        est.add_keyframe(float("nan"), gt[0], good)  # type: ignore[arg-type]
+    with pytest.raises(ValidationError):
+        Pose(np.eye(3), [0.0, np.nan, 0.0])
+    r0 = est.add_keyframe(0, gt[0], good)
+    assert r0.index == 0 and est.n_keyframes == 1
+    with pytest.raises(ValidationError, match="increase"):
+        est.add_keyframe(0, gt[1], _exact_measure(gt[1]))
+    # A re-association that returns NaN keeps the previous (valid) image factor.
+    calls = {"n": 0}
+
+    def nan_on_second_call(T: Pose) -> Correspondences:
+        calls["n"] += 1
+        return _exact_measure(gt[1])(T) if calls["n"] == 1 else nan_measure(T)
+
+    r1 = est.add_keyframe(DT_USEC, gt[1], nan_on_second_call)
+    assert r1.associations == 1 and r1.n_points > 0 and np.all(np.isfinite(r1.covariance_6x6))
+
+
+def test_fixed_lag_smoother_keeps_a_bounded_window_and_tracks_isam2() -> None:
+    gt = _arc_path(30)
+    gps = _gps_chain(gt, np.random.default_rng(9), 0.05, 1.0)
+    measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
+    lag = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_keyframes=8))
+    full = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    r_lag = _run(lag, gt, gps, measures)
+    r_full = _run(full, gt, gps, measures)
+    assert sorted(lag.estimates()) == list(range(22, 30))
+    assert len(full.estimates()) == 30
+    err = [a.T_world_body.distance_to(b.T_world_body)[0] for a, b in zip(r_lag, r_full, strict=True)]
+    assert max(err) < 0.02
+    lag_s = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_s=2.0))
+    _run(lag_s, gt[:12], gps[:12], measures[:12])
+    assert sorted(lag_s.estimates()) == list(range(7, 12))  # 2 s at 2 Hz: 5 keyframes (t >= t_last - 2 s)
+
+
+def test_px4_covariance_is_the_linearised_map_to_position_and_euler_angles() -> None:
+    rng = np.random.default_rng(0)
+    T = Pose(so3_exp([0.2, -0.3, 2.0]), np.array([3.0, -4.0, -50.0]))
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T * 1e-3 + np.eye(6) * 1e-4  # a marginal in GTSAM's [omega_b, v_b] order
+
+    def f(xi: np.ndarray) -> np.ndarray:
+        Tx = T @ Pose.exp(np.concatenate([xi[:3], np.zeros(3)])) @ Pose(np.eye(3), xi[3:])
+        return np.concatenate([Tx.t, euler_rpy_from_rotation(Tx.R)])
+
+    h = 1e-6
+    J = np.stack([(f(h * e) - f(-h * e)) / (2 * h) for e in np.eye(6)], axis=1)
+    np.testing.assert_allclose(px4_pose_covariance(T, S), J @ S @ J.T, rtol=1e-6, atol=1e-12)
+    # Level, heading east: body-forward translation variance is world-east (y) variance; body yaw = yaw.
+    T_east = Pose(so3_exp([0.0, 0.0, np.pi / 2]), np.zeros(3))
+    S2 = np.diag([1e-4, 2e-4, 3e-4, 1.0, 2.0, 3.0])
+    C = px4_pose_covariance(T_east, S2)
+    np.testing.assert_allclose(np.diag(C), [2.0, 1.0, 3.0, 1e-4, 2e-4, 3e-4], rtol=1e-9, atol=1e-12)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="point_sigma_px"):
+        GraphConfig(point_sigma_px=0.0)
+    with pytest.raises(ConfigError, match="not both"):
+        GraphConfig(fixed_lag_keyframes=10, fixed_lag_s=5.0)
+    with pytest.raises(ConfigError, match="reassociation"):
+        GraphConfig(reassociation_iterations=-1)
+    with pytest.raises(ConfigError, match="odom_sigma_translation_m"):
+        GraphConfig(odom_sigma_translation_m=float("nan"))
