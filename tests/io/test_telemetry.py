@@ -12,8 +12,8 @@ from companion.errors import ValidationError
 from companion.io.telemetry import (
     AttitudeSample,
     ClockMapper,
-    PositionSample,
     PoseStatus,
+    PositionSample,
     TelemetryBuffer,
     TelemetryBufferConfig,
 )

@@ -1,0 +1,629 @@
+"""The autopilot link: MAVSDK (4.x native binding, ``mavsdk.asyncio``) in, typed records out, and back.
+
+``MavsdkLink`` connects as a MAVLink *companion computer* component (MAVSDK's
+``ComponentType.COMPANION_COMPUTER``: system id 1, component id 195), waits for the autopilot, and
+offers:
+
+- one async generator per telemetry stream (:meth:`attitude`, :meth:`position`, :meth:`gps`,
+  :meth:`gps_info`, :meth:`imu`, :meth:`home`, :meth:`flight_state`, :meth:`connection`), yielding the
+  frozen records of :mod:`companion.io.telemetry`; each subscribes on first ``anext`` and unsubscribes
+  in ``finally`` (closing the generator, breaking out of ``async for``, cancelling the task or
+  :meth:`close` all end it);
+- :meth:`send_vision_position_estimate` and :meth:`send_odometry` through MAVSDK's mocap plugin
+  (``MocapAsync.set_vision_position_estimate`` / ``set_odometry``), refusing NaN/inf with
+  ``ValidationError`` *before* anything is sent;
+- :meth:`send_status_text` through the ``server_utility`` plugin (``ServerUtilityAsync.send_status_text``:
+  MAVSDK offers it to a companion; it sends STATUSTEXT from our component and splits text over 50
+  characters into MAVLink 2 chunks, ``id``/``chunk_seq``);
+- :meth:`set_rates`: ``Telemetry.set_rate_*`` (MAV_CMD_SET_MESSAGE_INTERVAL) for the streams we use.
+
+Time stamps: see :mod:`companion.io.telemetry`. Arrival times are taken in MAVSDK's callback thread
+(not when the asyncio loop gets round to the record), so a busy loop does not skew them. Outgoing
+``time_usec`` arguments are the companion's monotonic clock (µs). MAVSDK's mocap plugin expects its own
+``SystemTimePoint``, which is **UNIX-epoch** time (``system_clock``; the proto says "UNIX Epoch time"),
+and converts that into the autopilot's boot time with its TIMESYNC offset before sending (passing
+monotonic time there underflows to a garbage uint64). So the link converts at send time:
+``unix_usec = time_usec + (time.time_ns() - clock_ns)``, which keeps the pose's age exact even if
+the wall clock was stepped earlier. MAVSDK only runs TIMESYNC (and only answers the autopilot's
+TIMESYNC requests, which PX4 needs for its ``sync_stamp``) after ``System.enable_timesync()``, so
+:meth:`MavsdkLink.connect` calls it (``LinkConfig.timesync``).
+
+Streams are async generators: end them deterministically with ``contextlib.aclosing`` (or by
+cancelling the task that iterates them). Merely breaking out of ``async for`` leaves the MAVSDK
+subscription alive until the generator is garbage-collected and the loop finalises it.
+
+Frames: VISION_POSITION_ESTIMATE is read by PX4 as local NED (the default, and what this app sends).
+MAVSDK's ``Odometry.MavFrame`` offers only MOCAP_NED (MAVLink frame 14, deprecated) and LOCAL_FRD (20);
+PX4's ODOMETRY handler (v1.14+) accepts LOCAL_NED/ENU/FRD/FLU and silently ignores the position in
+frame 14, so use ``OdometryFrame.LOCAL_FRD`` for ODOMETRY to PX4 (EKF2 then treats it as an FRD frame
+of arbitrary heading and aligns it itself).
+
+Why the subscriptions use ``mavsdk.plugins.telemetry.Telemetry`` (the synchronous plugin, on the
+asyncio ``System``'s underlying system, exactly as ``TelemetryAsync`` does internally) instead of
+``TelemetryAsync``'s generators: those enqueue without bound and carry no arrival time. Ours stamp in
+the callback and keep at most ``queue_size`` records per subscription (dropping the oldest, counted in
+:attr:`MavsdkLink.dropped`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from companion.errors import ConfigError, LinkError, ValidationError, require_finite
+from companion.io.telemetry import (
+    AttitudeSample,
+    ClockMapper,
+    ConnectionState,
+    FlightState,
+    GpsFixType,
+    GpsInfoSample,
+    GpsSample,
+    HomeSample,
+    ImuSample,
+    PositionSample,
+)
+
+logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: URL schemes MAVSDK 4 accepts (``udp://`` / ``tcp://`` are its deprecated spellings of udpin/tcpout)
+URL_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
+
+
+def monotonic_usec() -> int:
+    """The companion's clock: ``time.monotonic_ns() // 1000``."""
+    return time.monotonic_ns() // 1000
+
+
+def validate_url(url: str) -> str:
+    """Check a MAVSDK connection URL's shape (``udpin://0.0.0.0:14540``, ``tcpout://host:5760``,
+    ``serial:///dev/ttyUSB0:921600``); raise ConfigError naming it otherwise."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in URL_SCHEMES or not rest:
+        raise ConfigError(f"connection url {url!r}: expected one of {', '.join(s + '://' for s in URL_SCHEMES)}")
+    if scheme.startswith("serial"):
+        path, _, baud = rest.rpartition(":")
+        if not path or not baud.isdigit():
+            raise ConfigError(f"connection url {url!r}: serial needs serial:///dev/<device>:<baud>")
+    else:
+        host, _, port = rest.rpartition(":")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"connection url {url!r}: needs a port 1..65535 after the host")
+    return url
+
+
+# ---- configuration ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TelemetryRates:
+    """Rates (Hz) to request from the autopilot on connect; 0 leaves PX4's default.
+
+    PX4's onboard link already streams ATTITUDE_QUATERNION 50, LOCAL_POSITION_NED 30, HIGHRES_IMU 50;
+    asking explicitly makes a link in another MAV_x_MODE (e.g. Normal: 3 Hz positions) usable too.
+    """
+
+    attitude_quaternion_hz: float = 50.0  # ATTITUDE_QUATERNION
+    position_velocity_ned_hz: float = 30.0  # LOCAL_POSITION_NED
+    imu_hz: float = 50.0  # HIGHRES_IMU
+    raw_gps_hz: float = 5.0  # GPS_RAW_INT
+    home_hz: float = 1.0  # HOME_POSITION
+    in_air_hz: float = 5.0  # EXTENDED_SYS_STATE
+
+    def __post_init__(self) -> None:
+        for k, v in self.__dict__.items():
+            if not (math.isfinite(v) and 0.0 <= v <= 500.0):
+                raise ConfigError(f"telemetry rate {k} must be within [0, 500] Hz, got {v}")
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """How to reach the autopilot.
+
+    - ``url``: MAVSDK connection URL (see :func:`validate_url`).
+    - ``connect_timeout_s``: how long to wait for the autopilot's heartbeat.
+    - ``latency_usec``: assumed one-way delay from the autopilot's measurement to our callback,
+      subtracted from arrival stamps (1-3 ms on UDP/serial at 921600 baud; 0 on loopback).
+    - ``rates``: message rates to request (``set_rates_on_connect``).
+    - ``timesync``: run MAVLink TIMESYNC with the autopilot (``System.enable_timesync()``).
+    - ``queue_size``: records kept per subscription when the consumer lags (oldest dropped).
+    """
+
+    url: str = "udpin://0.0.0.0:14540"
+    connect_timeout_s: float = 10.0
+    latency_usec: int = 2000
+    rates: TelemetryRates = field(default_factory=TelemetryRates)
+    set_rates_on_connect: bool = True
+    timesync: bool = True
+    queue_size: int = 256
+
+    def __post_init__(self) -> None:
+        validate_url(self.url)
+        if not (math.isfinite(self.connect_timeout_s) and self.connect_timeout_s > 0):
+            raise ConfigError(f"connect_timeout_s must be > 0, got {self.connect_timeout_s}")
+        if self.latency_usec < 0:
+            raise ConfigError(f"latency_usec must be >= 0, got {self.latency_usec}")
+        if self.queue_size < 1:
+            raise ConfigError(f"queue_size must be >= 1, got {self.queue_size}")
+
+
+class OdometryFrame(enum.Enum):
+    """The pose frames MAVSDK's ``Odometry.MavFrame`` offers (MAV_FRAME_MOCAP_NED / MAV_FRAME_LOCAL_FRD)."""
+
+    MOCAP_NED = "MOCAP_NED"
+    LOCAL_FRD = "LOCAL_FRD"
+
+
+class StatusSeverity(enum.IntEnum):
+    """MAVLink MAV_SEVERITY (0 = most severe)."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+_CLOSED = object()
+
+#: longest STATUSTEXT we send (MAVLink 2 chunking allows more; ground stations show a line)
+STATUS_TEXT_MAX_CHARS = 200
+
+
+# ---- validation helpers -----------------------------------------------------------------------
+def _vec3(name: str, v: ArrayLike) -> tuple[float, float, float]:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,):
+        raise ValidationError(f"{name} must have 3 elements, got shape {a.shape}")
+    require_finite(name, a)
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+def covariance_21(name: str, cov: ArrayLike | None) -> list[float]:
+    """MAVLink covariance field from an upper triangle (21,) or a full symmetric 6x6; ``None`` ->
+    ``[NaN]`` (MAVLink's "unknown"). Checks finiteness and non-negative variances."""
+    if cov is None:
+        return [math.nan]
+    c = np.asarray(cov, dtype=np.float64)
+    if c.shape == (6, 6):
+        require_finite(name, c)
+        if not np.allclose(c, c.T, atol=1e-9 * max(1.0, float(np.abs(c).max()))):
+            raise ValidationError(f"{name}: 6x6 covariance is not symmetric")
+        c = c[np.triu_indices(6)]
+    c = c.reshape(-1)
+    if c.shape != (21,):
+        raise ValidationError(f"{name} must be 21 upper-triangle values or a 6x6 matrix, got {c.size} values")
+    require_finite(name, c)
+    diag = c[[0, 6, 11, 15, 18, 20]]
+    if np.any(diag < 0):
+        raise ValidationError(f"{name} has negative variances on its diagonal: {diag.tolist()}")
+    return [float(x) for x in c]
+
+
+def _time(name: str, time_usec: int) -> int:
+    t = int(time_usec)
+    if t != time_usec or t <= 0:
+        raise ValidationError(f"{name} must be a positive integer of microseconds, got {time_usec!r}")
+    return t
+
+
+# ---- the link ---------------------------------------------------------------------------------
+class MavsdkLink:
+    """One MAVSDK instance talking to one autopilot. ``async with MavsdkLink(cfg) as link: ...``."""
+
+    def __init__(self, config: LinkConfig | None = None, *, clock: Callable[[], int] = monotonic_usec) -> None:
+        self.config = config or LinkConfig()
+        self._clock = clock
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._telemetry: Any = None
+        self._mocap: Any = None
+        self._server_utility: Any = None
+        self._queues: set[asyncio.Queue[Any]] = set()
+        self.dropped: dict[str, int] = {}
+        self.rate_results: dict[str, bool] = {}
+
+    # ---- lifecycle -----------------------------------------------------------------------------
+    async def connect(self) -> None:
+        """Open the connection and wait for an autopilot; LinkError if none within the timeout."""
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+        from mavsdk.asyncio.plugins.mocap import MocapAsync
+        from mavsdk.asyncio.plugins.server_utility import ServerUtilityAsync
+        from mavsdk.plugins.telemetry import Telemetry
+
+        cfg = self.config
+        if self._mavsdk is not None:
+            return
+        self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+        try:
+            try:
+                await self._mavsdk.add_any_connection(cfg.url)
+            except MavsdkConnectionError as exc:
+                raise LinkError(f"cannot open {cfg.url}: {exc}") from exc
+            system = await self._mavsdk.first_autopilot(timeout_s=cfg.connect_timeout_s)
+            if system is None:
+                raise LinkError(f"no autopilot heard on {cfg.url} within {cfg.connect_timeout_s:g} s")
+            self._system = system
+            self._telemetry = Telemetry(system._system)  # see the module docstring
+            self._mocap = MocapAsync(system)
+            self._server_utility = ServerUtilityAsync(system)
+            logger.info("autopilot system %d connected on %s", await system.get_system_id(), cfg.url)
+            if cfg.timesync:
+                await system.enable_timesync()
+            if cfg.set_rates_on_connect:
+                await self.set_rates(cfg.rates)
+        except BaseException:
+            await self.close()
+            raise
+
+    async def close(self) -> None:
+        """End every open subscription, release the plugins and the MAVSDK instance. Idempotent."""
+        for q in list(self._queues):
+            self._offer(q, _CLOSED, "")
+        # Plugins first: they hold references into the MAVSDK instance (mavsdk destroys them too,
+        # via the system, but explicit is cheaper than relying on the weak sets).
+        for plugin in (self._telemetry, self._mocap, self._server_utility):
+            if plugin is not None:
+                plugin.destroy()
+        self._telemetry = self._mocap = self._server_utility = None
+        self._system = None
+        if self._mavsdk is not None:
+            mavsdk, self._mavsdk = self._mavsdk, None
+            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
+
+    async def __aenter__(self) -> MavsdkLink:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def _require(self) -> Any:
+        if self._telemetry is None:
+            raise LinkError("autopilot link is not connected")
+        return self._telemetry
+
+    @property
+    def connected(self) -> bool:
+        return self._system is not None and bool(self._system._system.is_connected())
+
+    # ---- rates ---------------------------------------------------------------------------------
+    async def set_rates(self, rates: TelemetryRates) -> dict[str, bool]:
+        """Request each non-zero rate; a refusal is logged (PX4 may refuse some) and reported as False."""
+        telemetry = self._require()
+        loop = asyncio.get_running_loop()
+        results: dict[str, bool] = {}
+        for key, hz in rates.__dict__.items():
+            if hz <= 0:
+                continue
+            name = key.removesuffix("_hz")
+            fn = getattr(telemetry, f"set_rate_{name}")
+            try:
+                await loop.run_in_executor(None, fn, float(hz))
+                results[name] = True
+            except Exception as exc:  # TelemetryError(result, ...) from MAVSDK
+                logger.warning("autopilot refused set_rate_%s(%g Hz): %s", name, hz, exc)
+                results[name] = False
+        self.rate_results = results
+        return results
+
+    # ---- subscriptions -------------------------------------------------------------------------
+    def _offer(self, q: asyncio.Queue[Any], item: Any, stream: str) -> None:
+        """Put ``item`` without blocking (runs on the loop); drop the oldest record when full."""
+        if q.full():
+            try:
+                q.get_nowait()
+                self.dropped[stream] = self.dropped.get(stream, 0) + 1
+            except asyncio.QueueEmpty:
+                pass
+        q.put_nowait(item)
+
+    async def _stream(
+        self,
+        stream: str,
+        subscribe: Callable[[Callable[[Any, Any], None]], Any],
+        unsubscribe: Callable[[Any], None],
+        convert: Callable[[Any, int], T | None],
+    ) -> AsyncIterator[T]:
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.config.queue_size)
+        clock = self._clock
+
+        def callback(data: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
+            arrival = clock()
+            try:
+                record = convert(data, arrival)
+            except Exception:
+                logger.exception("could not convert a %s update", stream)
+                return
+            if record is None:
+                return
+            with contextlib.suppress(RuntimeError):  # loop closed while MAVSDK still delivers
+                loop.call_soon_threadsafe(self._offer, q, record, stream)
+
+        handle = subscribe(callback)
+        self._queues.add(q)
+        try:
+            while True:
+                item = await q.get()
+                if item is _CLOSED:
+                    return
+                yield item
+        finally:
+            self._queues.discard(q)
+            unsubscribe(handle)
+
+    def _mavsdk_time_usec(self, time_usec: int) -> int:
+        """Our clock -> MAVSDK's SystemTimePoint (UNIX epoch µs), offset taken now."""
+        return time_usec + (time.time_ns() // 1000 - self._clock())
+
+    def _mapped(self, mapper: ClockMapper, autopilot_usec: int, arrival: int) -> int:
+        if autopilot_usec > 0:
+            return mapper.map(autopilot_usec, arrival)
+        return arrival - self.config.latency_usec
+
+    def attitude(self) -> AsyncIterator[AttitudeSample]:
+        """ATTITUDE_QUATERNION as :class:`AttitudeSample` (time mapped from ``time_boot_ms``)."""
+        tel = self._require()
+        mapper = ClockMapper(self.config.latency_usec)
+
+        def convert(q: Any, arrival: int) -> AttitudeSample:
+            ts = int(q.timestamp_us)
+            return AttitudeSample(self._mapped(mapper, ts, arrival), (float(q.w), float(q.x), float(q.y), float(q.z)),
+                                  ts or None)
+
+        return self._stream("attitude", tel.subscribe_attitude_quaternion, tel.unsubscribe_attitude_quaternion,
+                            convert)
+
+    def position(self) -> AsyncIterator[PositionSample]:
+        """LOCAL_POSITION_NED as :class:`PositionSample` (stamped on arrival minus latency)."""
+        tel = self._require()
+        lat = self.config.latency_usec
+
+        def convert(pv: Any, arrival: int) -> PositionSample:
+            p, v = pv.position, pv.velocity
+            return PositionSample(arrival - lat, (float(p.north_m), float(p.east_m), float(p.down_m)),
+                                  (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s)))
+
+        return self._stream("position", tel.subscribe_position_velocity_ned,
+                            tel.unsubscribe_position_velocity_ned, convert)
+
+    def gps(self) -> AsyncIterator[GpsSample]:
+        """GPS_RAW_INT as :class:`GpsSample` (time mapped from its ``time_usec``)."""
+        tel = self._require()
+        mapper = ClockMapper(self.config.latency_usec)
+
+        def convert(g: Any, arrival: int) -> GpsSample:
+            ts = int(g.timestamp_us)
+            return GpsSample(self._mapped(mapper, ts, arrival), float(g.latitude_deg), float(g.longitude_deg),
+                             float(g.absolute_altitude_m), float(g.hdop), float(g.vdop), float(g.velocity_m_s),
+                             float(g.cog_deg), float(g.horizontal_uncertainty_m), float(g.vertical_uncertainty_m),
+                             ts or None)
+
+        return self._stream("gps", tel.subscribe_raw_gps, tel.unsubscribe_raw_gps, convert)
+
+    def gps_info(self) -> AsyncIterator[GpsInfoSample]:
+        """Fix type and satellites as :class:`GpsInfoSample`."""
+        tel = self._require()
+        lat = self.config.latency_usec
+
+        def convert(g: Any, arrival: int) -> GpsInfoSample:
+            return GpsInfoSample(arrival - lat, int(g.num_satellites), GpsFixType(int(g.fix_type)))
+
+        return self._stream("gps_info", tel.subscribe_gps_info, tel.unsubscribe_gps_info, convert)
+
+    def imu(self) -> AsyncIterator[ImuSample]:
+        """HIGHRES_IMU as :class:`ImuSample` (time mapped from its ``time_usec``)."""
+        tel = self._require()
+        mapper = ClockMapper(self.config.latency_usec)
+
+        def convert(m: Any, arrival: int) -> ImuSample:
+            a, w, b = m.acceleration_frd, m.angular_velocity_frd, m.magnetic_field_frd
+            ts = int(m.timestamp_us)
+            return ImuSample(self._mapped(mapper, ts, arrival),
+                             (float(a.forward_m_s2), float(a.right_m_s2), float(a.down_m_s2)),
+                             (float(w.forward_rad_s), float(w.right_rad_s), float(w.down_rad_s)),
+                             (float(b.forward_gauss), float(b.right_gauss), float(b.down_gauss)),
+                             float(m.temperature_degc), ts or None)
+
+        return self._stream("imu", tel.subscribe_imu, tel.unsubscribe_imu, convert)
+
+    def home(self) -> AsyncIterator[HomeSample]:
+        """HOME_POSITION as :class:`HomeSample` (lat/lon degrees, AMSL altitude)."""
+        tel = self._require()
+
+        def convert(h: Any, arrival: int) -> HomeSample | None:
+            lat, lon, alt = float(h.latitude_deg), float(h.longitude_deg), float(h.absolute_altitude_m)
+            if not all(math.isfinite(x) for x in (lat, lon, alt)):
+                return None
+            return HomeSample(lat, lon, alt, arrival)
+
+        return self._stream("home", tel.subscribe_home, tel.unsubscribe_home, convert)
+
+    async def flight_state(self) -> AsyncIterator[FlightState]:
+        """Armed, in-air and flight mode combined; yields once all three are known, then on every change."""
+        tel = self._require()
+        from mavsdk.plugins.telemetry import FlightMode
+
+        latest: dict[str, Any] = {}
+        merged: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.config.queue_size)
+        self._queues.add(merged)
+
+        async def pump(key: str, gen: AsyncIterator[Any]) -> None:
+            async for value in gen:
+                self._offer(merged, (key, value), "flight_state")
+
+        def plain(key: str) -> Callable[[Any, int], tuple[Any, int]]:
+            return lambda v, arrival: (v, arrival)
+
+        sources = {
+            "armed": self._stream("armed", tel.subscribe_armed, tel.unsubscribe_armed, plain("armed")),
+            "in_air": self._stream("in_air", tel.subscribe_in_air, tel.unsubscribe_in_air, plain("in_air")),
+            "flight_mode": self._stream("flight_mode", tel.subscribe_flight_mode, tel.unsubscribe_flight_mode,
+                                        plain("flight_mode")),
+        }
+        tasks = [asyncio.ensure_future(pump(k, g)) for k, g in sources.items()]
+        last: FlightState | None = None
+        try:
+            while True:
+                item = await merged.get()
+                if item is _CLOSED:
+                    return
+                key, (value, arrival) = item
+                latest[key] = value
+                if len(latest) < 3:
+                    continue
+                mode = latest["flight_mode"]
+                name = FlightMode(int(mode)).name if int(mode) in FlightMode._value2member_map_ else str(mode)
+                state = FlightState(bool(latest["armed"]), bool(latest["in_air"]), name,
+                                    arrival - self.config.latency_usec)
+                if last is None or (state.armed, state.in_air, state.flight_mode) != (
+                        last.armed, last.in_air, last.flight_mode):
+                    last = state
+                    yield state
+        finally:
+            self._queues.discard(merged)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for g in sources.values():
+                await g.aclose()  # type: ignore[attr-defined]
+
+    def connection(self) -> AsyncIterator[ConnectionState]:
+        """MAVSDK's heartbeat-based connection state: yields on every change (connected / timed out)."""
+        if self._system is None:
+            raise LinkError("autopilot link is not connected")
+        raw = self._system._system
+        return self._stream("connection", raw.subscribe_is_connected, raw.unsubscribe_is_connected,
+                            lambda c, arrival: ConnectionState(arrival, bool(c)))
+
+    # ---- sending -------------------------------------------------------------------------------
+    async def send_vision_position_estimate(
+        self,
+        time_usec: int,
+        pos_ned_m: ArrayLike,
+        rpy_rad: ArrayLike,
+        covariance: ArrayLike | None = None,
+        reset_counter: int = 0,
+    ) -> None:
+        """VISION_POSITION_ESTIMATE: local NED position (m), roll/pitch/yaw (rad) of body FRD in NED.
+
+        ``time_usec`` is our clock at the pose's validity (the frame capture time), so the autopilot
+        can compensate the delay (PX4 maps it through TIMESYNC). ``covariance``: (21,) upper triangle
+        of the 6x6 (x, y, z, roll, pitch, yaw) or the 6x6 itself; None sends MAVLink's "unknown"
+        (single NaN). ``reset_counter`` is sent modulo 256 (the MAVLink field is uint8).
+        """
+        from mavsdk.plugins.mocap import AngleBody, Covariance, MocapError, PositionBody, VisionPositionEstimate
+
+        t = _time("vision estimate time_usec", time_usec)
+        p = _vec3("vision estimate pos_ned_m", pos_ned_m)
+        r = _vec3("vision estimate rpy_rad", rpy_rad)
+        cov = covariance_21("vision estimate covariance", covariance)
+        if self._mocap is None:
+            raise LinkError("autopilot link is not connected")
+        msg = VisionPositionEstimate(self._mavsdk_time_usec(t), PositionBody(*p), AngleBody(*r), Covariance(cov),
+                                     int(reset_counter) % 256)
+        try:
+            await self._mocap.set_vision_position_estimate(msg)
+        except MocapError as exc:
+            raise LinkError(f"VISION_POSITION_ESTIMATE not sent: {exc.result.name}") from exc
+
+    async def send_odometry(
+        self,
+        time_usec: int,
+        pos_m: ArrayLike,
+        q_wxyz: ArrayLike,
+        *,
+        frame: OdometryFrame = OdometryFrame.MOCAP_NED,
+        vel_body_m_s: ArrayLike | None = None,
+        ang_vel_body_rad_s: ArrayLike | None = None,
+        pose_covariance: ArrayLike | None = None,
+        velocity_covariance: ArrayLike | None = None,
+        reset_counter: int = 0,
+        quality_percent: int = 0,
+    ) -> None:
+        """ODOMETRY (estimator type VISION): pose of body FRD in ``frame``; child frame BODY_FRD.
+
+        Velocities are in the body frame; None sends NaN (unknown, PX4 then fuses no velocity).
+        ``quality_percent``: -1 failed, 0 unknown, 1..100 worst..best (MAVLink semantics).
+        """
+        from mavsdk.plugins.mocap import (
+            AngularVelocityBody,
+            Covariance,
+            MocapError,
+            Odometry,
+            PositionBody,
+            Quaternion,
+            SpeedBody,
+        )
+
+        t = _time("odometry time_usec", time_usec)
+        p = _vec3("odometry pos_m", pos_m)
+        q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1)
+        if q.shape != (4,):
+            raise ValidationError(f"odometry q_wxyz must have 4 elements, got shape {q.shape}")
+        require_finite("odometry q_wxyz", q)
+        n = float(np.linalg.norm(q))
+        if not 0.9 < n < 1.1:
+            raise ValidationError(f"odometry q_wxyz must be a unit quaternion, got norm {n:.3f}")
+        q = q / n
+        v = _vec3("odometry vel_body_m_s", vel_body_m_s) if vel_body_m_s is not None else (math.nan,) * 3
+        w = (_vec3("odometry ang_vel_body_rad_s", ang_vel_body_rad_s) if ang_vel_body_rad_s is not None
+             else (math.nan,) * 3)
+        pc = covariance_21("odometry pose_covariance", pose_covariance)
+        vc = covariance_21("odometry velocity_covariance", velocity_covariance)
+        if not -1 <= int(quality_percent) <= 100:
+            raise ValidationError(f"odometry quality_percent must be within -1..100, got {quality_percent}")
+        if self._mocap is None:
+            raise LinkError("autopilot link is not connected")
+        msg = Odometry(
+            time_usec=self._mavsdk_time_usec(t), frame_id=Odometry.MavFrame[frame.value],
+            position_body=PositionBody(*p), q=Quaternion(*(float(x) for x in q)), speed_body=SpeedBody(*v),
+            angular_velocity_body=AngularVelocityBody(*w), pose_covariance=Covariance(pc),
+            velocity_covariance=Covariance(vc), reset_counter=int(reset_counter) % 256,
+            estimator_type=Odometry.MavEstimatorType.VISION, quality_percent=int(quality_percent))
+        try:
+            await self._mocap.set_odometry(msg)
+        except MocapError as exc:
+            raise LinkError(f"ODOMETRY not sent: {exc.result.name}") from exc
+
+    async def send_status_text(self, severity: StatusSeverity, text: str) -> None:
+        """STATUSTEXT to the autopilot/ground station (MAVSDK's server_utility plugin).
+
+        Whitespace is collapsed; MAVSDK chunks text over 50 characters; more than
+        :data:`STATUS_TEXT_MAX_CHARS` is cut (with a log line).
+        """
+        from mavsdk.plugins.server_utility import ServerUtilityError, StatusTextType
+
+        if self._server_utility is None:
+            raise LinkError("autopilot link is not connected")
+        sev = StatusSeverity(severity)
+        clean = " ".join(str(text).split())
+        if len(clean) > STATUS_TEXT_MAX_CHARS:
+            logger.info("status text cut to %d characters: %r", STATUS_TEXT_MAX_CHARS, clean)
+            clean = clean[:STATUS_TEXT_MAX_CHARS]
+        if not clean:
+            raise ValidationError("status text is empty")
+        try:
+            await self._server_utility.send_status_text(StatusTextType[sev.name], clean)
+        except ServerUtilityError as exc:
+            raise LinkError(f"STATUSTEXT not sent: {exc.result.name}") from exc
+
+
+def pose_covariance_from_sigmas(pos_sigma_m: Sequence[float], rpy_sigma_rad: Sequence[float]) -> list[float]:
+    """Diagonal MAVLink covariance (21 values) from 1-sigma position (m) and roll/pitch/yaw (rad)."""
+    s = np.concatenate([np.asarray(pos_sigma_m, float).reshape(3), np.asarray(rpy_sigma_rad, float).reshape(3)])
+    return covariance_21("pose sigmas", np.diag(s**2))

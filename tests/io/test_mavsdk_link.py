@@ -1,0 +1,277 @@
+"""Real MAVSDK (native binding) talking real MAVLink over loopback UDP to the PX4-like mock autopilot.
+
+Each test starts its own mock on a free port and its own MAVSDK instance, and closes both.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import AsyncIterator, Coroutine, Iterator
+from typing import Any, TypeVar
+
+import numpy as np
+import pytest
+
+from companion.core.frames import GeodeticPoint, quat_angle_rad
+from companion.errors import LinkError, ValidationError
+from companion.io.mavsdk_link import (
+    LinkConfig,
+    MavsdkLink,
+    OdometryFrame,
+    StatusSeverity,
+    TelemetryRates,
+    pose_covariance_from_sigmas,
+)
+from companion.io.telemetry import (
+    AttitudeSample,
+    FlightState,
+    HomeSample,
+    PositionSample,
+    TelemetryBuffer,
+)
+from sitl.mock_autopilot import (
+    EstimateMessage,
+    MockAutopilot,
+    MockAutopilotConfig,
+    Px4FlightMode,
+    circle_state,
+    free_udp_port,
+    monotonic_usec,
+)
+
+T = TypeVar("T")
+HOME = GeodeticPoint(54.1234567, 7.6543210, 12.5)
+STATE_FN = circle_state((5.0, -3.0, -30.0), radius_m=15.0, period_s=40.0, t0_usec=0)
+
+
+def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+@pytest.fixture
+def mock() -> Iterator[MockAutopilot]:
+    ap = MockAutopilot(STATE_FN, MockAutopilotConfig(port=free_udp_port(), home=HOME))
+    with ap:
+        yield ap
+    assert ap.error is None
+
+
+def link_config(mock: MockAutopilot, **kw: Any) -> LinkConfig:
+    return LinkConfig(url=f"udpin://127.0.0.1:{mock.config.port}", connect_timeout_s=8.0, latency_usec=0, **kw)
+
+
+async def take(gen: AsyncIterator[T], n: int) -> list[T]:
+    out: list[T] = []
+    async with contextlib.aclosing(gen):  # type: ignore[type-var]
+        async for item in gen:
+            out.append(item)
+            if len(out) >= n:
+                break
+    return out
+
+
+def test_telemetry_arrives_and_matches_the_state_fn(mock: MockAutopilot) -> None:
+    async def main() -> tuple[Any, ...]:
+        async with MavsdkLink(link_config(mock)) as link:
+            buf = TelemetryBuffer()
+            att, pos, home, flight = await asyncio.gather(
+                take(link.attitude(), 40), take(link.position(), 25), take(link.home(), 1),
+                take(link.flight_state(), 1))
+            for s in att + pos:
+                buf.add(s)
+            return att, pos, home, flight, buf, dict(link.rate_results)
+
+    att, pos, home, flight, buf, rates = run(main())
+    assert all(isinstance(a, AttitudeSample) for a in att) and all(isinstance(p, PositionSample) for p in pos)
+    # Stamps are on our monotonic clock: the state fn at the stamp is what was sent (the circle moves at
+    # 2.4 m/s and turns 9 deg/s, so a stamp off by 50 ms would be 0.12 m / 0.45 deg out).
+    for p in pos:
+        truth = STATE_FN(p.time_usec)
+        assert np.linalg.norm(np.subtract(p.pos_ned_m, truth.pos_ned_m)) < 0.06
+        assert np.allclose(p.vel_ned_m_s, truth.vel_ned_m_s, atol=0.02)
+    for a in att:
+        assert a.autopilot_time_usec is not None  # MAVSDK passes ATTITUDE_QUATERNION's time_boot_ms on
+        assert math.degrees(quat_angle_rad(a.q_wxyz, STATE_FN(a.time_usec).q_wxyz)) < 0.3
+    # the buffer built from them interpolates the same trajectory
+    t_mid = (max(att[0].time_usec, pos[0].time_usec) + min(att[-1].time_usec, pos[-1].time_usec)) // 2
+    look = buf.pose_at(t_mid)
+    assert look.ok and look.T_world_body is not None
+    assert np.linalg.norm(look.T_world_body.t - STATE_FN(t_mid).pos_ned_m) < 0.06
+    # home and flight state
+    (h,) = home
+    assert isinstance(h, HomeSample)
+    assert (h.lat_deg, h.lon_deg, h.alt_m) == pytest.approx((HOME.lat_deg, HOME.lon_deg, HOME.alt_m), abs=1e-6)
+    (f,) = flight
+    assert f == FlightState(True, True, "MISSION", f.time_usec)
+    assert rates and all(rates.values())  # every set_rate_* was acknowledged
+
+
+def test_set_rates_reach_the_autopilot(mock: MockAutopilot) -> None:
+    rates = TelemetryRates(attitude_quaternion_hz=40.0, position_velocity_ned_hz=20.0, imu_hz=0.0,
+                           raw_gps_hz=2.0, home_hz=0.5, in_air_hz=2.0)
+
+    async def main() -> None:
+        async with MavsdkLink(link_config(mock, rates=rates)):
+            pass
+
+    run(main())
+    hz = mock.stream_rates_hz()
+    assert hz["ATTITUDE_QUATERNION"] == pytest.approx(40.0)
+    assert hz["LOCAL_POSITION_NED"] == pytest.approx(20.0)
+    assert hz["GPS_RAW_INT"] == pytest.approx(2.0)
+    assert hz["HOME_POSITION"] == pytest.approx(0.5)
+    assert hz["HIGHRES_IMU"] == pytest.approx(mock.config.rates.highres_imu_hz)  # 0 = left alone
+
+
+def test_estimates_arrive_with_frame_pose_covariance_and_reset_counter(mock: MockAutopilot) -> None:
+    cov = pose_covariance_from_sigmas([0.05, 0.06, 0.08], [0.004, 0.005, 0.01])
+    cov[1] = 0.0007  # an off-diagonal x-y term
+    sent: dict[str, int] = {}
+
+    async def main() -> None:
+        async with MavsdkLink(link_config(mock)) as link:
+            # give TIMESYNC (companion <-> autopilot) time to converge, as it would in flight
+            assert await asyncio.to_thread(mock.wait_for, lambda m: m.timesync_offset_usec is not None, 5.0)
+            sent["vpe"] = monotonic_usec() - 40_000  # a pose valid 40 ms ago (frame capture time)
+            await link.send_vision_position_estimate(sent["vpe"], [12.5, -3.25, -41.0], [0.02, -0.03, 1.2],
+                                                     cov, reset_counter=3)
+            sent["odom_frd"] = monotonic_usec()
+            await link.send_odometry(sent["odom_frd"], [1.0, 2.0, -3.0], [0.9238795, 0.0, 0.0, 0.3826834],
+                                     frame=OdometryFrame.LOCAL_FRD, pose_covariance=np.diag(np.full(6, 0.01)),
+                                     reset_counter=4, quality_percent=80, vel_body_m_s=[1.0, 0.0, 0.0])
+            await link.send_odometry(monotonic_usec(), [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0],
+                                     frame=OdometryFrame.MOCAP_NED)
+            await link.send_vision_position_estimate(monotonic_usec(), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
+                                                     None, reset_counter=260)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= 4, 3.0)
+
+    run(main())
+    vpe, frd, mocap, unknown = mock.estimates()
+    assert vpe.message is EstimateMessage.VISION_POSITION_ESTIMATE and vpe.frame == "MAV_FRAME_LOCAL_NED"
+    assert vpe.pos_m == pytest.approx((12.5, -3.25, -41.0), abs=1e-5)
+    assert vpe.rpy_rad == pytest.approx((0.02, -0.03, 1.2), abs=1e-6)
+    assert vpe.covariance_21 == pytest.approx(cov, rel=1e-6)
+    assert vpe.reset_counter == 3
+    assert (vpe.source_system, vpe.source_component) == (1, 195)  # MAVSDK's companion-computer identity
+    # time_usec survives the trip: MAVSDK maps it to autopilot time, the autopilot maps it back
+    assert abs(vpe.synced_time_usec - sent["vpe"]) < 5_000
+    assert vpe.arrival_time_usec - vpe.synced_time_usec > 30_000  # the age is visible to the autopilot
+
+    assert frd.message is EstimateMessage.ODOMETRY and frd.frame == "MAV_FRAME_LOCAL_FRD"
+    assert frd.child_frame == "MAV_FRAME_BODY_FRD"
+    assert frd.q_wxyz == pytest.approx((0.9238795, 0.0, 0.0, 0.3826834), abs=1e-6)
+    assert frd.rpy_rad[2] == pytest.approx(math.pi / 4, abs=1e-5)
+    assert frd.covariance_known and frd.covariance_21[0] == pytest.approx(0.01)
+    assert frd.vel_m_s == pytest.approx((1.0, 0.0, 0.0))
+    assert (frd.reset_counter, frd.quality_percent, frd.estimator_type) == (4, 80, 2)  # MAV_ESTIMATOR_TYPE_VISION
+    assert mocap.frame == "MAV_FRAME_MOCAP_NED"
+    assert all(math.isnan(v) for v in mocap.vel_m_s or ())  # velocity not given -> NaN (unknown)
+    assert not unknown.covariance_known and math.isnan(unknown.covariance_21[0])  # None -> MAVLink "unknown"
+    assert unknown.reset_counter == 260 % 256
+
+
+def test_bad_estimates_are_refused_before_sending(mock: MockAutopilot) -> None:
+    async def main() -> None:
+        async with MavsdkLink(link_config(mock)) as link:
+            t = monotonic_usec()
+            with pytest.raises(ValidationError, match="pos_ned_m"):
+                await link.send_vision_position_estimate(t, [1.0, math.nan, 0.0], [0.0, 0.0, 0.0])
+            with pytest.raises(ValidationError, match="rpy_rad"):
+                await link.send_vision_position_estimate(t, [1.0, 2.0, 0.0], [0.0, math.inf, 0.0])
+            with pytest.raises(ValidationError, match="covariance"):
+                await link.send_vision_position_estimate(t, [1.0, 2.0, 0.0], [0.0, 0.0, 0.0], [math.nan] * 21)
+            with pytest.raises(ValidationError, match="covariance"):
+                await link.send_vision_position_estimate(t, [1.0, 2.0, 0.0], [0.0, 0.0, 0.0], [0.1] * 20)
+            with pytest.raises(ValidationError, match="q_wxyz"):
+                await link.send_odometry(t, [0.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 1.0])
+            with pytest.raises(ValidationError, match="unit quaternion"):
+                await link.send_odometry(t, [0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0])
+            with pytest.raises(ValidationError, match="time_usec"):
+                await link.send_vision_position_estimate(0, [1.0, 2.0, 0.0], [0.0, 0.0, 0.0])
+            # the link still works, and only this one arrives
+            await link.send_vision_position_estimate(t, [1.0, 2.0, 0.0], [0.0, 0.0, 0.0])
+            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= 1, 3.0)
+            await asyncio.sleep(0.2)
+
+    run(main())
+    (only,) = mock.estimates()
+    assert only.pos_m == pytest.approx((1.0, 2.0, 0.0))
+
+
+def test_status_text_reaches_the_autopilot(mock: MockAutopilot) -> None:
+    long_text = "turbine lost: camera blocked, holding last estimate for " + "x" * 60
+
+    async def main() -> None:
+        async with MavsdkLink(link_config(mock)) as link:
+            await link.send_status_text(StatusSeverity.WARNING, "tracking   degraded")
+            await link.send_status_text(StatusSeverity.INFO, long_text)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.status_texts()) >= 2, 3.0)
+
+    run(main())
+    first, second = mock.status_texts()
+    assert (first.severity, first.text) == (4, "tracking degraded")  # MAV_SEVERITY_WARNING
+    assert (second.severity, second.text) == (6, long_text)  # chunked by MAVSDK, reassembled by the mock
+
+
+def test_subscriptions_clean_up_on_break_and_on_close(mock: MockAutopilot) -> None:
+    async def main() -> None:
+        link = MavsdkLink(link_config(mock))
+        await link.connect()
+        tel = link._telemetry
+        await take(link.attitude(), 3)  # aclosing + break -> unsubscribed at once
+        assert not tel._subscriptions
+        task = asyncio.ensure_future(take(link.imu(), 10_000))
+        await asyncio.sleep(0.2)
+        assert tel._subscriptions
+        task.cancel()  # cancelling the consuming task -> unsubscribed
+        await asyncio.gather(task, return_exceptions=True)
+        assert not tel._subscriptions
+        gen = link.position()
+        pending = asyncio.ensure_future(take(gen, 10_000))
+        await asyncio.sleep(0.3)
+        assert tel._subscriptions  # live while iterated
+        await link.close()  # ends the open generator instead of leaving it waiting forever
+        assert len(await asyncio.wait_for(pending, 2.0)) > 0
+        with pytest.raises(LinkError):
+            link.attitude()
+
+    run(main())
+
+
+def test_connection_timeout_is_one_line_link_error() -> None:
+    port = free_udp_port()
+
+    async def main() -> None:
+        async with MavsdkLink(LinkConfig(url=f"udpin://127.0.0.1:{port}", connect_timeout_s=0.5)):
+            pass
+
+    with pytest.raises(LinkError) as info:
+        run(main())
+    msg = str(info.value)
+    assert "no autopilot heard" in msg and str(port) in msg and "\n" not in msg
+
+
+def test_mode_change_and_disarm_are_seen() -> None:
+    state = {"mode": Px4FlightMode.POSCTL, "armed": True}
+
+    def fn(t: int):  # type: ignore[no-untyped-def]
+        from dataclasses import replace
+
+        return replace(STATE_FN(t), flight_mode=state["mode"], armed=state["armed"])
+
+    async def main(ap: MockAutopilot) -> list[FlightState]:
+        async with MavsdkLink(link_config(ap)) as link:
+            gen = link.flight_state()
+            seen = [await gen.__anext__()]
+            state["mode"] = Px4FlightMode.HOLD
+            seen.append(await gen.__anext__())
+            state["armed"] = False
+            seen.append(await gen.__anext__())
+            await gen.aclose()
+            return seen
+
+    with MockAutopilot(fn, MockAutopilotConfig(port=free_udp_port())) as ap:
+        seen = run(main(ap))
+    assert [(s.armed, s.flight_mode) for s in seen] == [(True, "POSCTL"), (True, "HOLD"), (False, "HOLD")]
