@@ -410,3 +410,16 @@ def test_kill_9_loses_at_most_one_flush_interval(tmp_path: Path) -> None:
     print(f"\nkill -9: {len(times)} poses recovered, {loss_s:.3f} s of logged data lost, "
           f"{res.bytes_in - res.bytes_salvaged} torn bytes")
     assert 0.0 <= loss_s <= 1.0
+
+
+def test_heatmap_colours_one_per_channel() -> None:
+    st = np.zeros((N_CHANNELS, 2, N_CHANNELS), np.float32)
+    for c in range(N_CHANNELS):
+        st[c, :, c] = 1.0
+    st[0, 1, 1] = 0.5  # overlap: the brighter contribution wins per colour component
+    rgb = colourise_heatmaps(st)
+    assert rgb.shape == (2, N_CHANNELS, 3) and rgb.dtype == np.uint8
+    for c in range(N_CHANNELS):
+        assert tuple(rgb[0, c]) == HEATMAP_PALETTE[c]
+    assert tuple(rgb[1, 1]) == tuple(np.maximum(HEATMAP_PALETTE[1], np.round(np.array(HEATMAP_PALETTE[0]) * 0.5)))
+    assert len(set(HEATMAP_PALETTE)) == N_CHANNELS
