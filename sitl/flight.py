@@ -122,10 +122,10 @@ class FlightOptions:
     """Dynamics limits and timing of the simulated flight (SI units, degrees)."""
 
     cruise_speed_m_s: float = 3.0
-    max_accel_m_s2: float = 0.8
-    max_lateral_accel_m_s2: float = 1.0
+    max_accel_m_s2: float = 0.5
+    max_lateral_accel_m_s2: float = 0.5
     max_yaw_rate_deg_s: float = 30.0
-    corner_smoothing_m: float = 2.0
+    corner_smoothing_m: float = 4.0
     time_smoothing_s: float = 0.4
     hold_start_s: float = 2.0
     hold_end_s: float = 2.0
