@@ -7,7 +7,7 @@ import pytest
 
 from companion.core.frames import euler_rpy_from_rotation, quat_angle_rad, rotation_from_quat_wxyz
 from companion.errors import ValidationError
-from sitl.flight import Trajectory, build_trajectory
+from sitl.flight import Trajectory
 from sitl.gps_imu_error import ErrorConfig, ErrorModel
 from sitl.scenario import load_scenario
 

@@ -49,12 +49,9 @@ def test_default_scenario_sees_the_turbine() -> None:
     sc = load_scenario("onshore_default")
     traj, sk = sc.trajectory(), sc.turbine.skeleton()
     ts = np.arange(0, traj.duration_usec, 250_000)
-    n = np.array(
-        [
-            sum(x is not None for x in project_skeleton(sc.camera.intrinsics, traj.camera_pose_at(int(t)), sk).lines_uv_px)
-            for t in ts
-        ]
-    )
+    cam = sc.camera.intrinsics
+    views = [project_skeleton(cam, traj.camera_pose_at(int(t)), sk) for t in ts]
+    n = np.array([sum(x is not None for x in v.lines_uv_px) for v in views])
     assert np.mean(n >= 2) >= 0.9
 
 
@@ -99,7 +96,8 @@ def test_bad_values_name_file_and_key(tmp_path: Path, old: str, new: str, match:
 
 def test_bad_view_gaps(tmp_path: Path) -> None:
     p = tmp_path / "gaps.toml"
-    p.write_text(DEFAULT + "\n[[view_gaps]]\nstart_s = 10.0\nend_s = 20.0\n[[view_gaps]]\nstart_s = 15.0\nend_s = 25.0\n")
+    two = "\n[[view_gaps]]\nstart_s = 10.0\nend_s = 20.0\n[[view_gaps]]\nstart_s = 15.0\nend_s = 25.0\n"
+    p.write_text(DEFAULT + two)
     with pytest.raises(ConfigError, match="overlap"):
         load_scenario(p)
     p.write_text(DEFAULT + "\n[[view_gaps]]\nstart_s = 85.0\nend_s = 95.0\n")
