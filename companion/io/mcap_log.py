@@ -296,8 +296,14 @@ def colourise_heatmaps(stack: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
         raise ValidationError(f"heatmap stack must be ({len(HEATMAP_PALETTE)}, H, W), got {stack.shape}")
     s = np.clip(np.nan_to_num(stack.astype(np.float32, copy=False)), 0.0, 1.0)
     palette = np.asarray(HEATMAP_PALETTE, dtype=np.float32)  # (7, 3)
-    rgb = (s[:, :, :, None] * palette[:, None, None, :]).max(axis=0)  # (H, W, 3)
-    return np.round(rgb).astype(np.uint8)
+    out = np.empty((3, *s.shape[1:]), np.float32)  # colour-plane order: contiguous in-place maxima
+    tmp = np.empty(s.shape[1:], np.float32)
+    for k in range(3):
+        np.multiply(s[0], palette[0, k], out=out[k])
+        for c in range(1, s.shape[0]):
+            np.multiply(s[c], palette[c, k], out=tmp)
+            np.maximum(out[k], tmp, out=out[k])
+    return np.ascontiguousarray(np.rint(out).astype(np.uint8).transpose(1, 2, 0))
 
 
 def _json_clean(v: Any) -> Any:
@@ -372,6 +378,11 @@ class SessionRecorder:
         self._error: str | None = None
         self._closed = False
         self._done = threading.Event()
+        # Import the encoders here, not on the first message in the writer thread (imports hold the GIL).
+        import cv2  # noqa: F401
+        import mcap.writer  # noqa: F401
+
+        _protobuf_classes()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         atexit.register(self.close)
