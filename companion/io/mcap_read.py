@@ -435,7 +435,7 @@ def recover(path_in: str | os.PathLike[str], path_out: str | os.PathLike[str]) -
     Reads front to back with the mcap stream reader; chunks that fail their CRC or do not decompress
     are skipped (counted), reading stops at the first record that cannot be framed (the torn tail).
     """
-    from mcap.exceptions import EndOfFile
+    from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
     from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader, breakup_chunk
     from mcap.writer import CompressionType
@@ -515,8 +515,9 @@ def recover(path_in: str | os.PathLike[str], path_out: str | os.PathLike[str]) -
                 except StopIteration:
                     break
                 except errors as exc:
-                    stop_reason = (f"unreadable record at byte {salvaged} of {size}"
-                                   f" ({_short(exc) if not isinstance(exc, EndOfFile) else 'file ends mid-record'})")
+                    torn = isinstance(exc, EndOfFile | RecordLengthLimitExceeded)  # the record runs past the end
+                    why = "the file ends inside it" if torn else _short(exc)
+                    stop_reason = f"unreadable record at byte {salvaged} of {size} ({why})"
                     break
                 if isinstance(rec, Chunk):
                     start(None)
