@@ -26,7 +26,9 @@ monotonic time there underflows to a garbage uint64). So the link converts at se
 ``unix_usec = time_usec + (time.time_ns() - clock_ns)``, which keeps the pose's age exact even if
 the wall clock was stepped earlier. MAVSDK only runs TIMESYNC (and only answers the autopilot's
 TIMESYNC requests, which PX4 needs for its ``sync_stamp``) after ``System.enable_timesync()``, so
-:meth:`MavsdkLink.connect` calls it (``LinkConfig.timesync``).
+:meth:`MavsdkLink.connect` calls it (``LinkConfig.timesync``). MAVSDK answers the autopilot's requests
+only once its own exchange (one every 5 s) has succeeded, so for up to ~5 s after connecting the
+autopilot cannot map estimate timestamps yet and stamps them on arrival (PX4 and the mock alike).
 
 Streams are async generators: end them deterministically with ``contextlib.aclosing`` (or by
 cancelling the task that iterates them). Merely breaking out of ``async for`` leaves the MAVSDK
@@ -137,6 +139,7 @@ class LinkConfig:
     - ``rates``: message rates to request (``set_rates_on_connect``).
     - ``timesync``: run MAVLink TIMESYNC with the autopilot (``System.enable_timesync()``).
     - ``queue_size``: records kept per subscription when the consumer lags (oldest dropped).
+    - ``route_mavsdk_log``: MAVSDK's log into Python logging (logger ``mavsdk``), see :func:`route_mavsdk_log`.
     """
 
     url: str = "udpin://0.0.0.0:14540"
@@ -146,6 +149,7 @@ class LinkConfig:
     set_rates_on_connect: bool = True
     timesync: bool = True
     queue_size: int = 256
+    route_mavsdk_log: bool = True
 
     def __post_init__(self) -> None:
         validate_url(self.url)
@@ -220,6 +224,32 @@ def _time(name: str, time_usec: int) -> int:
     return t
 
 
+_mavsdk_log_routed = False
+
+
+def route_mavsdk_log() -> None:
+    """Send MAVSDK's own log lines (normally printed to stderr in colour) to the ``mavsdk`` logger.
+
+    Process-wide and idempotent (MAVSDK has one log callback per process); the entry point's logging
+    configuration then decides what is shown.
+    """
+    global _mavsdk_log_routed
+    if _mavsdk_log_routed:
+        return
+    from mavsdk import LogLevel, log_subscribe
+
+    mlog = logging.getLogger("mavsdk")
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
+              LogLevel.ERROR: logging.ERROR}
+
+    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
+        mlog.log(levels.get(level, logging.INFO), "%s (%s:%d)", message, file or "?", line)
+        return True  # suppress MAVSDK's own printing
+
+    log_subscribe(handler)
+    _mavsdk_log_routed = True
+
+
 # ---- the link ---------------------------------------------------------------------------------
 class MavsdkLink:
     """One MAVSDK instance talking to one autopilot. ``async with MavsdkLink(cfg) as link: ...``."""
@@ -247,6 +277,8 @@ class MavsdkLink:
         cfg = self.config
         if self._mavsdk is not None:
             return
+        if cfg.route_mavsdk_log:
+            route_mavsdk_log()
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         try:
             try:

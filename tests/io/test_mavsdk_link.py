@@ -36,6 +36,7 @@ from sitl.mock_autopilot import (
     MockAutopilot,
     MockAutopilotConfig,
     Px4FlightMode,
+    StreamRates,
     circle_state,
     free_udp_port,
     monotonic_usec,
@@ -132,8 +133,9 @@ def test_estimates_arrive_with_frame_pose_covariance_and_reset_counter(mock: Moc
 
     async def main() -> None:
         async with MavsdkLink(link_config(mock)) as link:
-            # give TIMESYNC (companion <-> autopilot) time to converge, as it would in flight
-            assert await asyncio.to_thread(mock.wait_for, lambda m: m.timesync_offset_usec is not None, 5.0)
+            # let TIMESYNC converge, as it would in flight (MAVSDK answers the autopilot's requests only
+            # after its own exchange, which it starts every 5 s: usually < 1 s after connect, at most ~5 s)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: m.timesync_offset_usec is not None, 8.0)
             sent["vpe"] = monotonic_usec() - 40_000  # a pose valid 40 ms ago (frame capture time)
             await link.send_vision_position_estimate(sent["vpe"], [12.5, -3.25, -41.0], [0.02, -0.03, 1.2],
                                                      cov, reset_counter=3)
@@ -272,6 +274,7 @@ def test_mode_change_and_disarm_are_seen() -> None:
             await gen.aclose()
             return seen
 
-    with MockAutopilot(fn, MockAutopilotConfig(port=free_udp_port())) as ap:
+    fast_heartbeat = StreamRates(heartbeat_hz=4.0)  # armed and mode ride on HEARTBEAT (PX4: 1 Hz)
+    with MockAutopilot(fn, MockAutopilotConfig(port=free_udp_port(), rates=fast_heartbeat)) as ap:
         seen = run(main(ap))
     assert [(s.armed, s.flight_mode) for s in seen] == [(True, "POSCTL"), (True, "HOLD"), (False, "HOLD")]
