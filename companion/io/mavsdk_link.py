@@ -534,13 +534,23 @@ class MavsdkLink:
             for g in sources.values():
                 await g.aclose()  # type: ignore[attr-defined]
 
-    def connection(self) -> AsyncIterator[ConnectionState]:
-        """MAVSDK's heartbeat-based connection state: yields on every change (connected / timed out)."""
+    async def connection(self) -> AsyncIterator[ConnectionState]:
+        """MAVSDK's heartbeat-based connection state: the current state first, then every change
+        (MAVSDK declares the autopilot lost after about 3 s without a HEARTBEAT)."""
         if self._system is None:
             raise LinkError("autopilot link is not connected")
         raw = self._system._system
-        return self._stream("connection", raw.subscribe_is_connected, raw.unsubscribe_is_connected,
-                            lambda c, arrival: ConnectionState(arrival, bool(c)))
+        changes = self._stream("connection", raw.subscribe_is_connected, raw.unsubscribe_is_connected,
+                               lambda c, arrival: ConnectionState(arrival, bool(c)))
+        try:
+            last = ConnectionState(self._clock(), bool(raw.is_connected()))
+            yield last
+            async for state in changes:
+                if state.connected != last.connected:
+                    last = state
+                    yield state
+        finally:
+            await changes.aclose()  # type: ignore[attr-defined]
 
     # ---- sending -------------------------------------------------------------------------------
     async def send_vision_position_estimate(

@@ -278,3 +278,19 @@ def test_mode_change_and_disarm_are_seen() -> None:
     with MockAutopilot(fn, MockAutopilotConfig(port=free_udp_port(), rates=fast_heartbeat)) as ap:
         seen = run(main(ap))
     assert [(s.armed, s.flight_mode) for s in seen] == [(True, "POSCTL"), (True, "HOLD"), (False, "HOLD")]
+
+
+def test_connection_state_follows_the_heartbeat() -> None:
+    ap = MockAutopilot(STATE_FN, MockAutopilotConfig(port=free_udp_port())).start()
+
+    async def main() -> list[bool]:
+        try:
+            async with MavsdkLink(link_config(ap)) as link, contextlib.aclosing(link.connection()) as gen:
+                first = await gen.__anext__()
+                await asyncio.to_thread(ap.stop)  # the autopilot goes silent
+                lost = await asyncio.wait_for(gen.__anext__(), 8.0)
+                return [first.connected, lost.connected, link.connected]
+        finally:
+            ap.stop()
+
+    assert run(main()) == [True, False, False]
