@@ -191,7 +191,7 @@ class TrajectorySamples:
         )
 
 
-class _Cubic:
+class CubicEval:
     """Value and first two derivatives of a :class:`CubicSpline` in one vectorised pass (clamped to its range)."""
 
     def __init__(self, sp: CubicSpline) -> None:
@@ -256,7 +256,8 @@ class Trajectory:
     ) -> None:
         self.plan = plan
         self.mount = mount
-        self._path, self._yaw, self._pitch, self._s = _Cubic(path), _Cubic(yaw), _Cubic(pitch), _Cubic(s_of_t)
+        self._path, self._yaw, self._pitch = CubicEval(path), CubicEval(yaw), CubicEval(pitch)
+        self._s = CubicEval(s_of_t)
         self._s_end = float(path.x[-1])
         self._duration_usec = int(duration_usec)
         self._segment_of_s = segment_of_s

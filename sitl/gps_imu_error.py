@@ -28,11 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.spatial.transform import Rotation
 
 from companion.core.frames import FloatArray
 from companion.errors import ValidationError, require_finite
-from sitl.flight import TrajectorySamples, VehicleState
+from sitl.flight import CubicEval, TrajectorySamples, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +139,30 @@ class _WhiteNoise:
         return w0 * self.values[np.mod(i, self.n)] + w1 * self.values[np.mod(i + 1, self.n)]
 
 
+def _quat_from_rotvec(rv: FloatArray) -> FloatArray:
+    """(N, 4) w, x, y, z of (N, 3) rotation vectors."""
+    ang = np.linalg.norm(rv, axis=1)
+    half = 0.5 * ang
+    # sin(half)/ang with its limit 1/2 at 0
+    k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-300), 0.5 - ang**2 / 48.0)
+    return np.concatenate([np.cos(half)[:, None], rv * k[:, None]], axis=1)
+
+
+def _quat_mul(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Hamilton product of (N, 4) w, x, y, z quaternions."""
+    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=1,
+    )
+
+
 @dataclass(frozen=True)
 class TelemetryError:
     """The errors at N times: position drift (N, 3) m, heading drift (N,) rad, total position error (N, 3) m."""
@@ -168,10 +191,9 @@ class ErrorModel:
         yaw = _scaled_to(_integrated_random_walk(rng(2), n, 1), i_ref, np.radians(c.heading_drift_deg))
         tilt = _scaled_to(_integrated_random_walk(rng(3), n, 2), i_ref, np.radians(c.tilt_drift_deg))
         self._t_end = float(t_grid[-1])
-        self._drift = CubicSpline(t_grid, pos, axis=0, bc_type="clamped")
-        self._drift_rate = self._drift.derivative()
-        # attitude drift as a rotation vector in the world frame: (roll-ish, pitch-ish, yaw)
-        self._att = CubicSpline(t_grid, np.concatenate([tilt, yaw], axis=1), axis=0, bc_type="clamped")
+        self._drift = CubicEval(CubicSpline(t_grid, pos, axis=0, bc_type="clamped"))
+        # attitude drift as a rotation vector in the world frame: (about north, about east, about down = yaw)
+        self._att = CubicEval(CubicSpline(t_grid, np.concatenate([tilt, yaw], axis=1), axis=0, bc_type="clamped"))
         self._gps = _WhiteNoise(rng(4), horizon, c.gps_rate_hz, 3, blend=True)
         self._vel = _WhiteNoise(rng(5), horizon, c.gps_rate_hz, 3, blend=True)
         self._att_noise = _WhiteNoise(rng(6), horizon, c.imu_rate_hz, 3, blend=False)
@@ -183,13 +205,12 @@ class ErrorModel:
         """Drift and total position error at the given times (for plots and checks)."""
         t = np.asarray(time_usec, dtype=np.float64).reshape(-1) / _USEC
         drift, _ = self._drift_at(t)
-        yaw = self._att(np.clip(t, 0.0, self._t_end))[:, 2]
+        yaw = self._att(t)[0][:, 2]
         return TelemetryError(drift, yaw, drift + self.config.gps_noise_m * self._gps(np.maximum(t, 0.0)))
 
     def _drift_at(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        tc = np.clip(t, 0.0, self._t_end)
-        rate = np.where(((t >= 0.0) & (t <= self._t_end))[:, None], self._drift_rate(tc), 0.0)
-        return self._drift(tc), rate
+        drift, rate, _ = self._drift(t)  # clamped to the grid: holds before 0 and after the horizon
+        return drift, np.where(((t >= 0.0) & (t <= self._t_end))[:, None], rate, 0.0)
 
     # ---- corruption ------------------------------------------------------------------------------
     def corrupt_samples(self, truth: TrajectorySamples) -> TrajectorySamples:
@@ -199,11 +220,9 @@ class ErrorModel:
         drift, drift_rate = self._drift_at(t)
         pos = truth.pos_ned_m + drift + c.gps_noise_m * self._gps(t)
         vel = truth.vel_ned_m_s + drift_rate + c.vel_noise_m_s * self._vel(t)
-        rv = self._att(np.clip(t, 0.0, self._t_end)) + np.radians(c.attitude_noise_deg) * self._att_noise(t)
-        R_err = Rotation.from_rotvec(rv)
-        xyzw = truth.q_wxyz[:, [1, 2, 3, 0]]
-        q = (R_err * Rotation.from_quat(xyzw)).as_quat()
-        q_wxyz = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+        rv = self._att(t)[0] + np.radians(c.attitude_noise_deg) * self._att_noise(t)
+        q_wxyz = _quat_mul(_quat_from_rotvec(rv), truth.q_wxyz)  # world-frame error: R_err R_true
+        q_wxyz /= np.linalg.norm(q_wxyz, axis=1, keepdims=True)
         q_wxyz *= np.where(q_wxyz[:, :1] < 0, -1.0, 1.0)
         gyro = truth.ang_vel_frd_rad_s + c.gyro_noise_rad_s * self._gyro(t)
         accel = truth.accel_frd_m_s2 + c.accel_noise_m_s2 * self._accel(t)
