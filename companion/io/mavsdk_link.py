@@ -55,7 +55,7 @@ import enum
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncGenerator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -369,7 +369,7 @@ class MavsdkLink:
         subscribe: Callable[[Callable[[Any, Any], None]], Any],
         unsubscribe: Callable[[Any], None],
         convert: Callable[[Any, int], T | None],
-    ) -> AsyncIterator[T]:
+    ) -> AsyncGenerator[T, None]:
         loop = asyncio.get_running_loop()
         q: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.config.queue_size)
         clock = self._clock
@@ -407,7 +407,7 @@ class MavsdkLink:
             return mapper.map(autopilot_usec, arrival)
         return arrival - self.config.latency_usec
 
-    def attitude(self) -> AsyncIterator[AttitudeSample]:
+    def attitude(self) -> AsyncGenerator[AttitudeSample, None]:
         """ATTITUDE_QUATERNION as :class:`AttitudeSample` (time mapped from ``time_boot_ms``)."""
         tel = self._require()
         mapper = ClockMapper(self.config.latency_usec)
@@ -420,7 +420,7 @@ class MavsdkLink:
         return self._stream("attitude", tel.subscribe_attitude_quaternion, tel.unsubscribe_attitude_quaternion,
                             convert)
 
-    def position(self) -> AsyncIterator[PositionSample]:
+    def position(self) -> AsyncGenerator[PositionSample, None]:
         """LOCAL_POSITION_NED as :class:`PositionSample` (stamped on arrival minus latency)."""
         tel = self._require()
         lat = self.config.latency_usec
@@ -433,7 +433,7 @@ class MavsdkLink:
         return self._stream("position", tel.subscribe_position_velocity_ned,
                             tel.unsubscribe_position_velocity_ned, convert)
 
-    def gps(self) -> AsyncIterator[GpsSample]:
+    def gps(self) -> AsyncGenerator[GpsSample, None]:
         """GPS_RAW_INT as :class:`GpsSample` (time mapped from its ``time_usec``)."""
         tel = self._require()
         mapper = ClockMapper(self.config.latency_usec)
@@ -447,7 +447,7 @@ class MavsdkLink:
 
         return self._stream("gps", tel.subscribe_raw_gps, tel.unsubscribe_raw_gps, convert)
 
-    def gps_info(self) -> AsyncIterator[GpsInfoSample]:
+    def gps_info(self) -> AsyncGenerator[GpsInfoSample, None]:
         """Fix type and satellites as :class:`GpsInfoSample`."""
         tel = self._require()
         lat = self.config.latency_usec
@@ -457,7 +457,7 @@ class MavsdkLink:
 
         return self._stream("gps_info", tel.subscribe_gps_info, tel.unsubscribe_gps_info, convert)
 
-    def imu(self) -> AsyncIterator[ImuSample]:
+    def imu(self) -> AsyncGenerator[ImuSample, None]:
         """HIGHRES_IMU as :class:`ImuSample` (time mapped from its ``time_usec``)."""
         tel = self._require()
         mapper = ClockMapper(self.config.latency_usec)
@@ -473,7 +473,7 @@ class MavsdkLink:
 
         return self._stream("imu", tel.subscribe_imu, tel.unsubscribe_imu, convert)
 
-    def home(self) -> AsyncIterator[HomeSample]:
+    def home(self) -> AsyncGenerator[HomeSample, None]:
         """HOME_POSITION as :class:`HomeSample` (lat/lon degrees, AMSL altitude)."""
         tel = self._require()
 
@@ -485,7 +485,7 @@ class MavsdkLink:
 
         return self._stream("home", tel.subscribe_home, tel.unsubscribe_home, convert)
 
-    async def flight_state(self) -> AsyncIterator[FlightState]:
+    async def flight_state(self) -> AsyncGenerator[FlightState, None]:
         """Armed, in-air and flight mode combined; yields once all three are known, then on every change."""
         tel = self._require()
         from mavsdk.plugins.telemetry import FlightMode
@@ -494,7 +494,7 @@ class MavsdkLink:
         merged: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.config.queue_size)
         self._queues.add(merged)
 
-        async def pump(key: str, gen: AsyncIterator[Any]) -> None:
+        async def pump(key: str, gen: AsyncGenerator[Any, None]) -> None:
             async for value in gen:
                 self._offer(merged, (key, value), "flight_state")
 
@@ -532,9 +532,9 @@ class MavsdkLink:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             for g in sources.values():
-                await g.aclose()  # type: ignore[attr-defined]
+                await g.aclose()
 
-    async def connection(self) -> AsyncIterator[ConnectionState]:
+    async def connection(self) -> AsyncGenerator[ConnectionState, None]:
         """MAVSDK's heartbeat-based connection state: the current state first, then every change
         (MAVSDK declares the autopilot lost after about 3 s without a HEARTBEAT)."""
         if self._system is None:
@@ -550,7 +550,7 @@ class MavsdkLink:
                     last = state
                     yield state
         finally:
-            await changes.aclose()  # type: ignore[attr-defined]
+            await changes.aclose()
 
     # ---- sending -------------------------------------------------------------------------------
     async def send_vision_position_estimate(

@@ -8,7 +8,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-from collections.abc import AsyncIterator, Coroutine, Iterator
+from collections.abc import AsyncGenerator, Coroutine, Iterator
+from dataclasses import replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -37,6 +38,7 @@ from sitl.mock_autopilot import (
     MockAutopilotConfig,
     Px4FlightMode,
     StreamRates,
+    VehicleState,
     circle_state,
     free_udp_port,
     monotonic_usec,
@@ -63,9 +65,9 @@ def link_config(mock: MockAutopilot, **kw: Any) -> LinkConfig:
     return LinkConfig(url=f"udpin://127.0.0.1:{mock.config.port}", connect_timeout_s=8.0, latency_usec=0, **kw)
 
 
-async def take(gen: AsyncIterator[T], n: int) -> list[T]:
+async def take(gen: AsyncGenerator[T, None], n: int) -> list[T]:
     out: list[T] = []
-    async with contextlib.aclosing(gen):  # type: ignore[type-var]
+    async with contextlib.aclosing(gen):
         async for item in gen:
             out.append(item)
             if len(out) >= n:
@@ -256,11 +258,9 @@ def test_connection_timeout_is_one_line_link_error() -> None:
 
 
 def test_mode_change_and_disarm_are_seen() -> None:
-    state = {"mode": Px4FlightMode.POSCTL, "armed": True}
+    state: dict[str, Any] = {"mode": Px4FlightMode.POSCTL, "armed": True}
 
-    def fn(t: int):  # type: ignore[no-untyped-def]
-        from dataclasses import replace
-
+    def fn(t: int) -> VehicleState:
         return replace(STATE_FN(t), flight_mode=state["mode"], armed=state["armed"])
 
     async def main(ap: MockAutopilot) -> list[FlightState]:
