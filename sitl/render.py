@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
-from typing import TypeAlias
+from typing import Any, TypeAlias
 
 import cv2
 import numpy as np
@@ -307,7 +307,6 @@ class _Buffers:
     albedo: tuple[F32, F32, F32]
     part: NDArray[np.uint8]
     inst: NDArray[np.uint8]
-    bbox: list[int]  # union of written boxes: u0, u1, v0, v1
 
 
 def render(
@@ -412,6 +411,10 @@ def _render_distorted(
     return img, part, depth, inst
 
 
+def _make_rays(w: int, h: int, fx: float, fy: float, cx: float, cy: float) -> _Rays:
+    return _rays.__wrapped__(w, h, fx, fy, cx, cy)
+
+
 def _render_pinhole(
     models: list[TurbineModel],
     w: int,
@@ -423,38 +426,83 @@ def _render_pinhole(
     T_world_cam: Pose,
     app: SceneAppearance,
 ) -> tuple[F32, NDArray[np.uint8], F32, NDArray[np.uint8]]:
+    """Background at full resolution, then the turbine pass on the turbines' screen box, supersampled.
+
+    Small on screen (far views), the turbine pass takes 3x3 or 2x2 samples per pixel: thin blades and
+    edges get partial coverage instead of breaking up. ``part_mask``/``instance_mask``/``depth_m``
+    report the nearest turbine sample of a pixel (any coverage counts).
+    """
     rays = _rays(w, h, float(fx), float(fy), float(cx), float(cy))
     R = T_world_cam.R
     c = T_world_cam.t
     ground_z = float(models[0].base_ned_m[2])
     chans, depth = _background(rays, R, c, ground_z, float(fx), app)
-    buf = _Buffers(
-        depth=depth,
-        inten=np.zeros((h, w), dtype=np.float32),
-        albedo=(np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)),
-        part=np.zeros((h, w), dtype=np.uint8),
-        inst=np.zeros((h, w), dtype=np.uint8),
-        bbox=[w, 0, h, 0],
-    )
+    part = np.zeros((h, w), dtype=np.uint8)
+    inst = np.zeros((h, w), dtype=np.uint8)
     prims: list[tuple[int, Primitive, NDArray[np.float32]]] = []
     for k, m in enumerate(models):
         pal = app.material_palette(m.appearance.paint_rgb)
         for p in turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band):
             prims.append((k + 1, p, pal))
-    _draw_primitives(prims, rays, R, c, fx, fy, cx, cy, w, h, app, buf)
-    u0, u1, v0, v1 = buf.bbox
-    if u0 < u1 and v0 < v1:
-        sl = (slice(v0, v1), slice(u0, u1))
-        on = buf.part[sl] > 0
-        fog = cv2.exp(buf.depth[sl] * np.float32(-1.0 / app.visibility_m))  # 1 - haze
-        inten = buf.inten[sl]
-        for ch, alb, hz in zip(chans, buf.albedo, app.haze_rgb, strict=True):
-            col = alb[sl] * inten
-            col -= np.float32(hz)
-            col *= fog
-            col += np.float32(hz)
-            np.copyto(ch[sl], col, where=on)
-    return cv2.merge(chans), buf.part, buf.depth, buf.inst
+    corners = np.stack([p.corners_ned_m for _, p, _ in prims])  # (P, 8, 3)
+    corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
+    boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
+    live = (boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])
+    if not live.any():
+        return cv2.merge(chans), part, depth, inst
+    u0, v0 = int(boxes[live, 0].min()), int(boxes[live, 2].min())
+    u1, v1 = int(boxes[live, 1].max()), int(boxes[live, 3].max())
+    rw, rh = u1 - u0, v1 - v0
+    frac = rw * rh / float(w * h)
+    ss = 3 if frac < 0.08 else 2 if frac < 0.3 else 1
+    sl = (slice(v0, v1), slice(u0, u1))
+    # The region as a virtual pinhole camera with ss x ss samples per pixel.
+    sw, sh = rw * ss, rh * ss
+    scx, scy = (cx - u0 + 0.5) * ss - 0.5, (cy - v0 + 0.5) * ss - 0.5
+    sub_rays = _make_rays(sw, sh, fx * ss, fy * ss, scx, scy)
+    bg_depth = depth[sl]
+    sub_depth = np.repeat(np.repeat(bg_depth, ss, axis=0), ss, axis=1) if ss > 1 else bg_depth.copy()
+    buf = _Buffers(
+        depth=sub_depth,
+        inten=np.zeros((sh, sw), dtype=np.float32),
+        albedo=(np.zeros((sh, sw), np.float32), np.zeros((sh, sw), np.float32), np.zeros((sh, sw), np.float32)),
+        part=np.zeros((sh, sw), dtype=np.uint8),
+        inst=np.zeros((sh, sw), dtype=np.uint8),
+    )
+    _draw_primitives(prims, corners_cam, sub_rays, R, c, fx * ss, fy * ss, scx, scy, sw, sh, app, buf)
+    hit = buf.part > 0
+    if not hit.any():
+        return cv2.merge(chans), part, depth, inst
+    hitf = hit.astype(np.float32)
+    keep = cv2.exp(buf.depth * np.float32(-1.0 / app.visibility_m))  # 1 - haze
+    keep *= hitf
+    for ch, alb, hz in zip(chans, buf.albedo, app.haze_rgb, strict=True):
+        col = alb * buf.inten  # turbine colour with haze, times coverage: (col - hz) keep + hz hit
+        col -= np.float32(hz)
+        col *= keep
+        col += hitf * np.float32(hz)
+        if ss > 1:
+            col = cv2.resize(col, (rw, rh), interpolation=cv2.INTER_AREA)
+        region = ch[sl]
+        if ss > 1:
+            alpha = cv2.resize(hitf, (rw, rh), interpolation=cv2.INTER_AREA)
+            region *= np.float32(1.0) - alpha
+            region += col
+        else:
+            np.copyto(region, col, where=hit)
+    if ss == 1:
+        part[sl], inst[sl], depth[sl] = buf.part, buf.inst, buf.depth
+    else:
+        # Nearest sample of each pixel's ss x ss block.
+        def blocks(a: NDArray[Any]) -> NDArray[Any]:
+            return a.reshape(rh, ss, rw, ss).transpose(0, 2, 1, 3).reshape(rh, rw, ss * ss)
+
+        d = blocks(buf.depth)
+        k = np.argmin(d, axis=2)[..., None]
+        depth[sl] = np.take_along_axis(d, k, axis=2)[..., 0]
+        part[sl] = np.take_along_axis(blocks(buf.part), k, axis=2)[..., 0]
+        inst[sl] = np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0]
+    return cv2.merge(chans), part, depth, inst
 
 
 def _background(
@@ -591,6 +639,7 @@ def _background(
 
 def _draw_primitives(
     prims: list[tuple[int, Primitive, NDArray[np.float32]]],
+    corners_cam: FloatArray,
     rays: _Rays,
     R: FloatArray,
     c: FloatArray,
@@ -604,10 +653,6 @@ def _draw_primitives(
     buf: _Buffers,
 ) -> None:
     """Intersect, z-test and shade every primitive inside its screen box; writes ``buf``."""
-    if not prims:
-        return
-    corners = np.stack([p.corners_ned_m for _, p, _ in prims])  # (P, 8, 3)
-    corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
     boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
     sun_w = app.sun_dir_ned
     up_w = np.array([0.0, 0.0, -1.0])
@@ -688,8 +733,6 @@ def _draw_primitives(
                 band = win & (zg >= lo) & (zg <= hi)
                 for ch, v in zip(buf.albedo, pal[m], strict=True):
                     np.copyto(ch[sl], v, where=band)
-        bb = buf.bbox
-        bb[0], bb[1], bb[2], bb[3] = min(bb[0], u0), max(bb[1], u1), min(bb[2], v0), max(bb[3], v1)
 
 
 def _hit_cone(

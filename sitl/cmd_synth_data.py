@@ -1,0 +1,31 @@
+"""Write a synthetic COCO-keypoints dataset (images/*.jpg + annotations.json) of rendered turbines.
+
+Example: ``sitl synth-data --out data/synth --n 2000 --seed 1 --width 320 --height 240 --workers 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--n", type=int, required=True, help="number of images")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--width", type=int, default=320, help="image width, px (default 320)")
+    parser.add_argument("--height", type=int, default=240, help="image height, px (default 240)")
+    parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from sitl.synth_data import write_synthetic_dataset
+
+    t0 = time.perf_counter()
+    path = write_synthetic_dataset(args.out, args.n, seed=args.seed, width=args.width, height=args.height,
+                                   workers=args.workers)
+    dt = time.perf_counter() - t0
+    print(f"{args.n} images in {dt:.1f} s ({args.n / max(dt, 1e-9):.1f} images/s) -> {path}")
+    return 0
