@@ -104,7 +104,7 @@ class LocalisationPipeline:
         self.graph_config = graph
         self.keyframe_policy = keyframes
         self.selector = KeyframeSelector(keyframes)
-        self.estimator = KeyframeEstimator(graph, self.cam_hm, self.T_body_cam)
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph)
         self.n_keyframes = 0
         self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
         self._reinit_pending = False
@@ -120,7 +120,7 @@ class LocalisationPipeline:
     def reinitialise(self) -> None:
         """Drop the graph: the next keyframe starts a new one from the GPS/IMU prior (after tracking loss)."""
         log.info("pipeline re-initialised after %d keyframes", self.n_keyframes)
-        self.estimator = KeyframeEstimator(self.graph_config, self.cam_hm, self.T_body_cam)
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config)
         self.selector.reset()
         self._last = None
         self._reinit_pending = True
@@ -148,8 +148,13 @@ class LocalisationPipeline:
         heatmaps = self.perception.heatmaps(frame, prior)
         t_cnn = time.perf_counter()
 
+        last: list[Correspondences] = [Correspondences.empty()]
+
         def measure(T_world_body: Pose) -> Correspondences:
-            return find_correspondences(heatmaps, self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton, self.search)
+            last[0] = find_correspondences(
+                heatmaps, self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton, self.search
+            )
+            return last[0]
 
         result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
         t_graph = time.perf_counter()
@@ -169,7 +174,7 @@ class LocalisationPipeline:
             reinitialised=reinit,
             prior=prior,
             heatmaps=heatmaps,
-            correspondences=result.correspondences,
+            correspondences=last[0],
             timings=KeyframeTimings(
                 (t_prior - t_start) * 1e3,
                 (t_cnn - t_prior) * 1e3,

@@ -40,9 +40,9 @@ def parse_dataclass(cls: type[T], table: Table, base_dir: Path | None = None) ->
 def _convert(tp: Any, table: Table, name: str, base_dir: Path | None) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return _convert(args[0], table, name, base_dir)
+        non_none = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(non_none) == 1:
+            return _convert(non_none[0], table, name, base_dir)
     if tp is bool:
         return table.get(name, bool)
     if tp is int:
@@ -63,14 +63,14 @@ def _convert(tp: Any, table: Table, name: str, base_dir: Path | None) -> Any:
             raise table.error(name, f"must be one of {allowed}, got {raw!r}") from None
     if origin is tuple:
         args = typing.get_args(tp)
-        raw = table.get(name, list)
+        items = table.get(name, list)
         elem = args[0] if args else float
         n = None if (len(args) == 2 and args[1] is Ellipsis) or not args else len(args)
-        if n is not None and len(raw) != n:
-            raise table.error(name, f"expected {n} values, got {len(raw)}")
-        if elem in (int, float) and not all(isinstance(x, int | float) and not isinstance(x, bool) for x in raw):
-            raise table.error(name, f"expected numbers, got {raw!r}")
-        return tuple(elem(x) for x in raw)
+        if n is not None and len(items) != n:
+            raise table.error(name, f"expected {n} values, got {len(items)}")
+        if elem in (int, float) and not all(isinstance(x, int | float) and not isinstance(x, bool) for x in items):
+            raise table.error(name, f"expected numbers, got {items!r}")
+        return tuple(elem(x) for x in items)
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
         return parse_dataclass(tp, table.sub(name), base_dir)
     raise table.error(name, f"unsupported config field type {tp!r}")

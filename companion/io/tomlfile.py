@@ -106,6 +106,16 @@ class Table:
             raise self.error(name, f"expected a table, got {type(v).__name__}")
         return Table(v, self._source, f"{self.key(name)}.")
 
+    def keys(self) -> list[str]:
+        return list(self._data)
+
+    def split(self, names: set[str]) -> tuple[Table, Table]:
+        """(the keys in ``names``, the rest) as two tables with this table's source and prefix."""
+        self._used.update(self._data)
+        inside = {k: v for k, v in self._data.items() if k in names}
+        rest = {k: v for k, v in self._data.items() if k not in names}
+        return Table(inside, self._source, self._prefix), Table(rest, self._source, self._prefix)
+
     def check_unknown(self) -> None:
         unknown = sorted(set(self._data) - self._used)
         if unknown:

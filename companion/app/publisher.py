@@ -1,0 +1,167 @@
+"""From optimised keyframes to a steady stream of estimates for the autopilot.
+
+Between keyframes the latest correction ``C = T_opt @ T_telemetry^-1`` (a Kalman filter on it smooths and
+gates keyframe corrections, :mod:`companion.core.correction_filter`) is carried forward with the telemetry
+motion: ``T_published(t) = C @ T_telemetry(t)``. The health machine (:mod:`companion.core.health`) decides
+whether anything is sent; when tracking is lost nothing is, and the next acquisition re-initialises with
+``reset_counter`` + 1.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.correction_filter import (
+    CorrectionFilter,
+    CorrectionFilterConfig,
+    GateResult,
+    correction_from_poses,
+    pose_from_xi,
+    xi_from_pose,
+)
+from companion.core.frames import Pose, euler_rpy_from_rotation, rotation_from_euler_rpy
+from companion.core.health import HealthConfig, HealthInputs, HealthMonitor, HealthStatus, KeyframeHealth
+
+from .pipeline import KeyframeOutput
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One vision estimate for the autopilot.
+
+    ``time_usec``: the time the pose refers to (the telemetry sample it was carried forward to), on the
+    app's monotonic clock. ``covariance_6x6``: x, y, z (m^2), roll, pitch, yaw (rad^2) — PX4's order.
+    """
+
+    time_usec: int
+    T_world_body: Pose
+    rpy_rad: tuple[float, float, float]
+    covariance_6x6: np.ndarray
+    reset_counter: int
+    quality_percent: int
+
+    def covariance_urt21(self) -> list[float]:
+        """Upper-right triangle, row-major, 21 values (MAVLink's layout)."""
+        iu = np.triu_indices(6)
+        return [float(v) for v in self.covariance_6x6[iu]]
+
+
+def correction_from_keyframe(
+    T_opt: Pose, cov_px4: np.ndarray, T_telemetry: Pose, eps: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(xi, cov)`` of the correction ``C = T_opt @ T_telemetry^-1`` in the filter's (x, y, z, rx, ry, rz).
+
+    ``cov_px4`` is the keyframe's covariance of (x, y, z, roll, pitch, yaw); telemetry is taken as exact here
+    (its noise is the filter's random walk). First order, by a numerical Jacobian of (t, rpy) -> xi.
+    """
+    rpy0 = euler_rpy_from_rotation(T_opt.R)
+
+    def xi_of(y: np.ndarray) -> np.ndarray:
+        T = Pose(rotation_from_euler_rpy(*y[3:]), y[:3])
+        return xi_from_pose(correction_from_poses(T, T_telemetry))
+
+    y0 = np.concatenate([T_opt.t, rpy0])
+    xi0 = xi_of(y0)
+    J = np.zeros((6, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        J[:, k] = (xi_of(y0 + d) - xi0) / eps
+    cov = J @ np.asarray(cov_px4, dtype=np.float64) @ J.T
+    return xi0, 0.5 * (cov + cov.T)
+
+
+@dataclass(frozen=True)
+class KeyframeVerdict:
+    gate: GateResult
+    health: HealthStatus
+
+
+class EstimatePublisher:
+    """Correction filter + health state machine + carry-forward. Pure: time comes in with every call."""
+
+    def __init__(self, filter_config: CorrectionFilterConfig, health_config: HealthConfig) -> None:
+        self.filter = CorrectionFilter(filter_config)
+        self.health = HealthMonitor(health_config)
+        self.reset_counter = 0
+        self._status: HealthStatus | None = None
+        self._last_predict_usec: int | None = None
+        self.sent = 0
+
+    @property
+    def status(self) -> HealthStatus | None:
+        return self._status
+
+    def _predict_to(self, time_usec: int) -> None:
+        if self._last_predict_usec is not None and time_usec > self._last_predict_usec:
+            self.filter.predict((time_usec - self._last_predict_usec) * 1e-6)
+        if self._last_predict_usec is None or time_usec > self._last_predict_usec:
+            self._last_predict_usec = time_usec
+
+    def on_keyframe(self, out: KeyframeOutput, inputs: HealthInputs) -> KeyframeVerdict:
+        """Fuse one keyframe: gate its correction, then tick health with it (``inputs.keyframe`` is filled in)."""
+        self._predict_to(out.time_usec)
+        xi, cov = correction_from_keyframe(out.T_world_body, out.covariance_6x6, out.T_world_body_telemetry)
+        if out.reinitialised:  # a new graph: forget the old correction, start from this keyframe's
+            self.filter = CorrectionFilter(self.filter.config)
+        gate = self.filter.update(xi, cov)
+        if gate.reset_required:
+            self.reset_counter += 1
+        trace = float(np.trace(out.covariance_6x6[:3, :3]))
+        kf = KeyframeHealth(out.n_points, out.n_lines, trace if math.isfinite(trace) else math.inf, gate.accepted)
+        status = self.tick(
+            HealthInputs(
+                inputs.time_usec, inputs.heartbeat_age_s, inputs.telemetry_age_s, inputs.prior_visible_fraction, kf
+            )
+        )
+        return KeyframeVerdict(gate, status)
+
+    def tick(self, inputs: HealthInputs) -> HealthStatus:
+        """Advance health (every publish tick, and after each keyframe)."""
+        status = self.health.update(inputs)
+        if status.reinitialise:
+            self.reset_counter += 1
+        self._status = status
+        return status
+
+    def estimate(self, time_usec: int, T_world_body_telemetry: Pose) -> Estimate | None:
+        """The estimate to send now, or None when health forbids sending or no correction exists yet."""
+        st = self._status
+        if st is None or not st.send_allowed or not self.filter.initialised:
+            return None
+        self._predict_to(time_usec)
+        T = self.filter.apply(T_world_body_telemetry)
+        cov = self._published_covariance(T_world_body_telemetry)
+        if not (np.all(np.isfinite(T.t)) and np.all(np.isfinite(cov))):
+            log.warning("non-finite estimate suppressed at %d us", time_usec)
+            return None
+        rpy = euler_rpy_from_rotation(T.R)
+        return Estimate(
+            time_usec, T, (float(rpy[0]), float(rpy[1]), float(rpy[2])), cov, self.reset_counter, st.quality_percent
+        )
+
+    def _published_covariance(self, T_tel: Pose, eps: float = 1e-6) -> np.ndarray:
+        """Covariance of (position, roll, pitch, yaw) of ``C @ T_tel`` from the filter's covariance of C."""
+        xi0 = self.filter.xi
+        P = self.filter.covariance
+
+        def f(xi: np.ndarray) -> np.ndarray:
+            T = pose_from_xi(xi) @ T_tel
+            return np.concatenate([T.t, euler_rpy_from_rotation(T.R)])
+
+        y0 = f(xi0)
+        J = np.zeros((6, 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            dy = f(xi0 + d) - y0
+            dy[3:] = (dy[3:] + np.pi) % (2 * np.pi) - np.pi
+            J[:, k] = dy / eps
+        cov = J @ P @ J.T
+        return 0.5 * (cov + cov.T)

@@ -1,0 +1,189 @@
+"""The app's one configuration file (TOML), typed and validated once at start-up.
+
+Every section maps onto the frozen config dataclass of the module it configures; a missing key keeps
+that dataclass's documented default, an unknown or invalid key stops start-up with one line naming the file
+and the key. Paths are relative to the config file. Sections::
+
+    [connection]      autopilot link (MAVSDK URL, timeouts)
+    [camera]          intrinsics: calibration_file | hfov_deg | fx_px, fy_px, cx_px, cy_px (+ width_px, height_px)
+    [camera.stream]   frame source: source (sitl | v4l2 | gstreamer | url | file), device, latency_usec
+    [camera.mount]    extrinsic: offset_frd_m, pitch_deg, yaw_deg, roll_deg
+    [turbine]         file = "turbine.toml" or the turbine table inline (see companion.io.turbine_file)
+    [keyframes]       companion.core.keyframes.KeyframePolicy
+    [search]          companion.core.search.SearchConfig
+    [graph]           companion.core.graph.GraphConfig
+    [perception]      companion.app.perception.PerceptionConfig
+    [output]          estimate message, rate, frame
+    [filter]          companion.core.correction_filter.CorrectionFilterConfig
+    [health]          companion.core.health.HealthConfig
+    [smoother]        companion.core.telemetry_filter.SmootherConfig (GPS position + velocity)
+    [log]             session recording (MCAP): enabled, dir, + companion.io.mcap_log.RecorderConfig keys
+
+See ``deploy/companion.example.toml`` for a real drone and ``sitl`` for the simulator's generated config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+from companion.app.perception import PerceptionConfig
+from companion.core.camera import CameraIntrinsics
+from companion.core.correction_filter import CorrectionFilterConfig
+from companion.core.frames import CameraMount, GeodeticPoint
+from companion.core.graph import GraphConfig
+from companion.core.health import HealthConfig
+from companion.core.keyframes import KeyframePolicy
+from companion.core.search import SearchConfig
+from companion.core.skeleton import TurbineModel
+from companion.core.telemetry_filter import SmootherConfig
+from companion.errors import ConfigError
+from companion.io.calibration import parse_camera_table
+from companion.io.dataclass_table import parse_dataclass
+from companion.io.frame_source import SourceKind
+from companion.io.mcap_log import RecorderConfig
+from companion.io.tomlfile import Table, read_toml
+from companion.io.turbine_file import load_turbine, parse_turbine
+
+
+@dataclass(frozen=True)
+class ConnectionConfig:
+    """``url``: MAVSDK connection (``udpin://0.0.0.0:14540``, ``tcpout://host:port``,
+    ``serial:///dev/ttyACM0:921600``); ``system_timeout_s``: how long to wait for the autopilot at start-up;
+    ``telemetry_latency_usec``: link delay subtracted from telemetry arrival times."""
+
+    url: str = "udpin://0.0.0.0:14540"
+    system_timeout_s: float = 30.0
+    telemetry_latency_usec: int = 5000
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Where frames come from; ``latency_usec`` is subtracted from arrival time (exposure + driver delay)."""
+
+    source: SourceKind = SourceKind.V4L2
+    device: str = "/dev/video0"
+    latency_usec: int = 30000
+
+
+class OutputMode(Enum):
+    VISION_POSITION_ESTIMATE = "vision_position_estimate"
+    ODOMETRY = "odometry"
+
+
+class OdometryFrame(Enum):
+    MOCAP_NED = "mocap_ned"
+    LOCAL_FRD = "local_frd"
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Estimates to the autopilot: message, rate (PX4 wants 30-50 Hz) and ODOMETRY frame."""
+
+    mode: OutputMode = OutputMode.VISION_POSITION_ESTIMATE
+    rate_hz: float = 30.0
+    odometry_frame: OdometryFrame = OdometryFrame.MOCAP_NED
+    #: Do not publish a pose whose telemetry is older than this (s).
+    max_telemetry_age_s: float = 0.3
+    #: STATUSTEXT on health changes.
+    status_text: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.rate_hz <= 200.0:
+            raise ValueError(f"rate_hz must be within [1, 200], got {self.rate_hz}")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Session log: one MCAP file per run in ``dir`` (or exactly ``path`` if given)."""
+
+    enabled: bool = True
+    dir: Path = Path("logs")
+    path: Path | None = None
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    source: Path
+    connection: ConnectionConfig
+    camera: CameraIntrinsics
+    stream: StreamConfig
+    mount: CameraMount
+    turbine: TurbineModel
+    keyframes: KeyframePolicy
+    search: SearchConfig
+    graph: GraphConfig
+    perception: PerceptionConfig
+    output: OutputConfig
+    filter: CorrectionFilterConfig
+    health: HealthConfig
+    log: LogConfig
+    smoother: SmootherConfig = SmootherConfig()
+    home: GeodeticPoint | None = None
+
+
+_SECTIONS = {"connection", "camera", "turbine", "keyframes", "search", "graph", "perception", "output", "filter"}
+_SECTIONS |= {"health", "log", "home", "smoother"}
+
+
+def load_config(path: str | Path) -> AppConfig:
+    """Load and validate the app config; ConfigError names the file and key at fault."""
+    p = Path(path)
+    root = Table(read_toml(p), str(p))
+    base = p.resolve().parent
+    home = None
+    if root.has("home"):
+        h = root.sub("home")
+        home = GeodeticPoint(
+            h.number("lat_deg", lo=-90, hi=90), h.number("lon_deg", lo=-180, hi=180), h.number("alt_m")
+        )
+        h.check_unknown()
+    cam_t = root.sub("camera", required=True)
+    stream = parse_dataclass(StreamConfig, cam_t.sub("stream"), base)
+    mount_t = cam_t.sub("mount")
+    mount = CameraMount(
+        offset_frd_m=mount_t.vector("offset_frd_m", 3, CameraMount().offset_frd_m),  # type: ignore[arg-type]
+        pitch_deg=mount_t.number("pitch_deg", 0.0, -90.0, 90.0),
+        yaw_deg=mount_t.number("yaw_deg", 0.0, -180.0, 180.0),
+        roll_deg=mount_t.number("roll_deg", 0.0, -180.0, 180.0),
+    )
+    mount_t.check_unknown()
+    camera = parse_camera_table(cam_t, base)
+    cam_t.check_unknown()
+    turbine = _turbine(root.sub("turbine", required=True), base, home)
+    log_t = root.sub("log")
+    rec_t, own_t = log_t.split(set(RecorderConfig.__dataclass_fields__))
+    recorder = parse_dataclass(RecorderConfig, rec_t, base)
+    log_own = parse_dataclass(LogConfig, own_t, base)
+    cfg = AppConfig(
+        source=p,
+        connection=parse_dataclass(ConnectionConfig, root.sub("connection"), base),
+        camera=camera,
+        stream=stream,
+        mount=mount,
+        turbine=turbine,
+        keyframes=parse_dataclass(KeyframePolicy, root.sub("keyframes"), base),
+        search=parse_dataclass(SearchConfig, root.sub("search"), base),
+        graph=parse_dataclass(GraphConfig, root.sub("graph"), base),
+        perception=parse_dataclass(PerceptionConfig, root.sub("perception"), base),
+        output=parse_dataclass(OutputConfig, root.sub("output"), base),
+        filter=parse_dataclass(CorrectionFilterConfig, root.sub("filter"), base),
+        health=parse_dataclass(HealthConfig, root.sub("health"), base),
+        log=LogConfig(log_own.enabled, log_own.dir, log_own.path, recorder),
+        home=home,
+        smoother=parse_dataclass(SmootherConfig, root.sub("smoother"), base),
+    )
+    unknown = sorted(set(root.keys()) - _SECTIONS)
+    if unknown:
+        raise ConfigError(f"{p}: {unknown[0]}: unknown section")
+    return cfg
+
+
+def _turbine(t: Table, base: Path, home: GeodeticPoint | None) -> TurbineModel:
+    if t.has("file"):
+        f = Path(t.get("file", str))
+        t.check_unknown()
+        return load_turbine(f if f.is_absolute() or str(f) in ("onshore", "offshore") else base / f, home)
+    return parse_turbine(t, home)

@@ -1,0 +1,159 @@
+"""The simulated front camera of a scenario: renders the ground-truth view at any flight time.
+
+Shared by the offline runner (called in-process) and the live camera server (streamed to the companion
+over the SITL frame protocol of :mod:`companion.io.frame_source`). The scene's look (sky, ground or sea,
+sun, paint, noise) is drawn once per scenario from its seed, so both runs see the same world.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.core.frames import Pose
+from companion.io.frame_source import encode_frame_message
+from sitl.appearance import SurfaceKind, sample_appearance
+from sitl.render import render
+from sitl.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    """One rendered frame: ``rgb`` (H, W, 3) uint8 at flight time ``t_usec``, ground-truth camera pose."""
+
+    t_usec: int
+    rgb: np.ndarray
+    T_world_cam: Pose
+    blank: bool
+
+
+class SimCamera:
+    """Renders the scenario's camera at flight time ``t_usec`` (microseconds since the flight started)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.cam = scenario.camera.intrinsics
+        self.T_body_cam = scenario.camera.mount.T_body_cam
+        self.trajectory = scenario.trajectory()
+        rng = np.random.default_rng(scenario.seed + 7919)
+        surface = SurfaceKind.SEA if "offshore" in scenario.name else SurfaceKind.LAND
+        self.appearance = sample_appearance(rng, surface)
+        self._fog = np.full((self.cam.height_px, self.cam.width_px, 3), 205, np.uint8)
+
+    def frame_at(self, t_usec: int) -> SimFrame:
+        T_world_cam = self.trajectory.pose_at(t_usec) @ self.T_body_cam
+        if self.scenario.camera_blank_at(t_usec):
+            noise = np.random.default_rng(t_usec).integers(-3, 4, self._fog.shape, dtype=np.int16)
+            return SimFrame(t_usec, np.clip(self._fog + noise, 0, 255).astype(np.uint8), T_world_cam, True)
+        img = render(self.scenario.turbine, self.cam, T_world_cam, self.appearance, jpeg=False).image_rgb
+        return SimFrame(t_usec, img, T_world_cam, False)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+class CameraServer:
+    """Streams the simulated camera at its frame rate to one TCP client (the companion's SITL frame source).
+
+    Frames are rendered in a thread at flight time ``clock()`` (seconds since the flight's start, real time)
+    and stamped with the host monotonic time of the exposure, ``t0_monotonic_usec + t_usec``. When rendering
+    falls behind, frames are skipped (the camera runs at its rate, not slower).
+    """
+
+    def __init__(
+        self, camera: SimCamera, host: str, port: int, t0_monotonic_usec: int, flight_usec: Callable[[], int]
+    ) -> None:
+        self.camera, self.host, self.port = camera, host, port
+        self.t0 = t0_monotonic_usec
+        self.flight_usec = flight_usec
+        self.fps = camera.scenario.camera.fps
+        self.sent = 0
+        self.skipped = 0
+        self.render_ms: list[float] = []
+        self._server: asyncio.AbstractServer | None = None
+        self._latest: bytes | None = None
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._render_loop, name="sim-camera", daemon=True)
+
+    def _render_loop(self) -> None:
+        period = 1_000_000 / self.fps
+        k = 0
+        while not self._stop.is_set():
+            t = self.flight_usec()
+            if t > self.camera.trajectory.duration_usec:
+                break
+            due = int(k * period)
+            if t < due:
+                time.sleep(min(0.005, (due - t) / 1e6))
+                continue
+            if t - due > period:  # late: skip to the current frame slot
+                skip = int((t - due) // period)
+                self.skipped += skip
+                k += skip
+                due = int(k * period)
+            t_render = time.perf_counter()
+            f = self.camera.frame_at(due)
+            jpeg = encode_jpeg(f.rgb)
+            self.render_ms.append((time.perf_counter() - t_render) * 1e3)
+            msg = encode_frame_message(
+                self.t0 + due,
+                k,
+                jpeg,
+                self.camera.cam.width_px,
+                self.camera.cam.height_px,
+                {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "flight_usec": due, "blank": f.blank},
+            )
+            with self._cond:
+                self._latest = msg
+                self._cond.notify_all()
+            k += 1
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        log.info("camera client connected")
+        loop = asyncio.get_running_loop()
+        last = None
+        try:
+            while not self._stop.is_set():
+                msg = await loop.run_in_executor(None, self._wait_new, last)
+                if msg is None or msg is last:
+                    continue
+                last = msg
+                writer.write(msg)
+                await writer.drain()
+                self.sent += 1
+        except (ConnectionError, asyncio.CancelledError):
+            pass
+        finally:
+            writer.close()
+
+    def _wait_new(self, last: bytes | None) -> bytes | None:
+        with self._cond:
+            self._cond.wait_for(lambda: self._latest is not last or self._stop.is_set(), timeout=0.2)
+            return self._latest
+
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(self._client, self.host, self.port)
+        self._thread.start()
+
+    async def stop(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+        self._thread.join(timeout=5.0)
