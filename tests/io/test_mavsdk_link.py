@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 
 from companion.core.frames import GeodeticPoint, quat_angle_rad
-from companion.errors import LinkError, ValidationError
+from companion.errors import ConfigError, LinkError, ValidationError
 from companion.io.mavsdk_link import (
     LinkConfig,
     MavsdkLink,
     OdometryFrame,
     StatusSeverity,
     TelemetryRates,
+    covariance_21,
     pose_covariance_from_sigmas,
 )
 from companion.io.telemetry import (
@@ -294,3 +295,22 @@ def test_connection_state_follows_the_heartbeat() -> None:
             ap.stop()
 
     assert run(main()) == [True, False, False]
+
+
+def test_config_and_covariance_validation() -> None:
+    for good in ("udpin://0.0.0.0:14540", "tcpout://10.41.1.1:5760", "serial:///dev/ttyUSB0:921600"):
+        assert LinkConfig(url=good).url == good
+    for bad in ("udp:14540", "udpin://0.0.0.0", "serial:///dev/ttyUSB0", "http://x:80", "udpin://0.0.0.0:70000"):
+        with pytest.raises(ConfigError, match="connection url"):
+            LinkConfig(url=bad)
+    full = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    full[0, 5] = full[5, 0] = 0.5
+    tri = covariance_21("c", full)
+    assert len(tri) == 21 and tri[5] == 0.5 and tri[20] == 6.0
+    assert math.isnan(covariance_21("c", None)[0])
+    asym = full.copy()
+    asym[1, 2] = 0.3
+    with pytest.raises(ValidationError, match="symmetric"):
+        covariance_21("c", asym)
+    with pytest.raises(ValidationError, match="negative"):
+        covariance_21("c", -np.eye(6))
