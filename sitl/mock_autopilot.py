@@ -138,6 +138,20 @@ class VehicleState:
         object.__setattr__(self, "accel_frd_m_s2", _vec(self.accel_frd_m_s2, 3, "accel_frd_m_s2"))
 
     @staticmethod
+    def coerce(obj: object) -> VehicleState:
+        """This class from any object with the same attributes (e.g. ``sitl.flight.VehicleState``, which
+        adds ``time_usec`` and has no ``flight_mode``: POSCTL is assumed then)."""
+        if isinstance(obj, VehicleState):
+            return obj
+        try:
+            return VehicleState(obj.pos_ned_m, obj.vel_ned_m_s, obj.q_wxyz,  # type: ignore[attr-defined]
+                                obj.ang_vel_frd_rad_s, obj.accel_frd_m_s2,  # type: ignore[attr-defined]
+                                bool(obj.armed), bool(obj.in_air),  # type: ignore[attr-defined]
+                                getattr(obj, "flight_mode", Px4FlightMode.POSCTL))
+        except AttributeError as exc:
+            raise ValidationError(f"state_fn returned a {type(obj).__name__} without {exc.name!r}") from exc
+
+    @staticmethod
     def hover(pos_ned_m: ArrayLike = (0.0, 0.0, -10.0), yaw_rad: float = 0.0) -> VehicleState:
         """Armed, in the air, level, still at ``pos_ned_m`` heading ``yaw_rad``."""
         R = rotation_from_euler_rpy(0.0, 0.0, yaw_rad)
@@ -145,7 +159,9 @@ class VehicleState:
                             armed=True, in_air=True)
 
 
-StateFn = Callable[[int], VehicleState]
+#: ``state_fn(time_usec)``: the autopilot's belief at that time on the mock's clock. It may return this
+#: module's :class:`VehicleState` or any object with the same attributes (see :meth:`VehicleState.coerce`).
+StateFn = Callable[[int], Any]
 
 
 # ---- configuration ----------------------------------------------------------------------------
@@ -542,9 +558,7 @@ class MockAutopilot:
                 self._cond.notify_all()
 
     def _sample_state(self, now: int) -> VehicleState:
-        nav = self._state_fn(now)
-        if not isinstance(nav, VehicleState):
-            raise ValidationError(f"state_fn must return a VehicleState, got {type(nav).__name__}")
+        nav = VehicleState.coerce(self._state_fn(now))
         with self._lock:
             self._nav_t.append(now)
             self._nav_s.append(nav)

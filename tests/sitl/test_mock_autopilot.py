@@ -30,6 +30,7 @@ from sitl.mock_autopilot import (
     MockAutopilotConfig,
     Px4FlightMode,
     ReceivedEstimate,
+    StateFn,
     VehicleState,
     circle_state,
     constant_state,
@@ -93,7 +94,7 @@ def companion(link_port: int) -> Iterator[Companion]:
     c.close()
 
 
-def start_mock(port: int, state_fn: Callable[[int], VehicleState], **kw: Any) -> MockAutopilot:
+def start_mock(port: int, state_fn: StateFn, **kw: Any) -> MockAutopilot:
     fusion = kw.pop("fusion", None)
     return MockAutopilot(state_fn, MockAutopilotConfig(port=port, home=HOME, **kw), fusion=fusion).start()
 
@@ -281,6 +282,22 @@ def test_state_fn_errors_stop_the_mock_and_are_kept(link_port: int) -> None:
     finally:
         ap.stop()
     assert isinstance(ap.error, RuntimeError) and "diverged" in str(ap.error)
+
+
+def test_state_fn_may_return_any_object_with_the_fields(companion: Companion, link_port: int) -> None:
+    from types import SimpleNamespace
+
+    other = SimpleNamespace(time_usec=0, pos_ned_m=np.array([1.0, 2.0, -3.0]), vel_ned_m_s=np.zeros(3),
+                            q_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), ang_vel_frd_rad_s=np.zeros(3),
+                            accel_frd_m_s2=np.array([0.0, 0.0, -9.81]), armed=True, in_air=False)
+    with start_mock(link_port, lambda t: other) as ap:
+        pos = companion.pump(lambda m: m.get_type() == "LOCAL_POSITION_NED")
+        hb = companion.pump(lambda m: m.get_type() == "HEARTBEAT")
+    assert ap.error is None and pos is not None and (pos.x, pos.y, pos.z) == (1.0, 2.0, -3.0)
+    assert hb is not None and hb.custom_mode == Px4FlightMode.POSCTL.custom_mode
+    with pytest.raises(ValidationError, match="accel_frd_m_s2"):
+        VehicleState.coerce(SimpleNamespace(pos_ned_m=np.zeros(3), vel_ned_m_s=np.zeros(3), q_wxyz=[1, 0, 0, 0],
+                                            ang_vel_frd_rad_s=np.zeros(3)))
 
 
 def test_vehicle_state_validates() -> None:
