@@ -30,8 +30,8 @@ def run(args: argparse.Namespace) -> int:
     for size, entry in res["results"].items():
         full, geo = entry["full"], entry["render_only"]
         print(
-            f"{size}: {full['images_per_s']:.1f} images/s full ({full['mean_ms']:.1f} ms, p90 {full['p90_ms']:.1f}),"
-            f" {geo['images_per_s']:.1f} images/s without camera effects"
+            f"{size}: {full['images_per_s']:.1f} images/s full ({full['mean_ms']:.1f} ms, p90 {full['p90_ms']:.1f};"
+            f" CPU time {full['cpu_images_per_s']:.1f}/s), {geo['images_per_s']:.1f} images/s without camera effects"
         )
     print(f"(one core; load average {res['load_average_1min']} on {res['cpu_count']} CPUs)")
     if args.out is not None:

@@ -246,7 +246,9 @@ def benchmark_render(
     Each size renders the same ``n_scenes`` scenes (:func:`sitl.synth_data.sample_scene`: whole and
     close partial views, both example turbines and random sizes, some wind farms and distorted lenses)
     ``repeats`` times after ``warmup`` renders; reports the full pipeline (``render()`` incl. camera
-    effects and JPEG) and the geometry + shading part alone. Sets OpenCV to one thread.
+    effects and JPEG) and the geometry + shading part alone, as wall-clock images/s and as process
+    CPU time (``cpu_images_per_s``: what one otherwise idle core would give on a shared machine).
+    Sets OpenCV to one thread.
     """
     if n_scenes < 1 or warmup < 0 or repeats < 1:
         raise ValidationError("n_scenes and repeats must be >= 1, warmup >= 0")
@@ -266,14 +268,18 @@ def benchmark_render(
         entry: dict[str, Any] = {}
         for mode, fx in (("full", True), ("render_only", False)):
             times = []
+            cpu0 = time.process_time()
             for _ in range(repeats):
                 for s in scenes:
                     t0 = time.perf_counter()
                     render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance, camera_effects=fx)
                     times.append(time.perf_counter() - t0)
+            cpu_ms = (time.process_time() - cpu0) * 1000.0 / len(times)
             ms = np.array(times) * 1000.0
             entry[mode] = {
                 "images_per_s": round(1000.0 / float(ms.mean()), 2),
+                "cpu_images_per_s": round(1000.0 / cpu_ms, 2),
+                "cpu_ms": round(cpu_ms, 3),
                 "mean_ms": round(float(ms.mean()), 3),
                 "median_ms": round(float(np.median(ms)), 3),
                 "p90_ms": round(float(np.percentile(ms, 90)), 3),
