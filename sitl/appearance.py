@@ -320,18 +320,18 @@ def noise_tile(index: int) -> NDArray[np.float32]:
 
 # ---- camera effects ------------------------------------------------------------------------------------
 def _motion_kernel(length_px: float, angle_deg: float) -> NDArray[np.float32]:
-    n = int(np.ceil(length_px)) | 1
-    k = np.zeros((n, n), dtype=np.float32)
+    """Normalised line kernel of ``length_px`` at ``angle_deg`` (bilinear splats of dense samples)."""
+    n = (int(np.ceil(length_px)) + 2) | 1
+    k = np.zeros((n, n), dtype=np.float64)
     c = (n - 1) / 2.0
     a = np.radians(angle_deg)
-    dx, dy = np.cos(a) * length_px / 2.0, np.sin(a) * length_px / 2.0
-    cv2.line(k, (int(round((c - dx) * 16)), int(round((c - dy) * 16))),
-             (int(round((c + dx) * 16)), int(round((c + dy) * 16))), 1.0, 1, cv2.LINE_AA, 4)
-    s = float(k.sum())
-    if s <= 0:
-        k[int(c), int(c)] = 1.0
-        s = 1.0
-    return k / s
+    t = np.linspace(-0.5, 0.5, max(8, int(8 * length_px)))
+    x, y = c + t * length_px * np.cos(a), c + t * length_px * np.sin(a)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(k, (np.clip(y0 + dy, 0, n - 1), np.clip(x0 + dx, 0, n - 1)), w)
+    return (k / k.sum()).astype(np.float32)
 
 
 #: Shape of the per-process sensor-noise bank (rows, cols, 3) and the std of its int8 values.

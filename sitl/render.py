@@ -610,7 +610,10 @@ def _background(
         light = (app.ambient * 0.8 + app.sun_strength * sun_up) / (0.45 * 0.8 + 0.75 * np.sin(np.radians(40.0)))
         tex -= np.float32(0.5)
         tex *= fade
-        mix = cv2.addWeighted(tex, app.ground_contrast, tex, 0.0, 0.5)
+        if app.surface is SurfaceKind.LAND:  # sharper patches: fields, woods, bare earth
+            mix = np.clip(cv2.addWeighted(tex, app.ground_contrast * 2.5, tex, 0.0, 0.5), 0.0, 1.0)
+        else:
+            mix = cv2.addWeighted(tex, app.ground_contrast, tex, 0.0, 0.5)
         det -= np.float32(0.5)
         det *= fade_d
         br = cv2.addWeighted(det, 0.35 * light, det, 0.0, light)
