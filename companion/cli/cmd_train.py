@@ -54,6 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="data loader worker processes")
     parser.add_argument("--fg-weight", type=float, default=4.0, help="foreground weight of the MSE loss")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tuning)")
+    parser.add_argument("--keep-epochs", action="store_true", help="also keep CKPT_DIR/epoch_NNN.pt for every epoch")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         workers=args.workers,
         max_train_images=args.max_images,
+        init_from=args.init,
+        keep_epochs=args.keep_epochs,
         progress=not args.no_progress,
     )
     res = train(cfg)

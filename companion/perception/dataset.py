@@ -15,7 +15,7 @@ every process, worker and after resuming.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -26,7 +26,6 @@ from torch.utils.data import Dataset
 
 from companion.core.heatmaps import (
     LABEL_SIGMA_PX,
-    N_CHANNELS,
     PRIOR_SIGMA_PX,
     ProjectedSkeleton,
     affine_perturb,
@@ -94,16 +93,17 @@ def resize_rgb(rgb: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray
 
 
 def _colour(img: NDArray[np.float32], cfg: AugmentConfig, rng: np.random.Generator) -> NDArray[np.float32]:
-    img = img * (1.0 + rng.uniform(-cfg.brightness, cfg.brightness))
-    mean = img.mean()
-    img = (img - mean) * (1.0 + rng.uniform(-cfg.contrast, cfg.contrast)) + mean
+    f32 = np.float32
+    img = img * f32(1.0 + rng.uniform(-cfg.brightness, cfg.brightness))
+    mean = f32(img.mean())
+    img = (img - mean) * f32(1.0 + rng.uniform(-cfg.contrast, cfg.contrast)) + mean
     grey = img.mean(axis=2, keepdims=True)
-    img = (img - grey) * (1.0 + rng.uniform(-cfg.saturation, cfg.saturation)) + grey
+    img = (img - grey) * f32(1.0 + rng.uniform(-cfg.saturation, cfg.saturation)) + grey
     img = img * (1.0 + rng.uniform(-cfg.channel_gain, cfg.channel_gain, size=3)).astype(np.float32)
     if rng.random() < cfg.blur_prob:
         img = cv2.GaussianBlur(img, (0, 0), sigmaX=float(rng.uniform(0.5, 1.5)))
     if cfg.noise_std > 0:
-        img = img + rng.normal(0.0, rng.uniform(0, cfg.noise_std), size=img.shape).astype(np.float32)
+        img = img + np.float32(rng.uniform(0, cfg.noise_std)) * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
@@ -173,44 +173,39 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         return img
 
     def sample_arrays(
-        self, index: int
+        self, index: int, crop: bool = False
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], ProjectedSkeleton]:
-        """``(rgb (H, W, 3) float32 0..1, prior (7, H, W), label (7, H, W), projected skeleton)``, uncropped."""
+        """``(rgb (h, w, 3) float32 0..1, prior (7, h, w), label (7, h, w), projected skeleton)``.
+
+        ``crop`` True (training with a crop size): the arrays are the random crop (the projection stays
+        in full-frame coordinates); colour augmentation is applied after cropping (cheaper).
+        """
         spec = self.specs[index]
         rng = np.random.default_rng([self.seed, self.epoch if self.train else 0, index])
         rgb = self._image(index)
         it = spec.item
-        proj = (
-            it.projected().scaled(self.W, self.H) if (it.width_px, it.height_px) != (self.W, self.H) else it.projected()
-        )
+        proj = it.projected()
+        if (it.width_px, it.height_px) != (self.W, self.H):
+            proj = proj.scaled(self.W, self.H)
+        cfg = self.augment.scaled(spec.augment_strength) if spec.augment_strength != 1.0 else self.augment
         if self.train:
-            cfg = self.augment.scaled(spec.augment_strength) if spec.augment_strength != 1.0 else self.augment
             rgb, proj = _geometric(rgb, proj, cfg, rng)
-            img = _colour(rgb.astype(np.float32) / 255.0, cfg, rng)
-        else:
-            img = rgb.astype(np.float32) / 255.0
         label = render_heatmaps(proj, LABEL_SIGMA_PX)
         prior = render_heatmaps(affine_perturb(proj, rng), PRIOR_SIGMA_PX)
+        if crop and self.crop is not None:
+            cw, ch = self.crop
+            x0 = int(rng.integers(0, self.W - cw + 1))
+            y0 = int(rng.integers(0, self.H - ch + 1))
+            rgb = rgb[y0 : y0 + ch, x0 : x0 + cw]
+            label = label[:, y0 : y0 + ch, x0 : x0 + cw]
+            prior = prior[:, y0 : y0 + ch, x0 : x0 + cw]
+        img = rgb.astype(np.float32) * np.float32(1.0 / 255.0)
+        if self.train:
+            img = _colour(img, cfg, rng)
         return img, prior, label, proj
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        img, prior, label, _ = self.sample_arrays(index)
-        x = np.concatenate([img.transpose(2, 0, 1), prior], axis=0) if self.use_prior else img.transpose(2, 0, 1)
-        y = label
-        if self.train and self.crop is not None:
-            cw, ch = self.crop
-            rng = np.random.default_rng([self.seed, self.epoch, index, 1])
-            x0 = int(rng.integers(0, self.W - cw + 1))
-            y0 = int(rng.integers(0, self.H - ch + 1))
-            x = x[:, y0 : y0 + ch, x0 : x0 + cw]
-            y = y[:, y0 : y0 + ch, x0 : x0 + cw]
-        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)), torch.from_numpy(
-            np.ascontiguousarray(y, dtype=np.float32)
-        )
-
-
-def empty_label(width_px: int, height_px: int) -> NDArray[np.float32]:
-    return np.zeros((N_CHANNELS, height_px, width_px), dtype=np.float32)
-
-
-__all__ = ["AugmentConfig", "SampleSpec", "SkeletonDataset", "read_rgb", "resize_rgb", "replace"]
+        img, prior, label, _ = self.sample_arrays(index, crop=self.train)
+        chw = img.transpose(2, 0, 1)
+        x = np.concatenate([chw, prior], axis=0) if self.use_prior else np.ascontiguousarray(chw)
+        return torch.from_numpy(x), torch.from_numpy(np.ascontiguousarray(label))

@@ -75,6 +75,8 @@ class TrainConfig:
     workers: int = 1
     max_train_images: int | None = None
     progress: bool = True
+    init_from: Path | None = None
+    keep_epochs: bool = False
 
     def __post_init__(self) -> None:
         if not self.data_dirs and self.real is None:
@@ -99,6 +101,7 @@ class TrainConfig:
         d = asdict(self)
         d["data_dirs"] = [str(p) for p in self.data_dirs]
         d["out_dir"] = str(self.out_dir)
+        d["init_from"] = None if self.init_from is None else str(self.init_from)
         d["model"] = self.model.to_dict()
         if self.real is not None:
             d["real"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.real).items()}
@@ -269,6 +272,19 @@ def train(cfg: TrainConfig) -> TrainResult:
         elapsed0 = float(ts.get("seconds", 0.0))
         if is_main:
             log.info("resuming from %s at epoch %d (best val MSE %.6f)", last_path, start_epoch, best)
+    elif cfg.init_from is not None:
+        init = load_checkpoint(cfg.init_from)
+        if init.config != mcfg:
+            raise ModelError(
+                f"{cfg.init_from}: cannot start from it: architecture {init.config.to_dict()} "
+                f"differs from the requested {mcfg.to_dict()}"
+            )
+        model.load_state_dict(init.model.state_dict())
+        desc["init_from"] = {
+            "path": str(cfg.init_from),
+            "git_revision": init.metadata.get("git_revision"),
+            "data": init.metadata.get("data"),
+        }
     ddp_model: nn.Module = model
     if distributed:
         ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if use_cuda else None)
@@ -361,15 +377,15 @@ def train(cfg: TrainConfig) -> TrainResult:
             save_checkpoint(last_path, model, mcfg, meta, tstate)
             if improved:
                 save_checkpoint(best_path, model, mcfg, meta)
+            if cfg.keep_epochs:
+                save_checkpoint(out / f"epoch_{epoch + 1:03d}.pt", model, mcfg, meta)
             msg = (
                 f"epoch {epoch + 1}: train loss {rec['train_loss']:.5f}  val MSE {val_mse:.6f}"
                 + (f"  real val MSE {real_mse:.6f}" if real_mse is not None else "")
                 + f"  lr {rec['lr']:.1e}  {seconds / 60:.1f} min"
                 + ("  *best*" if improved else "")
             )
-            if cfg.progress:
-                print(msg, flush=True)
-            log.info(msg)
+            print(msg, flush=True)
             if bad >= cfg.patience:
                 log.info("early stop: no improvement for %d epochs", bad)
                 stopped_early = True

@@ -25,7 +25,9 @@ def test_small_fixture_loads_with_pixel_centre_conversion() -> None:
     assert proj.lines_uv_px[0] is not None  # ... but the tower line is drawn
     assert np.isnan(b.points_uv_px[3]).all() and b.visibility[3] == 0
     assert b.lines_uv_px is not None and b.lines_uv_px[2] is None
-    np.testing.assert_allclose(b.lines_uv_px[0][0], [30.0, 47.0])
+    first = b.lines_uv_px[0]
+    assert first is not None
+    np.testing.assert_allclose(first[0], [30.0, 47.0])
 
 
 def test_malformed_entry_is_named() -> None:
