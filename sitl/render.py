@@ -426,9 +426,9 @@ def _render_pinhole(
     T_world_cam: Pose,
     app: SceneAppearance,
 ) -> tuple[F32, NDArray[np.uint8], F32, NDArray[np.uint8]]:
-    """Background at full resolution, then the turbine pass on the turbines' screen box, supersampled.
+    """Background at full resolution, then one turbine pass per turbine (far to near) on its screen box.
 
-    Small on screen (far views), the turbine pass takes 3x3 or 2x2 samples per pixel: thin blades and
+    Small on screen (far views), a turbine pass takes 3x3 or 2x2 samples per pixel: thin blades and
     edges get partial coverage instead of breaking up. ``part_mask``/``instance_mask``/``depth_m``
     report the nearest turbine sample of a pixel (any coverage counts).
     """
@@ -439,19 +439,45 @@ def _render_pinhole(
     chans, depth = _background(rays, R, c, ground_z, float(fx), app)
     part = np.zeros((h, w), dtype=np.uint8)
     inst = np.zeros((h, w), dtype=np.uint8)
-    prims: list[tuple[int, Primitive, NDArray[np.float32]]] = []
-    for k, m in enumerate(models):
+    order = sorted(range(len(models)), key=lambda k: -float(np.linalg.norm(models[k].skeleton().points_ned_m[2] - c)))
+    for k in order:
+        m = models[k]
         pal = app.material_palette(m.appearance.paint_rgb)
-        for p in turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band):
-            prims.append((k + 1, p, pal))
-    corners = np.stack([p.corners_ned_m for _, p, _ in prims])  # (P, 8, 3)
-    corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
-    boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
-    live = (boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])
-    if not live.any():
-        return cv2.merge(chans), part, depth, inst
-    u0, v0 = int(boxes[live, 0].min()), int(boxes[live, 2].min())
-    u1, v1 = int(boxes[live, 1].max()), int(boxes[live, 3].max())
+        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band)
+        corners = np.stack([p.corners_ned_m for p in prims])  # (P, 8, 3)
+        corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
+        boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
+        live = (boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])
+        if live.any():
+            region = (int(boxes[live, 0].min()), int(boxes[live, 1].max()), int(boxes[live, 2].min()),
+                      int(boxes[live, 3].max()))
+            _turbine_pass(k + 1, prims, pal, corners_cam, region, R, c, fx, fy, cx, cy, w, h, app,
+                          chans, part, depth, inst)
+    return cv2.merge(chans), part, depth, inst
+
+
+def _turbine_pass(
+    instance: int,
+    prims: tuple[Primitive, ...],
+    pal: NDArray[np.float32],
+    corners_cam: FloatArray,
+    region: tuple[int, int, int, int],
+    R: FloatArray,
+    c: FloatArray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    w: int,
+    h: int,
+    app: SceneAppearance,
+    chans: list[F32],
+    part: NDArray[np.uint8],
+    depth: F32,
+    inst: NDArray[np.uint8],
+) -> None:
+    """Render one turbine's primitives over its screen region and composite them into the frame."""
+    u0, u1, v0, v1 = region
     rw, rh = u1 - u0, v1 - v0
     frac = rw * rh / float(w * h)
     ss = 3 if frac < 0.08 else 2 if frac < 0.3 else 1
@@ -460,8 +486,8 @@ def _render_pinhole(
     sw, sh = rw * ss, rh * ss
     scx, scy = (cx - u0 + 0.5) * ss - 0.5, (cy - v0 + 0.5) * ss - 0.5
     sub_rays = _make_rays(sw, sh, fx * ss, fy * ss, scx, scy)
-    bg_depth = depth[sl]
-    sub_depth = np.repeat(np.repeat(bg_depth, ss, axis=0), ss, axis=1) if ss > 1 else bg_depth.copy()
+    prev_depth = depth[sl]
+    sub_depth = np.repeat(np.repeat(prev_depth, ss, axis=0), ss, axis=1) if ss > 1 else prev_depth.copy()
     buf = _Buffers(
         depth=sub_depth,
         inten=np.zeros((sh, sw), dtype=np.float32),
@@ -469,40 +495,42 @@ def _render_pinhole(
         part=np.zeros((sh, sw), dtype=np.uint8),
         inst=np.zeros((sh, sw), dtype=np.uint8),
     )
-    _draw_primitives(prims, corners_cam, sub_rays, R, c, fx * ss, fy * ss, scx, scy, sw, sh, app, buf)
+    _draw_primitives([(instance, p, pal) for p in prims], corners_cam, sub_rays, R, c, fx * ss, fy * ss, scx, scy,
+                     sw, sh, app, buf)
     hit = buf.part > 0
     if not hit.any():
-        return cv2.merge(chans), part, depth, inst
+        return
     hitf = hit.astype(np.float32)
     keep = cv2.exp(buf.depth * np.float32(-1.0 / app.visibility_m))  # 1 - haze
     keep *= hitf
+    alpha = cv2.resize(hitf, (rw, rh), interpolation=cv2.INTER_AREA) if ss > 1 else hitf
     for ch, alb, hz in zip(chans, buf.albedo, app.haze_rgb, strict=True):
         col = alb * buf.inten  # turbine colour with haze, times coverage: (col - hz) keep + hz hit
         col -= np.float32(hz)
         col *= keep
         col += hitf * np.float32(hz)
+        reg = ch[sl]
         if ss > 1:
-            col = cv2.resize(col, (rw, rh), interpolation=cv2.INTER_AREA)
-        region = ch[sl]
-        if ss > 1:
-            alpha = cv2.resize(hitf, (rw, rh), interpolation=cv2.INTER_AREA)
-            region *= np.float32(1.0) - alpha
-            region += col
+            reg *= np.float32(1.0) - alpha
+            reg += cv2.resize(col, (rw, rh), interpolation=cv2.INTER_AREA)
         else:
-            np.copyto(region, col, where=hit)
+            np.copyto(reg, col, where=hit)
     if ss == 1:
-        part[sl], inst[sl], depth[sl] = buf.part, buf.inst, buf.depth
-    else:
-        # Nearest sample of each pixel's ss x ss block.
-        def blocks(a: NDArray[Any]) -> NDArray[Any]:
-            return a.reshape(rh, ss, rw, ss).transpose(0, 2, 1, 3).reshape(rh, rw, ss * ss)
+        np.copyto(part[sl], buf.part, where=hit)
+        np.copyto(inst[sl], buf.inst, where=hit)
+        np.copyto(depth[sl], buf.depth, where=hit)
+        return
 
-        d = blocks(buf.depth)
-        k = np.argmin(d, axis=2)[..., None]
-        depth[sl] = np.take_along_axis(d, k, axis=2)[..., 0]
-        part[sl] = np.take_along_axis(blocks(buf.part), k, axis=2)[..., 0]
-        inst[sl] = np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0]
-    return cv2.merge(chans), part, depth, inst
+    # Nearest sample of each pixel's ss x ss block, where any sample hit this turbine.
+    def blocks(a: NDArray[Any]) -> NDArray[Any]:
+        return a.reshape(rh, ss, rw, ss).transpose(0, 2, 1, 3).reshape(rh, rw, ss * ss)
+
+    d = blocks(buf.depth)
+    k = np.argmin(d, axis=2)[..., None]
+    covered = np.take_along_axis(blocks(hit), k, axis=2)[..., 0]  # the nearest sample is this turbine's
+    np.copyto(depth[sl], np.take_along_axis(d, k, axis=2)[..., 0], where=covered)
+    np.copyto(part[sl], np.take_along_axis(blocks(buf.part), k, axis=2)[..., 0], where=covered)
+    np.copyto(inst[sl], np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0], where=covered)
 
 
 def _background(
