@@ -419,6 +419,9 @@ def _make_one(task: tuple[Path, int, int, int, int]) -> tuple[dict[str, Any], di
     return image, ann, time.perf_counter() - t0
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _worker_init() -> None:
     cv2.setNumThreads(1)
 
@@ -450,10 +453,21 @@ def write_synthetic_dataset(
         results = [_make_one(t) for t in tasks]
     else:
         import multiprocessing as mp
+        import os
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init) as pool:
-            results = list(pool.imap(_make_one, tasks, chunksize=max(1, min(16, n // (4 * workers)))))
+        # One thread per worker process (numpy/OpenBLAS read these when the spawned child starts).
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update({k: "1" for k in _THREAD_VARS})
+        try:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init) as pool:
+                results = list(pool.imap(_make_one, tasks, chunksize=max(1, min(16, n // (4 * workers)))))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     elapsed = time.perf_counter() - t0
     coco = {
         "info": {
