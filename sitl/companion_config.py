@@ -69,7 +69,7 @@ def companion_config_text(
     cam = scenario.camera.intrinsics
     m = scenario.camera.mount
     sections: dict[str, dict[str, object]] = {
-        "connection": {"url": mavlink_url, "system_timeout_s": 20.0, "telemetry_latency_usec": 2000},
+        "connection": {"url": mavlink_url, "connect_timeout_s": 20.0, "latency_usec": 0},
         "camera": {
             "width_px": cam.width_px,
             "height_px": cam.height_px,

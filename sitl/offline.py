@@ -65,10 +65,10 @@ def run_offline(
     publisher = EstimatePublisher(config.filter, config.health)
     smoother = PositionSmoother(config.smoother)
 
-    def telemetry(t_usec: int) -> Pose:
-        """The telemetry body pose at ``t_usec``, position smoothed with velocity as the app does."""
+    def telemetry(t_usec: int) -> tuple[Pose, Pose]:
+        """(raw telemetry pose, the pose the app uses: position smoothed with velocity) at ``t_usec``."""
         s = errors.corrupt(traj.state_at(t_usec))
-        return Pose(s.T_world_body.R, smoother.update(t_usec, s.pos_ned_m, s.vel_ned_m_s))
+        return s.T_world_body, Pose(s.T_world_body.R, smoother.update(t_usec, s.pos_ned_m, s.vel_ned_m_s))
 
     end_usec = traj.duration_usec if duration_s is None else min(traj.duration_usec, int(duration_s * 1e6))
     frame_dt = int(1e6 / scenario.camera.fps)
@@ -80,7 +80,7 @@ def run_offline(
     t = 0
     seq = 0
     while t <= end_usec:
-        tel = telemetry(t)
+        _, tel = telemetry(t)
         f = camera.frame_at(t)
         frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist()})
         rec.frames += 1
@@ -99,13 +99,13 @@ def run_offline(
         # publish ticks until the next frame
         while next_pub < t + frame_dt and next_pub <= end_usec:
             gt_p = traj.pose_at(next_pub)
-            tel_p = telemetry(next_pub)
+            raw_p, tel_p = telemetry(next_pub)
             status = publisher.tick(HealthInputs(next_pub, 0.0, 0.0, visible))
             _after_health(status, pipeline, rec)
             est = publisher.estimate(next_pub, tel_p)
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
-            rec.telemetry.append(PosedSample(next_pub, tel_p))
+            rec.telemetry.append(PosedSample(next_pub, raw_p))
             if est is not None:
                 rec.estimates.append(PosedSample(next_pub, est.T_world_body))
                 rec.reset_counters.append(est.reset_counter)

@@ -156,4 +156,5 @@ class CameraServer:
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
-        self._thread.join(timeout=5.0)
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)

@@ -4,7 +4,7 @@ Every section maps onto the frozen config dataclass of the module it configures;
 that dataclass's documented default, an unknown or invalid key stops start-up with one line naming the file
 and the key. Paths are relative to the config file. Sections::
 
-    [connection]      autopilot link (MAVSDK URL, timeouts)
+    [connection]      companion.io.mavsdk_link.LinkConfig (MAVSDK URL, timeouts, rates)
     [camera]          intrinsics: calibration_file | hfov_deg | fx_px, fy_px, cx_px, cy_px (+ width_px, height_px)
     [camera.stream]   frame source: source (sitl | v4l2 | gstreamer | url | file), device, latency_usec
     [camera.mount]    extrinsic: offset_frd_m, pitch_deg, yaw_deg, roll_deg
@@ -42,20 +42,10 @@ from companion.errors import ConfigError
 from companion.io.calibration import parse_camera_table
 from companion.io.dataclass_table import parse_dataclass
 from companion.io.frame_source import SourceKind
+from companion.io.mavsdk_link import LinkConfig
 from companion.io.mcap_log import RecorderConfig
 from companion.io.tomlfile import Table, read_toml
 from companion.io.turbine_file import load_turbine, parse_turbine
-
-
-@dataclass(frozen=True)
-class ConnectionConfig:
-    """``url``: MAVSDK connection (``udpin://0.0.0.0:14540``, ``tcpout://host:port``,
-    ``serial:///dev/ttyACM0:921600``); ``system_timeout_s``: how long to wait for the autopilot at start-up;
-    ``telemetry_latency_usec``: link delay subtracted from telemetry arrival times."""
-
-    url: str = "udpin://0.0.0.0:14540"
-    system_timeout_s: float = 30.0
-    telemetry_latency_usec: int = 5000
 
 
 @dataclass(frozen=True)
@@ -107,7 +97,7 @@ class LogConfig:
 @dataclass(frozen=True)
 class AppConfig:
     source: Path
-    connection: ConnectionConfig
+    connection: LinkConfig
     camera: CameraIntrinsics
     stream: StreamConfig
     mount: CameraMount
@@ -159,7 +149,7 @@ def load_config(path: str | Path) -> AppConfig:
     log_own = parse_dataclass(LogConfig, own_t, base)
     cfg = AppConfig(
         source=p,
-        connection=parse_dataclass(ConnectionConfig, root.sub("connection"), base),
+        connection=parse_dataclass(LinkConfig, root.sub("connection"), base),
         camera=camera,
         stream=stream,
         mount=mount,

@@ -1,0 +1,375 @@
+"""``companion run``: the asyncio program on the drone.
+
+One supervised task per stream under a :class:`asyncio.TaskGroup`::
+
+    MAVSDK attitude / position / connection / home / flight state --> TelemetryBuffer (position smoothed)
+    frame source (SITL stream or OpenCV thread)                   --> LatestFrame (newest only)
+    keyframe loop: newest frame + telemetry at its capture time --> pipeline (worker thread: prior, CNN,
+                   search, iSAM2) --> publisher.on_keyframe (gate, health)
+    publish loop (steady rate): telemetry now --> publisher.estimate --> MAVSDK mocap
+    health events --> STATUSTEXT;  everything --> SessionRecorder (MCAP, its own writer thread)
+
+A stream task that fails is logged in one line and restarted; it never takes the flight loop down.
+SIGINT/SIGTERM stop sending, cancel the tasks, flush the log and return.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import signal
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.app.perception import make_perception
+from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
+from companion.app.publisher import Estimate, EstimatePublisher
+from companion.core.frames import Pose
+from companion.core.health import HealthInputs, HealthStatus
+from companion.core.telemetry_filter import PositionSmoother
+from companion.errors import TurbineLocError
+from companion.io import log_schema as ls
+from companion.io.config import AppConfig, OutputMode
+from companion.io.frame_source import (
+    LatestFrame,
+    OpenCvFrameSource,
+    SourceKind,
+    TcpFrameSource,
+    monotonic_usec,
+)
+from companion.io.telemetry import PositionSample, TelemetryBuffer
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunStats:
+    """Counters of one run (printed at exit and logged)."""
+
+    frames: int = 0
+    keyframes: int = 0
+    estimates_sent: int = 0
+    estimates_suppressed: int = 0
+    send_errors: int = 0
+    task_restarts: dict[str, int] = field(default_factory=dict)
+    keyframe_latency_ms: list[float] = field(default_factory=list)
+
+
+async def supervise(name: str, make: Callable[[], Awaitable[None]], stats: RunStats, backoff_s: float = 0.5) -> None:
+    """Run ``make()`` until cancelled; on failure log one line and start it again after ``backoff_s``."""
+    while True:
+        try:
+            await make()
+            return
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a stream must never take the flight loop down
+            stats.task_restarts[name] = stats.task_restarts.get(name, 0) + 1
+            msg = str(exc) if isinstance(exc, TurbineLocError) else f"{type(exc).__name__}: {exc}"
+            log.error("task %s failed (%s); restarting", name, msg)
+            await asyncio.sleep(backoff_s)
+
+
+def _jsonable(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {k: _jsonable(v) for k, v in asdict(obj).items()}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "value") and hasattr(obj, "name"):
+        return obj.value
+    if isinstance(obj, float | int | str | bool) or obj is None:
+        return obj
+    return repr(obj)
+
+
+def config_metadata(config: AppConfig) -> dict[str, str]:
+    """The config as MCAP metadata: one JSON string per section."""
+    out = {"source": str(config.source)}
+    for k, v in vars(config).items():
+        if k != "source":
+            out[k] = json.dumps(_jsonable(v))
+    return out
+
+
+class CompanionApp:
+    """The wired-up app. ``run()`` returns when ``stop()`` is called (or a signal arrives)."""
+
+    def __init__(self, config: AppConfig) -> None:
+        from companion.io.mavsdk_link import MavsdkLink
+
+        self.config = config
+        self.stats = RunStats()
+        self.link = MavsdkLink(config.connection)
+        self.buffer = TelemetryBuffer()
+        self.smoother = PositionSmoother(config.smoother)
+        self.slot = LatestFrame()
+        perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
+        self.pipeline = LocalisationPipeline(
+            config.turbine, config.camera, config.mount, perception, config.search, config.graph, config.keyframes
+        )
+        self.publisher = EstimatePublisher(config.filter, config.health)
+        self.recorder = self._open_recorder()
+        self._stop = asyncio.Event()
+        self._connected = False
+        self._disconnected_at: int | None = monotonic_usec()
+        self._visible = 0.0
+        self._reinit_requested = False
+        self._path: list[np.ndarray] = []
+
+    # ---- set-up ---------------------------------------------------------------------------------
+    def _open_recorder(self):  # type: ignore[no-untyped-def]
+        if not self.config.log.enabled:
+            return None
+        from companion.io.mcap_log import SessionRecorder
+
+        path = self.config.log.path
+        if path is None:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            path = self.config.log.dir / f"session-{stamp}.mcap"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec = SessionRecorder(path, self.config.log.recorder, session={"app": "companion run"})
+        rec.add_metadata("config", config_metadata(self.config))
+        rec.add_metadata(
+            "model", {"path": str(self.config.perception.model), "mode": self.config.perception.mode.value}
+        )
+        log.info("recording session to %s", path)
+        return rec
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ---- the program ----------------------------------------------------------------------------
+    async def run(self) -> RunStats:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.stop)
+        opencv_source: OpenCvFrameSource | None = None
+        try:
+            await self.link.connect()
+            self._connected = True
+            self._disconnected_at = None
+            if self.recorder is not None:
+                sk = self.pipeline.skeleton
+                self.recorder.log_scene(ls.TOPIC_SCENE_TURBINE, monotonic_usec(), sk.points_ned_m)
+            async with asyncio.TaskGroup() as tg:
+                s = self.stats
+                tg.create_task(supervise("attitude", lambda: self._pump(self.link.attitude(), self._on_attitude), s))
+                tg.create_task(supervise("position", lambda: self._pump(self.link.position(), self._on_position), s))
+                tg.create_task(supervise("connection", lambda: self._pump(self.link.connection(), self._on_link), s))
+                tg.create_task(supervise("home", lambda: self._pump(self.link.home(), self._on_home), s))
+                st = self.config.stream
+                if st.source is SourceKind.SITL:
+                    src = TcpFrameSource(st.device, self.slot)
+                    tg.create_task(supervise("frames", src.run, s))
+                else:
+                    opencv_source = OpenCvFrameSource(st.source, st.device, self.slot, st.latency_usec)
+                    opencv_source.start()
+                tg.create_task(supervise("keyframes", self._keyframe_loop, s))
+                tg.create_task(supervise("publish", self._publish_loop, s))
+                await self._stop.wait()
+                raise _ShutdownRequestError()
+        except* _ShutdownRequestError:
+            pass
+        finally:
+            if opencv_source is not None:
+                opencv_source.stop()
+            await self.link.close()
+            if self.recorder is not None:
+                self.recorder.close()
+                st_rec = self.recorder.stats()
+                log.info("log closed: %s", st_rec)
+        return self.stats
+
+    async def _pump(self, stream: AsyncIterator[Any], handle: Callable[[Any], None]) -> None:
+        async with contextlib.aclosing(stream):  # type: ignore[type-var]
+            async for item in stream:
+                handle(item)
+
+    # ---- telemetry ------------------------------------------------------------------------------
+    def _on_attitude(self, s: Any) -> None:
+        self.buffer.add_attitude(s)
+
+    def _on_position(self, s: PositionSample) -> None:
+        p = self.smoother.update(s.time_usec, s.pos_ned_m, s.vel_ned_m_s)
+        self.buffer.add_position(PositionSample(s.time_usec, (float(p[0]), float(p[1]), float(p[2])), s.vel_ned_m_s))
+
+    def _on_link(self, c: Any) -> None:
+        self._connected = bool(c.connected)
+        self._disconnected_at = None if c.connected else c.time_usec
+        log.warning("autopilot link %s", "up" if c.connected else "lost")
+
+    def _on_home(self, h: Any) -> None:
+        log.debug("home %s", h)
+
+    # ---- keyframes ------------------------------------------------------------------------------
+    async def _keyframe_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            frame = await self.slot.wait(0.5)
+            if frame is None:
+                continue
+            self.stats.frames += 1
+            lookup = self.buffer.pose_at(frame.time_usec)
+            if lookup.T_world_body is None:
+                log.debug("frame %d: no telemetry pose (%s)", frame.seq, lookup.status.value)
+                continue
+            if self._reinit_requested:
+                self._reinit_requested = False
+                self.pipeline.reinitialise()
+            T_tel = lookup.T_world_body
+            out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
+            rec = self.recorder
+            if rec is not None:
+                rec.log_image(ls.TOPIC_CAMERA_IMAGE, frame.time_usec, frame.jpeg if frame.jpeg else frame.rgb)
+                rec.log_pose(ls.TOPIC_POSE_TELEMETRY, frame.time_usec, T_tel)
+                gt = frame.meta.get("T_world_cam")  # SITL only: the simulator's truth rides on its frames
+                if gt is not None:
+                    T_gt = Pose.from_matrix(np.asarray(gt, dtype=np.float64)) @ self.pipeline.T_body_cam.inverse()
+                    rec.log_groundtruth(frame.time_usec, T_gt)
+            if isinstance(out, FrameSkipped):
+                self._visible = out.prior_visible_fraction
+                continue
+            self._visible = self.pipeline.prior_visible_fraction(out.T_world_body)
+            now = monotonic_usec()
+            latency_ms = (now - frame.time_usec) / 1e3
+            self.stats.keyframes += 1
+            self.stats.keyframe_latency_ms.append(latency_ms)
+            verdict = self.publisher.on_keyframe(out, self._health_inputs(now))
+            await self._after_health(verdict.health)
+            if rec is not None:
+                self._log_keyframe(out, latency_ms, verdict.gate.outcome.value)
+
+    def _log_keyframe(self, out: KeyframeOutput, latency_ms: float, gate: str) -> None:
+        rec = self.recorder
+        assert rec is not None
+        t = out.time_usec
+        rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, out.heatmaps)
+        rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, out.prior)
+        c = out.correspondences
+        sx = self.config.camera.width_px / out.heatmaps.shape[2]
+        sy = self.config.camera.height_px / out.heatmaps.shape[1]
+        scale = np.array([sx, sy])
+        pred = np.concatenate([c.point_pred_uv_px, c.line_pred_uv_px]) * scale
+        meas = np.concatenate([c.point_uv_px, c.line_uv_px]) * scale
+        rec.log_annotations(
+            ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, text=f"kf {out.index}: {c.n_points}p {c.n_lines}l"
+        )
+        rec.log_pose(ls.TOPIC_POSE_OPTIMISED, t, out.T_world_body)
+        rec.log_keyframe(
+            t,
+            out.index,
+            out.T_world_body_telemetry,
+            out.T_world_body,
+            {"points": out.n_points, "lines": out.n_lines, "degenerate": int(out.degenerate)},
+            latency_ms,
+            {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms, "gate": 0.0},
+        )
+        self._path.append(out.T_world_body.t)
+        if out.index % 10 == 0:
+            rec.log_scene(ls.TOPIC_SCENE_PATH, t, path_m=np.array(self._path))
+
+    # ---- health & publishing --------------------------------------------------------------------
+    def _health_inputs(self, now: int) -> HealthInputs:
+        hb_age = (
+            0.0
+            if self._connected
+            else (math.inf if self._disconnected_at is None else 3.0 + (now - self._disconnected_at) / 1e6)
+        )
+        latest = self.buffer.latest_time_usec()
+        tel_age = math.inf if latest is None else max(0.0, (now - latest) / 1e6)
+        return HealthInputs(now, hb_age, tel_age, self._visible)
+
+    async def _after_health(self, status: HealthStatus) -> None:
+        for ev in status.events:
+            log.warning("health: %s -> %s (%s)", ev.previous.name, ev.state.name, ev.reason)
+            if self.recorder is not None:
+                self.recorder.log_health(ev.time_usec, ev.state, status.quality_percent, ev.reason)
+            if self.config.output.status_text:
+                from companion.io.mavsdk_link import StatusSeverity
+
+                try:
+                    await self.link.send_status_text(StatusSeverity(int(ev.severity)), ev.text)
+                except TurbineLocError as exc:
+                    log.warning("status text not sent: %s", exc)
+        if status.reinitialise:
+            self._reinit_requested = True
+
+    async def _publish_loop(self) -> None:
+        period = 1.0 / self.config.output.rate_hz
+        next_t = time.monotonic()
+        while True:
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            else:
+                next_t = time.monotonic()  # fell behind: do not burst
+            now = monotonic_usec()
+            status = self.publisher.tick(self._health_inputs(now))
+            await self._after_health(status)
+            lookup = self.buffer.pose_at(now)
+            if lookup.T_world_body is None:
+                continue
+            if self.recorder is not None:
+                self.recorder.log_pose(ls.TOPIC_POSE_TELEMETRY, now, lookup.T_world_body)
+            est = self.publisher.estimate(now, lookup.T_world_body)
+            if est is None:
+                self.stats.estimates_suppressed += 1
+                continue
+            await self._send(est)
+
+    async def _send(self, est: Estimate) -> None:
+        out = self.config.output
+        cov21 = est.covariance_urt21()
+        try:
+            if out.mode is OutputMode.VISION_POSITION_ESTIMATE:
+                await self.link.send_vision_position_estimate(
+                    est.time_usec, est.T_world_body.t, est.rpy_rad, cov21, est.reset_counter
+                )
+            else:
+                from companion.io.mavsdk_link import OdometryFrame as LinkFrame
+
+                await self.link.send_odometry(
+                    est.time_usec,
+                    est.T_world_body.t,
+                    est.T_world_body.q_wxyz,
+                    frame=LinkFrame[out.odometry_frame.name],
+                    pose_covariance=cov21,
+                    reset_counter=est.reset_counter,
+                    quality_percent=max(1, est.quality_percent),
+                )
+        except TurbineLocError as exc:
+            self.stats.send_errors += 1
+            log.warning("estimate not sent: %s", exc)
+            return
+        self.stats.estimates_sent += 1
+        if self.recorder is not None:
+            self.recorder.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
+            self.recorder.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, cov21, est.reset_counter)
+
+
+class _ShutdownRequestError(Exception):
+    """Raised inside the task group to cancel every task on stop."""
+
+
+def run_companion(config: AppConfig) -> RunStats:
+    """Run the app until SIGINT/SIGTERM; returns the run's counters."""
+
+    async def main() -> RunStats:
+        app = CompanionApp(config)
+        return await app.run()
+
+    return asyncio.run(main())

@@ -1,0 +1,46 @@
+"""Fly a simulated inspection: mock PX4 + synthetic camera + `companion run`, scored against ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sitl.fly import SHIPPED_MODEL
+
+    parser.add_argument(
+        "--scenario", default="onshore_default", help="scenario name or TOML file (default %(default)s)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs/fly"), help="output folder (default %(default)s)")
+    parser.add_argument("--offline", action="store_true", help="in-process on simulated time (deterministic, fast)")
+    parser.add_argument(
+        "--perception",
+        choices=["cnn", "oracle"],
+        default="cnn",
+        help="cnn: the shipped model (default); oracle: ground-truth heatmaps (debugging only)",
+    )
+    parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="CNN checkpoint (default: shipped)")
+    parser.add_argument("--duration", type=float, help="fly only the first SECONDS of the scenario")
+    parser.add_argument("--no-record", action="store_true", help="do not write the session MCAP log")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sitl.fly import FlyOptions, fly, format_table
+
+    report = fly(
+        FlyOptions(
+            scenario=args.scenario,
+            out_dir=args.out,
+            offline=args.offline,
+            perception=args.perception,
+            model=args.model,
+            duration_s=args.duration,
+            record=not args.no_record,
+        )
+    )
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    print(f"report: {args.out / 'report.json'}")
+    return 0

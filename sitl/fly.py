@@ -1,0 +1,288 @@
+"""``sitl fly``: a simulated inspection flight with the real companion app, scored against ground truth.
+
+Live (default): the mock PX4 (pymavlink, real MAVLink 2 on loopback UDP) and the simulated camera (TCP frame
+stream) run here; ``companion run --config`` runs as a separate process, exactly as on a drone, talking
+MAVLink through MAVSDK. The flight starts once the companion is connected and flies in real time.
+Offline (``--offline``): the same pipeline in-process on simulated time (:mod:`sitl.offline`).
+
+Writes ``OUT/report.json`` (APE of telemetry and estimate, vision messages, publish rate, keyframes, keyframe
+latency), ``groundtruth.tum``, ``telemetry.tum``, ``estimate.tum``, ``flight.png`` and, live, the session MCAP
+log, the generated companion config and the companion's output.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.core.frames import Pose
+from companion.errors import LinkError, TurbineLocError
+from companion.io.frame_source import monotonic_usec
+from companion.io.tum import make_trajectory, write_tum
+from sitl.companion_config import write_companion_config
+from sitl.offline import FlightRecord, PosedSample, run_offline
+from sitl.scenario import Scenario, load_scenario
+from sitl.scoring import check_goals, plot_flight, score
+
+log = logging.getLogger(__name__)
+
+#: Where the shipped model lives (a fresh clone has it; nothing downloads weights).
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "skeleton_cnn_v1.pt"
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    """``perception``: cnn (shipped model, default) or oracle (ground-truth heatmaps, for debugging only)."""
+
+    scenario: str = "onshore_default"
+    out_dir: Path = Path("runs/fly")
+    offline: bool = False
+    perception: str = "cnn"
+    model: Path = SHIPPED_MODEL
+    duration_s: float | None = None
+    record: bool = True
+    startup_timeout_s: float = 90.0
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def publish_rate_hz(arrivals_usec: list[int], gap_usec: int = 500_000) -> float | None:
+    """Messages per second while sending: time covered by inter-arrival intervals shorter than ``gap_usec``."""
+    if len(arrivals_usec) < 2:
+        return None
+    d = np.diff(np.sort(np.asarray(arrivals_usec, dtype=np.int64)))
+    ok = d < gap_usec
+    span = float(d[ok].sum()) / 1e6
+    return None if span <= 0 else float(ok.sum()) / span
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None}
+    return {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99))}
+
+
+def write_outputs(
+    scenario: Scenario, rec: FlightRecord, out_dir: Path, configured_rate_hz: float, extra: dict[str, Any]
+) -> dict[str, Any]:
+    """Score, write report.json + TUM files + plot, and return the report."""
+
+    def traj(name: str, samples: list[PosedSample]):  # type: ignore[no-untyped-def]
+        return make_trajectory(name, [s.t_usec for s in samples], [s.T_world_body for s in samples])
+
+    gt, tel, est = (
+        traj("groundtruth", rec.groundtruth),
+        traj("telemetry", rec.telemetry),
+        traj("estimate", rec.estimates),
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for t in (gt, tel, est):
+        write_tum(out_dir / f"{t.name}.tum", t)
+    flight = scenario.trajectory()
+    sc = score(flight, tel, est)
+    rate = publish_rate_hz([s.t_usec for s in rec.estimates])
+    lat = _percentiles(rec.keyframe_latency_ms)
+    goals = check_goals(scenario.goals, sc, rate, configured_rate_hz, lat["p99"])
+    gaps = [(g.start_s, g.end_s) for g in scenario.view_gaps]
+    plot_flight(out_dir / "flight.png", flight, tel, est, title=f"{scenario.name}", gaps_s=gaps)
+    report: dict[str, Any] = {
+        "scenario": scenario.name,
+        **sc.to_report(),
+        "vision_messages_received": len(rec.estimates),
+        "publish_rate_hz": rate,
+        "configured_rate_hz": configured_rate_hz,
+        "keyframes": rec.keyframes,
+        "frames": rec.frames,
+        "keyframe_latency_ms": lat,
+        "reset_counter_max": max(rec.reset_counters) if rec.reset_counters else 0,
+        "health_events": rec.health_events,
+        "goals": [{"name": g.name, "value": g.value, "limit": g.limit, "ok": g.passed} for g in goals],
+        "goals_met": all(g.passed for g in goals),
+        "wall_s": rec.wall_s,
+        **extra,
+    }
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def format_table(report: dict[str, Any]) -> str:
+    def f(v: Any, spec: str = ".3f") -> str:
+        return "n/a" if v is None else format(v, spec)
+
+    t, r = report["ape_translation_rmse_m"], report["ape_rotation_rmse_deg"]
+    lines = [
+        f"scenario {report['scenario']} ({report.get('mode', '')}, perception {report.get('perception', '')})",
+        f"{'':28s}{'telemetry':>12s}{'estimate':>12s}",
+        f"{'APE translation RMSE [m]':28s}{f(t['telemetry']):>12s}{f(t['estimate']):>12s}",
+        f"{'APE rotation RMSE [deg]':28s}{f(r['telemetry']):>12s}{f(r['estimate']):>12s}",
+        f"vision messages received {report['vision_messages_received']}, publish rate "
+        f"{f(report['publish_rate_hz'], '.1f')} Hz (configured {report['configured_rate_hz']:.0f}), "
+        f"keyframes {report['keyframes']}, keyframe latency p50/p99 "
+        f"{f(report['keyframe_latency_ms']['p50'], '.0f')}/{f(report['keyframe_latency_ms']['p99'], '.0f')} ms",
+    ]
+    for g in report["goals"]:
+        lines.append(f"  goal {g['name']:30s} {f(g['value'])} vs {g['limit']}: {'ok' if g['ok'] else 'MISSED'}")
+    return "\n".join(lines)
+
+
+# ---- offline --------------------------------------------------------------------------------------
+def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
+    from companion.io.config import load_config
+
+    cfg_path = write_companion_config(
+        opts.out_dir / "companion.toml",
+        scenario,
+        mavlink_url="udpin://127.0.0.1:14540",
+        camera_url="tcp://127.0.0.1:5600",
+        perception_mode=opts.perception,
+        model=opts.model.resolve(),
+        log_path=None,
+    )
+    config = load_config(cfg_path)
+    rec, _ = run_offline(scenario, config, opts.duration_s)
+    return write_outputs(
+        scenario, rec, opts.out_dir, config.output.rate_hz, {"mode": "offline", "perception": opts.perception}
+    )
+
+
+# ---- live -----------------------------------------------------------------------------------------
+def fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
+    return asyncio.run(_fly_live(scenario, opts))
+
+
+async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
+    from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig
+    from sitl.mock_autopilot import VehicleState as MockState
+    from sitl.sim_camera import CameraServer, SimCamera
+
+    out = opts.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    traj = scenario.trajectory()
+    errors = scenario.error_model()
+    duration_usec = (
+        traj.duration_usec if opts.duration_s is None else min(traj.duration_usec, int(opts.duration_s * 1e6))
+    )
+    t0: list[int | None] = [None]
+
+    def flight_usec() -> int:
+        return 0 if t0[0] is None else max(0, min(duration_usec, monotonic_usec() - t0[0]))
+
+    def state_fn(_now_usec: int) -> MockState:
+        s = errors.corrupt(traj.state_at(flight_usec()))
+        return MockState(s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.ang_vel_frd_rad_s, s.accel_frd_m_s2, True, True)
+
+    mav_port = _free_port(socket.SOCK_DGRAM)
+    cam_port = _free_port(socket.SOCK_STREAM)
+    session = out / "session.mcap"
+    stats_path = out / "companion_stats.json"
+    cfg_path = write_companion_config(
+        out / "companion.toml",
+        scenario,
+        mavlink_url=f"udpin://127.0.0.1:{mav_port}",
+        camera_url=f"tcp://127.0.0.1:{cam_port}",
+        perception_mode=opts.perception,
+        model=opts.model.resolve(),
+        log_path=session.resolve() if opts.record else None,
+    )
+    camera = SimCamera(scenario)
+    server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
+    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port))
+    companion_log = (out / "companion.log").open("w")
+    cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
+    t_wall = time.perf_counter()
+    autopilot.start()
+    proc = subprocess.Popen(
+        cmd, stdout=companion_log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )
+    try:
+        # Wait for the companion's MAVSDK to connect before the clock starts.
+        deadline = time.monotonic() + opts.startup_timeout_s
+        while not autopilot.companions():
+            if proc.poll() is not None:
+                raise LinkError(f"companion exited during start-up (rc {proc.returncode}); see {out / 'companion.log'}")
+            if time.monotonic() > deadline:
+                raise LinkError(
+                    f"companion did not connect within {opts.startup_timeout_s:.0f} s; see {out / 'companion.log'}"
+                )
+            await asyncio.sleep(0.1)
+        # The camera's stamps are host-monotonic: frames are stamped t0 + flight time.
+        server.t0 = monotonic_usec() + 1_000_000
+        await server.start()
+        await asyncio.sleep(1.0)
+        t0[0] = server.t0
+        log.info("flight started (%.0f s)", duration_usec / 1e6)
+        while flight_usec() < duration_usec:
+            if proc.poll() is not None:
+                raise LinkError(f"companion exited mid-flight (rc {proc.returncode}); see {out / 'companion.log'}")
+            await asyncio.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                await asyncio.get_running_loop().run_in_executor(None, proc.wait, 30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        await server.stop()
+        autopilot.stop()
+        companion_log.close()
+    assert t0[0] is not None
+    start = t0[0]
+    rec = FlightRecord(wall_s=time.perf_counter() - t_wall)
+    for e in autopilot.estimates():
+        t = e.arrival_time_usec - start
+        if 0 <= t <= duration_usec:
+            rec.estimates.append(PosedSample(t, Pose.from_quat_wxyz(e.q_wxyz, e.pos_m)))
+            rec.reset_counters.append(e.reset_counter)
+    tick = 1_000_000 // 30
+    for t in range(0, duration_usec + 1, tick):
+        rec.groundtruth.append(PosedSample(t, traj.pose_at(t)))
+        rec.telemetry.append(PosedSample(t, errors.corrupt(traj.state_at(t)).T_world_body))
+    stats: dict[str, Any] = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    rec.keyframes = int(stats.get("keyframes", 0))
+    rec.frames = int(stats.get("frames", 0))
+    rec.keyframe_latency_ms = [float(x) for x in stats.get("keyframe_latency_ms", [])]
+    rec.health_events = [f"{s.text}" for s in autopilot.status_texts()]
+    extra = {
+        "mode": "live",
+        "perception": opts.perception,
+        "camera_frames_sent": server.sent,
+        "camera_frames_skipped": server.skipped,
+        "render_ms_p50": float(np.median(server.render_ms)) if server.render_ms else None,
+        "session_log": str(session) if opts.record else None,
+        "companion_exit_code": proc.returncode,
+        "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),
+    }
+    return write_outputs(scenario, rec, out, 30.0, extra)
+
+
+def fly(opts: FlyOptions) -> dict[str, Any]:
+    """Fly ``opts.scenario``; returns the report (also written to ``opts.out_dir/report.json``)."""
+    scenario = load_scenario(opts.scenario)
+    if opts.perception == "cnn" and not opts.model.is_file():
+        raise TurbineLocError(f"{opts.model}: shipped model not found (train one with `companion train`)")
+    return fly_offline(scenario, opts) if opts.offline else fly_live(scenario, opts)
+
+
+def improvement(report: dict[str, Any]) -> float:
+    t = report["ape_translation_rmse_m"]
+    if t["estimate"] in (None, 0) or t["telemetry"] is None:
+        return math.nan
+    return float(t["telemetry"] / t["estimate"])
