@@ -60,9 +60,11 @@ class SearchConfig:
     line_search_length_px: float = 30.0  # a^L, total length of the perpendicular search
     line_samples: int = 31  # k^L
     line_threshold: float = 0.3  # lambda^L
-    s_tower: int = 10
-    s_hub: int = 2
-    s_blade: int = 8
+    #: Samples per line (s^t, s^h, s^b): dense enough that a close partial view (15 m from a 78 m tower)
+    #: still holds several samples of each visible line.
+    s_tower: int = 30
+    s_hub: int = 3
+    s_blade: int = 20
     subpixel: bool = True
     min_depth_m: float = 0.5
     #: Reject maxima on the rim of the search region that are slopes of a peak outside it.

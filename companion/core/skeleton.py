@@ -155,7 +155,7 @@ class TurbineModel:
         side = np.cross(up, a)
         return up, side
 
-    def skeleton(self, s_tower: int = 10, s_hub: int = 2, s_blade: int = 8) -> Skeleton:
+    def skeleton(self, s_tower: int = 30, s_hub: int = 3, s_blade: int = 20) -> Skeleton:
         """The 6 points, 5 lines and the points sampled along each line (s^t, s^h, s^b per line)."""
         base = np.asarray(self.base_ned_m, dtype=np.float64)
         top = base + np.array([0.0, 0.0, -self.tower_height_m])
@@ -179,9 +179,9 @@ class Skeleton:
     """
 
     points_ned_m: FloatArray
-    s_tower: int = 10
-    s_hub: int = 2
-    s_blade: int = 8
+    s_tower: int = 30
+    s_hub: int = 3
+    s_blade: int = 20
 
     def __post_init__(self) -> None:
         p = np.asarray(self.points_ned_m, dtype=np.float64)

@@ -13,7 +13,8 @@ from companion.core.skeleton import LINES, Skeleton, TurbineModel
 from companion.errors import ValidationError
 
 CAM = CameraIntrinsics.from_fov(320, 240, 70.0)
-SKELETON = TurbineModel(nacelle_yaw_deg=180.0, rotor_phase_deg=20.0).skeleton()
+_CFG = SearchConfig()
+SKELETON = TurbineModel(nacelle_yaw_deg=180.0, rotor_phase_deg=20.0).skeleton(_CFG.s_tower, _CFG.s_hub, _CFG.s_blade)
 _T0 = look_at([-170.0, 20.0, -60.0], [0.0, 0.0, -55.0])
 T_TRUE = Pose(_T0.R @ so3_exp([0.0, 0.0, np.radians(8.0)]), _T0.t)  # rolled: no axis-aligned lines
 # A GPS/IMU-like error: about 1 m and 1 deg, moving the projections by several pixels.
@@ -248,7 +249,7 @@ def test_empty_and_config_validation():
 def test_line_with_one_end_behind_the_camera():
     # Close view: the tower starts behind the camera; only its near-plane-clipped part is visible.
     pts = np.array([[-3.0, 4.0, -6.0], [2.0, -1.0, 30.0], [0, 0, -10], [0, 0, -10], [0, 0, -10], [0, 0, -10]])
-    sk = Skeleton(pts)
+    sk = Skeleton(pts, _CFG.s_tower, _CFG.s_hub, _CFG.s_blade)
     proj = project_skeleton(CAM, Pose.identity(), sk)
     poly = proj.lines_uv_px[0]
     assert poly is not None and not proj.points_in_image[0]
