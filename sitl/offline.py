@@ -82,7 +82,7 @@ def run_offline(
     while t <= end_usec:
         _, tel = telemetry(t)
         f = camera.frame_at(t)
-        frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist()})
+        frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
         rec.frames += 1
         t0 = time.perf_counter()
         out = pipeline.process(frame, tel)

@@ -96,6 +96,8 @@ class OraclePerception:
         return self.cam.width_px, self.cam.height_px
 
     def heatmaps(self, frame: Frame, prior: np.ndarray) -> np.ndarray:
+        if frame.meta.get("blank"):  # the simulator showed fog: there is nothing to see
+            return np.zeros((7, self.cam.height_px, self.cam.width_px), np.float32)
         M = frame.meta.get("T_world_cam")
         if M is None:
             raise LinkError(f"frame {frame.seq}: oracle perception needs the SITL ground truth (meta.T_world_cam)")

@@ -47,6 +47,9 @@ class KeyframePolicy:
     saturated_fraction_max: float = 0.6
     #: Variance of the Laplacian below which the image is blurred.
     min_sharpness: float = 2.0
+    #: Standard deviation of the grey levels below which the image shows nothing (fog, lens cap, glare);
+    #: sensor noise alone passes the sharpness test, so this catches featureless frames.
+    min_contrast: float = 4.0
 
     def __post_init__(self) -> None:
         vals = [
@@ -59,6 +62,7 @@ class KeyframePolicy:
             self.saturated_level,
             self.saturated_fraction_max,
             self.min_sharpness,
+            self.min_contrast,
         ]
         require_finite("keyframe policy", vals)
         if min(vals) < 0.0:
@@ -73,11 +77,13 @@ class KeyframePolicy:
 
 @dataclass(frozen=True)
 class ImageQuality:
-    """Grey-level statistics of one frame: mean (0..255), saturated fraction (0..1), variance of Laplacian."""
+    """Grey-level statistics of one frame: mean and standard deviation (0..255), saturated fraction (0..1),
+    variance of the Laplacian."""
 
     mean: float
     saturated_fraction: float
     sharpness: float
+    contrast: float = float("inf")
 
 
 class KeyframeReason(Enum):
@@ -93,6 +99,7 @@ class KeyframeReason(Enum):
     IMAGE_BLACK = "image_black"
     IMAGE_SATURATED = "image_saturated"
     IMAGE_BLURRED = "image_blurred"
+    IMAGE_FEATURELESS = "image_featureless"
 
 
 @dataclass(frozen=True)
@@ -119,6 +126,7 @@ def image_quality(gray: np.ndarray, saturated_level: float = 250.0) -> ImageQual
         mean=float(f.mean()),
         saturated_fraction=float(np.count_nonzero(f >= saturated_level)) / f.size,
         sharpness=float(lap.var()),
+        contrast=float(f.std()),
     )
 
 
@@ -130,6 +138,8 @@ def image_problem(q: ImageQuality, policy: KeyframePolicy) -> KeyframeReason | N
         return KeyframeReason.IMAGE_SATURATED
     if q.sharpness < policy.min_sharpness:
         return KeyframeReason.IMAGE_BLURRED
+    if q.contrast < policy.min_contrast:
+        return KeyframeReason.IMAGE_FEATURELESS
     return None
 
 

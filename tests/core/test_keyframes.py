@@ -109,3 +109,11 @@ def test_time_backwards_and_policy_validation():
         KeyframePolicy(min_interval_s=2.0, max_interval_s=1.0)
     with pytest.raises(ValidationError):
         KeyframePolicy(min_distance_m=-1.0)
+
+
+def test_featureless_fog_frame_is_unusable_even_with_sensor_noise():
+    rng = np.random.default_rng(0)
+    fog = np.clip(205 + rng.integers(-3, 4, (240, 320)), 0, 255).astype(np.uint8)
+    q = image_quality(fog)
+    assert q.sharpness > KeyframePolicy().min_sharpness  # noise alone passes the blur test
+    assert image_problem(q, KeyframePolicy()) is KeyframeReason.IMAGE_FEATURELESS

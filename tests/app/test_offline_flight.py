@@ -1,0 +1,84 @@
+"""The companion pipeline flown offline through a short SITL scenario (real renderer, graph, filter, health)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.io.config import load_config
+from sitl.companion_config import write_companion_config
+from sitl.offline import FlightRecord, run_offline
+from sitl.scenario import load_scenario
+
+SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
+
+
+def _fly(tmp: Path, duration_s: float, mode: str = "oracle") -> FlightRecord:
+    sc = load_scenario(SCENARIO)
+    cfg = load_config(
+        write_companion_config(
+            tmp / "c.toml",
+            sc,
+            mavlink_url="udpin://127.0.0.1:14540",
+            camera_url="tcp://127.0.0.1:5600",
+            perception_mode=mode,
+        )
+    )
+    rec, _ = run_offline(sc, cfg, duration_s)
+    return rec
+
+
+def _errors(rec: FlightRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    gt = {s.t_usec: s.T_world_body for s in rec.groundtruth}
+    tel = np.array([np.linalg.norm(s.T_world_body.t - gt[s.t_usec].t) for s in rec.telemetry])
+    est = np.array([np.linalg.norm(s.T_world_body.t - gt[s.t_usec].t) for s in rec.estimates])
+    t_est = np.array([s.t_usec for s in rec.estimates])
+    return tel, est, t_est
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> FlightRecord:
+    return _fly(tmp_path_factory.mktemp("fly"), 25.0)
+
+
+@pytest.mark.slow
+def test_estimate_error_far_below_telemetry(flight: FlightRecord):
+    tel, est, _ = _errors(flight)
+    rmse_tel, rmse_est = np.sqrt(np.mean(tel**2)), np.sqrt(np.mean(est**2))
+    assert rmse_est < 0.3
+    assert rmse_est < rmse_tel / 3.0
+    assert flight.keyframes > 30
+
+
+@pytest.mark.slow
+def test_publishes_at_the_configured_rate_while_tracking(flight: FlightRecord):
+    t = np.array([s.t_usec for s in flight.estimates])
+    d = np.diff(t)
+    assert np.median(d) == pytest.approx(1e6 / 30, rel=0.02)
+
+
+@pytest.mark.slow
+def test_turbine_lost_stops_sending_then_reinitialises(flight: FlightRecord):
+    """Scenario: the camera sees fog from 9 s to 15 s. Sending must stop once tracking is lost and resume
+    after re-acquisition with reset_counter + 1."""
+    events = " | ".join(flight.health_events)
+    assert "-> LOST" in events and "LOST -> TRACKING" in events
+    t_lost = next(float(e.split("s")[0]) for e in flight.health_events if "-> LOST" in e)
+    t_back = next(float(e.split("s")[0]) for e in flight.health_events if "LOST -> TRACKING" in e)
+    assert 9.0 < t_lost < 15.0 < t_back < 20.0
+    times = np.array([s.t_usec for s in flight.estimates]) / 1e6
+    resets = np.array(flight.reset_counters)
+    assert not np.any((times > t_lost + 0.05) & (times < t_back - 0.05))  # nothing stale sent while lost
+    assert set(resets[times < t_lost].tolist()) == {0}
+    assert set(resets[times > t_back + 0.1].tolist()) == {1}
+
+
+@pytest.mark.slow
+def test_offline_runs_are_deterministic(tmp_path: Path):
+    a, b = _fly(tmp_path / "a", 6.0), _fly(tmp_path / "b", 6.0)
+    assert len(a.estimates) == len(b.estimates) > 0
+    for x, y in zip(a.estimates, b.estimates, strict=True):
+        assert x.t_usec == y.t_usec
+        assert np.array_equal(x.T_world_body.t, y.T_world_body.t)
