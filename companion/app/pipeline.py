@@ -28,6 +28,7 @@ from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_hea
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
 from companion.core.skeleton import TurbineModel
+from companion.errors import ValidationError
 from companion.io.frame_source import Frame
 
 from .perception import Perception
@@ -131,7 +132,23 @@ class LocalisationPipeline:
 
     # ---- per frame --------------------------------------------------------------------------------
     def process(self, frame: Frame, T_world_body_telemetry: Pose) -> KeyframeOutput | FrameSkipped:
+        """Run one frame through the pipeline.
+
+        Raises:
+            ValidationError: the frame's size differs from the calibrated camera's (a wrong size would give
+                wrong poses silently), or it is not RGB uint8.
+        """
         t_start = time.perf_counter()
+        h_img, w_img = frame.rgb.shape[:2]
+        if (
+            (w_img, h_img) != (self.cam.width_px, self.cam.height_px)
+            or frame.rgb.ndim != 3
+            or frame.rgb.dtype != np.uint8
+        ):
+            raise ValidationError(
+                f"frame {frame.seq}: {w_img}x{h_img} {frame.rgb.dtype} image, but the camera calibration is "
+                f"{self.cam.width_px}x{self.cam.height_px} RGB uint8 (check camera.stream and the calibration file)"
+            )
         T_pred = self.predict(T_world_body_telemetry)
         proj = project_skeleton(self.cam_hm, T_pred @ self.T_body_cam, self.skeleton)
         visible = proj.visible_fraction()

@@ -35,7 +35,7 @@ from companion.app.publisher import Estimate, EstimatePublisher
 from companion.core.frames import Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
-from companion.errors import TurbineLocError
+from companion.errors import TurbineLocError, ValidationError
 from companion.io import log_schema as ls
 from companion.io.config import AppConfig, OutputMode
 from companion.io.frame_source import (
@@ -55,6 +55,7 @@ class RunStats:
     """Counters of one run (printed at exit and logged)."""
 
     frames: int = 0
+    frames_rejected: int = 0
     keyframes: int = 0
     estimates_sent: int = 0
     estimates_suppressed: int = 0
@@ -175,7 +176,13 @@ class CompanionApp:
                     src = TcpFrameSource(st.device, self.slot)
                     tg.create_task(supervise("frames", src.run, s))
                 else:
-                    opencv_source = OpenCvFrameSource(st.source, st.device, self.slot, st.latency_usec)
+                    opencv_source = OpenCvFrameSource(
+                        st.source,
+                        st.device,
+                        self.slot,
+                        st.latency_usec,
+                        (self.config.camera.width_px, self.config.camera.height_px),
+                    )
                     opencv_source.start()
                 tg.create_task(supervise("keyframes", self._keyframe_loop, s))
                 tg.create_task(supervise("publish", self._publish_loop, s))
@@ -230,7 +237,13 @@ class CompanionApp:
                 self._reinit_requested = False
                 self.pipeline.reinitialise()
             T_tel = lookup.T_world_body
-            out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
+            try:
+                out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
+            except ValidationError as exc:  # a bad frame is skipped, never turned into a pose
+                self.stats.frames_rejected += 1
+                if self.stats.frames_rejected == 1 or self.stats.frames_rejected % 100 == 0:
+                    log.error("frame rejected (%d so far): %s", self.stats.frames_rejected, exc)
+                continue
             rec = self.recorder
             if rec is not None:
                 rec.log_image(ls.TOPIC_CAMERA_IMAGE, frame.time_usec, frame.jpeg if frame.jpeg else frame.rgb)

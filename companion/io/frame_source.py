@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
 import struct
 import threading
 import time
@@ -191,8 +192,16 @@ class OpenCvFrameSource:
     ``CAP_PROP_POS_MSEC``.
     """
 
-    def __init__(self, kind: SourceKind, device: str, slot: LatestFrame, latency_usec: int = 0) -> None:
+    def __init__(
+        self,
+        kind: SourceKind,
+        device: str,
+        slot: LatestFrame,
+        latency_usec: int = 0,
+        size_px: tuple[int, int] | None = None,
+    ) -> None:
         self.kind, self.device, self.slot, self.latency_usec = kind, device, slot, latency_usec
+        self.size_px = size_px
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.cap = self._open()
@@ -206,7 +215,15 @@ class OpenCvFrameSource:
         else:
             cap = cv2.VideoCapture(self.device)
         if not cap.isOpened():
-            raise ConfigError(f"camera.device: cannot open {self.kind.value} source {self.device!r}")
+            hint = ""
+            if self.kind is SourceKind.GSTREAMER and re.search(r"GStreamer:\s+NO", cv2.getBuildInformation()):
+                hint = " (this OpenCV build has no GStreamer support; use a V4L2 device or an OpenCV built with it)"
+            raise ConfigError(f"camera.device: cannot open {self.kind.value} source {self.device!r}{hint}")
+        if self.size_px is not None and self.kind is not SourceKind.FILE:
+            # Ask for the calibrated size; drivers often open at 640x480 otherwise (the pipeline refuses
+            # frames whose size differs from the calibration).
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size_px[0])
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size_px[1])
         return cap
 
     def start(self) -> None:

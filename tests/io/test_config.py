@@ -1,0 +1,77 @@
+"""The app config: the SITL-generated file loads; bad values stop start-up with one line naming the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from companion.app.perception import PerceptionMode
+from companion.errors import ConfigError
+from companion.io.config import OutputMode, load_config
+from companion.io.frame_source import SourceKind
+
+GOOD = """
+[connection]
+url = "udpin://0.0.0.0:14540"
+[camera]
+width_px = 640
+height_px = 480
+hfov_deg = 90.0
+[camera.stream]
+source = "sitl"
+device = "tcp://127.0.0.1:5600"
+[camera.mount]
+pitch_deg = 15.0
+[turbine]
+file = "onshore"
+[output]
+rate_hz = 40.0
+[search]
+point_radius_px = 15.0
+[graph]
+line_residual = "point_to_line"
+"""
+
+
+def _write(tmp: Path, text: str) -> Path:
+    p = tmp / "companion.toml"
+    p.write_text(text)
+    return p
+
+
+def test_good_config(tmp_path: Path):
+    cfg = load_config(_write(tmp_path, GOOD))
+    assert cfg.stream.source is SourceKind.SITL
+    assert cfg.output.rate_hz == 40.0 and cfg.output.mode is OutputMode.VISION_POSITION_ESTIMATE
+    assert cfg.mount.pitch_deg == 15.0
+    assert cfg.turbine.tower_height_m == 78.0
+    assert cfg.search.point_radius_px == 15.0 and cfg.search.s_tower == 30  # default kept
+    assert cfg.graph.line_residual.value == "point_to_line"
+    assert cfg.perception.mode is PerceptionMode.CNN  # the default is never the oracle
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (("rate_hz = 40.0", "rate_hz = 400.0"), r"\[output\].*rate_hz"),
+        (("rate_hz = 40.0", "rate_hz = 'fast'"), "output.rate_hz: expected"),
+        (("point_radius_px = 15.0", "point_radius_px = 15.0\ntypo_key = 1"), "search.typo_key: unknown key"),
+        (('source = "sitl"', 'source = "webcam"'), "camera.stream.source: must be one of"),
+        (('line_residual = "point_to_line"', 'line_residual = "diagonal"'), "graph.line_residual"),
+        (("pitch_deg = 15.0", "pitch_deg = 120.0"), "camera.mount.pitch_deg"),
+        (('file = "onshore"', 'file = "missing.toml"'), "missing.toml: file not found"),
+        (("[output]", "[outptu]"), "outptu: unknown section"),
+        (('url = "udpin://0.0.0.0:14540"', 'url = "bluetooth://x"'), "url"),
+    ],
+)
+def test_bad_values_name_file_and_key(tmp_path: Path, change: tuple[str, str], match: str):
+    p = _write(tmp_path, GOOD.replace(*change))
+    with pytest.raises(ConfigError, match=match) as ei:
+        load_config(p)
+    assert "\n" not in str(ei.value)
+
+
+def test_missing_required_section(tmp_path: Path):
+    with pytest.raises(ConfigError, match="camera: missing table"):
+        load_config(_write(tmp_path, "[turbine]\nfile = 'onshore'\n"))
