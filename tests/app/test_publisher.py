@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from companion.app.pipeline import KeyframeOutput, KeyframeTimings
 from companion.app.publisher import EstimatePublisher, correction_from_keyframe
 from companion.core.correction_filter import CorrectionFilterConfig, pose_from_xi
