@@ -1,0 +1,29 @@
+"""Inspection report of a session log: HTML page with path, errors, health, latency, detections."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = __doc__.splitlines()[0] if __doc__ else ""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", type=Path, help="session log (.mcap)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                        help="write report.html, summary.json and the figures into DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.reporting import write_report
+
+    r = write_report(args.log, args.out)
+    s = r.summary
+    print(f"{r.html} ({len(r.figures)} figures), {r.summary_json}")
+    err = s.get("error_vs_groundtruth")
+    if err:
+        pub = err["published"]
+        if pub.get("position_rmse_m") is not None:
+            print(f"published error vs ground truth: RMSE {pub['position_rmse_m']:.3f} m over {pub['n']} estimates")
+    print(f"{s['keyframes']} keyframes, {s['published_estimates']} estimates, duration {s['duration_s']:.1f} s")
+    return 0
