@@ -156,7 +156,9 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         self.seed = int(seed)
         self.augment = augment or AugmentConfig()
         self.epoch = 0
-        self._cache: dict[int, NDArray[np.uint8]] | None = {} if cache_images else None
+        self._cache: dict[str, NDArray[np.uint8]] | None = {} if cache_images else None
+        #: decoded synthetic frames kept (real photos, few but large to decode, are always kept)
+        self.cache_limit = 2000
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -165,11 +167,15 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         return len(self.specs)
 
     def _image(self, index: int) -> NDArray[np.uint8]:
-        if self._cache is not None and index in self._cache:
-            return self._cache[index]
-        img = resize_rgb(read_rgb(self.specs[index].item.file_path), self.W, self.H)
-        if self._cache is not None:
-            self._cache[index] = img
+        path = self.specs[index].item.file_path
+        key = str(path)
+        if self._cache is not None and key in self._cache:
+            return self._cache[key]
+        img = resize_rgb(read_rgb(path), self.W, self.H)
+        if self._cache is not None and (
+            self.specs[index].augment_strength != 1.0 or len(self._cache) < self.cache_limit
+        ):
+            self._cache[key] = img
         return img
 
     def sample_arrays(

@@ -291,7 +291,7 @@ def save_figure(rows: list[dict[str, NDArray[np.float32]]], model_keys: list[str
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from companion.core.heatmaps import projected_from_landmarks, render_heatmaps
@@ -48,3 +49,15 @@ def test_evaluate_to_dir_writes_json_and_figure(tiny_dataset: Path, tmp_path: Pa
     assert "prior_mse_improvement" in s and "pck@3" in s["no_prior"]["landmarks"]["all"]
     assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["sets"]
     assert (tmp_path / "ev" / f"fig_{tiny_dataset.name}.png").stat().st_size > 1000
+
+
+def test_cli_evaluate(tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from companion.cli.main import main
+
+    cfg = SkeletonCNNConfig(widths=(8, 12, 16), depths=(1, 1, 1), input_width_px=64, input_height_px=48)
+    p = tmp_path / "m.pt"
+    save_checkpoint(p, SkeletonCNN(cfg), cfg, {})
+    assert main(["evaluate-cnn", "--model", str(p), "--data", str(tiny_dataset), "--out", str(tmp_path / "e")]) == 0
+    assert "with_prior MSE" in capsys.readouterr().out
+    assert main(["evaluate-cnn", "--model", str(p), "--data", str(tmp_path / "none"), "--out", str(tmp_path)]) == 1
+    assert "does not exist" in capsys.readouterr().err

@@ -60,3 +60,19 @@ def test_inference_input_checks(ckpt: Path, tmp_path: Path) -> None:
         SkeletonNet(bad, Backend.ONNX)
     with pytest.raises(ModelError, match="does not exist"):
         SkeletonNet(tmp_path / "none.pt", Backend.TORCH)
+
+
+def test_cli_export_and_bench(ckpt: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from companion.cli.main import main
+
+    assert main(["export-onnx", "--model", str(ckpt), "--out", str(tmp_path / "cli.onnx")]) == 0
+    assert "max |torch - onnx|" in capsys.readouterr().out
+    out = tmp_path / "bench.json"
+    assert main(["bench-cnn", "--model", str(ckpt), "--out", str(out), "--iterations", "5", "--warmup", "2"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["backends"]) == {"torch", "onnx"} and res["torch_over_onnx_p50"] > 0
+    assert res["max_abs_diff_torch_onnx"] <= 1e-4
+    assert main(["export-onnx", "--model", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x.onnx")]) == 1
+    assert "checkpoint file does not exist" in capsys.readouterr().err
