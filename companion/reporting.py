@@ -802,7 +802,7 @@ def _figure_detections(run: RunData, path: Path) -> Path:
         ts = np.array([(k.time_usec - run.t0_usec) / 1e6 for k in kfs])
         pts = np.array([k.counts.get("points", 0) for k in kfs])
         lines = np.array([k.counts.get("lines", 0) for k in kfs])
-        w = 0.8 * float(np.min(np.diff(ts))) if len(ts) > 1 else 0.2
+        w = 0.6 * float(np.median(np.diff(ts))) if len(ts) > 1 else 0.2
         ax.bar(ts, lines, width=w, color="tab:orange", label="line samples")
         ax.bar(ts, pts, width=w, bottom=lines, color="tab:blue", label="points")
         ax.axhline(int(run.config_section("health").get("min_correspondences", 6)), color="tab:red", ls="--",

@@ -17,10 +17,17 @@ the live run did not make), publish ticks run at their recorded times with their
 health re-initialisation requests are applied to the next frame, as in ``CompanionApp``. Everything is
 written to a new session MCAP with the live topics. Two replays of one log give identical estimates.
 
+Measured on ``sitl fly --perception oracle`` sessions of the CI scenario (6 s and 20 s, the latter through
+a 6 s blank-camera gap with LOST and re-initialisation): same keyframe set, optimised keyframe poses within
+1.2e-13 m / 2.2e-13 deg of the live ones, every published estimate at the same tick within 5e-11 m, health
+transitions at the same microsecond.
+
 Known limits (the log lacks the data): the SITL ``blank`` flag of a frame (fog) is not recorded, so an
-oracle replay sees the turbine through fog; publish ticks at which the live app had no telemetry are not
-recorded and are not replayed; frames dropped by the recorder (queue full) or decimated by
-``log.image_decimation`` are missing.
+oracle replay would see the turbine through fog if a fog frame passed the keyframe image-quality check (the
+simulator's fog frames do not); the link state and telemetry ages are not recorded (replay takes them as
+fresh); publish ticks at which the live app had no telemetry are not recorded and are not replayed; frames
+dropped by the recorder (queue full) or decimated by ``log.image_decimation`` are missing; the frame ``seq``
+is not recorded (replay numbers the logged frames).
 """
 
 from __future__ import annotations
