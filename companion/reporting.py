@@ -417,10 +417,6 @@ def match_times(ta: NDArray[np.int64], tb: NDArray[np.int64], max_dt_usec: int) 
     return out
 
 
-def _pose_of(track: Track, i: int) -> Pose:
-    return Pose(track.R[i], track.pos_ned_m[i])
-
-
 def compare_runs(
     a_path: str | os.PathLike[str], b_path: str | os.PathLike[str], max_dt_s: float = 0.05
 ) -> Comparison:
