@@ -286,9 +286,16 @@ class CompanionApp:
             out.index,
             out.T_world_body_telemetry,
             out.T_world_body,
-            {"points": out.n_points, "lines": out.n_lines, "degenerate": int(out.degenerate)},
+            {
+                "points": out.n_points,
+                "lines": out.n_lines,
+                "degenerate": int(out.degenerate),
+                "seq": out.seq,
+                "reinitialised": int(out.reinitialised),
+                "gate_accepted": int(gate != "rejected"),
+            },
             latency_ms,
-            {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms, "gate": 0.0},
+            {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms},
         )
         self._path.append(out.T_world_body.t)
         if out.index % 10 == 0:
