@@ -128,6 +128,9 @@ class CompanionApp:
         self._visible = 0.0
         self._reinit_requested = False
         self._path: list[np.ndarray] = []
+        self._home: tuple[float, float, float] | None = None
+        self._flight: tuple[bool, bool, str] | None = None
+        self._gps_count = 0
 
     # ---- set-up ---------------------------------------------------------------------------------
     def _open_recorder(self):  # type: ignore[no-untyped-def]
@@ -171,6 +174,8 @@ class CompanionApp:
                 tg.create_task(supervise("position", lambda: self._pump(self.link.position(), self._on_position), s))
                 tg.create_task(supervise("connection", lambda: self._pump(self.link.connection(), self._on_link), s))
                 tg.create_task(supervise("home", lambda: self._pump(self.link.home(), self._on_home), s))
+                tg.create_task(supervise("gps", lambda: self._pump(self.link.gps(), self._on_gps), s))
+                tg.create_task(supervise("flight", lambda: self._pump(self.link.flight_state(), self._on_flight), s))
                 st = self.config.stream
                 if st.source is SourceKind.SITL:
                     src = TcpFrameSource(st.device, self.slot)
@@ -219,7 +224,32 @@ class CompanionApp:
         log.warning("autopilot link %s", "up" if c.connected else "lost")
 
     def _on_home(self, h: Any) -> None:
-        log.debug("home %s", h)
+        if self._home != (h.lat_deg, h.lon_deg, h.alt_m):
+            self._home = (h.lat_deg, h.lon_deg, h.alt_m)
+            log.info("home position lat %.7f lon %.7f alt %.1f m", *self._home)
+            self._diagnostics(
+                h.time_usec or monotonic_usec(), "home", {"lat_deg": h.lat_deg, "lon_deg": h.lon_deg, "alt_m": h.alt_m}
+            )
+
+    def _on_gps(self, g: Any) -> None:
+        self._gps_count += 1
+        if self._gps_count % 25 == 1:  # ~5 s at 5 Hz: GNSS quality for the log, not for the estimator
+            self._diagnostics(g.time_usec, "gps", {"h_acc_m": g.h_acc_m, "v_acc_m": g.v_acc_m, "hdop": g.hdop})
+
+    def _on_flight(self, f: Any) -> None:
+        state = (f.armed, f.in_air, f.flight_mode)
+        if state != self._flight:
+            self._flight = state
+            log.info("vehicle armed=%s in_air=%s mode=%s", *state)
+            self._diagnostics(
+                f.time_usec or monotonic_usec(),
+                "vehicle",
+                {"armed": f.armed, "in_air": f.in_air, "mode": f.flight_mode},
+            )
+
+    def _diagnostics(self, t: int, name: str, values: dict[str, Any]) -> None:
+        if self.recorder is not None:
+            self.recorder.log_diagnostics(t, name, values)
 
     # ---- keyframes ------------------------------------------------------------------------------
     async def _keyframe_loop(self) -> None:

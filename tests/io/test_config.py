@@ -75,3 +75,9 @@ def test_bad_values_name_file_and_key(tmp_path: Path, change: tuple[str, str], m
 def test_missing_required_section(tmp_path: Path):
     with pytest.raises(ConfigError, match="camera: missing table"):
         load_config(_write(tmp_path, "[turbine]\nfile = 'onshore'\n"))
+
+
+def test_shipped_sitl_example_loads():
+    cfg = load_config(Path(__file__).resolve().parents[2] / "deploy" / "companion.sitl.toml")
+    assert cfg.stream.source is SourceKind.SITL and cfg.perception.mode is PerceptionMode.CNN
+    assert cfg.perception.model.name == "skeleton_cnn_v1.pt"
