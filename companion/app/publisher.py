@@ -18,6 +18,7 @@ import numpy as np
 from companion.core.correction_filter import (
     CorrectionFilter,
     CorrectionFilterConfig,
+    GateOutcome,
     GateResult,
     correction_from_poses,
     pose_from_xi,
@@ -93,6 +94,7 @@ class EstimatePublisher:
         self._status: HealthStatus | None = None
         self._last_predict_usec: int | None = None
         self.sent = 0
+        self.implausible = 0
 
     @property
     def status(self) -> HealthStatus | None:
@@ -107,6 +109,28 @@ class EstimatePublisher:
     def on_keyframe(self, out: KeyframeOutput, inputs: HealthInputs) -> KeyframeVerdict:
         """Fuse one keyframe: gate its correction, then tick health with it (``inputs.keyframe`` is filled in)."""
         self._predict_to(out.time_usec)
+        d_pos, d_rot = out.T_world_body.distance_to(out.T_world_body_telemetry)
+        cfg = self.filter.config
+        if d_pos > cfg.max_correction_position_m or np.degrees(d_rot) > cfg.max_correction_rotation_deg:
+            log.warning(
+                "keyframe %d refused: %.1f m / %.1f deg from the GPS/IMU pose (bound %.1f m / %.1f deg)",
+                out.index,
+                d_pos,
+                np.degrees(d_rot),
+                cfg.max_correction_position_m,
+                cfg.max_correction_rotation_deg,
+            )
+            self.implausible += 1
+            gate = GateResult(
+                GateOutcome.IMPLAUSIBLE, math.inf, 0, self.filter.rejected_total, self.filter.reinitialised_total
+            )
+            kf = KeyframeHealth(out.n_points, out.n_lines, math.inf, False)
+            status = self.tick(
+                HealthInputs(
+                    inputs.time_usec, inputs.heartbeat_age_s, inputs.telemetry_age_s, inputs.prior_visible_fraction, kf
+                )
+            )
+            return KeyframeVerdict(gate, status)
         xi, cov = correction_from_keyframe(out.T_world_body, out.covariance_6x6, out.T_world_body_telemetry)
         if out.reinitialised:  # a new graph: forget the old correction, start from this keyframe's
             self.filter = CorrectionFilter(self.filter.config)

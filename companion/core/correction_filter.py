@@ -42,12 +42,19 @@ class CorrectionFilterConfig:
     random_walk_rotation_deg_per_sqrt_s: float = 0.05
     gate_chi2: float = CHI2_6DOF_99
     max_consecutive_rejections: int = 5
+    #: Plausibility bound: a keyframe whose optimised pose lies further than this from the GPS/IMU pose (at the
+    #: vehicle: position difference, rotation angle) is refused outright, whatever its covariance says. GPS/IMU
+    #: drift over an inspection is metres and degrees; a larger "correction" is a wrong match.
+    max_correction_position_m: float = 8.0
+    max_correction_rotation_deg: float = 8.0
 
     def __post_init__(self) -> None:
         vals = [
             self.random_walk_translation_m_per_sqrt_s,
             self.random_walk_rotation_deg_per_sqrt_s,
             self.gate_chi2,
+            self.max_correction_position_m,
+            self.max_correction_rotation_deg,
         ]
         require_finite("correction filter config", vals)
         if min(vals) <= 0.0:
@@ -63,6 +70,7 @@ class GateOutcome(Enum):
     ACCEPTED = "accepted"
     REJECTED = "rejected"
     REINITIALISED = "reinitialised"  # too many rejections in a row: restarted on this measurement
+    IMPLAUSIBLE = "implausible"  # beyond the plausibility bound: refused, never a re-initialisation
 
 
 @dataclass(frozen=True)
@@ -82,7 +90,7 @@ class GateResult:
 
     @property
     def accepted(self) -> bool:
-        return self.outcome is not GateOutcome.REJECTED
+        return self.outcome not in (GateOutcome.REJECTED, GateOutcome.IMPLAUSIBLE)
 
     @property
     def reset_required(self) -> bool:
@@ -184,9 +192,7 @@ class CorrectionFilter:
     @property
     def xi(self) -> FloatArray:
         """Current state ``(x, y, z, rx, ry, rz)`` (zeros before the first measurement)."""
-        return (
-            np.asarray(self._kf.x, dtype=np.float64).reshape(6).copy() if self._initialised else np.zeros(6)
-        )
+        return np.asarray(self._kf.x, dtype=np.float64).reshape(6).copy() if self._initialised else np.zeros(6)
 
     @property
     def correction(self) -> Pose:
@@ -252,9 +258,7 @@ class CorrectionFilter:
                 n = self._consecutive
                 self.reset(z, R)
                 self.reinitialised_total += 1
-                return GateResult(
-                    GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total
-                )
+                return GateResult(GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total)
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
         self._kf.update((x + y).reshape(6, 1), R=R)

@@ -98,3 +98,16 @@ def test_stops_sending_when_lost():
         pub.tick(_inputs(t, visible=0.0))
         assert t < 10_000_000
     assert pub.estimate(t, T_TEL) is None
+
+
+def test_implausible_keyframe_is_refused_and_never_reinitialises():
+    pub = _tracking_publisher()
+    wild = _kf(3, 400_000, T_TEL)
+    for i in range(10):  # far more than max_consecutive_rejections
+        t = 400_000 + 100_000 * i
+        far = KeyframeOutput(**{**wild.__dict__, "time_usec": t, "T_world_body": Pose(T_TEL.R, T_TEL.t + [20.0, 0, 0])})
+        verdict = pub.on_keyframe(far, _inputs(t))
+        assert verdict.gate.outcome.value == "implausible" and not verdict.gate.accepted
+    est = pub.estimate(t, T_TEL)
+    assert est is None or np.linalg.norm(est.T_world_body.t - (C_TRUE @ T_TEL).t) < 0.05
+    assert pub.implausible == 10
