@@ -24,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="CNN checkpoint (default: shipped)")
     parser.add_argument("--duration", type=float, help="fly only the first SECONDS of the scenario")
     parser.add_argument("--no-record", action="store_true", help="do not write the session MCAP log")
+    parser.add_argument(
+        "--fusion",
+        action="store_true",
+        help="live only: the mock autopilot fuses the estimates it receives (closed loop, simplified EKF2)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
 
 
@@ -39,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
             model=args.model,
             duration_s=args.duration,
             record=not args.no_record,
+            fusion=args.fusion,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -55,6 +55,8 @@ class FlyOptions:
     duration_s: float | None = None
     record: bool = True
     startup_timeout_s: float = 90.0
+    #: live only: the mock autopilot fuses the received estimates (sitl.ekf_fusion), closing the loop
+    fusion: bool = False
 
 
 def _free_port(kind: int) -> int:
@@ -203,7 +205,13 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     )
     camera = SimCamera(scenario)
     server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
-    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port))
+    fusion = None
+    if opts.fusion:
+        from sitl.ekf_fusion import FusionConfig, VisionFusion
+
+        cfg = MockAutopilotConfig(port=mav_port)
+        fusion = VisionFusion(FusionConfig.from_px4_params(cfg.params))
+    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port), fusion=fusion)
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()
@@ -262,6 +270,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     rec.health_events = [f"{s.text}" for s in autopilot.status_texts()]
     extra = {
         "mode": "live",
+        "fusion": opts.fusion,
         "perception": opts.perception,
         "camera_frames_sent": server.sent,
         "camera_frames_skipped": server.skipped,
