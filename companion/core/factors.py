@@ -116,9 +116,10 @@ def to_gtsam_pose(T: Pose) -> gtsam.Pose3:
 
 def from_gtsam_pose(P: gtsam.Pose3) -> Pose:
     R = np.asarray(P.rotation().matrix(), dtype=np.float64)
-    # Re-orthonormalise (GTSAM keeps R orthonormal to ~1e-15; Pose validates to 1e-6).
-    U, _, Vt = np.linalg.svd(R)
-    return Pose(U @ Vt, np.asarray(P.translation(), dtype=np.float64))
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-12:  # GTSAM keeps R orthonormal to ~1e-15; re-project if not
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt
+    return Pose(R, np.asarray(P.translation(), dtype=np.float64))
 
 
 # ---- built-in factors -----------------------------------------------------------------------------

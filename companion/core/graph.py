@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,12 +45,12 @@ from numpy.typing import NDArray
 from companion.core.camera import CameraIntrinsics
 from companion.core.factors import (
     DEFAULT_ROBUST_K,
+    ImageKernel,
     ImageMeasurements,
     LineResidual,
     RobustLoss,
     from_gtsam_pose,
     image_factor,
-    image_information,
     pose_prior_factor,
     pose_sigmas,
     prepare_measurements,
@@ -100,14 +100,17 @@ class GraphConfig:
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
     robust_k: float | None = None
-    line_residual: LineResidual = LineResidual.POINT_TO_POINT
+    #: Point-to-line by default: a line match observes only the offset across the line (see the paper eval).
+    line_residual: LineResidual = LineResidual.POINT_TO_LINE
     reassociation_iterations: int = 2
     min_correspondences: int = 3
     #: Drop a line whose matched samples run within this angle of the search direction.
     min_line_search_angle_deg: float = 30.0
-    #: Degenerate when, in some direction, the image gives less than this fraction of the information of one
-    #: GPS/IMU relative-motion step (eigenvalues of the image information scaled by the odometry sigmas).
-    min_image_information: float = 1e-3
+    #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF) against
+    #: the predicted covariance (None: no gate).
+    innovation_gate_chi2: float | None = 50.0
+    #: Degenerate above this condition number of the image information (see ``image_condition``).
+    max_image_condition: float = 1e5
     #: Points nearer than this in front of the camera are ignored at a linearisation point.
     min_depth_m: float = 0.2
     #: iSAM2 relinearises a keyframe whose update exceeds these (rotation rad, translation m).
@@ -129,11 +132,13 @@ class GraphConfig:
             "prior_sigma_rotation_rad": self.prior_sigma_rotation_rad,
             "point_sigma_px": self.point_sigma_px,
             "line_sigma_px": self.line_sigma_px,
-            "min_image_information": self.min_image_information,
+            "max_image_condition": self.max_image_condition,
         }
         for name, v in fields.items():
             if not (np.isfinite(v) and v > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {v}")
+        if self.innovation_gate_chi2 is not None and not self.innovation_gate_chi2 > 0.0:
+            raise ConfigError(f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}")
         if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
             raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
         if not 0 <= self.reassociation_iterations <= 20:
@@ -183,7 +188,10 @@ class KeyframeResult:
     """The estimate of one keyframe right after it was added (what goes to the autopilot).
 
     ``covariance_6x6``: x, y, z (m, NED), roll, pitch, yaw (rad) — VISION_POSITION_ESTIMATE order.
-    ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added).
+    ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added);
+    ``image_condition``: see :meth:`KeyframeEstimator.image_condition` (inf without an image factor);
+    ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of the
+    correction they asked for, against the predicted covariance).
     ``solve_time_s``: time spent in the graph (factor building, updates, covariance), ``measure()`` excluded;
     ``measure_time_s``: time spent in ``measure()``.
     """
@@ -196,6 +204,9 @@ class KeyframeResult:
     n_points: int
     n_lines: int
     degenerate: bool
+    image_rejected: bool
+    innovation_chi2: float
+    image_condition: float
     solve_time_s: float
     measure_time_s: float
     associations: int
@@ -394,9 +405,10 @@ class _PoseGraphEstimator:
         self._last_gps: Pose | None = None
         self._last_estimate: Pose | None = None
         self._times: list[int] = []
-        self._odom_scale = np.sqrt(
-            1.0 / pose_sigmas(config.odom_sigma_translation_m, config.odom_sigma_rotation_rad) ** 2
-        )
+        self._last_marginal: FloatArray | None = None
+        #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set before
+        #: its first ``measure()`` call: a measure function may size its search windows from it.
+        self.prediction_covariance: FloatArray | None = None
 
     @property
     def n_keyframes(self) -> int:
@@ -439,25 +451,96 @@ class _PoseGraphEstimator:
             g.add(image_factor(key, meas, self.config.robust_loss, self.config.robust_threshold))
         return g
 
+    def image_condition(self, meas: ImageMeasurements, T_world_body: Pose) -> float:
+        """Condition number of what the image observes of the pose (inf when it cannot fix all 6 DoF).
+
+        The information ``J^T J`` of the correspondences with every line measured along its normal only (all a
+        line match observes, whatever the residual mode), no robust weights, rotation scaled by the median depth
+        of the points (so that rotation and translation are both in metres at the structure).
+        """
+        if meas.n < 3:
+            return float("inf")
+        m = replace(meas, line_residual=LineResidual.POINT_TO_LINE)
+        kern = ImageKernel(m, RobustLoss.NONE)
+        _, H = kern.residual(T_world_body.R, T_world_body.t, jacobian=True)
+        assert H is not None
+        p_b = (meas.world_ned_m - T_world_body.t) @ T_world_body.R
+        depth = float(np.median(np.linalg.norm(p_b, axis=1)))
+        S = np.array([1.0 / max(depth, 1e-3)] * 3 + [1.0] * 3)
+        ev = np.linalg.eigvalsh((H * S[None, :]).T @ (H * S[None, :]))
+        return float("inf") if ev[0] <= ev[-1] * 1e-15 else float(ev[-1] / ev[0])
+
     def image_degenerate(self, meas: ImageMeasurements, T_world_body: Pose) -> bool:
         """Whether the image measurements cannot fix all 6 DoF at this pose (see the module docstring)."""
         if meas.n < self.config.min_correspondences:
             return True
-        info = image_information(
-            meas, T_world_body.R, T_world_body.t, self.config.robust_loss, self.config.robust_threshold
-        )
-        # Dimensionless information relative to one relative-motion step: D^-1 J^T J D^-1 with D = odom information^1/2.
-        s = 1.0 / self._odom_scale
-        ev = np.linalg.eigvalsh(s[:, None] * info * s[None, :])
-        return bool(ev[0] < self.config.min_image_information)
+        return self.image_condition(meas, T_world_body) > self.config.max_image_condition
+
+    def predicted_covariance(self, rel: Pose | None) -> FloatArray:
+        """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
+
+        The previous keyframe's marginal carried through the GPS/IMU motion ``rel`` (adjoint) plus one relative-
+        motion step; for the first keyframe, the prior.
+        """
+        cfg = self.config
+        if rel is None or self._last_marginal is None:
+            return np.diag(pose_sigmas(cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad) ** 2)
+        Ad = np.asarray(to_gtsam_pose(rel.inverse()).AdjointMap())
+        Q = np.diag(pose_sigmas(cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad) ** 2)
+        return Ad @ self._last_marginal @ Ad.T + Q
+
+    def local_fit(
+        self, meas: ImageMeasurements, start: Pose, predicted: Pose, P_pred: FloatArray, iterations: int = 8
+    ) -> tuple[Pose, float]:
+        """This keyframe alone: Gauss-Newton on its image factor plus a prior ``N(predicted, P_pred)``.
+
+        Returns the fitted pose and the Mahalanobis distance squared (chi2, 6 DoF) of its correction from the
+        prediction. Used to gate the measurements before they enter the graph (a wrong association that would
+        make the pose jump is refused) and as the keyframe's initial value (iSAM2 then starts near its optimum).
+        """
+        kern = ImageKernel(meas, self.config.robust_loss, self.config.robust_threshold)
+        P_inv = np.linalg.inv(P_pred)
+        P0 = to_gtsam_pose(predicted)
+        X = to_gtsam_pose(start)
+        for _ in range(iterations):
+            r, J = kern.residual(np.asarray(X.rotation().matrix()), np.asarray(X.translation()))
+            assert J is not None
+            xi = np.asarray(P0.localCoordinates(X))
+            H = J.T @ J + P_inv
+            g = J.T @ r + P_inv @ xi
+            try:
+                d = -np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                return start, float("inf")
+            if not np.all(np.isfinite(d)):
+                return start, float("inf")
+            X = X.retract(d)
+            if float(np.max(np.abs(d))) < 1e-7:  # rad / m: far below what the image resolves
+                break
+        xi = np.asarray(P0.localCoordinates(X))
+        chi2 = float(xi @ P_inv @ xi)
+        return from_gtsam_pose(X), chi2 if np.isfinite(chi2) else float("inf")
+
+    def _gate(self, meas: ImageMeasurements, start: Pose, predicted: Pose, P_pred: FloatArray) -> tuple[Pose | None, float]:
+        """(initial value for the keyframe, chi2) when the measurements pass the gate, else (None, chi2)."""
+        if meas.n < self.config.min_correspondences:
+            return None, 0.0
+        fit, chi2 = self.local_fit(meas, start, predicted, P_pred)
+        gate = self.config.innovation_gate_chi2
+        if gate is not None and not chi2 <= gate:
+            return None, chi2
+        return fit, chi2
 
     # ---- the keyframe step -------------------------------------------------------------------------
     def add_keyframe(self, time_usec: int, T_world_body_gps: Pose, measure: MeasureFn) -> KeyframeResult:
         """Add one keyframe with its GPS/IMU pose; ``measure(T_world_body)`` associates at a pose estimate.
 
-        Raises ValidationError (before the graph is touched) for a non-increasing or non-integer ``time_usec``
-        or invalid correspondences from the first ``measure`` call. Invalid correspondences from a later
-        re-association stop the re-association (logged); the keyframe keeps its last valid image factor.
+        Each association is first fitted to this keyframe alone against its prediction (:meth:`local_fit`):
+        if the correction is implausible (chi2 above ``innovation_gate_chi2``) the measurements are refused
+        and the keyframe follows the GPS/IMU chain (``image_rejected``). Raises ValidationError (before the
+        graph is touched) for a non-increasing or non-integer ``time_usec`` or invalid correspondences from the
+        first ``measure`` call. Invalid correspondences from a later re-association stop the re-association
+        (logged); the keyframe keeps its last valid image factor.
         """
         import gtsam
 
@@ -465,9 +548,7 @@ class _PoseGraphEstimator:
             raise ValidationError(f"time_usec must be an integer (microseconds), got {time_usec!r}")
         time_usec = int(time_usec)
         if self._last_time_usec is not None and time_usec <= self._last_time_usec:
-            raise ValidationError(
-                f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}"
-            )
+            raise ValidationError(f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}")
         if not isinstance(T_world_body_gps, Pose):
             raise ValidationError(f"T_world_body_gps must be a Pose, got {type(T_world_body_gps).__name__}")
         cfg = self.config
@@ -475,12 +556,11 @@ class _PoseGraphEstimator:
         k = self._n
         key = keyframe_key(k)
         factors = gtsam.NonlinearFactorGraph()
+        rel: Pose | None = None
         if k == 0 or self._last_gps is None or self._last_estimate is None:
             predicted = T_world_body_gps
             factors.add(
-                pose_prior_factor(
-                    key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
-                )
+                pose_prior_factor(key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad)
             )
         else:
             rel = self._last_gps.inverse() @ T_world_body_gps
@@ -490,18 +570,22 @@ class _PoseGraphEstimator:
                     keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
                 )
             )
+        P_pred = self.predicted_covariance(rel)
+        self.prediction_covariance = P_pred
 
         t_m = time.perf_counter()
         meas = self.measurements(measure(predicted))
         measure_time = time.perf_counter() - t_m
 
-        img = self._image_graph(key, meas)
+        start, chi2 = self._gate(meas, predicted, predicted, P_pred)
+        rejected = start is None and meas.n >= cfg.min_correspondences
+        img = self._image_graph(key, meas) if start is not None else gtsam.NonlinearFactorGraph()
         factors.push_back(img)
         values = gtsam.Values()
-        values.insert(key, to_gtsam_pose(predicted))
-        stamp = self._timestamp(k, time_usec)
-        idx = self._backend.update(factors, values, [], stamp)
+        values.insert(key, to_gtsam_pose(start if start is not None else predicted))
+        idx = self._backend.update(factors, values, [], self._timestamp(k, time_usec))
         image_idx = idx[-1:] if img.size() else []
+        used = meas if image_idx else None
         self._n = k + 1
         self._last_time_usec = time_usec
         self._last_gps = T_world_body_gps
@@ -514,30 +598,44 @@ class _PoseGraphEstimator:
                 new_meas = self.measurements(measure(estimate))
             except ValidationError as exc:
                 measure_time += time.perf_counter() - t_m
-                log.warning(
-                    "keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc
-                )
+                log.warning("keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc)
                 break
             measure_time += time.perf_counter() - t_m
             associations += 1
-            meas = new_meas
-            img = self._image_graph(key, meas)
-            idx = self._backend.update(img, gtsam.Values(), image_idx, None)
-            image_idx = idx[-1:] if img.size() else []
+            fit, chi2_new = self._gate(new_meas, estimate, predicted, P_pred)
+            if fit is None:
+                if new_meas.n >= cfg.min_correspondences:
+                    log.debug("keyframe %d: re-association refused by the gate (chi2 %.1f)", k, chi2_new)
+                    rejected = rejected or not image_idx
+                    break
+                # Too few correspondences now: drop the image factor (follows the chain).
+                idx = self._backend.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), image_idx, None)
+                image_idx, used = [], None
+            else:
+                rejected = False
+                chi2 = chi2_new
+                img = self._image_graph(key, new_meas)
+                idx = self._backend.update(img, gtsam.Values(), image_idx, None)
+                image_idx, used = idx[-1:], new_meas
             estimate = from_gtsam_pose(self._backend.estimate(key))
         self._last_estimate = estimate
-        degenerate = self.image_degenerate(meas, estimate) if image_idx else True
-        cov = px4_pose_covariance(estimate, self._backend.marginal(key))
+        marginal = self._backend.marginal(key)
+        self._last_marginal = marginal
+        condition = self.image_condition(used, estimate) if used is not None else float("inf")
+        degenerate = used is None or condition > cfg.max_image_condition
         solve_time = time.perf_counter() - t_start - measure_time
         return KeyframeResult(
             index=k,
             time_usec=time_usec,
             T_world_body=estimate,
             T_world_body_predicted=predicted,
-            covariance_6x6=cov,
-            n_points=meas.n_points if image_idx else 0,
-            n_lines=meas.n_lines if image_idx else 0,
+            covariance_6x6=px4_pose_covariance(estimate, marginal),
+            n_points=used.n_points if used is not None else 0,
+            n_lines=used.n_lines if used is not None else 0,
             degenerate=degenerate,
+            image_rejected=rejected,
+            innovation_chi2=chi2,
+            image_condition=condition,
             solve_time_s=solve_time,
             measure_time_s=measure_time,
             associations=associations,
@@ -595,6 +693,27 @@ class BatchGaussNewton(_PoseGraphEstimator):
     def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
         cfg = config or GraphConfig()
         super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg))
+
+    @classmethod
+    def from_estimator(cls, est: KeyframeEstimator) -> BatchGaussNewton:
+        """A batch solver continuing an iSAM2 estimator's flight: its factors, warm-started at its estimate.
+
+        For benchmarking the batch update cost at a given flight length without re-solving the whole flight.
+        Not for fixed-lag estimators (their marginalised keyframes are gone).
+        """
+        if not isinstance(est._backend, _Isam2Backend):
+            raise ValidationError("BatchGaussNewton.from_estimator needs a full iSAM2 KeyframeEstimator")
+        import gtsam
+
+        out = cls(est.cam, est.T_body_cam, est.config)
+        backend = out._backend
+        assert isinstance(backend, _BatchBackend)
+        backend._graph = gtsam.NonlinearFactorGraph(est._backend._isam.getFactorsUnsafe())
+        backend._values = est._backend._isam.calculateEstimate()
+        out._n, out._last_time_usec, out._last_gps = est._n, est._last_time_usec, est._last_gps
+        out._last_estimate, out._times = est._last_estimate, list(est._times)
+        out._last_marginal = est._last_marginal
+        return out
 
 
 def _lines_not_along_search(

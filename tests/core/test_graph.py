@@ -25,6 +25,9 @@ MOUNT = CameraMount(offset_frd_m=(0.15, 0.0, 0.05), pitch_deg=5.0)
 TURBINE = TurbineModel()
 SKELETON = TURBINE.skeleton()
 DT_USEC = 500_000
+#: The synthetic correspondences below are exact projections of the same 3D samples, so the paper's
+#: point-to-point line residual is exact for them; tests about the graph (not the line model) use it.
+P2P = GraphConfig(line_residual=LineResidual.POINT_TO_POINT)
 
 
 def _arc_path(n: int, radius_m: float = 45.0) -> list[Pose]:
@@ -135,7 +138,9 @@ def test_isam2_agrees_with_batch_gauss_newton_on_the_same_graph() -> None:
     for k in (0, 12, len(gt) - 1):
         np.testing.assert_allclose(isam.covariance(k), batch.covariance(k), rtol=1e-5, atol=1e-12)
     # The solution is not trivial: it is neither the GPS/IMU chain nor the ground truth.
-    assert _mean_errors([e_i[k] for k in range(len(gt))], gt)[0] < 0.5 * _mean_errors(gps, gt)[0]
+    sol = [e_i[k] for k in range(len(gt))]
+    assert 0.01 < _mean_errors(sol, gt)[0] < _mean_errors(gps, gt)[0]
+    assert _mean_errors(sol, gps)[0] > 0.05
 
 
 @pytest.mark.parametrize("line_residual", list(LineResidual))
@@ -160,7 +165,7 @@ def test_turbine_out_of_view_follows_gps_chain_and_covariance_grows() -> None:
     gt = _arc_path(30)
     gps = _gps_chain(gt, np.random.default_rng(3), 0.05, 1.0)
     measures = [_exact_measure(T) if not 10 <= i < 20 else _empty_measure for i, T in enumerate(gt)]
-    est = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P)
     res = _run(est, gt, gps, measures)
     for i in range(10, 20):
         r = res[i]
@@ -335,3 +340,30 @@ def test_config_validation() -> None:
         GraphConfig(reassociation_iterations=-1)
     with pytest.raises(ConfigError, match="odom_sigma_translation_m"):
         GraphConfig(odom_sigma_translation_m=float("nan"))
+
+
+def test_wrong_association_that_would_make_the_pose_jump_is_refused() -> None:
+    gt = _arc_path(20)
+    gps = _gps_chain(gt, np.random.default_rng(6), 0.03, 0.5)
+
+    def shifted(T_gt: Pose):
+        good = _exact_measure(T_gt)
+
+        def measure(T: Pose) -> Correspondences:
+            c = good(T)  # every match 60 px to the right: a consistent but wrong association
+            return replace(c, point_uv_px=c.point_uv_px + [60.0, 0.0], line_uv_px=c.line_uv_px + [60.0, 0.0])
+
+        return measure
+
+    measures = [shifted(T) if i in (10, 11) else _exact_measure(T) for i, T in enumerate(gt)]
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P), gt, gps, measures)
+    for i in (10, 11):
+        assert res[i].image_rejected and res[i].degenerate and res[i].innovation_chi2 > 50.0
+        assert res[i].T_world_body.is_close(res[i].T_world_body_predicted, 1e-4, 1e-5)
+        assert res[i].T_world_body.distance_to(gt[i])[0] < 0.5  # no jump: it stays near the truth
+    assert not any(r.image_rejected for i, r in enumerate(res) if i not in (10, 11))
+    assert res[12].T_world_body.distance_to(gt[12])[0] < 0.3
+    # Without the gate the same association drags the pose away.
+    ungated = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(P2P, innovation_gate_chi2=None))
+    res2 = _run(ungated, gt[:11], gps[:11], measures[:11])
+    assert res2[10].T_world_body.distance_to(gt[10])[1] > np.radians(5.0)
