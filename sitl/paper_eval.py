@@ -135,7 +135,8 @@ class PaperEvalConfig:
     odom_sigma_floor_m: float = 0.01
     odom_sigma_floor_deg: float = 0.5
     realistic: MeasurementNoise = REALISTIC_NOISE
-    #: Also run the error-free sweep with the other line residual (point-to-line vs point-to-point).
+    #: Also run the error-free sweep with the other line residual (point-to-line vs point-to-point), on the
+    #: grid's diagonal cells.
     compare_line_residuals: bool = True
     #: Keyframes of the iSAM2-vs-batch comparison flight (0: skip).
     batch_keyframes: int = 150
@@ -447,6 +448,14 @@ def _summarise(flights: Sequence[FlightMetrics], t: float, r: float) -> CellSumm
     )
 
 
+def _flight_task(
+    args: tuple[PaperEvalConfig, tuple[Pose, ...], float, float, int, MeasurementNoise, LineResidual | None, bool],
+) -> tuple[FlightMetrics, FlightTrajectories | None]:
+    config, gt, t, r, s, noise, lr, keep = args
+    m, traj, _ = run_flight(config, gt, t, r, s, noise, lr)
+    return m, traj if keep else None
+
+
 def run_sweep(
     config: PaperEvalConfig,
     gt: Sequence[Pose],
@@ -455,28 +464,46 @@ def run_sweep(
     line_residual: LineResidual | None = None,
     keep_example: tuple[float, float] | None = None,
     progress: Callable[[str], None] | None = None,
+    cells: Sequence[tuple[float, float]] | None = None,
+    jobs: int = 1,
 ) -> tuple[SweepResult, FlightTrajectories | None]:
-    """All cells x seeds of the grid; optionally keep the trajectories of one cell's first seed (for Fig. 8)."""
+    """Cells (default: the whole grid) x seeds; optionally keep one cell's first-seed trajectories (Fig. 8).
+
+    ``jobs`` > 1 runs flights in that many worker processes (results are identical: every flight is seeded).
+    """
     t0 = time.perf_counter()
+    grid = list(cells) if cells is not None else [(t, r) for t in config.translation_noise_m for r in config.rotation_noise_deg]
+    gt_t = tuple(gt)
+    tasks = [(config, gt_t, t, r, s, noise, line_residual, keep_example == (t, r) and s == 0) for t, r in grid for s in range(config.seeds)]
     flights: list[FlightMetrics] = []
     example: FlightTrajectories | None = None
-    for t in config.translation_noise_m:
-        for r in config.rotation_noise_deg:
-            for s in range(config.seeds):
-                m, traj, _ = run_flight(config, gt, t, r, s, noise, line_residual)
-                flights.append(m)
-                if keep_example == (t, r) and s == 0:
-                    example = traj
-                if progress is not None:
-                    progress(
-                        f"{name}: {t:.3f} m {r:4.1f} deg seed {s}: input {m.input_translation_m:7.3f} m "
-                        f"{m.input_rotation_deg:6.2f} deg -> online {m.online_translation_m:.4f} m "
-                        f"{m.online_rotation_deg:.3f} deg, final {m.final_translation_m:.4f} m {m.final_rotation_deg:.3f} deg"
-                    )
-    cells = tuple(_summarise(flights, t, r) for t in config.translation_noise_m for r in config.rotation_noise_deg)
+
+    def record(m: FlightMetrics, traj: FlightTrajectories | None) -> None:
+        nonlocal example
+        flights.append(m)
+        if traj is not None:
+            example = traj
+        if progress is not None:
+            progress(
+                f"{name}: {m.translation_noise_m:.3f} m {m.rotation_noise_deg:4.1f} deg seed {m.seed}: input "
+                f"{m.input_translation_m:7.3f} m {m.input_rotation_deg:6.2f} deg -> online {m.online_translation_m:.4f} m "
+                f"{m.online_rotation_deg:.3f} deg, final {m.final_translation_m:.4f} m {m.final_rotation_deg:.3f} deg"
+            )
+
+    if jobs > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            for m, traj in pool.map(_flight_task, tasks):
+                record(m, traj)
+    else:
+        for task in tasks:
+            record(*_flight_task(task))
+    summary = tuple(_summarise(flights, t, r) for t, r in grid)
     lr = line_residual or config.graph.line_residual
     meas = Measurements.ERROR_FREE if noise.is_error_free else Measurements.REALISTIC
-    return SweepResult(name, meas.value, lr.value, noise, cells, tuple(flights), time.perf_counter() - t0), example
+    return SweepResult(name, meas.value, lr.value, noise, summary, tuple(flights), time.perf_counter() - t0), example
 
 
 @dataclass(frozen=True)
@@ -582,7 +609,10 @@ def _jsonable(x: Any) -> Any:
 
 
 def run_paper_eval(
-    config: PaperEvalConfig, out_dir: Path | None = None, progress: Callable[[str], None] | None = None
+    config: PaperEvalConfig,
+    out_dir: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+    jobs: int = 1,
 ) -> PaperEvalResult:
     """Run the sweeps (error-free, realistic, optionally the other line residual) and the solver comparison.
 
@@ -598,13 +628,17 @@ def run_paper_eval(
     )
     sweeps: list[SweepResult] = []
     base_lr = config.graph.line_residual
-    s, example = run_sweep(config, gt, "error_free", MeasurementNoise(), None, mid, progress)
+    s, example = run_sweep(config, gt, "error_free", MeasurementNoise(), None, mid, progress, jobs=jobs)
     sweeps.append(s)
-    s_real, example_real = run_sweep(config, gt, "realistic", config.realistic, None, mid, progress)
+    s_real, example_real = run_sweep(config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs)
     sweeps.append(s_real)
     if config.compare_line_residuals:
         other = LineResidual.POINT_TO_LINE if base_lr is LineResidual.POINT_TO_POINT else LineResidual.POINT_TO_POINT
-        sweeps.append(run_sweep(config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress)[0])
+        ts, rs = config.translation_noise_m, config.rotation_noise_deg
+        diag = [(ts[i], rs[i]) for i in range(min(len(ts), len(rs)))]  # the grid's diagonal
+        sweeps.append(
+            run_sweep(config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs)[0]
+        )
     agreement = compare_solvers(config, gt, *mid) if config.batch_keyframes > 0 else None
     goals = evaluate_goals(sweeps)
     figures: list[str] = []
@@ -647,12 +681,14 @@ def plot_fig7(sweep: SweepResult, path: Path) -> Path:
     cmap = plt.get_cmap("viridis")
     for j, t in enumerate(ts):
         col = cmap(j / max(len(ts) - 1, 1))
-        ax_r.plot(rs, [cell[(t, r)].input_rotation_deg for r in rs], "--", color=col, label=f"pre, {t} m")
-        ax_r.plot(rs, [cell[(t, r)].final_rotation_deg for r in rs], "-o", color=col, label=f"post, {t} m")
+        rr = [r for r in rs if (t, r) in cell]
+        ax_r.plot(rr, [cell[(t, r)].input_rotation_deg for r in rr], "--", color=col, label=f"pre, {t} m")
+        ax_r.plot(rr, [cell[(t, r)].final_rotation_deg for r in rr], "-o", color=col, label=f"post, {t} m")
     for j, r in enumerate(rs):
         col = cmap(j / max(len(rs) - 1, 1))
-        ax_t.plot(ts, [cell[(t, r)].input_translation_m for t in ts], "--", color=col, label=f"pre, {r} deg")
-        ax_t.plot(ts, [cell[(t, r)].final_translation_m for t in ts], "-o", color=col, label=f"post, {r} deg")
+        tt = [t for t in ts if (t, r) in cell]
+        ax_t.plot(tt, [cell[(t, r)].input_translation_m for t in tt], "--", color=col, label=f"pre, {r} deg")
+        ax_t.plot(tt, [cell[(t, r)].final_translation_m for t in tt], "-o", color=col, label=f"post, {r} deg")
     ax_r.set(xlabel="rotation noise per node (deg)", ylabel="mean rotation error (deg)", yscale="log")
     ax_t.set(xlabel="translation noise per node (m)", ylabel="mean translation error (m)", yscale="log")
     ax_r.set_title(f"{sweep.name}: pre (dashed) / post (solid) optimisation")

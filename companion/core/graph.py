@@ -102,7 +102,11 @@ class GraphConfig:
     robust_k: float | None = None
     #: Point-to-line by default: a line match observes only the offset across the line (see the paper eval).
     line_residual: LineResidual = LineResidual.POINT_TO_LINE
-    reassociation_iterations: int = 2
+    #: Re-associations at the keyframe's own fit (image + prediction, see ``local_fit``) before it enters the
+    #: graph (cheap: no solver update), then re-associations at the graph's estimate, each replacing the image
+    #: factor through ``removeFactorIndices``.
+    local_association_iterations: int = 1
+    reassociation_iterations: int = 1
     min_correspondences: int = 3
     #: Drop a line whose matched samples run within this angle of the search direction.
     min_line_search_angle_deg: float = 30.0
@@ -114,8 +118,8 @@ class GraphConfig:
     #: Points nearer than this in front of the camera are ignored at a linearisation point.
     min_depth_m: float = 0.2
     #: iSAM2 relinearises a keyframe whose update exceeds these (rotation rad, translation m).
-    relinearize_threshold_rad: float = 2e-3
-    relinearize_threshold_m: float = 1e-2
+    relinearize_threshold_rad: float = 1e-2
+    relinearize_threshold_m: float = 5e-2
     relinearize_skip: int = 1
     #: Fixed-lag smoothing window, in keyframes or seconds (at most one; neither = full iSAM2).
     fixed_lag_keyframes: int | None = None
@@ -144,6 +148,10 @@ class GraphConfig:
         if not 0 <= self.reassociation_iterations <= 20:
             raise ConfigError(
                 f"graph config reassociation_iterations must be within [0, 20], got {self.reassociation_iterations}"
+            )
+        if not 0 <= self.local_association_iterations <= 20:
+            raise ConfigError(
+                f"graph config local_association_iterations must be within [0, 20], got {self.local_association_iterations}"
             )
         if self.min_correspondences < 1:
             raise ConfigError(
@@ -576,9 +584,25 @@ class _PoseGraphEstimator:
         t_m = time.perf_counter()
         meas = self.measurements(measure(predicted))
         measure_time = time.perf_counter() - t_m
+        associations = 1
 
         start, chi2 = self._gate(meas, predicted, predicted, P_pred)
         rejected = start is None and meas.n >= cfg.min_correspondences
+        # Cheap re-associations at this keyframe's own fit before it enters the graph.
+        for _ in range(cfg.local_association_iterations if start is not None else 0):
+            t_m = time.perf_counter()
+            try:
+                new_meas = self.measurements(measure(start))
+            except ValidationError as exc:
+                measure_time += time.perf_counter() - t_m
+                log.warning("keyframe %d: re-association rejected (%s)", k, exc)
+                break
+            measure_time += time.perf_counter() - t_m
+            associations += 1
+            fit, chi2_new = self._gate(new_meas, start, predicted, P_pred)
+            if fit is None:
+                break
+            meas, start, chi2 = new_meas, fit, chi2_new
         img = self._image_graph(key, meas) if start is not None else gtsam.NonlinearFactorGraph()
         factors.push_back(img)
         values = gtsam.Values()
@@ -591,7 +615,6 @@ class _PoseGraphEstimator:
         self._last_gps = T_world_body_gps
         self._times.append(time_usec)
         estimate = from_gtsam_pose(self._backend.estimate(key))
-        associations = 1
         for _ in range(cfg.reassociation_iterations):
             t_m = time.perf_counter()
             try:

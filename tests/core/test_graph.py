@@ -156,7 +156,8 @@ def test_simulated_flight_error_far_below_input(line_residual: LineResidual) -> 
     assert out_t < in_t / 10.0 and out_r < in_r / 10.0, (in_t, out_t, in_r, out_r)
     assert sum(r.degenerate for r in res) <= len(res) // 3
     assert all(r.n_points >= 1 and r.n_lines >= 10 for r in res)
-    assert all(r.associations == 1 + est.config.reassociation_iterations for r in res)
+    cfg = est.config
+    assert all(r.associations == 1 + cfg.local_association_iterations + cfg.reassociation_iterations for r in res)
     cov = res[-1].covariance_6x6
     assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0.0)
 
