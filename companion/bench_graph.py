@@ -1,18 +1,19 @@
-"""Scaling benchmark of the pose graph: time per keyframe update vs flight length, iSAM2 / fixed-lag / batch GN.
+"""Scaling benchmark of the pose graph: time per keyframe update vs flight length, iSAM2 / fixed-lag / batch
+GN.
 
-Synthetic flights (no rendering, so only the graph is timed): keyframes every 0.75 m on a climbing orbit around
-a turbine at 35 m from the tower, the camera aimed at the tower/rotor; each keyframe's correspondences are the
-true projections of the skeleton points and line samples (s^t=30, s^h=3, s^b=20) plus 0.5 px noise, the GPS/IMU
-poses the true relative motions with 0.05 m / 1 deg of error per keyframe. ``measure()`` is cheap and its time is
-excluded: "update" = everything :meth:`~companion.core.graph.KeyframeEstimator.add_keyframe` does besides it
-(factor building, 1 + ``reassociation_iterations`` solver updates, the marginal covariance).
+Synthetic flights (no rendering, so only the graph is timed): keyframes every 0.75 m on a climbing orbit
+around a turbine at 35 m from the tower, the camera aimed at the tower/rotor; each keyframe's correspondences
+are the true projections of the skeleton points and line samples (s^t=30, s^h=3, s^b=20) plus 0.5 px noise,
+the GPS/IMU poses the true relative motions with 0.05 m / 1 deg of error per keyframe. ``measure()`` is cheap
+and its time is excluded: "update" = everything :meth:`~companion.core.graph.KeyframeEstimator.add_keyframe`
+does besides it (factor building, 1 + ``reassociation_iterations`` solver updates, the marginal covariance).
 
 Each (solver, flight length) runs in its own child process (``spawn``) so that its peak resident memory
 (``ru_maxrss``) is its own; memory is reported as the peak and as the growth over the process after imports.
-The batch Gauss-Newton solver (the paper's) re-solves the whole graph after every update, so its cost grows with
-the flight: it is run on whole flights up to ``batch_full_max`` keyframes; for longer flights the graph is built
-by iSAM2 and the batch solver then times the last ``batch_tail`` keyframes of the flight (same factors, warm
-start from the iSAM2 solution), which is what each of its updates costs at that length.
+The batch Gauss-Newton solver (the paper's) re-solves the whole graph after every update, so its cost grows
+with the flight: it is run on whole flights up to ``batch_full_max`` keyframes; for longer flights the graph
+is built by iSAM2 and the batch solver then times the last ``batch_tail`` keyframes of the flight (same
+factors, warm start from the iSAM2 solution), which is what each of its updates costs at that length.
 """
 
 from __future__ import annotations
@@ -87,8 +88,11 @@ class BenchRun:
 
 
 # ---- synthetic flight ---------------------------------------------------------------------------------
-def synthetic_flight(n: int, seed: int = 0) -> tuple[list[Pose], list[Pose], list[Callable[[Pose], Correspondences]]]:
-    """(ground truth, GPS/IMU poses, measure functions) of an ``n``-keyframe orbiting flight (see module doc)."""
+def synthetic_flight(
+    n: int, seed: int = 0
+) -> tuple[list[Pose], list[Pose], list[Callable[[Pose], Correspondences]]]:
+    """(ground truth, GPS/IMU poses, measure functions) of an ``n``-keyframe orbiting flight (see module
+    doc)."""
     turbine = TurbineModel()
     skeleton = turbine.skeleton(s_tower=30, s_hub=3, s_blade=20)
     rng = np.random.default_rng(seed)
@@ -103,13 +107,17 @@ def synthetic_flight(n: int, seed: int = 0) -> tuple[list[Pose], list[Pose], lis
         gt.append(look_at(eye, target) @ _MOUNT.T_body_cam.inverse())
     gps = [gt[0]]
     for i in range(1, n):
-        err = Pose(so3_exp(rng.normal(0.0, np.radians(1.0) / np.sqrt(3), 3)), rng.normal(0.0, 0.05 / np.sqrt(3), 3))
+        err = Pose(
+            so3_exp(rng.normal(0.0, np.radians(1.0) / np.sqrt(3), 3)), rng.normal(0.0, 0.05 / np.sqrt(3), 3)
+        )
         gps.append(gps[-1] @ (gt[i - 1].inverse() @ gt[i]) @ err)
     measures = [_projection_measure(T, skeleton, rng) for T in gt]
     return gt, gps, measures
 
 
-def _projection_measure(T_gt: Pose, skeleton: Any, rng: np.random.Generator) -> Callable[[Pose], Correspondences]:
+def _projection_measure(
+    T_gt: Pose, skeleton: Any, rng: np.random.Generator
+) -> Callable[[Pose], Correspondences]:
     T_cam_world = (T_gt @ _MOUNT.T_body_cam).inverse()
     pts = skeleton.points_ned_m
     ls, li, _ = skeleton.line_samples()
@@ -186,7 +194,9 @@ def run_one(solver: str, size: int, config: BenchGraphConfig) -> BenchRun:
             est = KeyframeEstimator(_CAM, _MOUNT.T_body_cam, cfg)
         elif solver == "fixed_lag":
             est = KeyframeEstimator(
-                _CAM, _MOUNT.T_body_cam, dataclasses.replace(cfg, fixed_lag_keyframes=config.fixed_lag_keyframes)
+                _CAM,
+                _MOUNT.T_body_cam,
+                dataclasses.replace(cfg, fixed_lag_keyframes=config.fixed_lag_keyframes),
             )
         else:
             est = BatchGaussNewton(_CAM, _MOUNT.T_body_cam, cfg)
@@ -235,7 +245,7 @@ def run_in_child(solver: str, size: int, config: BenchGraphConfig) -> BenchRun:
             if not p.is_alive():
                 break
     p.join()
-    if status != "ok":
+    if status != "ok" or not isinstance(payload, dict):
         raise ConfigError(f"bench-graph {solver} at {size} keyframes failed: {payload}")
     return BenchRun(**payload)
 
@@ -262,7 +272,9 @@ def run_bench_graph(
             ratios[f"{s}_p99_{largest}_over_{smallest}"] = by[(s, largest)].p99_ms / by[(s, smallest)].p99_ms
     for size in config.sizes:
         if ("batch", size) in by and ("isam2", size) in by:
-            ratios[f"batch_over_isam2_p50_at_{size}"] = by[("batch", size)].p50_ms / by[("isam2", size)].p50_ms
+            ratios[f"batch_over_isam2_p50_at_{size}"] = (
+                by[("batch", size)].p50_ms / by[("isam2", size)].p50_ms
+            )
     goal: dict[str, Any] = {"isam2_p99_ms_target": 10.0}
     if ("isam2", largest) in by:
         goal["isam2_p99_ms_at_largest"] = by[("isam2", largest)].p99_ms

@@ -23,7 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rotation-noise", type=_floats, help="per-node rotation noise grid, deg")
     parser.add_argument("--max-keyframes", type=int, help="keep only the first N inspection keyframes")
     parser.add_argument(
-        "--line-residual", choices=["point_to_point", "point_to_line"], help="line residual of the main sweeps"
+        "--line-residual",
+        choices=["point_to_point", "point_to_line"],
+        help="line residual of the main sweeps",
     )
     parser.add_argument("--no-compare", action="store_true", help="skip the other-line-residual sweep")
     parser.add_argument("--batch-keyframes", type=int, help="length of the iSAM2-vs-batch flight (0: skip)")
@@ -57,7 +59,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"\n{res.n_keyframes} keyframes ({res.path_length_m:.0f} m) per flight, {res.wall_s:.0f} s")
     for sw in res.sweeps:
         print(f"\n{sw.name} ({sw.line_residual}): mean error per cell, input -> online / final")
-        print(f"  {'noise/node':>14s} {'input m':>9s} {'deg':>7s} {'online m':>9s} {'deg':>7s} {'final m':>9s} {'deg':>7s} {'x':>6s}")
+        print(
+            f"  {'noise/node':>14s} {'input m':>9s} {'deg':>7s} {'online m':>9s} {'deg':>7s} "
+            f"{'final m':>9s} {'deg':>7s} {'x':>6s}"
+        )
         for c in sw.cells:
             print(
                 f"  {c.translation_noise_m:5.3f} m {c.rotation_noise_deg:4.1f}d {c.input_translation_m:9.3f} "
@@ -67,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
     if res.agreement is not None:
         a = res.agreement
         print(
-            f"\niSAM2 vs batch GN ({a.n_keyframes} keyframes): max online difference {a.max_online_translation_diff_m:.2e} m "
-            f"{a.max_online_rotation_diff_deg:.2e} deg; solve p50 {a.isam2_solve_ms_p50:.1f} vs {a.batch_solve_ms_p50:.1f} ms"
+            f"\niSAM2 vs batch GN ({a.n_keyframes} keyframes): max online difference "
+            f"{a.max_online_translation_diff_m:.2e} m {a.max_online_rotation_diff_deg:.2e} deg; "
+            f"solve p50 {a.isam2_solve_ms_p50:.1f} vs {a.batch_solve_ms_p50:.1f} ms"
         )
     for name, g in res.goals.items():
         if name != "targets":

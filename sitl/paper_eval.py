@@ -1,31 +1,33 @@
-"""The paper's simulated evaluation (IV-B): progressive GPS/IMU error, error-free heatmaps, pose-graph correction.
+"""The paper's simulated evaluation (IV-B): progressive GPS/IMU error, error-free heatmaps, pose-graph
+correction.
 
 **Flights.** Ground-truth keyframes every ``spacing_m`` (0.75 m) along the inspection plan of
 :mod:`sitl.inspection_plan`: the tower climb, the passes along each blade, the hub survey and the transfers
 between them (take-off, approach, return and landing are left out: the turbine is not the subject there).
 
 **Progressive error** (the paper: "a random 3D offset ... and a random angle about a random normalised axis"
-per node, so that the error grows through the flight). Node ``i``'s GPS/IMU relative motion is the true one times
-an error ``d_i = (Exp(theta_i a_i), e_i)`` with ``e_i ~ N(0, sigma_t^2 I3)`` (m, body frame), ``theta_i ~ N(0,
-sigma_r^2)`` and ``a_i`` a uniformly random unit axis; the GPS/IMU poses are the chain of these motions from the
-true first pose: ``T_gps_i = T_gps_{i-1} (T_gt_{i-1}^-1 T_gt_i) d_i``. So the relative motions the graph uses are
-wrong by exactly one ``d_i`` each (the "noise per node" of the sweep) while the absolute error accumulates node
-by node (random walk plus the lever arm of the rotation error).
+per node, so that the error grows through the flight). Node ``i``'s GPS/IMU relative motion is the true one
+times an error ``d_i = (Exp(theta_i a_i), e_i)`` with ``e_i ~ N(0, sigma_t^2 I3)`` (m, body frame), ``theta_i
+~ N(0, sigma_r^2)`` and ``a_i`` a uniformly random unit axis; the GPS/IMU poses are the chain of these motions
+from the true first pose: ``T_gps_i = T_gps_{i-1} (T_gt_{i-1}^-1 T_gt_i) d_i``. So the relative motions the
+graph uses are wrong by exactly one ``d_i`` each (the "noise per node" of the sweep) while the absolute error
+accumulates node by node (random walk plus the lever arm of the rotation error).
 
-**Image measurements** are the paper's error-free network output: heatmaps rendered from the ground-truth camera
-pose (:func:`~companion.core.heatmaps.render_heatmaps` of
+**Image measurements** are the paper's error-free network output: heatmaps rendered from the ground-truth
+camera pose (:func:`~companion.core.heatmaps.render_heatmaps` of
 :func:`~companion.core.heatmaps.project_skeleton`, 320x240, sigma 5 px) and searched with
-:func:`~companion.core.search.find_correspondences` from each pose estimate (no shortcut). The *realistic* sweep
-corrupts what the network would output before rendering: landmark and line-vertex jitter (px), missed detections
-(each landmark / line dropped with a probability) and false detections (spurious blobs and line segments of
-random classes, Poisson per frame).
+:func:`~companion.core.search.find_correspondences` from each pose estimate (no shortcut). The *realistic*
+sweep corrupts what the network would output before rendering: landmark and line-vertex jitter (px), missed
+detections (each landmark / line dropped with a probability) and false detections (spurious blobs and line
+segments of random classes, Poisson per frame).
 
 **Estimator.** :class:`~companion.core.graph.KeyframeEstimator` (iSAM2). By default the relative-motion sigmas
 follow the cell's noise (the paper sets ``C`` "based on the expected error in the IMU/GPS measurements"), with
 floors. Reported per flight: mean translation error (m) and rotation error (deg) over all keyframes of the
-GPS/IMU input, of the **online** estimate (each keyframe's pose when it was added: what the autopilot gets) and
-of the **final** smoothed trajectory (after the last keyframe, as the paper's batch solver ends). A short flight is
-also solved with :class:`~companion.core.graph.BatchGaussNewton` (the paper's solver) for agreement and time.
+GPS/IMU input, of the **online** estimate (each keyframe's pose when it was added: what the autopilot gets)
+and of the **final** smoothed trajectory (after the last keyframe, as the paper's batch solver ends). A short
+flight is also solved with :class:`~companion.core.graph.BatchGaussNewton` (the paper's solver) for agreement
+and time.
 """
 
 from __future__ import annotations
@@ -41,7 +43,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from companion.core.camera import CameraIntrinsics
 from companion.core.factors import LineResidual
@@ -56,7 +57,12 @@ from sitl.inspection_plan import PlanOptions, SegmentKind, plan_inspection, samp
 log = logging.getLogger(__name__)
 
 #: Plan segments flown around the turbine (the paper's inspection paths).
-INSPECTION_KINDS = (SegmentKind.TOWER_CLIMB, SegmentKind.TRANSFER, SegmentKind.BLADE_PASS, SegmentKind.HUB_SURVEY)
+INSPECTION_KINDS = (
+    SegmentKind.TOWER_CLIMB,
+    SegmentKind.TRANSFER,
+    SegmentKind.BLADE_PASS,
+    SegmentKind.HUB_SURVEY,
+)
 KEYFRAME_DT_USEC = 500_000  # 2 Hz keyframes (timestamps only matter to a fixed-lag window in seconds)
 
 
@@ -81,13 +87,23 @@ class MeasurementNoise:
     false_lines_per_frame: float = 0.0
 
     def __post_init__(self) -> None:
-        vals = [self.jitter_px, self.miss_probability, self.false_points_per_frame, self.false_lines_per_frame]
+        vals = [
+            self.jitter_px,
+            self.miss_probability,
+            self.false_points_per_frame,
+            self.false_lines_per_frame,
+        ]
         if not all(math.isfinite(v) and v >= 0.0 for v in vals) or self.miss_probability >= 1.0:
             raise ConfigError(f"measurement noise must be finite, >= 0 (miss_probability < 1), got {vals}")
 
     @property
     def is_error_free(self) -> bool:
-        return not (self.jitter_px or self.miss_probability or self.false_points_per_frame or self.false_lines_per_frame)
+        return not (
+            self.jitter_px
+            or self.miss_probability
+            or self.false_points_per_frame
+            or self.false_lines_per_frame
+        )
 
 
 #: The default realistic noise: ~1.5 px localisation error, 10 % misses, some clutter.
@@ -97,7 +113,8 @@ REALISTIC_NOISE = MeasurementNoise(
 
 
 def default_turbine() -> TurbineModel:
-    """The paper-eval turbine: 2 MW onshore, parked in inverted Y (blade 2 straight down) as inspections are."""
+    """The paper-eval turbine: 2 MW onshore, parked in inverted Y (blade 2 straight down) as inspections
+    are."""
     return TurbineModel(nacelle_yaw_deg=200.0, rotor_phase_deg=60.0, name="onshore-2mw")
 
 
@@ -128,7 +145,7 @@ class PaperEvalConfig:
     adaptive_sigmas: float = 3.0
     adaptive_depth_m: float = 15.0
     adaptive_max_px: float = 80.0
-    #: The first keyframe's GPS/IMU pose is the true one (the error starts at 0): a tight prior fixes the gauge.
+    #: The first keyframe's GPS/IMU pose is the true one (the error starts at 0): tight prior (the gauge).
     graph: GraphConfig = GraphConfig(prior_sigma_translation_m=0.01, prior_sigma_rotation_rad=0.002)
     #: Relative-motion sigmas = the cell's per-node noise (floored), else ``graph``'s own.
     match_odometry_sigmas: bool = True
@@ -185,7 +202,8 @@ def inspection_keyframes(config: PaperEvalConfig) -> list[Pose]:
 def progressive_error_poses(
     gt: Sequence[Pose], sigma_translation_m: float, sigma_rotation_deg: float, rng: np.random.Generator
 ) -> list[Pose]:
-    """Simulated GPS/IMU poses: the true relative motions, each times a random error, chained from ``gt[0]``."""
+    """Simulated GPS/IMU poses: the true relative motions, each times a random error, chained from
+    ``gt[0]``."""
     out = [gt[0]]
     for i in range(1, len(gt)):
         axis = rng.normal(size=3)
@@ -201,7 +219,11 @@ def corrupt_projection(
 ) -> tuple[ProjectedSkeleton, ProjectedSkeleton | None]:
     """(the jittered/missing true skeleton, the false detections or None) for one frame."""
     W, H = proj.width_px, proj.height_px
-    pts = proj.points_uv_px + rng.normal(0.0, noise.jitter_px, proj.points_uv_px.shape) if noise.jitter_px else proj.points_uv_px
+    pts = (
+        proj.points_uv_px + rng.normal(0.0, noise.jitter_px, proj.points_uv_px.shape)
+        if noise.jitter_px
+        else proj.points_uv_px
+    )
     vis = proj.points_in_image & (rng.random(6) >= noise.miss_probability)
     vis &= np.all(np.isfinite(pts), axis=1)
     vis &= (pts[:, 0] >= -0.5) & (pts[:, 0] <= W - 0.5) & (pts[:, 1] >= -0.5) & (pts[:, 1] <= H - 0.5)
@@ -264,7 +286,9 @@ class FlightTrajectories:
     final_ned_m: FloatArray
 
 
-def _graph_config(config: PaperEvalConfig, sigma_t: float, sigma_r_deg: float, line_residual: LineResidual | None):
+def _graph_config(
+    config: PaperEvalConfig, sigma_t: float, sigma_r_deg: float, line_residual: LineResidual | None
+):
     g = config.graph
     if config.match_odometry_sigmas:
         g = replace(
@@ -277,11 +301,13 @@ def _graph_config(config: PaperEvalConfig, sigma_t: float, sigma_r_deg: float, l
     return g
 
 
-def adaptive_search(base: SearchConfig, cam: CameraIntrinsics, P_pred: FloatArray | None, cfg: PaperEvalConfig) -> SearchConfig:
+def adaptive_search(
+    base: SearchConfig, cam: CameraIntrinsics, P_pred: FloatArray | None, cfg: PaperEvalConfig
+) -> SearchConfig:
     """The first association's search windows sized from the prediction's covariance (active search).
 
-    Pixel uncertainty ~ ``f (sigma_rot + sigma_trans / adaptive_depth_m)`` (largest rotation / translation standard
-    deviations); windows of ``adaptive_sigmas`` times it, never smaller than ``base``'s, at most
+    Pixel uncertainty ~ ``f (sigma_rot + sigma_trans / adaptive_depth_m)`` (largest rotation / translation
+    standard deviations); windows of ``adaptive_sigmas`` times it, never smaller than ``base``'s, at most
     ``adaptive_max_px``.
     """
     if P_pred is None or not cfg.adaptive_search:
@@ -293,7 +319,9 @@ def adaptive_search(base: SearchConfig, cam: CameraIntrinsics, P_pred: FloatArra
     a = float(np.clip(2.0 * px, base.line_search_length_px, 2.0 * cfg.adaptive_max_px))
     if r <= base.point_radius_px and a <= base.line_search_length_px:
         return base
-    return replace(base, point_radius_px=r, line_search_length_px=a, line_samples=max(base.line_samples, int(a) + 1))
+    return replace(
+        base, point_radius_px=r, line_search_length_px=a, line_samples=max(base.line_samples, int(a) + 1)
+    )
 
 
 def make_measure_factory(
@@ -302,7 +330,8 @@ def make_measure_factory(
     rng: np.random.Generator,
     estimator: Callable[[], KeyframeEstimator | BatchGaussNewton | None] = lambda: None,
 ) -> Callable[[Pose], Callable[[Pose], Correspondences]]:
-    """``factory(T_gt) -> measure``: heatmaps rendered once per keyframe from the true pose, searched per call.
+    """``factory(T_gt) -> measure``: heatmaps rendered once per keyframe from the true pose, searched per
+    call.
 
     The first search of each keyframe uses :func:`adaptive_search` windows (from ``estimator()``'s prediction
     covariance), the re-associations ``config.search``.
@@ -346,7 +375,9 @@ def run_flight(
     solver: type[KeyframeEstimator] | type[BatchGaussNewton] = KeyframeEstimator,
 ) -> tuple[FlightMetrics, FlightTrajectories, list[KeyframeResult]]:
     """Simulate one flight of the sweep and score it (see the module docstring)."""
-    rng = np.random.default_rng([seed, int(round(sigma_translation_m * 1e6)), int(round(sigma_rotation_deg * 1e3))])
+    rng = np.random.default_rng(
+        [seed, int(round(sigma_translation_m * 1e6)), int(round(sigma_rotation_deg * 1e3))]
+    )
     gps = progressive_error_poses(gt, sigma_translation_m, sigma_rotation_deg, rng)
     est = solver(
         config.camera(),
@@ -354,7 +385,10 @@ def run_flight(
         _graph_config(config, sigma_translation_m, sigma_rotation_deg, line_residual),
     )
     factory = make_measure_factory(config, noise, np.random.default_rng([seed, 7]), lambda: est)
-    results = [est.add_keyframe(i * KEYFRAME_DT_USEC, g, factory(T)) for i, (g, T) in enumerate(zip(gps, gt, strict=True))]
+    results = [
+        est.add_keyframe(i * KEYFRAME_DT_USEC, g, factory(T))
+        for i, (g, T) in enumerate(zip(gps, gt, strict=True))
+    ]
     est.refine(max_iterations=10, tol=1e-8)
     final = est.estimates()
     final_poses = [final[i] for i in range(len(gt))]
@@ -449,7 +483,9 @@ def _summarise(flights: Sequence[FlightMetrics], t: float, r: float) -> CellSumm
 
 
 def _flight_task(
-    args: tuple[PaperEvalConfig, tuple[Pose, ...], float, float, int, MeasurementNoise, LineResidual | None, bool],
+    args: tuple[
+        PaperEvalConfig, tuple[Pose, ...], float, float, int, MeasurementNoise, LineResidual | None, bool
+    ],
 ) -> tuple[FlightMetrics, FlightTrajectories | None]:
     config, gt, t, r, s, noise, lr, keep = args
     m, traj, _ = run_flight(config, gt, t, r, s, noise, lr)
@@ -472,9 +508,17 @@ def run_sweep(
     ``jobs`` > 1 runs flights in that many worker processes (results are identical: every flight is seeded).
     """
     t0 = time.perf_counter()
-    grid = list(cells) if cells is not None else [(t, r) for t in config.translation_noise_m for r in config.rotation_noise_deg]
+    grid = (
+        list(cells)
+        if cells is not None
+        else [(t, r) for t in config.translation_noise_m for r in config.rotation_noise_deg]
+    )
     gt_t = tuple(gt)
-    tasks = [(config, gt_t, t, r, s, noise, line_residual, keep_example == (t, r) and s == 0) for t, r in grid for s in range(config.seeds)]
+    tasks = [
+        (config, gt_t, t, r, s, noise, line_residual, keep_example == (t, r) and s == 0)
+        for t, r in grid
+        for s in range(config.seeds)
+    ]
     flights: list[FlightMetrics] = []
     example: FlightTrajectories | None = None
 
@@ -486,8 +530,9 @@ def run_sweep(
         if progress is not None:
             progress(
                 f"{name}: {m.translation_noise_m:.3f} m {m.rotation_noise_deg:4.1f} deg seed {m.seed}: input "
-                f"{m.input_translation_m:7.3f} m {m.input_rotation_deg:6.2f} deg -> online {m.online_translation_m:.4f} m "
-                f"{m.online_rotation_deg:.3f} deg, final {m.final_translation_m:.4f} m {m.final_rotation_deg:.3f} deg"
+                f"{m.input_translation_m:7.3f} m {m.input_rotation_deg:6.2f} deg -> online "
+                f"{m.online_translation_m:.4f} m {m.online_rotation_deg:.3f} deg, final "
+                f"{m.final_translation_m:.4f} m {m.final_rotation_deg:.3f} deg"
             )
 
     if jobs > 1 and len(tasks) > 1:
@@ -503,7 +548,9 @@ def run_sweep(
     summary = tuple(_summarise(flights, t, r) for t, r in grid)
     lr = line_residual or config.graph.line_residual
     meas = Measurements.ERROR_FREE if noise.is_error_free else Measurements.REALISTIC
-    return SweepResult(name, meas.value, lr.value, noise, summary, tuple(flights), time.perf_counter() - t0), example
+    return SweepResult(
+        name, meas.value, lr.value, noise, summary, tuple(flights), time.perf_counter() - t0
+    ), example
 
 
 @dataclass(frozen=True)
@@ -526,7 +573,9 @@ class SolverAgreement:
     batch_final_translation_m: float
 
 
-def compare_solvers(config: PaperEvalConfig, gt: Sequence[Pose], sigma_t: float, sigma_r: float) -> SolverAgreement:
+def compare_solvers(
+    config: PaperEvalConfig, gt: Sequence[Pose], sigma_t: float, sigma_r: float
+) -> SolverAgreement:
     gt = list(gt[: config.batch_keyframes])
     mi, _, ri = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise())
     mb, _, rb = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise(), solver=BatchGaussNewton)
@@ -578,8 +627,16 @@ def evaluate_goals(sweeps: Sequence[SweepResult], goals: Goals = Goals()) -> dic
     out: dict[str, Any] = {"targets": asdict(goals)}
     for s in sweeps:
         if s.measurements == Measurements.ERROR_FREE.value:
-            ok_on = [c.online_translation_m <= goals.error_free_max_translation_m and c.online_rotation_deg <= goals.error_free_max_rotation_deg for c in s.cells]
-            ok_fi = [c.final_translation_m <= goals.error_free_max_translation_m and c.final_rotation_deg <= goals.error_free_max_rotation_deg for c in s.cells]
+            ok_on = [
+                c.online_translation_m <= goals.error_free_max_translation_m
+                and c.online_rotation_deg <= goals.error_free_max_rotation_deg
+                for c in s.cells
+            ]
+            ok_fi = [
+                c.final_translation_m <= goals.error_free_max_translation_m
+                and c.final_rotation_deg <= goals.error_free_max_rotation_deg
+                for c in s.cells
+            ]
         else:
             ok_on = [c.online_improvement >= goals.realistic_min_improvement for c in s.cells]
             ok_fi = [c.final_improvement >= goals.realistic_min_improvement for c in s.cells]
@@ -630,14 +687,22 @@ def run_paper_eval(
     base_lr = config.graph.line_residual
     s, example = run_sweep(config, gt, "error_free", MeasurementNoise(), None, mid, progress, jobs=jobs)
     sweeps.append(s)
-    s_real, example_real = run_sweep(config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs)
+    s_real, example_real = run_sweep(
+        config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs
+    )
     sweeps.append(s_real)
     if config.compare_line_residuals:
-        other = LineResidual.POINT_TO_LINE if base_lr is LineResidual.POINT_TO_POINT else LineResidual.POINT_TO_POINT
+        other = (
+            LineResidual.POINT_TO_LINE
+            if base_lr is LineResidual.POINT_TO_POINT
+            else LineResidual.POINT_TO_POINT
+        )
         ts, rs = config.translation_noise_m, config.rotation_noise_deg
         diag = [(ts[i], rs[i]) for i in range(min(len(ts), len(rs)))]  # the grid's diagonal
         sweeps.append(
-            run_sweep(config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs)[0]
+            run_sweep(
+                config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs
+            )[0]
         )
     agreement = compare_solvers(config, gt, *mid) if config.batch_keyframes > 0 else None
     goals = evaluate_goals(sweeps)
@@ -657,9 +722,23 @@ def run_paper_eval(
         for sw in sweeps:
             figures.append(str(plot_fig7(sw, out_dir / f"fig7_{sw.name}.png")))
         if example is not None:
-            figures.append(str(plot_fig8(example, out_dir / "fig8_paths.png", f"error-free, {mid[0]} m / {mid[1]} deg per node")))
+            figures.append(
+                str(
+                    plot_fig8(
+                        example, out_dir / "fig8_paths.png", f"error-free, {mid[0]} m / {mid[1]} deg per node"
+                    )
+                )
+            )
         if example_real is not None:
-            figures.append(str(plot_fig8(example_real, out_dir / "fig8_paths_realistic.png", f"realistic noise, {mid[0]} m / {mid[1]} deg per node")))
+            figures.append(
+                str(
+                    plot_fig8(
+                        example_real,
+                        out_dir / "fig8_paths_realistic.png",
+                        f"realistic noise, {mid[0]} m / {mid[1]} deg per node",
+                    )
+                )
+            )
     result = replace(result, figures=tuple(figures), wall_s=time.perf_counter() - t0)
     if out_dir is not None:
         (out_dir / "paper_eval.json").write_text(json.dumps(_jsonable(result), indent=1))
@@ -740,5 +819,3 @@ __all__ = [
     "run_paper_eval",
     "run_sweep",
 ]
-
-

@@ -1,4 +1,5 @@
-"""Benchmark the pose graph: time per keyframe update vs flight length (iSAM2, fixed-lag, batch GN), JSON out."""
+"""Benchmark the pose graph: time per keyframe update vs flight length (iSAM2, fixed-lag, batch GN), JSON
+out."""
 
 from __future__ import annotations
 
@@ -22,7 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sizes", type=_sizes, default=(100, 1000, 3600), help="flight lengths in keyframes")
     parser.add_argument("--out", type=Path, help="write the results as JSON to this file")
     parser.add_argument("--solvers", default="isam2,fixed_lag,batch", help="comma-separated subset")
-    parser.add_argument("--fixed-lag", type=int, default=50, help="fixed-lag window in keyframes (default 50)")
+    parser.add_argument(
+        "--fixed-lag", type=int, default=50, help="fixed-lag window in keyframes (default 50)"
+    )
     parser.add_argument(
         "--batch-full-max", type=int, default=100, help="run batch GN on whole flights up to this length"
     )
@@ -43,7 +46,10 @@ def run(args: argparse.Namespace) -> int:
         batch_tail=args.batch_tail,
         seed=args.seed,
     )
-    print(f"{'solver':10s} {'keyframes':>9s} {'timed':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'cpu p99':>8s} {'peak MiB':>9s}")
+    print(
+        f"{'solver':10s} {'keyframes':>9s} {'timed':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'cpu p99':>8s} "
+        f"{'peak MiB':>9s}"
+    )
 
     def show(r: BenchRun) -> None:
         tail = " (last keyframes only)" if r.mode == "tail" else ""

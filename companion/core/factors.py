@@ -1,14 +1,14 @@
-"""GTSAM factors of the pose graph (paper III-C): GPS/IMU relative motion, first-keyframe prior, image factors.
+"""GTSAM factors of the pose graph (paper III-C): GPS/IMU relative motion, first-keyframe prior, images.
 
 Variables are ``gtsam.Pose3`` = ``T_world_body`` (world NED, body FRD). GTSAM's Pose3 tangent is
 ``xi = [omega (3, rad), v (3, m)]``, both in the **body** frame, with ``T (+) xi = T * Exp(xi)``: to first
 order ``R' = R (I + [omega]x)`` and ``t' = t + R v``. Every Jacobian here is with respect to that ``xi``.
 
-**Relative-motion and prior factors** are GTSAM built-ins (``BetweenFactorPose3``, ``PriorFactorPose3``) with a
-diagonal noise model: sigmas ``[rot x3 (rad), trans x3 (m)]`` (the paper's ``beta^q`` / ``beta^t`` as standard
-deviations). The paper's relative pose (eq. 2) is ``T_i^-1 T_{i-1}``; the between factor measures its inverse
-``T_{i-1}^-1 T_i`` (same information) and its error ``Log(measured^-1 T_{i-1}^-1 T_i)`` is, to first order, the
-paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``.
+**Relative-motion and prior factors** are GTSAM built-ins (``BetweenFactorPose3``, ``PriorFactorPose3``) with
+a diagonal noise model: sigmas ``[rot x3 (rad), trans x3 (m)]`` (the paper's ``beta^q`` / ``beta^t`` as
+standard deviations). The paper's relative pose (eq. 2) is ``T_i^-1 T_{i-1}``; the between factor measures its
+inverse ``T_{i-1}^-1 T_i`` (same information) and its error ``Log(measured^-1 T_{i-1}^-1 T_i)`` is, to first
+order, the paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``.
 
 **Image factor** (one ``gtsam.CustomFactor`` per keyframe, holding all its point and line correspondences).
 For a correspondence with model point ``P`` (world) and measurement ``m`` (pixels)::
@@ -24,15 +24,16 @@ and re-expressed as *ideal pinhole pixels* ``K [x_n, y_n, 1]`` (:func:`prepare_m
 residual is a pure pinhole one and ``sigma_px`` keeps its meaning near the image centre.
 
 Why one bundled CustomFactor per keyframe rather than one built-in factor per correspondence: GTSAM has no
-built-in projection factor of a *known* 3D point onto a pose with a body-camera offset (``GenericProjectionFactor``
-needs a landmark variable, which would join every keyframe through shared landmarks and destroy the chain
-structure iSAM2 relies on), and none for the point-to-line residual. Bundling keeps the Python cost at one
-vectorised call per linearisation instead of ~40. GTSAM's robust noise models act on a factor's whole residual
-norm, which for a bundle would down-weight a whole frame for one bad match; so the robust loss is applied **per
-correspondence** inside the factor, exactly as GTSAM's ``noiseModel.Robust`` does for one factor: the Jacobian rows
-of a correspondence with whitened residual norm ``s`` are scaled by ``sqrt(w(s))`` (iteratively reweighted least
-squares) and its residual by ``sqrt(2 rho(s)) / s``, so the factor's ``error()`` is exactly ``sum rho(s_k)``.
-The loss functions match ``gtsam.noiseModel.mEstimator`` (tested). Thresholds ``k`` are in sigmas.
+built-in projection factor of a *known* 3D point onto a pose with a body-camera offset
+(``GenericProjectionFactor`` needs a landmark variable, which would join every keyframe through shared
+landmarks and destroy the chain structure iSAM2 relies on), and none for the point-to-line residual. Bundling
+keeps the Python cost at one vectorised call per linearisation instead of ~40. GTSAM's robust noise models act
+on a factor's whole residual norm, which for a bundle would down-weight a whole frame for one bad match; so
+the robust loss is applied **per correspondence** inside the factor, exactly as GTSAM's ``noiseModel.Robust``
+does for one factor: the Jacobian rows of a correspondence with whitened residual norm ``s`` are scaled by
+``sqrt(w(s))`` (iteratively reweighted least squares) and its residual by ``sqrt(2 rho(s)) / s``, so the
+factor's ``error()`` is exactly ``sum rho(s_k)``. The loss functions match ``gtsam.noiseModel.mEstimator``
+(tested). Thresholds ``k`` are in sigmas.
 
 A correspondence whose point lies closer than ``min_depth_m`` in front of the camera at the linearisation
 point contributes nothing (zero residual and Jacobian) rather than a meaningless, exploding residual.
@@ -65,7 +66,8 @@ class RobustLoss(StrEnum):
 
 
 class LineResidual(StrEnum):
-    """How a line correspondence is measured: the paper's 2D point-to-point, or along the search normal only."""
+    """How a line correspondence is measured: the paper's 2D point-to-point, or along the search normal
+    only."""
 
     POINT_TO_POINT = "point_to_point"
     POINT_TO_LINE = "point_to_line"
@@ -128,7 +130,8 @@ def pose_sigmas(sigma_translation_m: float, sigma_rotation_rad: float) -> FloatA
     require_finite("pose sigmas", [sigma_translation_m, sigma_rotation_rad])
     if sigma_translation_m <= 0.0 or sigma_rotation_rad <= 0.0:
         raise ValidationError(
-            f"pose sigmas must be positive, got translation {sigma_translation_m} m, rotation {sigma_rotation_rad} rad"
+            f"pose sigmas must be positive, got translation {sigma_translation_m} m, "
+            f"rotation {sigma_rotation_rad} rad"
         )
     return np.array([sigma_rotation_rad] * 3 + [sigma_translation_m] * 3, dtype=np.float64)
 
@@ -159,9 +162,9 @@ class ImageMeasurements:
     """The correspondences of one keyframe, ready for the image factor (ideal pinhole pixel units).
 
     ``world_ned_m`` (K, 3) model points; ``uv_px`` (K, 2) measurements in ideal pinhole pixels (undistorted);
-    ``normal_px`` (K, 2) unit search normals (used for line rows with point-to-line residuals; zeros for points);
-    ``sigma_px`` (K,); ``is_line`` (K,) bool; ``line_residual`` applies to the line rows.
-    ``fx_px, fy_px, cx_px, cy_px``: the pinhole the residual uses; ``T_body_cam``: the camera extrinsic.
+    ``normal_px`` (K, 2) unit search normals (used for line rows with point-to-line residuals; zeros for
+    points); ``sigma_px`` (K,); ``is_line`` (K,) bool; ``line_residual`` applies to the line rows. ``fx_px,
+    fy_px, cx_px, cy_px``: the pinhole the residual uses; ``T_body_cam``: the camera extrinsic.
     """
 
     world_ned_m: FloatArray
@@ -245,10 +248,10 @@ def prepare_measurements(
 ) -> ImageMeasurements:
     """Validate raw correspondences (image pixels of ``cam``) and convert them for the image factor.
 
-    Points (N, 3)/(N, 2); lines (M, 3)/(M, 2)/(M, 2) with unit search normals. With distortion, measured pixels
-    are undistorted (OpenCV) to normalised coordinates and mapped through ``K`` to ideal pixels; a normal is
-    carried over by undistorting a second point 0.5 px along the line tangent (perpendicular to the normal).
-    Raises ValidationError on wrong shapes, NaN/inf or zero normals.
+    Points (N, 3)/(N, 2); lines (M, 3)/(M, 2)/(M, 2) with unit search normals. With distortion, measured
+    pixels are undistorted (OpenCV) to normalised coordinates and mapped through ``K`` to ideal pixels; a
+    normal is carried over by undistorting a second point 0.5 px along the line tangent (perpendicular to the
+    normal). Raises ValidationError on wrong shapes, NaN/inf or zero normals.
     """
     P = np.asarray(point_world_ned_m, dtype=np.float64).reshape(-1, 3)
     up = np.asarray(point_uv_px, dtype=np.float64).reshape(-1, 2)
@@ -259,7 +262,8 @@ def prepare_measurements(
         raise ValidationError(f"correspondences: {len(P)} point world positions but {len(up)} point pixels")
     if not len(L) == len(ul) == len(nl):
         raise ValidationError(
-            f"correspondences: line arrays disagree in length ({len(L)} world, {len(ul)} pixels, {len(nl)} normals)"
+            f"correspondences: line arrays disagree in length ({len(L)} world, {len(ul)} pixels, "
+            f"{len(nl)} normals)"
         )
     for name, a in (
         ("point_world_ned_m", P),
@@ -339,39 +343,51 @@ class ImageKernel:
         self._uv = np.ascontiguousarray(meas.uv_px)
         self._inv_s = 1.0 / np.asarray(meas.sigma_px, dtype=np.float64)
         one_d = meas.one_d
-        self._two = np.nonzero(~one_d)[0]
-        self._one = np.nonzero(one_d)[0]
-        self._n1 = np.ascontiguousarray(meas.normal_px[self._one])
-        self.dim = 2 * len(self._two) + len(self._one)
+        two_idx, one_idx = np.nonzero(~one_d)[0], np.nonzero(one_d)[0]
+        n2 = len(two_idx)
+        # prepare_measurements puts points before lines: the rows usually split into two slices (no copies).
+        contiguous = np.array_equal(two_idx, np.arange(n2)) and np.array_equal(
+            one_idx, np.arange(n2, len(one_d))
+        )
+        self._two: slice | NDArray[np.int64] = slice(0, n2) if contiguous else two_idx
+        self._one: slice | NDArray[np.int64] = slice(n2, len(one_d)) if contiguous else one_idx
+        self._n1 = np.ascontiguousarray(meas.normal_px[one_idx])
+        self._n1x, self._n1y = self._n1[:, 0:1], self._n1[:, 1:2]
+        self._all_two = len(one_idx) == 0
+        self.dim = 2 * n2 + len(one_idx)
+        # Constants and work arrays of errors() (fixed size per kernel).
+        K = meas.n
+        self._MT = np.ascontiguousarray(self._M.T)
+        self._zmin = float(meas.min_depth_m)
+        self._f = np.array([meas.fx_px, meas.fy_px])
+        self._cxy = np.array([meas.cx_px, meas.cy_px])
+        self._inv_s2 = self._inv_s[:, None]
+        self._fs = self._f[None, :] * self._inv_s[:, None]
+        self._D = np.zeros((3, K, 6))
+        self._D[:, :, 3:] = -self._M[:, None, :]
 
     def errors(
         self, R: FloatArray, t: FloatArray, jacobian: bool
     ) -> tuple[FloatArray, FloatArray | None, NDArray[np.bool_]]:
-        """Whitened 2D errors (K, 2), their Jacobians (K, 2, 6) or None, validity (K,): see reprojection_errors."""
-        meas = self.meas
+        """Whitened 2D errors (K, 2), their Jacobians (K, 2, 6) or None, validity (K,): see
+        reprojection_errors."""
         p_b = (self._P - t) @ R  # rows: R^T (P - t)
-        p_c = p_b @ self._M.T - self._c
+        p_c = p_b @ self._MT - self._c
         Z = p_c[:, 2]
-        valid = meas.min_depth_m < Z
-        iz = np.where(valid, 1.0 / np.where(valid, Z, 1.0), 0.0)
-        x, y = p_c[:, 0] * iz, p_c[:, 1] * iz
-        e = np.empty((len(Z), 2))
-        e[:, 0] = (meas.fx_px * x + meas.cx_px - self._uv[:, 0]) * self._inv_s
-        e[:, 1] = (meas.fy_px * y + meas.cy_px - self._uv[:, 1]) * self._inv_s
-        e[~valid] = 0.0
+        valid = self._zmin < Z
+        iz = 1.0 / np.where(valid, Z, np.inf)  # 0 where invalid
+        xy = p_c[:, :2] * iz[:, None]
+        e = (xy * self._f + self._cxy - self._uv) * self._inv_s2
+        e *= valid[:, None]
         if not jacobian:
             return e, None, valid
-        # d(p_c)/d(xi) row i = [m_i x p_b, -m_i] with m_i the rows of M = R_bc^T (d p_b = [p_b]x omega - v).
-        M = self._M
+        # d(p_c)/d(xi) = [rows m_i x p_b | -M] (K, 3, 6), m_i the rows of M = R_bc^T (d p_b = [p_b]x w - v);
+        # d(e)/d(p_c) = s^-1 [[fx/Z, 0, -fx x/Z], [0, fy/Z, -fy y/Z]] (K, 2, 3); zero where invalid (iz = 0).
+        D = self._D  # (3, K, 6): row i of d(p_c)/d(xi) for every correspondence
+        D[:, :, :3] = (p_b @ self._Xc).reshape(-1, 3, 3).transpose(1, 0, 2)
         J = np.empty((len(Z), 2, 6))
-        a = (meas.fx_px * iz * self._inv_s)[:, None]
-        b = (meas.fy_px * iz * self._inv_s)[:, None]
-        cr = p_b @ self._Xc
-        c0, c1, c2 = cr[:, 0:3], cr[:, 3:6], cr[:, 6:9]
-        J[:, 0, :3] = a * (c0 - x[:, None] * c2)
-        J[:, 0, 3:] = -a * (M[0][None, :] - x[:, None] * M[2][None, :])
-        J[:, 1, :3] = b * (c1 - y[:, None] * c2)
-        J[:, 1, 3:] = -b * (M[1][None, :] - y[:, None] * M[2][None, :])
+        np.multiply((self._fs[:, 0] * iz)[:, None], D[0] - xy[:, 0:1] * D[2], out=J[:, 0, :])
+        np.multiply((self._fs[:, 1] * iz)[:, None], D[1] - xy[:, 1:2] * D[2], out=J[:, 1, :])
         return e, J, valid
 
     def residual(
@@ -380,25 +396,34 @@ class ImageKernel:
         """Robust residual (dim,) and Jacobian (dim, 6): 2D rows first, then the 1D point-to-line rows."""
         e, J, _ = self.errors(R, t, jacobian)
         two, one = self._two, self._one
-        e2 = e[two]
-        r1 = np.einsum("ki,ki->k", self._n1, e[one])
-        if self.loss is RobustLoss.NONE:
-            r = np.concatenate([e2.ravel(), r1])
-            if J is None:
-                return r, None
-            J1 = np.einsum("ki,kij->kj", self._n1, J[one])
-            return r, np.concatenate([J[two].reshape(-1, 6), J1])
-        s2 = np.sqrt(e2[:, 0] ** 2 + e2[:, 1] ** 2)
-        s1 = np.abs(r1)
-        rho2, w2 = robust_rho_weight(self.loss, self.k, s2)
-        rho1, w1 = robust_rho_weight(self.loss, self.k, s1)
-        f2 = np.where(s2 > 1e-9, np.sqrt(2.0 * rho2) / np.maximum(s2, 1e-9), 1.0)
-        f1 = np.where(s1 > 1e-9, np.sqrt(2.0 * rho1) / np.maximum(s1, 1e-9), 1.0)
-        r = np.concatenate([(e2 * f2[:, None]).ravel(), r1 * f1])
-        if J is None:
+        e2 = e if self._all_two else e[two]
+        e1 = e[one]
+        r1 = self._n1x[:, 0] * e1[:, 0] + self._n1y[:, 0] * e1[:, 1]
+        J2 = J1 = None
+        if J is not None:
+            J2 = J if self._all_two else J[two]
+            Jo = J[one]
+            J1 = self._n1x * Jo[:, 0, :] + self._n1y * Jo[:, 1, :]
+        s = (
+            np.concatenate([np.sqrt(e2[:, 0] ** 2 + e2[:, 1] ** 2), np.abs(r1)])
+            if self.loss is not RobustLoss.NONE
+            else None
+        )
+        # Huber with every residual inside its quadratic zone is plain least squares: nothing to scale.
+        if s is not None and not (self.loss is RobustLoss.HUBER and (len(s) == 0 or s.max() <= self.k)):
+            rho, w = robust_rho_weight(self.loss, self.k, s)
+            f = np.where(s > 1e-9, np.sqrt(2.0 * rho) / np.maximum(s, 1e-9), 1.0)
+            n2 = len(e2)
+            e2 = e2 * f[:n2, None]
+            r1 = r1 * f[n2:]
+            if J2 is not None and J1 is not None:
+                sw = np.sqrt(w)
+                J2 = J2 * sw[:n2, None, None]
+                J1 = J1 * sw[n2:, None]
+        r = np.concatenate([e2.ravel(), r1])
+        if J2 is None or J1 is None:
             return r, None
-        J1 = np.einsum("ki,kij->kj", self._n1, J[one]) * np.sqrt(w1)[:, None]
-        return r, np.concatenate([(J[two] * np.sqrt(w2)[:, None, None]).reshape(-1, 6), J1])
+        return r, np.concatenate([J2.reshape(-1, 6), J1])
 
 
 def reprojection_errors(
@@ -450,7 +475,8 @@ def image_information(
 def image_factor(
     key: int, meas: ImageMeasurements, loss: RobustLoss = RobustLoss.HUBER, k: float | None = None
 ) -> gtsam.CustomFactor:
-    """One ``gtsam.CustomFactor`` on ``key`` (Pose3 ``T_world_body``) for all of a keyframe's correspondences."""
+    """One ``gtsam.CustomFactor`` on ``key`` (Pose3 ``T_world_body``) for all of a keyframe's
+    correspondences."""
     import gtsam
 
     if meas.n == 0:

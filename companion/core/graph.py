@@ -1,34 +1,42 @@
 """The keyframe pose graph (paper III-C): GPS/IMU relative motion + image correspondences, solved by iSAM2.
 
-One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED). Keyframe ``i`` gets:
+One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED, key ``Symbol('x', i)``). Keyframe ``i`` gets:
 
-- a prior from its GPS/IMU pose (first keyframe only), and a relative-motion factor to keyframe ``i - 1`` from
+- a prior from its GPS/IMU pose (first keyframe only), or a relative-motion factor to keyframe ``i - 1`` from
   the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad);
 - one image factor holding its point and line correspondences (:mod:`companion.core.factors`).
 
-:class:`KeyframeEstimator` is the online estimator. :meth:`KeyframeEstimator.add_keyframe` predicts the pose
-(previous estimate composed with the GPS/IMU relative motion), calls ``measure(T_world_body_predicted)`` (the
-active search, :func:`companion.core.search.find_correspondences`) to associate, updates iSAM2, then
-``reassociation_iterations`` times re-associates at the updated estimate and replaces that keyframe's image
-factor (``removeFactorIndices``). With ``fixed_lag_keyframes`` or ``fixed_lag_s`` set it runs GTSAM's
-``IncrementalFixedLagSmoother`` instead (keyframes older than the window are marginalised out: bounded cost).
-:class:`BatchGaussNewton` is the paper's solver, the reference: the same factors, the whole graph re-solved by
-``GaussNewtonOptimizer`` after every update.
+**The keyframe step** (:meth:`KeyframeEstimator.add_keyframe`): predict the pose (previous estimate composed
+with the GPS/IMU relative motion) and its covariance; ``measure(T_world_body_predicted)`` associates (the
+active search, :func:`companion.core.search.find_correspondences`); the correspondences are fitted to this
+keyframe alone against the prediction (:meth:`~KeyframeEstimator.local_fit`, a 6-DoF Gauss-Newton);
+``local_association_iterations`` times re-associate at that fit (cheap); insert the keyframe into iSAM2 with
+the fit as its initial value; then ``reassociation_iterations`` times re-associate at the iSAM2 estimate and
+replace the keyframe's image factor (``removeFactorIndices``). With ``fixed_lag_keyframes`` or ``fixed_lag_s``
+set, GTSAM's ``IncrementalFixedLagSmoother`` replaces iSAM2 (older keyframes are marginalised out: bounded
+cost). :class:`BatchGaussNewton` is the paper's solver, the reference: the same front end and factors, the
+whole graph re-solved by ``GaussNewtonOptimizer`` after every update.
 
-**Degenerate geometry.** Correspondences are checked before they reach the graph: NaN/inf raise
-:class:`~companion.errors.ValidationError`; a line whose matched samples run within ``min_line_search_angle_deg``
-of its search direction (nearly parallel: positions along it are arbitrary) is dropped; fewer than
-``min_correspondences`` left means no image factor at all, so the keyframe follows the GPS/IMU chain exactly and
-its covariance grows by one relative-motion step. A keyframe is reported ``degenerate`` when the image cannot fix
-all 6 degrees of freedom: no image factor, or image information (``J^T J`` scaled by the relative-motion sigmas)
-whose weakest direction carries less than ``min_image_information`` of one GPS/IMU step (e.g. only the tower line
-in view: translation along it and the orbit about it are unobserved). Those directions then follow the GPS/IMU chain, and the covariance says so.
+**No jumps** (innovation gate): each association's local fit must be a plausible correction of the prediction,
+chi2 (6 DoF, against the predicted covariance) at most ``innovation_gate_chi2``; otherwise the correspondences
+are refused (``image_rejected``) and the keyframe follows the GPS/IMU chain. The predicted covariance grows
+while measurements are refused or missing, so a real correction is accepted once the evidence is consistent.
+
+**Degenerate geometry.** NaN/inf in any input raise :class:`~companion.errors.ValidationError` before the
+graph is touched; a line whose matched samples run within ``min_line_search_angle_deg`` of its search
+direction (nearly parallel: positions along it are arbitrary) is dropped; with fewer than
+``min_correspondences`` left there is no image factor at all: the keyframe follows the GPS/IMU chain and its
+covariance grows by one relative-motion step. A keyframe is reported ``degenerate`` when the image cannot fix
+all 6 degrees of freedom: no image factor, or an image information matrix with condition number above
+``max_image_condition`` (:meth:`~KeyframeEstimator.image_condition`; e.g. only the tower in view: translation
+along it and the orbit about it are unobserved). The unobserved directions then follow the GPS/IMU chain, and
+the covariance says so.
 
 **Covariance** (:func:`px4_pose_covariance`): GTSAM's marginal of a Pose3 is over the body-frame tangent
 ``[omega_b, v_b]``. To first order the world position error is ``R v_b`` and the world-frame attitude error is
-``R omega_b``; that is mapped to roll/pitch/yaw (Z-Y-X, MAVLink) by the inverse of the Euler-rate matrix ``E`` with
-``omega_world = E [droll, dpitch, dyaw]``, ``E = [Rz Ry e_x, Rz e_y, e_z]``. Result in VISION_POSITION_ESTIMATE
-order: x, y, z (m, NED), roll, pitch, yaw (rad).
+``R omega_b``; that is mapped to roll/pitch/yaw (Z-Y-X, MAVLink) by the inverse of the Euler-rate matrix ``E``
+with ``omega_world = E [droll, dpitch, dyaw]``, ``E = [Rz Ry e_x, Rz e_y, e_z]``. Result in
+VISION_POSITION_ESTIMATE order: x, y, z (m, NED), roll, pitch, yaw (rad).
 """
 
 from __future__ import annotations
@@ -110,8 +118,8 @@ class GraphConfig:
     min_correspondences: int = 3
     #: Drop a line whose matched samples run within this angle of the search direction.
     min_line_search_angle_deg: float = 30.0
-    #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF) against
-    #: the predicted covariance (None: no gate).
+    #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF)
+    #: against the predicted covariance (None: no gate).
     innovation_gate_chi2: float | None = 50.0
     #: Degenerate above this condition number of the image information (see ``image_condition``).
     max_image_condition: float = 1e5
@@ -142,16 +150,20 @@ class GraphConfig:
             if not (np.isfinite(v) and v > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {v}")
         if self.innovation_gate_chi2 is not None and not self.innovation_gate_chi2 > 0.0:
-            raise ConfigError(f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}")
+            raise ConfigError(
+                f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}"
+            )
         if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
             raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
         if not 0 <= self.reassociation_iterations <= 20:
             raise ConfigError(
-                f"graph config reassociation_iterations must be within [0, 20], got {self.reassociation_iterations}"
+                "graph config reassociation_iterations must be within [0, 20], "
+                f"got {self.reassociation_iterations}"
             )
         if not 0 <= self.local_association_iterations <= 20:
             raise ConfigError(
-                f"graph config local_association_iterations must be within [0, 20], got {self.local_association_iterations}"
+                "graph config local_association_iterations must be within [0, 20], "
+                f"got {self.local_association_iterations}"
             )
         if self.min_correspondences < 1:
             raise ConfigError(
@@ -159,7 +171,8 @@ class GraphConfig:
             )
         if not 0.0 <= self.min_line_search_angle_deg < 90.0:
             raise ConfigError(
-                f"graph config min_line_search_angle_deg must be within [0, 90), got {self.min_line_search_angle_deg}"
+                "graph config min_line_search_angle_deg must be within [0, 90), "
+                f"got {self.min_line_search_angle_deg}"
             )
         for name, v in (
             ("relinearize_threshold_rad", self.relinearize_threshold_rad),
@@ -198,10 +211,10 @@ class KeyframeResult:
     ``covariance_6x6``: x, y, z (m, NED), roll, pitch, yaw (rad) — VISION_POSITION_ESTIMATE order.
     ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added);
     ``image_condition``: see :meth:`KeyframeEstimator.image_condition` (inf without an image factor);
-    ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of the
-    correction they asked for, against the predicted covariance).
-    ``solve_time_s``: time spent in the graph (factor building, updates, covariance), ``measure()`` excluded;
-    ``measure_time_s``: time spent in ``measure()``.
+    ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of
+    the correction they asked for, against the predicted covariance). ``solve_time_s``: time spent in the
+    graph (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
+    ``measure()``.
     """
 
     index: int
@@ -303,7 +316,7 @@ class _Isam2Backend(_Backend):
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._isam.calculateEstimate()
-        return {int(k): v.atPose3(k) for k in v.keys()}
+        return {int(k): v.atPose3(k) for k in v.keys()}  # noqa: SIM118 (gtsam.Values)
 
     def marginal(self, key: int) -> FloatArray:
         return np.asarray(self._isam.marginalCovariance(key))
@@ -334,7 +347,8 @@ class _FixedLagBackend(_Backend):
         remove: list[int],
         timestamp: float | None,
     ) -> list[int]:
-        stamps = {int(k): float(timestamp) for k in values.keys()} if timestamp is not None else {}
+        keys = list(values.keys())  # noqa: SIM118 (gtsam.Values)
+        stamps = {int(k): float(timestamp) for k in keys} if timestamp is not None else {}
         self._smoother.update(factors, values, stamps, remove)
         return [int(i) for i in self._smoother.getISAM2Result().getNewFactorsIndices()]
 
@@ -343,7 +357,7 @@ class _FixedLagBackend(_Backend):
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._smoother.calculateEstimate()
-        return {int(k): v.atPose3(k) for k in v.keys()}
+        return {int(k): v.atPose3(k) for k in v.keys()}  # noqa: SIM118 (gtsam.Values)
 
     def marginal(self, key: int) -> FloatArray:
         return np.asarray(self._smoother.marginalCovariance(key))
@@ -389,7 +403,7 @@ class _BatchBackend(_Backend):
         return self._values.atPose3(key)
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
-        return {int(k): self._values.atPose3(k) for k in self._values.keys()}
+        return {int(k): self._values.atPose3(k) for k in self._values.keys()}  # noqa: SIM118
 
     def marginal(self, key: int) -> FloatArray:
         import gtsam
@@ -414,8 +428,8 @@ class _PoseGraphEstimator:
         self._last_estimate: Pose | None = None
         self._times: list[int] = []
         self._last_marginal: FloatArray | None = None
-        #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set before
-        #: its first ``measure()`` call: a measure function may size its search windows from it.
+        #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set
+        #: before its first ``measure()`` call: a measure function may size its search windows from it.
         self.prediction_covariance: FloatArray | None = None
 
     @property
@@ -424,7 +438,8 @@ class _PoseGraphEstimator:
 
     # ---- measurements ---------------------------------------------------------------------------
     def measurements(self, corr: Correspondences) -> ImageMeasurements:
-        """Validate and filter one keyframe's correspondences (raises ValidationError on NaN/inf or bad shapes)."""
+        """Validate and filter one keyframe's correspondences (raises ValidationError on NaN/inf or bad
+        shapes)."""
         if not isinstance(corr, Correspondences):
             raise ValidationError(f"measure() must return Correspondences, got {type(corr).__name__}")
         li = np.asarray(corr.line_index).reshape(-1)
@@ -463,8 +478,8 @@ class _PoseGraphEstimator:
         """Condition number of what the image observes of the pose (inf when it cannot fix all 6 DoF).
 
         The information ``J^T J`` of the correspondences with every line measured along its normal only (all a
-        line match observes, whatever the residual mode), no robust weights, rotation scaled by the median depth
-        of the points (so that rotation and translation are both in metres at the structure).
+        line match observes, whatever the residual mode), no robust weights, rotation scaled by the median
+        depth of the points (so that rotation and translation are both in metres at the structure).
         """
         if meas.n < 3:
             return float("inf")
@@ -487,8 +502,8 @@ class _PoseGraphEstimator:
     def predicted_covariance(self, rel: Pose | None) -> FloatArray:
         """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
 
-        The previous keyframe's marginal carried through the GPS/IMU motion ``rel`` (adjoint) plus one relative-
-        motion step; for the first keyframe, the prior.
+        The previous keyframe's marginal carried through the GPS/IMU motion ``rel`` (adjoint) plus one
+        relative- motion step; for the first keyframe, the prior.
         """
         cfg = self.config
         if rel is None or self._last_marginal is None:
@@ -504,7 +519,8 @@ class _PoseGraphEstimator:
 
         Returns the fitted pose and the Mahalanobis distance squared (chi2, 6 DoF) of its correction from the
         prediction. Used to gate the measurements before they enter the graph (a wrong association that would
-        make the pose jump is refused) and as the keyframe's initial value (iSAM2 then starts near its optimum).
+        make the pose jump is refused) and as the keyframe's initial value (iSAM2 then starts near its
+        optimum).
         """
         kern = ImageKernel(meas, self.config.robust_loss, self.config.robust_threshold)
         P_inv = np.linalg.inv(P_pred)
@@ -529,7 +545,9 @@ class _PoseGraphEstimator:
         chi2 = float(xi @ P_inv @ xi)
         return from_gtsam_pose(X), chi2 if np.isfinite(chi2) else float("inf")
 
-    def _gate(self, meas: ImageMeasurements, start: Pose, predicted: Pose, P_pred: FloatArray) -> tuple[Pose | None, float]:
+    def _gate(
+        self, meas: ImageMeasurements, start: Pose, predicted: Pose, P_pred: FloatArray
+    ) -> tuple[Pose | None, float]:
         """(initial value for the keyframe, chi2) when the measurements pass the gate, else (None, chi2)."""
         if meas.n < self.config.min_correspondences:
             return None, 0.0
@@ -546,9 +564,9 @@ class _PoseGraphEstimator:
         Each association is first fitted to this keyframe alone against its prediction (:meth:`local_fit`):
         if the correction is implausible (chi2 above ``innovation_gate_chi2``) the measurements are refused
         and the keyframe follows the GPS/IMU chain (``image_rejected``). Raises ValidationError (before the
-        graph is touched) for a non-increasing or non-integer ``time_usec`` or invalid correspondences from the
-        first ``measure`` call. Invalid correspondences from a later re-association stop the re-association
-        (logged); the keyframe keeps its last valid image factor.
+        graph is touched) for a non-increasing or non-integer ``time_usec`` or invalid correspondences from
+        the first ``measure`` call. Invalid correspondences from a later re-association stop the
+        re-association (logged); the keyframe keeps its last valid image factor.
         """
         import gtsam
 
@@ -556,7 +574,9 @@ class _PoseGraphEstimator:
             raise ValidationError(f"time_usec must be an integer (microseconds), got {time_usec!r}")
         time_usec = int(time_usec)
         if self._last_time_usec is not None and time_usec <= self._last_time_usec:
-            raise ValidationError(f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}")
+            raise ValidationError(
+                f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}"
+            )
         if not isinstance(T_world_body_gps, Pose):
             raise ValidationError(f"T_world_body_gps must be a Pose, got {type(T_world_body_gps).__name__}")
         cfg = self.config
@@ -568,7 +588,9 @@ class _PoseGraphEstimator:
         if k == 0 or self._last_gps is None or self._last_estimate is None:
             predicted = T_world_body_gps
             factors.add(
-                pose_prior_factor(key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad)
+                pose_prior_factor(
+                    key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
+                )
             )
         else:
             rel = self._last_gps.inverse() @ T_world_body_gps
@@ -589,7 +611,9 @@ class _PoseGraphEstimator:
         start, chi2 = self._gate(meas, predicted, predicted, P_pred)
         rejected = start is None and meas.n >= cfg.min_correspondences
         # Cheap re-associations at this keyframe's own fit before it enters the graph.
-        for _ in range(cfg.local_association_iterations if start is not None else 0):
+        for _ in range(cfg.local_association_iterations):
+            if start is None:
+                break
             t_m = time.perf_counter()
             try:
                 new_meas = self.measurements(measure(start))
@@ -621,7 +645,9 @@ class _PoseGraphEstimator:
                 new_meas = self.measurements(measure(estimate))
             except ValidationError as exc:
                 measure_time += time.perf_counter() - t_m
-                log.warning("keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc)
+                log.warning(
+                    "keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc
+                )
                 break
             measure_time += time.perf_counter() - t_m
             associations += 1
@@ -677,7 +703,8 @@ class _PoseGraphEstimator:
         return {keyframe_index(k): from_gtsam_pose(p) for k, p in sorted(self._backend.estimates().items())}
 
     def covariance(self, index: int) -> FloatArray:
-        """Current marginal covariance (x, y, z, roll, pitch, yaw) of keyframe ``index`` (must be in the graph)."""
+        """Current marginal covariance (x, y, z, roll, pitch, yaw) of keyframe ``index`` (must be in the
+        graph)."""
         key = keyframe_key(index)
         T = from_gtsam_pose(self._backend.estimate(key))
         return px4_pose_covariance(T, self._backend.marginal(key))
@@ -703,7 +730,8 @@ class _PoseGraphEstimator:
 
 
 class KeyframeEstimator(_PoseGraphEstimator):
-    """Online estimator: iSAM2, or GTSAM's IncrementalFixedLagSmoother when a fixed-lag window is configured."""
+    """Online estimator: iSAM2, or GTSAM's IncrementalFixedLagSmoother when a fixed-lag window is
+    configured."""
 
     def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
         cfg = config or GraphConfig()

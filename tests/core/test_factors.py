@@ -1,4 +1,5 @@
-"""Image, relative-motion and prior factors: Jacobians against numerical differentiation, robust losses vs GTSAM."""
+"""Image, relative-motion and prior factors: Jacobians against numerical differentiation, robust losses vs
+GTSAM."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Keyframe pose graph: iSAM2 = batch Gauss-Newton oracle, a simulated flight, degenerate geometry, bad input."""
+"""Keyframe pose graph: iSAM2 = batch Gauss-Newton oracle, a simulated flight, degenerate geometry, bad
+input."""
 
 from __future__ import annotations
 
@@ -157,7 +158,9 @@ def test_simulated_flight_error_far_below_input(line_residual: LineResidual) -> 
     assert sum(r.degenerate for r in res) <= len(res) // 3
     assert all(r.n_points >= 1 and r.n_lines >= 10 for r in res)
     cfg = est.config
-    assert all(r.associations == 1 + cfg.local_association_iterations + cfg.reassociation_iterations for r in res)
+    assert all(
+        r.associations == 1 + cfg.local_association_iterations + cfg.reassociation_iterations for r in res
+    )
     cov = res[-1].covariance_6x6
     assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0.0)
 

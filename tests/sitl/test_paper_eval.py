@@ -1,4 +1,5 @@
-"""The paper's simulated evaluation: progressive error, corrupted measurements, a short sweep end to end, CLI."""
+"""The paper's simulated evaluation: progressive error, corrupted measurements, a short sweep end to end,
+CLI."""
 
 from __future__ import annotations
 
@@ -45,11 +46,15 @@ def test_inspection_keyframes_cover_tower_blades_and_hub(keyframes: list) -> Non
 def test_progressive_error_is_per_node_relative_noise_accumulated(keyframes: list) -> None:
     gt = keyframes[:300]
     rng = np.random.default_rng(0)
-    assert all(a.is_close(b, 1e-9, 1e-9) for a, b in zip(progressive_error_poses(gt, 0.0, 0.0, rng), gt, strict=True))
+    assert all(
+        a.is_close(b, 1e-9, 1e-9) for a, b in zip(progressive_error_poses(gt, 0.0, 0.0, rng), gt, strict=True)
+    )
     gps = progressive_error_poses(gt, 0.05, 2.0, rng)
     assert gps[0].is_close(gt[0], 0.0, 0.0)
     rel_err = [
-        ((gt[i - 1].inverse() @ gt[i]).inverse() @ (gps[i - 1].inverse() @ gps[i])).distance_to(Pose_identity())
+        ((gt[i - 1].inverse() @ gt[i]).inverse() @ (gps[i - 1].inverse() @ gps[i])).distance_to(
+            Pose_identity()
+        )
         for i in range(1, len(gt))
     ]
     d = np.array(rel_err)
@@ -111,7 +116,11 @@ def test_paper_eval_writes_json_and_figures(tmp_path: Path) -> None:
     assert data["agreement"]["max_online_translation_diff_m"] < 0.05
     for f in res.figures:
         assert Path(f).stat().st_size > 10_000
-    assert {Path(f).name for f in res.figures} >= {"fig7_error_free.png", "fig7_realistic.png", "fig8_paths.png"}
+    assert {Path(f).name for f in res.figures} >= {
+        "fig7_error_free.png",
+        "fig7_realistic.png",
+        "fig8_paths.png",
+    }
     assert set(data["goals"]) >= {"targets", "error_free", "realistic"}
 
 
@@ -119,7 +128,13 @@ def test_goal_evaluation_uses_every_cell() -> None:
     from sitl.paper_eval import CellSummary, SweepResult
 
     good = CellSummary(0.01, 1.0, 1, 5.0, 5.0, 0.01, 0.1, 0.01, 0.1, 500.0, 500.0)
-    bad = replace(good, final_translation_m=0.2, online_translation_m=0.2, online_improvement=25.0, final_improvement=25.0)
+    bad = replace(
+        good,
+        final_translation_m=0.2,
+        online_translation_m=0.2,
+        online_improvement=25.0,
+        final_improvement=25.0,
+    )
     sw = SweepResult("error_free", "error_free", "point_to_line", MeasurementNoise(), (good, bad), (), 0.0)
     g = evaluate_goals([sw])
     assert g["error_free"]["final_all_cells"] is False and g["error_free"]["final_cells_met"] == "1/2"
@@ -132,7 +147,8 @@ def test_cli_quick_run(tmp_path: Path) -> None:
 
     rc = main(
         [
-            "paper-eval", "--quick", "--out", str(tmp_path), "--max-keyframes", "20", "--batch-keyframes", "0",
+            "paper-eval", "--quick", "--out", str(tmp_path), "--max-keyframes", "20",
+            "--batch-keyframes", "0",
             "--translation-noise", "0.02", "--rotation-noise", "1",
         ]
     )  # fmt: skip
