@@ -101,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     res = train(cfg)
+    why = "" if res.stop_reason == "epochs" else " (" + res.stop_reason.replace("_", " ") + ")"
     print(
-        f"trained {res.epochs_run} epochs in {res.seconds / 60:.1f} min; best val MSE {res.best_val_mse:.6f}"
-        f"{' (early stop)' if res.stopped_early else ''}; best: {res.best_checkpoint}"
+        f"trained {res.epochs_run} epochs in {res.seconds / 60:.1f} min; best val MSE {res.best_val_mse:.6f}{why}; "
+        f"best: {res.best_checkpoint}"
     )
     return 0

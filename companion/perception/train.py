@@ -124,7 +124,7 @@ class TrainResult:
     last_checkpoint: Path
     epochs_run: int
     best_val_mse: float
-    stopped_early: bool
+    stop_reason: str  # "epochs" (all run), "early_stop" (no val improvement), "time_budget" (--max-minutes)
     seconds: float
     history: list[dict[str, float]]
 
@@ -306,7 +306,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     )
 
     t0 = time.monotonic()
-    stopped_early = False
+    stop_reason = "epochs"
     epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
         train_ds.set_epoch(epoch)
@@ -388,18 +388,17 @@ def train(cfg: TrainConfig) -> TrainResult:
             print(msg, flush=True)
             if bad >= cfg.patience:
                 log.info("early stop: no improvement for %d epochs", bad)
-                stopped_early = True
                 stop[0] = 1
-            if cfg.max_minutes is not None and seconds > cfg.max_minutes * 60:
+            elif cfg.max_minutes is not None and seconds > cfg.max_minutes * 60:
                 log.info("time budget of %.0f min reached", cfg.max_minutes)
-                stop[0] = 1
+                stop[0] = 2
         if distributed:
             dist.broadcast(stop, src=0)
         if stop[0] > 0:
-            stopped_early = stopped_early or bool(stop[0] > 0)
+            stop_reason = "early_stop" if int(stop[0]) == 1 else "time_budget"
             break
     seconds = elapsed0 + time.monotonic() - t0
     if distributed:
         dist.barrier()
         dist.destroy_process_group()
-    return TrainResult(best_path, last_path, epoch + 1, best, stopped_early, seconds, history)
+    return TrainResult(best_path, last_path, epoch + 1, best, stop_reason, seconds, history)
