@@ -132,8 +132,10 @@ class EstimatePublisher:
             )
             return KeyframeVerdict(gate, status)
         xi, cov = correction_from_keyframe(out.T_world_body, out.covariance_6x6, out.T_world_body_telemetry)
-        if out.reinitialised:  # a new graph: forget the old correction, start from this keyframe's
+        if out.reinitialised:  # a new graph: forget the old correction
             self.filter = CorrectionFilter(self.filter.config)
+        if not self.filter.initialised:  # start from "no correction, GPS/IMU uncertainty", then fuse
+            self.filter.reset(*self._prior(out.T_world_body_telemetry))
         gate = self.filter.update(xi, cov)
         if gate.reset_required:
             self.reset_counter += 1
@@ -145,6 +147,12 @@ class EstimatePublisher:
             )
         )
         return KeyframeVerdict(gate, status)
+
+    def _prior(self, T_tel: Pose) -> tuple[np.ndarray, np.ndarray]:
+        c = self.filter.config
+        rp, yaw = np.radians(c.prior_sigma_roll_pitch_deg), np.radians(c.prior_sigma_yaw_deg)
+        sig = np.array([c.prior_sigma_position_m] * 3 + [rp, rp, yaw])
+        return correction_from_keyframe(T_tel, np.diag(sig**2), T_tel)
 
     def tick(self, inputs: HealthInputs) -> HealthStatus:
         """Advance health (every publish tick, and after each keyframe)."""

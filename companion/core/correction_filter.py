@@ -47,6 +47,12 @@ class CorrectionFilterConfig:
     #: drift over an inspection is metres and degrees; a larger "correction" is a wrong match.
     max_correction_position_m: float = 8.0
     max_correction_rotation_deg: float = 8.0
+    #: What a fresh filter believes before its first keyframe: zero correction with the GPS/IMU pose's
+    #: uncertainty (1 sigma, at the vehicle: position; roll and pitch; yaw). A first keyframe is then fused, not
+    #: adopted, so directions it cannot see (a tower-only view) stay at the GPS/IMU pose.
+    prior_sigma_position_m: float = 3.0
+    prior_sigma_roll_pitch_deg: float = 0.5
+    prior_sigma_yaw_deg: float = 3.0
 
     def __post_init__(self) -> None:
         vals = [
@@ -55,6 +61,9 @@ class CorrectionFilterConfig:
             self.gate_chi2,
             self.max_correction_position_m,
             self.max_correction_rotation_deg,
+            self.prior_sigma_position_m,
+            self.prior_sigma_roll_pitch_deg,
+            self.prior_sigma_yaw_deg,
         ]
         require_finite("correction filter config", vals)
         if min(vals) <= 0.0:
