@@ -175,14 +175,14 @@ class PaperEvalConfig:
 
 
 def quick_config() -> PaperEvalConfig:
-    """A 2x2 grid, one seed, the first 100 keyframes (tower climb): runs in seconds."""
+    """A 2x2 grid, one seed, the first 60 keyframes (the tower climb): runs in seconds."""
     return PaperEvalConfig(
         translation_noise_m=(0.01, 0.1),
         rotation_noise_deg=(1.0, 10.0),
         seeds=1,
-        max_keyframes=100,
+        max_keyframes=60,
         compare_line_residuals=False,
-        batch_keyframes=40,
+        batch_keyframes=30,
     )
 
 
@@ -562,8 +562,8 @@ class SolverAgreement:
     rotation_noise_deg: float
     max_online_translation_diff_m: float
     max_online_rotation_diff_deg: float
-    max_final_translation_diff_m: float
-    max_final_rotation_diff_deg: float
+    max_final_translation_diff_m: float  # final (smoothed) positions, keyframe by keyframe
+    final_rotation_error_diff_deg: float  # difference of the two mean final rotation errors
     isam2_solve_ms_p50: float
     isam2_solve_ms_p99: float
     batch_solve_ms_p50: float
@@ -577,21 +577,19 @@ def compare_solvers(
     config: PaperEvalConfig, gt: Sequence[Pose], sigma_t: float, sigma_r: float
 ) -> SolverAgreement:
     gt = list(gt[: config.batch_keyframes])
-    mi, _, ri = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise())
-    mb, _, rb = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise(), solver=BatchGaussNewton)
+    mi, ti, ri = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise())
+    mb, tb, rb = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise(), solver=BatchGaussNewton)
     on = np.array([a.T_world_body.distance_to(b.T_world_body) for a, b in zip(ri, rb, strict=True)])
     si = np.array([r.solve_time_s for r in ri]) * 1e3
     sb = np.array([r.solve_time_s for r in rb]) * 1e3
-    # Final trajectories: re-run the estimators' final states is costly; compare the final errors instead and
-    # the online poses pose by pose (the final poses are compared through their errors to ground truth).
     return SolverAgreement(
         n_keyframes=len(gt),
         translation_noise_m=sigma_t,
         rotation_noise_deg=sigma_r,
         max_online_translation_diff_m=float(on[:, 0].max()),
         max_online_rotation_diff_deg=float(np.degrees(on[:, 1].max())),
-        max_final_translation_diff_m=abs(mi.final_translation_m - mb.final_translation_m),
-        max_final_rotation_diff_deg=abs(mi.final_rotation_deg - mb.final_rotation_deg),
+        max_final_translation_diff_m=float(np.linalg.norm(ti.final_ned_m - tb.final_ned_m, axis=1).max()),
+        final_rotation_error_diff_deg=abs(mi.final_rotation_deg - mb.final_rotation_deg),
         isam2_solve_ms_p50=float(np.percentile(si, 50)),
         isam2_solve_ms_p99=float(np.percentile(si, 99)),
         batch_solve_ms_p50=float(np.percentile(sb, 50)),

@@ -121,6 +121,9 @@ class GraphConfig:
     #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF)
     #: against the predicted covariance (None: no gate).
     innovation_gate_chi2: float | None = 50.0
+    #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
+    max_correction_m: float = 20.0
+    max_correction_rad: float = 0.6
     #: Degenerate above this condition number of the image information (see ``image_condition``).
     max_image_condition: float = 1e5
     #: Points nearer than this in front of the camera are ignored at a linearisation point.
@@ -145,6 +148,8 @@ class GraphConfig:
             "point_sigma_px": self.point_sigma_px,
             "line_sigma_px": self.line_sigma_px,
             "max_image_condition": self.max_image_condition,
+            "max_correction_m": self.max_correction_m,
+            "max_correction_rad": self.max_correction_rad,
         }
         for name, v in fields.items():
             if not (np.isfinite(v) and v > 0.0):
@@ -212,7 +217,9 @@ class KeyframeResult:
     ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added);
     ``image_condition``: see :meth:`KeyframeEstimator.image_condition` (inf without an image factor);
     ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of
-    the correction they asked for, against the predicted covariance). ``solve_time_s``: time spent in the
+    the correction they asked for, against the predicted covariance); ``solver_failure``: the solver threw on
+    this keyframe's image factor (e.g. an indeterminate system), which was dropped and the graph re-solved.
+    ``solve_time_s``: time spent in the
     graph (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
     ``measure()``.
     """
@@ -226,6 +233,7 @@ class KeyframeResult:
     n_lines: int
     degenerate: bool
     image_rejected: bool
+    solver_failure: bool
     innovation_chi2: float
     image_condition: float
     solve_time_s: float
@@ -280,6 +288,10 @@ class _Backend:
         """One more relinearise-and-solve step (no new factors)."""
         raise NotImplementedError
 
+    def rebuild(self, values: gtsam.Values, exclude: list[int]) -> None:
+        """Recover from a solver failure: re-solve without the ``exclude`` factors, from ``values``."""
+        raise ValidationError("the fixed-lag smoother cannot recover from a failed solve (use full iSAM2)")
+
 
 def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
     import gtsam
@@ -295,11 +307,25 @@ def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
     return p
 
 
+class _SolverFailureError(Exception):
+    """A backend update threw (e.g. GTSAM's IndeterminateLinearSystemException) while adding ``new_ids``."""
+
+    def __init__(self, message: str, new_ids: list[int]) -> None:
+        super().__init__(message)
+        self.new_ids = new_ids
+
+
 class _Isam2Backend(_Backend):
+    """iSAM2 with stable factor ids (its own factor indices change when it has to be rebuilt)."""
+
     def __init__(self, config: GraphConfig) -> None:
         import gtsam
 
-        self._isam = gtsam.ISAM2(_isam2_params(config))
+        self._params = _isam2_params(config)
+        self._isam = gtsam.ISAM2(self._params)
+        self._store: dict[int, gtsam.NonlinearFactor] = {}  # id -> factor, every factor in the graph
+        self._to_isam: dict[int, int] = {}  # id -> iSAM2 factor index
+        self._next_id = 0
 
     def update(
         self,
@@ -308,8 +334,41 @@ class _Isam2Backend(_Backend):
         remove: list[int],
         timestamp: float | None,
     ) -> list[int]:
-        res = self._isam.update(factors, values, remove)
-        return [int(i) for i in res.getNewFactorsIndices()]
+        isam_remove = [self._to_isam.pop(i) for i in remove]
+        for i in remove:
+            del self._store[i]
+        ids = list(range(self._next_id, self._next_id + factors.size()))
+        self._next_id += factors.size()
+        for j, i in enumerate(ids):
+            self._store[i] = factors.at(j)
+        try:
+            res = self._isam.update(factors, values, isam_remove)
+        except RuntimeError as exc:
+            raise _SolverFailureError(
+                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), ids
+            ) from exc
+        for i, idx in zip(ids, res.getNewFactorsIndices(), strict=True):
+            self._to_isam[i] = int(idx)
+        return ids
+
+    def rebuild(self, values: gtsam.Values, exclude: list[int]) -> None:
+        """A fresh iSAM2 over every stored factor but ``exclude``, initialised at ``values``."""
+        import gtsam
+
+        for i in exclude:
+            self._store.pop(i, None)
+        ids = sorted(self._store)
+        graph = gtsam.NonlinearFactorGraph()
+        for i in ids:
+            graph.add(self._store[i])
+        self._isam = gtsam.ISAM2(self._params)
+        try:
+            res = self._isam.update(graph, values)
+        except RuntimeError as exc:
+            raise ValidationError(
+                f"pose graph solve failed even after dropping the offending factors: {exc}"
+            ) from exc
+        self._to_isam = {i: int(idx) for i, idx in zip(ids, res.getNewFactorsIndices(), strict=True)}
 
     def estimate(self, key: int) -> gtsam.Pose3:
         return self._isam.calculateEstimatePose3(key)
@@ -349,7 +408,12 @@ class _FixedLagBackend(_Backend):
     ) -> list[int]:
         keys = list(values.keys())  # noqa: SIM118 (gtsam.Values)
         stamps = {int(k): float(timestamp) for k in keys} if timestamp is not None else {}
-        self._smoother.update(factors, values, stamps, remove)
+        try:
+            self._smoother.update(factors, values, stamps, remove)
+        except RuntimeError as exc:
+            raise _SolverFailureError(
+                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), []
+            ) from exc
         return [int(i) for i in self._smoother.getISAM2Result().getNewFactorsIndices()]
 
     def estimate(self, key: int) -> gtsam.Pose3:
@@ -391,8 +455,25 @@ class _BatchBackend(_Backend):
         start = self._graph.size()
         self._graph.push_back(factors)
         self._values.insert(values)
-        self.iterate()
-        return list(range(start, start + factors.size()))
+        ids = list(range(start, start + factors.size()))
+        try:
+            self.iterate()
+        except RuntimeError as exc:
+            raise _SolverFailureError(
+                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), ids
+            ) from exc
+        return ids
+
+    def rebuild(self, values: gtsam.Values, exclude: list[int]) -> None:
+        for i in exclude:
+            self._graph.remove(i)
+        self._values = values
+        try:
+            self.iterate()
+        except RuntimeError as exc:
+            raise ValidationError(
+                f"pose graph solve failed even after dropping the offending factors: {exc}"
+            ) from exc
 
     def iterate(self) -> None:
         import gtsam
@@ -428,6 +509,8 @@ class _PoseGraphEstimator:
         self._last_estimate: Pose | None = None
         self._times: list[int] = []
         self._last_marginal: FloatArray | None = None
+        self._online: list[Pose] = []  # each keyframe's estimate when it was added (recovery initial values)
+        self._solver_failures = 0
         #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set
         #: before its first ``measure()`` call: a measure function may size its search windows from it.
         self.prediction_covariance: FloatArray | None = None
@@ -499,6 +582,37 @@ class _PoseGraphEstimator:
             return True
         return self.image_condition(meas, T_world_body) > self.config.max_image_condition
 
+    def _update(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        stamp: float | None,
+        image_positions: list[int],
+        key: int,
+        current: Pose,
+    ) -> list[int | None]:
+        """Backend update; on a solver failure, rebuild without this call's image factor (None in its id)."""
+        try:
+            return list(self._backend.update(factors, values, remove, stamp))
+        except _SolverFailureError as failure:
+            import gtsam
+
+            log.warning(
+                "keyframe %d: pose graph solve failed (%s); dropping its image factor and re-solving",
+                keyframe_index(key),
+                failure,
+            )
+            self._solver_failures += 1
+            exclude = [failure.new_ids[j] for j in image_positions if j < len(failure.new_ids)]
+            init = gtsam.Values()
+            for i, pose in enumerate(self._online):
+                init.insert(keyframe_key(i), to_gtsam_pose(pose))
+            if not init.exists(key):
+                init.insert(key, to_gtsam_pose(current))
+            self._backend.rebuild(init, exclude)
+            return [None if j in image_positions else i for j, i in enumerate(failure.new_ids)]
+
     def predicted_covariance(self, rel: Pose | None) -> FloatArray:
         """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
 
@@ -526,19 +640,31 @@ class _PoseGraphEstimator:
         P_inv = np.linalg.inv(P_pred)
         P0 = to_gtsam_pose(predicted)
         X = to_gtsam_pose(start)
+
+        def cost(P: gtsam.Pose3) -> tuple[float, FloatArray, FloatArray | None, FloatArray]:
+            r, J = kern.residual(np.asarray(P.rotation().matrix()), np.asarray(P.translation()))
+            xi = np.asarray(P0.localCoordinates(P))
+            return float(r @ r + xi @ P_inv @ xi), r, J, xi
+
+        c, r, J, xi = cost(X)
         for _ in range(iterations):
-            r, J = kern.residual(np.asarray(X.rotation().matrix()), np.asarray(X.translation()))
             assert J is not None
-            xi = np.asarray(P0.localCoordinates(X))
-            H = J.T @ J + P_inv
-            g = J.T @ r + P_inv @ xi
             try:
-                d = -np.linalg.solve(H, g)
+                d = -np.linalg.solve(J.T @ J + P_inv, J.T @ r + P_inv @ xi)
             except np.linalg.LinAlgError:
                 return start, float("inf")
             if not np.all(np.isfinite(d)):
                 return start, float("inf")
-            X = X.retract(d)
+            # Gauss-Newton step, halved while it makes the (robust) cost worse: no wild steps.
+            for _halving in range(6):
+                Xn = X.retract(d)
+                cn, rn, Jn, xin = cost(Xn)
+                if cn <= c or float(np.max(np.abs(d))) < 1e-7:
+                    break
+                d = 0.5 * d
+            else:
+                break
+            X, c, r, J, xi = Xn, cn, rn, Jn, xin
             if float(np.max(np.abs(d))) < 1e-7:  # rad / m: far below what the image resolves
                 break
         xi = np.asarray(P0.localCoordinates(X))
@@ -554,6 +680,9 @@ class _PoseGraphEstimator:
         fit, chi2 = self.local_fit(meas, start, predicted, P_pred)
         gate = self.config.innovation_gate_chi2
         if gate is not None and not chi2 <= gate:
+            return None, chi2
+        dt, dr = fit.distance_to(predicted)
+        if dt > self.config.max_correction_m or dr > self.config.max_correction_rad:
             return None, chi2
         return fit, chi2
 
@@ -631,8 +760,11 @@ class _PoseGraphEstimator:
         factors.push_back(img)
         values = gtsam.Values()
         values.insert(key, to_gtsam_pose(start if start is not None else predicted))
-        idx = self._backend.update(factors, values, [], self._timestamp(k, time_usec))
-        image_idx = idx[-1:] if img.size() else []
+        failures_before = self._solver_failures
+        init_pose = start if start is not None else predicted
+        img_pos = [factors.size() - 1] if img.size() else []
+        idx = self._update(factors, values, [], self._timestamp(k, time_usec), img_pos, key, init_pose)
+        image_idx = [i for i in idx[-1:] if i is not None] if img.size() else []
         used = meas if image_idx else None
         self._n = k + 1
         self._last_time_usec = time_usec
@@ -658,16 +790,18 @@ class _PoseGraphEstimator:
                     rejected = rejected or not image_idx
                     break
                 # Too few correspondences now: drop the image factor (follows the chain).
-                idx = self._backend.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), image_idx, None)
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), image_idx, None, [], key, estimate)
                 image_idx, used = [], None
             else:
                 rejected = False
                 chi2 = chi2_new
                 img = self._image_graph(key, new_meas)
-                idx = self._backend.update(img, gtsam.Values(), image_idx, None)
-                image_idx, used = idx[-1:], new_meas
+                idx = self._update(img, gtsam.Values(), image_idx, None, [0], key, estimate)
+                image_idx = [i for i in idx if i is not None]
+                used = new_meas if image_idx else None
             estimate = from_gtsam_pose(self._backend.estimate(key))
         self._last_estimate = estimate
+        self._online.append(estimate)
         marginal = self._backend.marginal(key)
         self._last_marginal = marginal
         condition = self.image_condition(used, estimate) if used is not None else float("inf")
@@ -683,6 +817,7 @@ class _PoseGraphEstimator:
             n_lines=used.n_lines if used is not None else 0,
             degenerate=degenerate,
             image_rejected=rejected,
+            solver_failure=self._solver_failures > failures_before,
             innovation_chi2=chi2,
             image_condition=condition,
             solve_time_s=solve_time,
@@ -764,6 +899,7 @@ class BatchGaussNewton(_PoseGraphEstimator):
         out._n, out._last_time_usec, out._last_gps = est._n, est._last_time_usec, est._last_gps
         out._last_estimate, out._times = est._last_estimate, list(est._times)
         out._last_marginal = est._last_marginal
+        out._online = list(est._online)
         return out
 
 

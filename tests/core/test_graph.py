@@ -371,3 +371,39 @@ def test_wrong_association_that_would_make_the_pose_jump_is_refused() -> None:
     ungated = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(P2P, innovation_gate_chi2=None))
     res2 = _run(ungated, gt[:11], gps[:11], measures[:11])
     assert res2[10].T_world_body.distance_to(gt[10])[1] > np.radians(5.0)
+
+
+class _BrokenImageFactor(KeyframeEstimator):
+    """Fault injection: keyframe ``bad``'s image factor has a zero-information, NaN-valued linearisation."""
+
+    bad = 6
+
+    def _image_graph(self, key, meas):  # type: ignore[no-untyped-def]
+        import gtsam
+
+        from companion.core.graph import keyframe_index
+
+        if keyframe_index(key) != self.bad:
+            return super()._image_graph(key, meas)
+
+        def err(this, values, H):  # type: ignore[no-untyped-def]
+            if H is not None:
+                H[0] = np.full((6, 6), np.nan)
+            return np.full(6, np.nan)
+
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6), [key], err))
+        return g
+
+
+def test_solver_failure_drops_the_image_factor_and_recovers() -> None:
+    gt = _arc_path(12)
+    gps = _gps_chain(gt, np.random.default_rng(2), 0.03, 0.5)
+    measures = [_exact_measure(T) for T in gt]
+    est = _BrokenImageFactor(CAM, MOUNT.T_body_cam, P2P)
+    res = _run(est, gt, gps, measures)
+    bad = res[_BrokenImageFactor.bad]
+    assert bad.solver_failure and bad.degenerate and bad.n_lines == 0
+    assert np.all(np.isfinite(bad.covariance_6x6)) and bad.T_world_body.distance_to(gt[6])[0] < 0.5
+    assert not any(r.solver_failure for i, r in enumerate(res) if i != _BrokenImageFactor.bad)
+    assert res[-1].T_world_body.distance_to(gt[-1])[0] < 0.3 and len(est.estimates()) == 12
