@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.core.camera import CameraIntrinsics
+from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.frames import CameraMount, Pose
 from companion.core.graph import GraphConfig, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
@@ -65,6 +65,10 @@ class KeyframeOutput:
     n_lines: int
     degenerate: bool
     reinitialised: bool
+    #: RMS (px, heatmap image) of the correspondences re-projected through the optimised pose: points by
+    #: distance, lines along their search normal. Sub-pixel when the heatmaps agree with the model; large when
+    #: the network saw something else. NaN without correspondences.
+    fit_rms_px: float
     prior: np.ndarray
     heatmaps: np.ndarray
     correspondences: Correspondences
@@ -130,6 +134,22 @@ class LocalisationPipeline:
         proj = project_skeleton(self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton)
         return proj.visible_fraction()
 
+    def fit_rms_px(self, c: Correspondences, T_world_body: Pose) -> float:
+        """RMS re-projection residual of ``c`` at ``T_world_body`` (see :attr:`KeyframeOutput.fit_rms_px`)."""
+        if c.n_points + c.n_lines == 0:
+            return float("nan")
+        T_cam_world = (T_world_body @ self.T_body_cam).inverse()
+        res: list[np.ndarray] = []
+        if c.n_points:
+            pr = project_points(self.cam_hm, T_cam_world, c.point_world_ned_m)
+            res.append(np.linalg.norm(pr.uv_px - c.point_uv_px, axis=1))
+        if c.n_lines:
+            pr = project_points(self.cam_hm, T_cam_world, c.line_world_ned_m)
+            res.append(np.abs(np.sum((pr.uv_px - c.line_uv_px) * c.line_normal_px, axis=1)))
+        r = np.concatenate(res)
+        r = r[np.isfinite(r)]
+        return float(np.sqrt(np.mean(r**2))) if len(r) else float("inf")
+
     # ---- per frame --------------------------------------------------------------------------------
     def process(self, frame: Frame, T_world_body_telemetry: Pose) -> KeyframeOutput | FrameSkipped:
         """Run one frame through the pipeline.
@@ -189,6 +209,7 @@ class LocalisationPipeline:
             n_lines=result.n_lines,
             degenerate=result.degenerate,
             reinitialised=reinit,
+            fit_rms_px=self.fit_rms_px(last[0], result.T_world_body),
             prior=prior,
             heatmaps=heatmaps,
             correspondences=last[0],

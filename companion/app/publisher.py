@@ -111,14 +111,19 @@ class EstimatePublisher:
         self._predict_to(out.time_usec)
         d_pos, d_rot = out.T_world_body.distance_to(out.T_world_body_telemetry)
         cfg = self.filter.config
-        if d_pos > cfg.max_correction_position_m or np.degrees(d_rot) > cfg.max_correction_rotation_deg:
-            log.warning(
-                "keyframe %d refused: %.1f m / %.1f deg from the GPS/IMU pose (bound %.1f m / %.1f deg)",
+        max_fit = self.health.config.max_fit_rms_px
+        implausible = d_pos > cfg.max_correction_position_m or np.degrees(d_rot) > cfg.max_correction_rotation_deg
+        if implausible or out.fit_rms_px > max_fit:
+            log.info(
+                "keyframe %d refused: %.1f m / %.1f deg from the GPS/IMU pose (bound %.1f m / %.1f deg), "
+                "fit %.2f px (bound %.1f px)",
                 out.index,
                 d_pos,
                 np.degrees(d_rot),
                 cfg.max_correction_position_m,
                 cfg.max_correction_rotation_deg,
+                out.fit_rms_px,
+                max_fit,
             )
             self.implausible += 1
             gate = GateResult(
@@ -138,9 +143,22 @@ class EstimatePublisher:
             self.filter.reset(*self._prior(out.T_world_body_telemetry))
         gate = self.filter.update(xi, cov)
         if gate.reset_required:
+            # Many rejections in a row: the filter's correction is doubted, but so is this keyframe. Restart from
+            # the GPS/IMU prior and fuse the keyframe against it; a keyframe the prior also refuses is dropped.
+            self.filter.reset(*self._prior(out.T_world_body_telemetry))
+            again = self.filter.update(xi, cov)
+            gate = GateResult(
+                again.outcome if not again.accepted else gate.outcome,
+                again.mahalanobis_sq,
+                gate.consecutive_rejections,
+                self.filter.rejected_total,
+                self.filter.reinitialised_total,
+            )
             self.reset_counter += 1
         trace = float(np.trace(out.covariance_6x6[:3, :3]))
-        kf = KeyframeHealth(out.n_points, out.n_lines, trace if math.isfinite(trace) else math.inf, gate.accepted)
+        kf = KeyframeHealth(
+            out.n_points, out.n_lines, trace if math.isfinite(trace) else math.inf, gate.accepted, out.fit_rms_px
+        )
         status = self.tick(
             HealthInputs(
                 inputs.time_usec, inputs.heartbeat_age_s, inputs.telemetry_age_s, inputs.prior_visible_fraction, kf

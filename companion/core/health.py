@@ -70,6 +70,9 @@ class HealthConfig:
     #: Correspondence count giving full marks in ``quality_percent``.
     good_correspondences: int = 30
     max_position_cov_trace_m2: float = 4.0
+    #: A keyframe whose correspondences do not fit the model better than this (RMS px at the heatmap size) is
+    #: not good: the network saw something the skeleton cannot explain.
+    max_fit_rms_px: float = 2.0
     #: Consecutive good keyframes needed to start (or restart after LOST) tracking.
     min_good_keyframes_to_track: int = 2
     degraded_after_bad_keyframes: int = 2
@@ -108,6 +111,8 @@ class KeyframeHealth:
     position_cov_trace_m2: float
     #: Whether the correction filter accepted this keyframe (GateResult.accepted).
     gate_accepted: bool = True
+    #: RMS re-projection residual of its correspondences at the optimised pose (px; NaN: none).
+    fit_rms_px: float = 0.0
 
     @property
     def n_correspondences(self) -> int:
@@ -180,6 +185,7 @@ class HealthMonitor:
             and kf.n_correspondences >= c.min_correspondences
             and not math.isnan(trace)
             and trace <= c.max_position_cov_trace_m2
+            and not (kf.fit_rms_px > c.max_fit_rms_px)
         )
 
     def keyframe_quality(self, kf: KeyframeHealth) -> float:
@@ -201,10 +207,7 @@ class HealthMonitor:
         kf = inp.keyframe
         if kf is not None:
             if self.keyframe_is_good(kf):
-                if (
-                    self._last_good_usec is not None
-                    and (t - self._last_good_usec) * 1e-6 > c.degraded_after_s
-                ):
+                if self._last_good_usec is not None and (t - self._last_good_usec) * 1e-6 > c.degraded_after_s:
                     self._good_run = 0  # "consecutive" good keyframes must also be close in time
                 self._last_good_usec = t
                 self._last_quality = self.keyframe_quality(kf)
@@ -237,9 +240,7 @@ class HealthMonitor:
                 reinitialise = self._need_reinit or s is HealthState.LOST
                 self._need_reinit = False
                 self._has_tracked = True
-                self._go(
-                    HealthState.TRACKING, "reacquired, reinit" if reinitialise else "turbine found", events
-                )
+                self._go(HealthState.TRACKING, "reacquired, reinit" if reinitialise else "turbine found", events)
             elif s is HealthState.WAITING_FOR_TURBINE:
                 self._reason = "turbine not in view" if not in_view else "searching"
         elif s in (HealthState.TRACKING, HealthState.DEGRADED):

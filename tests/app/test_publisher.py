@@ -8,7 +8,7 @@ from companion.app.pipeline import KeyframeOutput, KeyframeTimings
 from companion.app.publisher import EstimatePublisher, correction_from_keyframe
 from companion.core.correction_filter import CorrectionFilterConfig, pose_from_xi
 from companion.core.frames import Pose, so3_exp
-from companion.core.health import HealthConfig, HealthInputs, HealthState
+from companion.core.health import HealthConfig, HealthInputs, HealthState, KeyframeHealth
 from companion.core.search import Correspondences
 
 T_TEL = Pose(so3_exp([0.02, -0.01, 1.2]), [30.0, -12.0, -45.0])
@@ -31,6 +31,7 @@ def _kf(i: int, t_usec: int, T_tel: Pose, reinit: bool = False) -> KeyframeOutpu
         40,
         False,
         reinit,
+        0.3,
         empty,
         empty,
         Correspondences.empty(),
@@ -111,3 +112,11 @@ def test_implausible_keyframe_is_refused_and_never_reinitialises():
     est = pub.estimate(t, T_TEL)
     assert est is None or np.linalg.norm(est.T_world_body.t - (C_TRUE @ T_TEL).t) < 0.05
     assert pub.implausible == 10
+
+
+def test_keyframe_that_does_not_fit_the_model_is_refused():
+    pub = _tracking_publisher()
+    poor = KeyframeOutput(**{**_kf(3, 400_000, T_TEL).__dict__, "fit_rms_px": 6.0})
+    verdict = pub.on_keyframe(poor, _inputs(400_000))
+    assert not verdict.gate.accepted
+    assert not pub.health.keyframe_is_good(KeyframeHealth(6, 40, 0.01, True, 6.0))
