@@ -59,7 +59,16 @@ log = logging.getLogger(__name__)
 
 #: Config sections that change what the pipeline or publisher computes (compared against the recording).
 PIPELINE_SECTIONS: tuple[str, ...] = (
-    "camera", "mount", "turbine", "keyframes", "search", "graph", "perception", "output", "filter", "health",
+    "camera",
+    "mount",
+    "turbine",
+    "keyframes",
+    "search",
+    "graph",
+    "perception",
+    "output",
+    "filter",
+    "health",
 )
 
 #: Recorder queue depth above which replay waits for the writer (replay must never drop a message).
@@ -120,9 +129,14 @@ class Reproduction:
         )
 
     def summary(self) -> str:
-        sets = "same set" if self.keyframe_set_equal else (
-            f"sets differ: {len(self.keyframes_only_recorded)} only recorded, "
-            f"{len(self.keyframes_only_replayed)} only replayed")
+        sets = (
+            "same set"
+            if self.keyframe_set_equal
+            else (
+                f"sets differ: {len(self.keyframes_only_recorded)} only recorded, "
+                f"{len(self.keyframes_only_replayed)} only replayed"
+            )
+        )
         kf = (
             f"keyframes {self.keyframes_replayed} replayed / {self.keyframes_recorded} recorded ({sets}), "
             f"max diff {_fmt(self.keyframe_max_position_diff_m, 'm')} / "
@@ -209,8 +223,9 @@ def resolve_config(
         m = Path(model)
         if not m.is_file():
             raise ConfigError(f"--model: file not found: {m}")
-        cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, mode=PerceptionMode.CNN,
-                                                                      model=m.resolve()))
+        cfg = dataclasses.replace(
+            cfg, perception=dataclasses.replace(cfg.perception, mode=PerceptionMode.CNN, model=m.resolve())
+        )
     return cfg
 
 
@@ -228,8 +243,14 @@ class _Inputs:
 
 
 def _read_inputs(p: Path) -> _Inputs:
-    topics = [ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_KEYFRAME, ls.TOPIC_POSE_PUBLISHED,
-              ls.TOPIC_ESTIMATE_SENT, ls.TOPIC_SCENE_TURBINE]
+    topics = [
+        ls.TOPIC_POSE_TELEMETRY,
+        ls.TOPIC_POSE_GROUNDTRUTH,
+        ls.TOPIC_KEYFRAME,
+        ls.TOPIC_POSE_PUBLISHED,
+        ls.TOPIC_ESTIMATE_SENT,
+        ls.TOPIC_SCENE_TURBINE,
+    ]
     s = read_session(p, topics=topics)
     frame_times = sorted({r.time_usec for r in iter_messages(p, [ls.TOPIC_CAMERA_IMAGE])})
     if not frame_times:
@@ -244,13 +265,21 @@ def _read_inputs(p: Path) -> _Inputs:
             ticks.append((r.time_usec, r.pose))
     gt = {r.time_usec: r.pose for r in s.poses.get(ls.TOPIC_POSE_GROUNDTRUTH, ())}
     kfs = tuple(
-        KeyframeEstimate(k.time_usec, k.index, k.T_world_body_optimised, int(k.counts.get("points", 0)),
-                         int(k.counts.get("lines", 0)))
-        for k in s.keyframes if k.T_world_body_optimised is not None
+        KeyframeEstimate(
+            k.time_usec,
+            k.index,
+            k.T_world_body_optimised,
+            int(k.counts.get("points", 0)),
+            int(k.counts.get("lines", 0)),
+        )
+        for k in s.keyframes
+        if k.T_world_body_optimised is not None
     )
     resets = {e.time_usec: e.reset_counter for e in s.estimates_sent}
-    pub = tuple(PublishedEstimate(r.time_usec, r.pose, resets.get(r.time_usec, 0))
-                for r in s.poses.get(ls.TOPIC_POSE_PUBLISHED, ()))
+    pub = tuple(
+        PublishedEstimate(r.time_usec, r.pose, resets.get(r.time_usec, 0))
+        for r in s.poses.get(ls.TOPIC_POSE_PUBLISHED, ())
+    )
     scene = s.scenes.get(ls.TOPIC_SCENE_TURBINE, ())
     return _Inputs(
         frame_times=tuple(frame_times),
@@ -292,8 +321,15 @@ def _frames(p: Path, inputs: _Inputs, T_body_cam: Pose) -> Iterator[tuple[int, F
 class _Replayer:
     """The live app's control flow (``CompanionApp``) on recorded inputs and simulated time."""
 
-    def __init__(self, config: AppConfig, inputs: _Inputs, out_path: Path, log_path: Path, config_path: str,
-                 recorded_meta: Mapping[str, Mapping[str, str]]) -> None:
+    def __init__(
+        self,
+        config: AppConfig,
+        inputs: _Inputs,
+        out_path: Path,
+        log_path: Path,
+        config_path: str,
+        recorded_meta: Mapping[str, Mapping[str, str]],
+    ) -> None:
         from companion.app.runner import config_metadata
         from companion.io.mcap_log import SessionRecorder
 
@@ -304,15 +340,20 @@ class _Replayer:
             config.turbine, config.camera, config.mount, perception, config.search, config.graph, config.keyframes
         )
         self.publisher = EstimatePublisher(config.filter, config.health)
-        rc = dataclasses.replace(config.log.recorder, fsync=False, queue_max_messages=100_000,
-                                 queue_max_bytes=1 << 30)
+        rc = dataclasses.replace(config.log.recorder, fsync=False, queue_max_messages=100_000, queue_max_bytes=1 << 30)
         self.rec = SessionRecorder(out_path, rc, session={"app": "companion replay", "replay_of": str(log_path)})
         self.rec.add_metadata("config", config_metadata(config))
         self.rec.add_metadata("model", {"path": str(config.perception.model), "mode": config.perception.mode.value})
         src_session = recorded_meta.get(ls.SESSION_METADATA_NAME, {})
-        self.rec.add_metadata("replay", {"source_log": str(log_path), "config": config_path,
-                                         "source_app": src_session.get("app", ""),
-                                         "source_created_unix_s": src_session.get("created_unix_s", "")})
+        self.rec.add_metadata(
+            "replay",
+            {
+                "source_log": str(log_path),
+                "config": config_path,
+                "source_app": src_session.get("app", ""),
+                "source_created_unix_s": src_session.get("created_unix_s", ""),
+            },
+        )
         lat = [v for v in inputs.latency_ms.values()]
         self.default_latency_usec = round(float(np.median(lat)) * 1e3) if lat else 0
         self.visible = 0.0
@@ -348,8 +389,9 @@ class _Replayer:
                 continue
             self.published.append(PublishedEstimate(est.time_usec, est.T_world_body, est.reset_counter))
             self.rec.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
-            self.rec.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, est.covariance_urt21(),
-                                       est.reset_counter)
+            self.rec.log_estimate_sent(
+                est.time_usec, est.T_world_body.t, est.rpy_rad, est.covariance_urt21(), est.reset_counter
+            )
 
     # -- frames ------------------------------------------------------------------------------------
     def process(self, frame: Frame, start_usec: int) -> int:
@@ -377,8 +419,7 @@ class _Replayer:
         verdict = self.publisher.on_keyframe(out, self._inputs(done))
         self._after_health(verdict.health)
         self._log_keyframe(out, (done - frame.time_usec) / 1e3)
-        self.keyframes.append(KeyframeEstimate(out.time_usec, out.index, out.T_world_body, out.n_points,
-                                               out.n_lines))
+        self.keyframes.append(KeyframeEstimate(out.time_usec, out.index, out.T_world_body, out.n_points, out.n_lines))
         return done
 
     def _log_keyframe(self, out: KeyframeOutput, latency_ms: float) -> None:
@@ -387,15 +428,20 @@ class _Replayer:
         rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, out.heatmaps)
         rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, out.prior)
         c = out.correspondences
-        scale = np.array([self.config.camera.width_px / out.heatmaps.shape[2],
-                          self.config.camera.height_px / out.heatmaps.shape[1]])
+        scale = np.array(
+            [self.config.camera.width_px / out.heatmaps.shape[2], self.config.camera.height_px / out.heatmaps.shape[1]]
+        )
         pred = np.concatenate([c.point_pred_uv_px, c.line_pred_uv_px]) * scale
         meas = np.concatenate([c.point_uv_px, c.line_uv_px]) * scale
-        rec.log_annotations(ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas,
-                            text=f"kf {out.index}: {c.n_points}p {c.n_lines}l")
+        rec.log_annotations(
+            ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, text=f"kf {out.index}: {c.n_points}p {c.n_lines}l"
+        )
         rec.log_pose(ls.TOPIC_POSE_OPTIMISED, t, out.T_world_body)
         rec.log_keyframe(
-            t, out.index, out.T_world_body_telemetry, out.T_world_body,
+            t,
+            out.index,
+            out.T_world_body_telemetry,
+            out.T_world_body,
             {"points": out.n_points, "lines": out.n_lines, "degenerate": int(out.degenerate)},
             latency_ms,
             {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms, "gate": 0.0},
@@ -409,8 +455,9 @@ class _Replayer:
             time.sleep(0.002)
 
 
-def _reproduction(recorded: _Inputs, keyframes: list[KeyframeEstimate],
-                  published: list[PublishedEstimate]) -> Reproduction:
+def _reproduction(
+    recorded: _Inputs, keyframes: list[KeyframeEstimate], published: list[PublishedEstimate]
+) -> Reproduction:
     a = {k.time_usec: k for k in recorded.keyframes}
     b = {k.time_usec: k for k in keyframes}
     common = sorted(set(a) & set(b))
@@ -447,8 +494,10 @@ def _recording_warnings(meta: Mapping[str, Mapping[str, str]], cfg: AppConfig, i
     if rec.get("image_scale", 1.0) != 1.0:
         out.append(f"frames were logged at scale {rec['image_scale']}: replay sees down-sampled frames")
     if cfg.perception.mode is PerceptionMode.ORACLE and not inputs.groundtruth:
-        raise ConfigError(f"perception mode 'oracle' needs {ls.TOPIC_POSE_GROUNDTRUTH} in the log (SITL only); "
-                          "pass --model for the CNN")
+        raise ConfigError(
+            f"perception mode 'oracle' needs {ls.TOPIC_POSE_GROUNDTRUTH} in the log (SITL only); "
+            "pass --model for the CNN"
+        )
     return out
 
 
@@ -502,8 +551,9 @@ def replay_session(
     if n_no_tel:
         warnings.append(f"{n_no_tel} frames had no frame-time telemetry in the log and were not replayed")
     if st.total_dropped:
-        warnings.append(f"{st.total_dropped} messages could not be written to {out}" +
-                        (f" ({st.error})" if st.error else ""))
+        warnings.append(
+            f"{st.total_dropped} messages could not be written to {out}" + (f" ({st.error})" if st.error else "")
+        )
     for w in warnings:
         log.warning("%s", w)
     return ReplayResult(
@@ -524,5 +574,12 @@ def replay_session(
     )
 
 
-__all__ = ["KeyframeEstimate", "PublishedEstimate", "ReplayResult", "Reproduction", "config_differences",
-           "replay_session", "resolve_config"]
+__all__ = [
+    "KeyframeEstimate",
+    "PublishedEstimate",
+    "ReplayResult",
+    "Reproduction",
+    "config_differences",
+    "replay_session",
+    "resolve_config",
+]

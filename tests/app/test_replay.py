@@ -72,9 +72,19 @@ def test_two_replays_give_identical_estimates(replays: tuple[ReplayResult, Repla
 def test_replay_log_has_the_live_topics_and_its_estimates(session: Path, replays: tuple[ReplayResult, ReplayResult]):
     r = replays[0]
     live, rep = read_session(session), read_session(r.out_path)
-    for topic in (ls.TOPIC_CAMERA_IMAGE, ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_KEYFRAME,
-                  ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_CNN_HEATMAPS, ls.TOPIC_SEARCH_ANNOTATIONS, ls.TOPIC_POSE_PUBLISHED,
-                  ls.TOPIC_ESTIMATE_SENT, ls.TOPIC_HEALTH, ls.TOPIC_SCENE_TURBINE):
+    for topic in (
+        ls.TOPIC_CAMERA_IMAGE,
+        ls.TOPIC_POSE_TELEMETRY,
+        ls.TOPIC_POSE_GROUNDTRUTH,
+        ls.TOPIC_KEYFRAME,
+        ls.TOPIC_POSE_OPTIMISED,
+        ls.TOPIC_CNN_HEATMAPS,
+        ls.TOPIC_SEARCH_ANNOTATIONS,
+        ls.TOPIC_POSE_PUBLISHED,
+        ls.TOPIC_ESTIMATE_SENT,
+        ls.TOPIC_HEALTH,
+        ls.TOPIC_SCENE_TURBINE,
+    ):
         assert rep.message_counts.get(topic, 0) > 0, topic
     assert rep.message_counts[ls.TOPIC_CAMERA_IMAGE] == live.message_counts[ls.TOPIC_CAMERA_IMAGE]
     assert rep.message_counts[ls.TOPIC_POSE_TELEMETRY] == live.message_counts[ls.TOPIC_POSE_TELEMETRY]
@@ -114,15 +124,14 @@ def test_replay_cli(session: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 @pytest.mark.slow
-def test_truncated_and_corrupt_logs_fail_in_one_line(session: Path, tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]):
+def test_truncated_and_corrupt_logs_fail_in_one_line(session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     data = session.read_bytes()
     trunc = tmp_path / "trunc.mcap"
     trunc.write_bytes(data[: len(data) // 2])
     corrupt = tmp_path / "corrupt.mcap"
     bad = bytearray(data)
     mid = len(bad) // 3
-    bad[mid: mid + 512] = bytes(b ^ 0x5A for b in bad[mid: mid + 512])
+    bad[mid : mid + 512] = bytes(b ^ 0x5A for b in bad[mid : mid + 512])
     corrupt.write_bytes(bytes(bad))
     for p in (trunc, corrupt):
         with pytest.raises(LogError) as exc:

@@ -104,8 +104,11 @@ def _session_without_groundtruth(path: Path) -> None:
     keyframes and health, written with the real recorder."""
     t0 = 5_000_000
     with SessionRecorder(path) as rec:
-        rec.log_scene(ls.TOPIC_SCENE_TURBINE, t0, np.array([[60, 20, 0], [60, 20, -78], [56, 18, -80],
-                                                            [56, 18, -125], [56, 58, -60], [56, -20, -60]], float))
+        rec.log_scene(
+            ls.TOPIC_SCENE_TURBINE,
+            t0,
+            np.array([[60, 20, 0], [60, 20, -78], [56, 18, -80], [56, 18, -125], [56, 58, -60], [56, -20, -60]], float),
+        )
         rec.log_health(t0, "WAITING_FOR_TURBINE", 0.0, "autopilot link up")
         rec.log_health(t0 + 1_000_000, "TRACKING", 90.0, "turbine found")
         rec.log_health(t0 + 2_500_000, "DEGRADED", 40.0, "turbine out of view")
@@ -141,10 +144,22 @@ def test_report_without_groundtruth_shows_covariance(tmp_path: Path):
 def test_error_series_interpolates_ground_truth():
     from companion.reporting import Track
 
-    gt = Track.of([0, 100, 200], [Pose(np.eye(3), np.array([0.0, 0, 0])), Pose(np.eye(3), np.array([1.0, 0, 0])),
-                                  Pose(so3_exp(np.array([0, 0, 0.2])), np.array([2.0, 0, 0]))])
-    est = Track.of([50, 150, 300], [Pose(np.eye(3), np.array([0.5, 1.0, 0])),
-                                    Pose(np.eye(3), np.array([1.5, 0, 0])), Pose(np.eye(3), np.zeros(3))])
+    gt = Track.of(
+        [0, 100, 200],
+        [
+            Pose(np.eye(3), np.array([0.0, 0, 0])),
+            Pose(np.eye(3), np.array([1.0, 0, 0])),
+            Pose(so3_exp(np.array([0, 0, 0.2])), np.array([2.0, 0, 0])),
+        ],
+    )
+    est = Track.of(
+        [50, 150, 300],
+        [
+            Pose(np.eye(3), np.array([0.5, 1.0, 0])),
+            Pose(np.eye(3), np.array([1.5, 0, 0])),
+            Pose(np.eye(3), np.zeros(3)),
+        ],
+    )
     e = error_series(gt, est)
     assert e.time_usec.tolist() == [50, 150]  # 300 is past the ground truth
     assert e.position_m == pytest.approx([1.0, 0.0])
