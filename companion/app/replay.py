@@ -45,8 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from companion.app.perception import PerceptionMode, make_perception
-from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
+from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
+from companion.app.session_log import log_keyframe
 from companion.core.frames import Pose, rotation_angle_rad
 from companion.core.health import HealthInputs, HealthStatus
 from companion.errors import ConfigError, LogError
@@ -418,37 +419,10 @@ class _Replayer:
         self.visible = self.pipeline.prior_visible_fraction(out.T_world_body)
         verdict = self.publisher.on_keyframe(out, self._inputs(done))
         self._after_health(verdict.health)
-        self._log_keyframe(out, (done - frame.time_usec) / 1e3)
+        size = (self.config.camera.width_px, self.config.camera.height_px)
+        log_keyframe(rec, out, size, (done - frame.time_usec) / 1e3, verdict.gate.outcome.value, self.path)
         self.keyframes.append(KeyframeEstimate(out.time_usec, out.index, out.T_world_body, out.n_points, out.n_lines))
         return done
-
-    def _log_keyframe(self, out: KeyframeOutput, latency_ms: float) -> None:
-        rec = self.rec
-        t = out.time_usec
-        rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, out.heatmaps)
-        rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, out.prior)
-        c = out.correspondences
-        scale = np.array(
-            [self.config.camera.width_px / out.heatmaps.shape[2], self.config.camera.height_px / out.heatmaps.shape[1]]
-        )
-        pred = np.concatenate([c.point_pred_uv_px, c.line_pred_uv_px]) * scale
-        meas = np.concatenate([c.point_uv_px, c.line_uv_px]) * scale
-        rec.log_annotations(
-            ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, text=f"kf {out.index}: {c.n_points}p {c.n_lines}l"
-        )
-        rec.log_pose(ls.TOPIC_POSE_OPTIMISED, t, out.T_world_body)
-        rec.log_keyframe(
-            t,
-            out.index,
-            out.T_world_body_telemetry,
-            out.T_world_body,
-            {"points": out.n_points, "lines": out.n_lines, "degenerate": int(out.degenerate)},
-            latency_ms,
-            {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms, "gate": 0.0},
-        )
-        self.path.append(out.T_world_body.t)
-        if out.index % 10 == 0:
-            rec.log_scene(ls.TOPIC_SCENE_PATH, t, path_m=np.array(self.path))
 
     def wait_for_writer(self) -> None:
         while self.rec.stats().queue_depth > _MAX_QUEUE_DEPTH:

@@ -30,8 +30,9 @@ from typing import Any
 import numpy as np
 
 from companion.app.perception import make_perception
-from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
+from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
+from companion.app.session_log import log_keyframe
 from companion.core.frames import Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
@@ -128,6 +129,7 @@ class CompanionApp:
         self._visible = 0.0
         self._reinit_requested = False
         self._path: list[np.ndarray] = []
+        self._camera_size = (config.camera.width_px, config.camera.height_px)
         self._home: tuple[float, float, float] | None = None
         self._flight: tuple[bool, bool, str] | None = None
         self._gps_count = 0
@@ -293,43 +295,7 @@ class CompanionApp:
             verdict = self.publisher.on_keyframe(out, self._health_inputs(now))
             await self._after_health(verdict.health)
             if rec is not None:
-                self._log_keyframe(out, latency_ms, verdict.gate.outcome.value)
-
-    def _log_keyframe(self, out: KeyframeOutput, latency_ms: float, gate: str) -> None:
-        rec = self.recorder
-        assert rec is not None
-        t = out.time_usec
-        rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, out.heatmaps)
-        rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, out.prior)
-        c = out.correspondences
-        sx = self.config.camera.width_px / out.heatmaps.shape[2]
-        sy = self.config.camera.height_px / out.heatmaps.shape[1]
-        scale = np.array([sx, sy])
-        pred = np.concatenate([c.point_pred_uv_px, c.line_pred_uv_px]) * scale
-        meas = np.concatenate([c.point_uv_px, c.line_uv_px]) * scale
-        rec.log_annotations(
-            ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, text=f"kf {out.index}: {c.n_points}p {c.n_lines}l"
-        )
-        rec.log_pose(ls.TOPIC_POSE_OPTIMISED, t, out.T_world_body)
-        rec.log_keyframe(
-            t,
-            out.index,
-            out.T_world_body_telemetry,
-            out.T_world_body,
-            {
-                "points": out.n_points,
-                "lines": out.n_lines,
-                "degenerate": int(out.degenerate),
-                "seq": out.seq,
-                "reinitialised": int(out.reinitialised),
-                "gate_accepted": int(gate != "rejected"),
-            },
-            latency_ms,
-            {"prior": out.timings.prior_ms, "cnn": out.timings.cnn_ms, "graph": out.timings.graph_ms},
-        )
-        self._path.append(out.T_world_body.t)
-        if out.index % 10 == 0:
-            rec.log_scene(ls.TOPIC_SCENE_PATH, t, path_m=np.array(self._path))
+                log_keyframe(rec, out, self._camera_size, latency_ms, verdict.gate.outcome.value, self._path)
 
     # ---- health & publishing --------------------------------------------------------------------
     def _health_inputs(self, now: int) -> HealthInputs:
