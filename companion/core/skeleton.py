@@ -135,7 +135,8 @@ class TurbineModel:
         hub_height = self.tower_height_m + self.hub_height_above_top_m
         if self.blade_length_m >= hub_height - 1.0:
             raise ValidationError(
-                f"turbine blade_length_m ({self.blade_length_m}) must be shorter than the hub height ({hub_height:.1f} m)"
+                f"turbine blade_length_m ({self.blade_length_m}) must be shorter than the hub height "
+                f"({hub_height:.1f} m)"
             )
 
     # ---- derived geometry -------------------------------------------------------------------------
