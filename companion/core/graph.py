@@ -132,6 +132,9 @@ class GraphConfig:
     relinearize_threshold_rad: float = 1e-2
     relinearize_threshold_m: float = 5e-2
     relinearize_skip: int = 1
+    #: Only the newest N keyframes are relinearised by iSAM2 (older ones keep their linearisation point; None:
+    #: all). Bounds the cost of an update on long flights.
+    relinearize_window_keyframes: int | None = 20
     #: Fixed-lag smoothing window, in keyframes or seconds (at most one; neither = full iSAM2).
     fixed_lag_keyframes: int | None = None
     fixed_lag_s: float | None = None
@@ -185,6 +188,11 @@ class GraphConfig:
         ):
             if not (np.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"graph config {name} must be >= 0, got {v}")
+        if self.relinearize_window_keyframes is not None and self.relinearize_window_keyframes < 2:
+            raise ConfigError(
+                "graph config relinearize_window_keyframes must be >= 2, "
+                f"got {self.relinearize_window_keyframes}"
+            )
         if self.relinearize_skip < 1:
             raise ConfigError(f"graph config relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if self.fixed_lag_keyframes is not None and self.fixed_lag_s is not None:
@@ -316,13 +324,21 @@ class _SolverFailureError(Exception):
 
 
 class _Isam2Backend(_Backend):
-    """iSAM2 with stable factor ids (its own factor indices change when it has to be rebuilt)."""
+    """iSAM2 with stable factor ids (its own factor indices change when it has to be rebuilt).
+
+    With ``relinearize_window_keyframes`` set, keyframes that old keep their linearisation point
+    (``noRelinKeys``): their estimates still move with the linear solution, but a late correction no longer
+    relinearises (and re-eliminates) hundreds of old keyframes at once. That bounds the cost per update.
+    """
 
     def __init__(self, config: GraphConfig) -> None:
         import gtsam
 
         self._params = _isam2_params(config)
         self._isam = gtsam.ISAM2(self._params)
+        self._window = config.relinearize_window_keyframes
+        self._frozen = gtsam.KeyList()  # keys outside the relinearisation window
+        self._keys: list[int] = []  # every variable key, in insertion order
         self._store: dict[int, gtsam.NonlinearFactor] = {}  # id -> factor, every factor in the graph
         self._to_isam: dict[int, int] = {}  # id -> iSAM2 factor index
         self._next_id = 0
@@ -334,6 +350,8 @@ class _Isam2Backend(_Backend):
         remove: list[int],
         timestamp: float | None,
     ) -> list[int]:
+        import gtsam
+
         isam_remove = [self._to_isam.pop(i) for i in remove]
         for i in remove:
             del self._store[i]
@@ -341,12 +359,21 @@ class _Isam2Backend(_Backend):
         self._next_id += factors.size()
         for j, i in enumerate(ids):
             self._store[i] = factors.at(j)
+        self._keys.extend(int(k) for k in values.keys())  # noqa: SIM118 (gtsam.Values)
+        if self._window is not None:
+            while self._frozen.size() < len(self._keys) - self._window:
+                self._frozen.push_back(self._keys[self._frozen.size()])
         try:
-            res = self._isam.update(factors, values, isam_remove)
+            if self._frozen.size():
+                p = gtsam.ISAM2UpdateParams()
+                p.removeFactorIndices = isam_remove
+                p.noRelinKeys = self._frozen
+                res = self._isam.update(factors, values, p)
+            else:
+                res = self._isam.update(factors, values, isam_remove)
         except RuntimeError as exc:
-            raise _SolverFailureError(
-                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), ids
-            ) from exc
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+            raise _SolverFailureError(msg, ids) from exc
         for i, idx in zip(ids, res.getNewFactorsIndices(), strict=True):
             self._to_isam[i] = int(idx)
         return ids
@@ -655,19 +682,22 @@ class _PoseGraphEstimator:
                 return start, float("inf")
             if not np.all(np.isfinite(d)):
                 return start, float("inf")
-            # Gauss-Newton step, halved while it makes the (robust) cost worse: no wild steps.
+            step = float(np.max(np.abs(d)))
+            if step < 1e-6:  # rad / m: far below what the image resolves
+                break
+            # Gauss-Newton step, halved while it makes the (robust) cost clearly worse: no wild steps.
             for _halving in range(6):
                 Xn = X.retract(d)
                 cn, rn, Jn, xin = cost(Xn)
-                if cn <= c or float(np.max(np.abs(d))) < 1e-7:
+                if cn <= c * (1.0 + 1e-9) + 1e-12:
                     break
                 d = 0.5 * d
             else:
                 break
+            converged = c - cn <= 1e-8 * c + 1e-12
             X, c, r, J, xi = Xn, cn, rn, Jn, xin
-            if float(np.max(np.abs(d))) < 1e-7:  # rad / m: far below what the image resolves
+            if converged:
                 break
-        xi = np.asarray(P0.localCoordinates(X))
         chi2 = float(xi @ P_inv @ xi)
         return from_gtsam_pose(X), chi2 if np.isfinite(chi2) else float("inf")
 

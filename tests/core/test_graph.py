@@ -117,8 +117,12 @@ def test_isam2_agrees_with_batch_gauss_newton_on_the_same_graph() -> None:
     gt = _arc_path(25)
     gps = _gps_chain(gt, np.random.default_rng(11), 0.05, 1.0)
     measures = [_exact_measure(T, jitter_px=0.7, seed=i) for i, T in enumerate(gt)]
-    cfg = GraphConfig(
-        relinearize_threshold_rad=1e-9, relinearize_threshold_m=1e-9, reassociation_iterations=3
+    cfg = replace(
+        P2P,
+        relinearize_threshold_rad=1e-9,
+        relinearize_threshold_m=1e-9,
+        relinearize_window_keyframes=None,  # relinearise everything: converge exactly
+        reassociation_iterations=3,
     )
     isam = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
     batch = BatchGaussNewton(CAM, MOUNT.T_body_cam, replace(cfg, batch_relative_error_tol=1e-14))
