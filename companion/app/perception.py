@@ -45,7 +45,7 @@ class PerceptionConfig:
 
     mode: PerceptionMode = PerceptionMode.CNN
     model: Path = DEFAULT_MODEL
-    backend: Backend = Backend.TORCH
+    backend: Backend = Backend.ONNX
     threads: int = 2
     heatmap_width_px: int = 320
     heatmap_height_px: int = 240
