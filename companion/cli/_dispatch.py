@@ -32,7 +32,8 @@ def build_parser(prog: str, description: str, commands: dict[str, str]) -> argpa
 
 
 def _help_of(module_name: str) -> str:
-    # The help line is read from the module docstring's first line without importing it.
+    """First line of the module's docstring, read from its source without importing it."""
+    import ast
     import importlib.util
 
     spec = importlib.util.find_spec(module_name)
@@ -40,16 +41,10 @@ def _help_of(module_name: str) -> str:
         return "(not installed)"
     try:
         with open(spec.origin, encoding="utf-8") as fh:
-            src = fh.read(4000)
-    except OSError:
+            doc = ast.get_docstring(ast.parse(fh.read()))
+    except (OSError, SyntaxError):
         return ""
-    import ast
-
-    try:
-        doc = ast.get_docstring(ast.parse(src + "\n" if src.count('"""') >= 2 else '""""""'))
-    except SyntaxError:
-        doc = None
-    return (doc or "").strip().splitlines()[0] if doc else ""
+    return doc.strip().splitlines()[0] if doc else ""
 
 
 def configure_logging(verbosity: int) -> None:
