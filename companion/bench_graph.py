@@ -53,7 +53,7 @@ class BenchGraphConfig:
     solvers: tuple[str, ...] = SOLVERS
     fixed_lag_keyframes: int = 50
     batch_full_max: int = 100
-    batch_tail: int = 5
+    batch_tail: int = 2
     seed: int = 0
     graph: GraphConfig = field(default_factory=GraphConfig)
 

@@ -787,12 +787,12 @@ def plot_fig8(traj: FlightTrajectories, path: Path, title: str) -> Path:
 
     fig = plt.figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
-    for p, col, lab in (
-        (traj.gt_ned_m, "tab:blue", "ground truth"),
-        (traj.input_ned_m, "tab:red", "GPS/IMU input"),
-        (traj.final_ned_m, "tab:green", "optimised"),
+    for p, col, lab, lw, alpha in (
+        (traj.gt_ned_m, "tab:blue", "ground truth", 3.5, 0.45),  # wide: the optimised path lies on it
+        (traj.input_ned_m, "tab:red", "GPS/IMU input", 1.2, 1.0),
+        (traj.final_ned_m, "tab:green", "optimised", 1.2, 1.0),
     ):
-        ax.plot(p[:, 1], p[:, 0], -p[:, 2], color=col, label=lab, lw=1.2)
+        ax.plot(p[:, 1], p[:, 0], -p[:, 2], color=col, label=lab, lw=lw, alpha=alpha)
     ax.set(xlabel="east (m)", ylabel="north (m)", zlabel="up (m)", title=title)
     ax.legend()
     fig.tight_layout()

@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--batch-full-max", type=int, default=100, help="run batch GN on whole flights up to this length"
     )
     parser.add_argument(
-        "--batch-tail", type=int, default=5, help="longer flights: time batch GN on their last N keyframes"
+        "--batch-tail", type=int, default=2, help="longer flights: time batch GN on their last N keyframes"
     )
     parser.add_argument("--seed", type=int, default=0)
 

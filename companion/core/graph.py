@@ -312,6 +312,9 @@ def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
     p.setRelinearizeThreshold(thr)
     p.relinearizeSkip = config.relinearize_skip
     p.findUnusedFactorSlots = False  # keep factor indices stable (they identify image factors to replace)
+    # Check only the cliques whose solution changed for relinearisation, not every variable: O(changed), not
+    # O(flight length), per update.
+    p.enablePartialRelinearizationCheck = True
     return p
 
 
