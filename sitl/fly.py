@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import math
 import os
 import signal
 import socket
@@ -288,10 +287,3 @@ def fly(opts: FlyOptions) -> dict[str, Any]:
     if opts.perception == "cnn" and not opts.model.is_file():
         raise TurbineLocError(f"{opts.model}: shipped model not found (train one with `companion train`)")
     return fly_offline(scenario, opts) if opts.offline else fly_live(scenario, opts)
-
-
-def improvement(report: dict[str, Any]) -> float:
-    t = report["ape_translation_rmse_m"]
-    if t["estimate"] in (None, 0) or t["telemetry"] is None:
-        return math.nan
-    return float(t["telemetry"] / t["estimate"])

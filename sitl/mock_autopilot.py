@@ -57,6 +57,7 @@ from companion.core.frames import (
     rotation_from_quat_wxyz,
 )
 from companion.errors import LinkError, ValidationError, require_finite
+from companion.io.clock import monotonic_usec
 
 if TYPE_CHECKING:
     from sitl.ekf_fusion import VisionFusion
@@ -64,11 +65,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 FloatArray: TypeAlias = NDArray[np.float64]
-
-
-def monotonic_usec() -> int:
-    """The host's monotonic clock in integer microseconds (the companion's clock too)."""
-    return time.monotonic_ns() // 1000
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
@@ -121,9 +120,3 @@ def _after_health(status, pipeline: LocalisationPipeline, rec: FlightRecord) -> 
         rec.health_events.append(f"{ev.time_usec / 1e6:7.2f}s {ev.previous.name} -> {ev.state.name}: {ev.reason}")
     if status.reinitialise:
         pipeline.reinitialise()
-
-
-def load_offline_config(path: Path) -> AppConfig:
-    from companion.io.config import load_config
-
-    return load_config(path)

@@ -93,7 +93,6 @@ class EstimatePublisher:
         self.reset_counter = 0
         self._status: HealthStatus | None = None
         self._last_predict_usec: int | None = None
-        self.sent = 0
         self.implausible = 0
 
     @property

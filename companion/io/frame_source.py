@@ -30,17 +30,13 @@ import cv2
 import numpy as np
 
 from companion.errors import ConfigError, LinkError
+from companion.io.clock import monotonic_usec
 
 log = logging.getLogger(__name__)
 
 HEADER_LEN = struct.Struct(">I")
 MAX_HEADER_BYTES = 64 * 1024
 MAX_FRAME_BYTES = 32 * 1024 * 1024
-
-
-def monotonic_usec() -> int:
-    """The host's monotonic clock in microseconds (the clock of every ``time_usec`` in the app)."""
-    return time.monotonic_ns() // 1000
 
 
 @dataclass(frozen=True)

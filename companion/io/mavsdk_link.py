@@ -63,6 +63,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from companion.errors import ConfigError, LinkError, ValidationError, require_finite
+from companion.io.clock import monotonic_usec
 from companion.io.telemetry import (
     AttitudeSample,
     ClockMapper,
@@ -82,11 +83,6 @@ T = TypeVar("T")
 
 #: URL schemes MAVSDK 4 accepts (``udp://`` / ``tcp://`` are its deprecated spellings of udpin/tcpout)
 URL_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
-
-
-def monotonic_usec() -> int:
-    """The companion's clock: ``time.monotonic_ns() // 1000``."""
-    return time.monotonic_ns() // 1000
 
 
 def validate_url(url: str) -> str:
