@@ -55,6 +55,18 @@ def _turbine_table(t: TurbineModel) -> list[str]:
     return lines
 
 
+#: The oracle's heatmaps are the ideal thin skeleton rendered from the ground truth: pixel-exact peaks and no
+#: body off-axis offsets, so the graph weighs them as such (the defaults describe the CNN).
+ORACLE_MEASUREMENT_MODEL: dict[str, object] = {
+    "point_sigma_px": 1.0,
+    "line_sigma_px": 1.0,
+    "tower_axis_sigma_m": 0.0,
+    "nacelle_axis_sigma_m": 0.0,
+    "blade_axis_sigma_m": 0.0,
+    "point_body_sigma_m": 0.0,
+}
+
+
 def companion_config_text(
     scenario: Scenario,
     *,
@@ -89,6 +101,8 @@ def companion_config_text(
         "perception": {"mode": perception_mode},
         "log": {"enabled": log_path is not None},
     }
+    if perception_mode == "oracle":
+        sections["graph"] = dict(ORACLE_MEASUREMENT_MODEL)
     if model is not None:
         sections["perception"]["model"] = str(model)
     if log_path is not None:

@@ -47,7 +47,7 @@ import numpy as np
 from companion.core.camera import CameraIntrinsics
 from companion.core.factors import LineResidual
 from companion.core.frames import CameraMount, FloatArray, Pose, so3_exp
-from companion.core.graph import BatchGaussNewton, GraphConfig, KeyframeEstimator, KeyframeResult
+from companion.core.graph import PAPER_GRAPH, BatchGaussNewton, GraphConfig, KeyframeEstimator, KeyframeResult
 from companion.core.heatmaps import LABEL_SIGMA_PX, ProjectedSkeleton, project_skeleton, render_heatmaps
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
 from companion.core.skeleton import TurbineModel
@@ -146,7 +146,7 @@ class PaperEvalConfig:
     adaptive_depth_m: float = 15.0
     adaptive_max_px: float = 80.0
     #: The first keyframe's GPS/IMU pose is the true one (the error starts at 0): tight prior (the gauge).
-    graph: GraphConfig = GraphConfig(prior_sigma_translation_m=0.01, prior_sigma_rotation_rad=0.002)
+    graph: GraphConfig = replace(PAPER_GRAPH, prior_sigma_translation_m=0.01, prior_sigma_rotation_rad=0.002)
     #: Relative-motion sigmas = the cell's per-node noise (floored), else ``graph``'s own.
     match_odometry_sigmas: bool = True
     odom_sigma_floor_m: float = 0.01

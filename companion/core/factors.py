@@ -4,11 +4,12 @@ Variables are ``gtsam.Pose3`` = ``T_world_body`` (world NED, body FRD). GTSAM's 
 ``xi = [omega (3, rad), v (3, m)]``, both in the **body** frame, with ``T (+) xi = T * Exp(xi)``: to first
 order ``R' = R (I + [omega]x)`` and ``t' = t + R v``. Every Jacobian here is with respect to that ``xi``.
 
-**Relative-motion and prior factors** are GTSAM built-ins (``BetweenFactorPose3``, ``PriorFactorPose3``) with
+**Relative-motion, prior and tilt factors** are GTSAM built-ins (``BetweenFactorPose3``, ``PriorFactorPose3``) with
 a diagonal noise model: sigmas ``[rot x3 (rad), trans x3 (m)]`` (the paper's ``beta^q`` / ``beta^t`` as
 standard deviations). The paper's relative pose (eq. 2) is ``T_i^-1 T_{i-1}``; the between factor measures its
 inverse ``T_{i-1}^-1 T_i`` (same information) and its error ``Log(measured^-1 T_{i-1}^-1 T_i)`` is, to first
-order, the paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``.
+order, the paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``. The tilt factor
+(``AttitudeFactorPose3``, 2-D) holds a keyframe's gravity direction to the autopilot's: roll and pitch, not yaw.
 
 **Image factor** (one ``gtsam.CustomFactor`` per keyframe, holding all its point and line correspondences).
 For a correspondence with model point ``P`` (world) and measurement ``m`` (pixels)::
@@ -130,8 +131,7 @@ def pose_sigmas(sigma_translation_m: float, sigma_rotation_rad: float) -> FloatA
     require_finite("pose sigmas", [sigma_translation_m, sigma_rotation_rad])
     if sigma_translation_m <= 0.0 or sigma_rotation_rad <= 0.0:
         raise ValidationError(
-            f"pose sigmas must be positive, got translation {sigma_translation_m} m, "
-            f"rotation {sigma_rotation_rad} rad"
+            f"pose sigmas must be positive, got translation {sigma_translation_m} m, rotation {sigma_rotation_rad} rad"
         )
     return np.array([sigma_rotation_rad] * 3 + [sigma_translation_m] * 3, dtype=np.float64)
 
@@ -154,6 +154,28 @@ def pose_prior_factor(
 
     noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas(sigma_translation_m, sigma_rotation_rad))
     return gtsam.PriorFactorPose3(key, to_gtsam_pose(T_world_body), noise)
+
+
+#: Gravity in the world frame (local NED): straight down.
+_DOWN_NED = np.array([0.0, 0.0, 1.0])
+
+
+def tilt_factor(key: int, T_world_body: Pose, sigma_rad: float) -> gtsam.NonlinearFactor:
+    """Roll/pitch prior from the autopilot's attitude: the body-frame direction of gravity.
+
+    An autopilot levels its attitude with the accelerometers, so roll and pitch stay within a fraction of a
+    degree, while heading drifts with the gyro bias (and the magnetometer's errors). This factor holds the
+    estimate's "down" direction to ``R_world_body^T e_down`` of ``T_world_body`` (2-D residual, radians) and
+    leaves yaw to the relative-motion chain and the images.
+    """
+    import gtsam
+
+    require_finite("tilt factor sigma", [sigma_rad])
+    if sigma_rad <= 0.0:
+        raise ValidationError(f"tilt factor sigma must be positive, got {sigma_rad} rad")
+    down_body = T_world_body.R.T @ _DOWN_NED
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_rad))
+    return gtsam.AttitudeFactorPose3(key, gtsam.Unit3(_DOWN_NED), noise, gtsam.Unit3(down_body))
 
 
 # ---- image measurements ---------------------------------------------------------------------------
@@ -262,8 +284,7 @@ def prepare_measurements(
         raise ValidationError(f"correspondences: {len(P)} point world positions but {len(up)} point pixels")
     if not len(L) == len(ul) == len(nl):
         raise ValidationError(
-            f"correspondences: line arrays disagree in length ({len(L)} world, {len(ul)} pixels, "
-            f"{len(nl)} normals)"
+            f"correspondences: line arrays disagree in length ({len(L)} world, {len(ul)} pixels, {len(nl)} normals)"
         )
     for name, a in (
         ("point_world_ned_m", P),
@@ -346,9 +367,7 @@ class ImageKernel:
         two_idx, one_idx = np.nonzero(~one_d)[0], np.nonzero(one_d)[0]
         n2 = len(two_idx)
         # prepare_measurements puts points before lines: the rows usually split into two slices (no copies).
-        contiguous = np.array_equal(two_idx, np.arange(n2)) and np.array_equal(
-            one_idx, np.arange(n2, len(one_d))
-        )
+        contiguous = np.array_equal(two_idx, np.arange(n2)) and np.array_equal(one_idx, np.arange(n2, len(one_d)))
         self._two: slice | NDArray[np.int64] = slice(0, n2) if contiguous else two_idx
         self._one: slice | NDArray[np.int64] = slice(n2, len(one_d)) if contiguous else one_idx
         self._n1 = np.ascontiguousarray(meas.normal_px[one_idx])
@@ -390,9 +409,7 @@ class ImageKernel:
         np.multiply((self._fs[:, 1] * iz)[:, None], D[1] - xy[:, 1:2] * D[2], out=J[:, 1, :])
         return e, J, valid
 
-    def residual(
-        self, R: FloatArray, t: FloatArray, jacobian: bool = True
-    ) -> tuple[FloatArray, FloatArray | None]:
+    def residual(self, R: FloatArray, t: FloatArray, jacobian: bool = True) -> tuple[FloatArray, FloatArray | None]:
         """Robust residual (dim,) and Jacobian (dim, 6): 2D rows first, then the 1D point-to-line rows."""
         e, J, _ = self.errors(R, t, jacobian)
         two, one = self._two, self._one
@@ -435,9 +452,7 @@ def reprojection_errors(
     ``[omega, v]`` (body frame) or None, and ``valid`` (K,) (depth above ``min_depth_m``; invalid rows are 0).
     """
     k = ImageKernel(meas, RobustLoss.NONE)
-    return k.errors(
-        np.asarray(R_world_body, dtype=np.float64), np.asarray(t_world_body, dtype=np.float64), jacobian
-    )
+    return k.errors(np.asarray(R_world_body, dtype=np.float64), np.asarray(t_world_body, dtype=np.float64), jacobian)
 
 
 def image_residual(

@@ -4,7 +4,18 @@ One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED, key ``Symbol('x',
 
 - a prior from its GPS/IMU pose (first keyframe only), or a relative-motion factor to keyframe ``i - 1`` from
   the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad);
-- one image factor holding its point and line correspondences (:mod:`companion.core.factors`).
+- a tilt factor holding its roll and pitch to the autopilot's (``tilt_sigma_rad``; the autopilot levels its
+  attitude with the accelerometers, so tilt stays within a fraction of a degree while heading and position
+  drift: the images then correct position and heading, not a tilt they could only explain badly);
+- one image factor holding its point and line correspondences (:mod:`companion.core.factors`). The samples of
+  one line share most of their error (a CNN puts the whole line a pixel off, not each sample independently),
+  so a line's samples are weighted as ``line_effective_samples`` independent measurements at most. The
+  skeleton's lines and points are idealisations of thick bodies: the network finds the middle of what it sees
+  (a blade's silhouette, the visible hub), which in perspective lies off the axis by a fraction of the body's
+  width. Each correspondence's sigma therefore adds that metric uncertainty at its depth ``z``:
+  ``sigma = sqrt(sigma_px^2 + (f * sigma_body_m / z)^2)`` (``tower_axis_sigma_m``, ``nacelle_axis_sigma_m``,
+  ``blade_axis_sigma_m``, ``point_body_sigma_m``): a blade seen from 8 m weighs little, the tower from 30 m
+  weighs fully.
 
 **The keyframe step** (:meth:`KeyframeEstimator.add_keyframe`): predict the pose (previous estimate composed
 with the GPS/IMU relative motion) and its covariance; ``measure(T_world_body_predicted)`` associates (the
@@ -63,10 +74,12 @@ from companion.core.factors import (
     pose_sigmas,
     prepare_measurements,
     relative_motion_factor,
+    tilt_factor,
     to_gtsam_pose,
 )
 from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
 from companion.core.search import Correspondences
+from companion.core.skeleton import LINE_CLASSES, LineClass
 from companion.errors import ConfigError, ValidationError, require_finite
 
 if TYPE_CHECKING:
@@ -99,12 +112,27 @@ MeasureFn = Callable[[Pose], Correspondences]
 class GraphConfig:
     """Pose-graph settings (the paper's symbols in comments). Sigmas are standard deviations."""
 
+    #: The GPS/IMU relative motion between keyframes: position smoothed with the velocity (metres), attitude
+    #: integrated from the gyros (~0.1 deg per step: heading drifts by degrees per minute, not per step).
     odom_sigma_translation_m: float = 0.1  # beta^t, per keyframe step
-    odom_sigma_rotation_rad: float = 0.035  # beta^q (~2 deg), per keyframe step
+    odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
     prior_sigma_translation_m: float = 1.0  # first keyframe, from its GPS/IMU pose
-    prior_sigma_rotation_rad: float = 0.1
-    point_sigma_px: float = 1.0  # beta^p
-    line_sigma_px: float = 1.0  # beta^q of the line correspondences
+    prior_sigma_rotation_rad: float = 0.05
+    #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
+    point_sigma_px: float = 4.0  # beta^p
+    line_sigma_px: float = 1.5  # beta^q of the line correspondences
+    #: Roll/pitch prior on every keyframe from its GPS/IMU attitude (rad; None: none, the paper's graph).
+    tilt_sigma_rad: float | None = 0.01
+    #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
+    #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
+    line_effective_samples: float | None = 4.0
+    #: How far (m, 1 sigma) the visible middle of each body may lie off its skeleton line or point (0: an
+    #: ideal thin skeleton, as the paper and the oracle heatmaps assume). A round tower's silhouette is
+    #: centred on its axis; a blade's (flat, elliptic) and the nacelle's are not, seen obliquely.
+    tower_axis_sigma_m: float = 0.1
+    nacelle_axis_sigma_m: float = 0.8
+    blade_axis_sigma_m: float = 0.4
+    point_body_sigma_m: float = 0.5
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
     robust_k: float | None = None
@@ -158,15 +186,26 @@ class GraphConfig:
             if not (np.isfinite(v) and v > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {v}")
         if self.innovation_gate_chi2 is not None and not self.innovation_gate_chi2 > 0.0:
-            raise ConfigError(
-                f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}"
-            )
+            raise ConfigError(f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}")
+        for name, v in (
+            ("tower_axis_sigma_m", self.tower_axis_sigma_m),
+            ("nacelle_axis_sigma_m", self.nacelle_axis_sigma_m),
+            ("blade_axis_sigma_m", self.blade_axis_sigma_m),
+            ("point_body_sigma_m", self.point_body_sigma_m),
+        ):
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
+        for name, opt in (
+            ("tilt_sigma_rad", self.tilt_sigma_rad),
+            ("line_effective_samples", self.line_effective_samples),
+        ):
+            if opt is not None and not (np.isfinite(opt) and opt > 0.0):
+                raise ConfigError(f"graph config {name} must be positive and finite, got {opt}")
         if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
             raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
         if not 0 <= self.reassociation_iterations <= 20:
             raise ConfigError(
-                "graph config reassociation_iterations must be within [0, 20], "
-                f"got {self.reassociation_iterations}"
+                f"graph config reassociation_iterations must be within [0, 20], got {self.reassociation_iterations}"
             )
         if not 0 <= self.local_association_iterations <= 20:
             raise ConfigError(
@@ -174,13 +213,10 @@ class GraphConfig:
                 f"got {self.local_association_iterations}"
             )
         if self.min_correspondences < 1:
-            raise ConfigError(
-                f"graph config min_correspondences must be >= 1, got {self.min_correspondences}"
-            )
+            raise ConfigError(f"graph config min_correspondences must be >= 1, got {self.min_correspondences}")
         if not 0.0 <= self.min_line_search_angle_deg < 90.0:
             raise ConfigError(
-                "graph config min_line_search_angle_deg must be within [0, 90), "
-                f"got {self.min_line_search_angle_deg}"
+                f"graph config min_line_search_angle_deg must be within [0, 90), got {self.min_line_search_angle_deg}"
             )
         for name, v in (
             ("relinearize_threshold_rad", self.relinearize_threshold_rad),
@@ -190,17 +226,14 @@ class GraphConfig:
                 raise ConfigError(f"graph config {name} must be >= 0, got {v}")
         if self.relinearize_window_keyframes is not None and self.relinearize_window_keyframes < 2:
             raise ConfigError(
-                "graph config relinearize_window_keyframes must be >= 2, "
-                f"got {self.relinearize_window_keyframes}"
+                f"graph config relinearize_window_keyframes must be >= 2, got {self.relinearize_window_keyframes}"
             )
         if self.relinearize_skip < 1:
             raise ConfigError(f"graph config relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if self.fixed_lag_keyframes is not None and self.fixed_lag_s is not None:
             raise ConfigError("graph config: set fixed_lag_keyframes or fixed_lag_s, not both")
         if self.fixed_lag_keyframes is not None and self.fixed_lag_keyframes < 2:
-            raise ConfigError(
-                f"graph config fixed_lag_keyframes must be >= 2, got {self.fixed_lag_keyframes}"
-            )
+            raise ConfigError(f"graph config fixed_lag_keyframes must be >= 2, got {self.fixed_lag_keyframes}")
         if self.fixed_lag_s is not None and not (np.isfinite(self.fixed_lag_s) and self.fixed_lag_s > 0.0):
             raise ConfigError(f"graph config fixed_lag_s must be positive, got {self.fixed_lag_s}")
         if self.min_depth_m <= 0.0:
@@ -215,6 +248,24 @@ class GraphConfig:
     @property
     def fixed_lag(self) -> bool:
         return self.fixed_lag_keyframes is not None or self.fixed_lag_s is not None
+
+
+#: The paper's graph (III-C) with ideal measurements: no tilt factor, every line sample an independent 1-px
+#: measurement of a thin skeleton, loose rotation factors. Its simulated evaluation corrupts all three rotation
+#: axes alike (so there the autopilot's tilt is no better than its heading) and renders exact heatmaps.
+PAPER_GRAPH = GraphConfig(
+    odom_sigma_translation_m=0.1,
+    odom_sigma_rotation_rad=0.035,
+    prior_sigma_rotation_rad=0.1,
+    point_sigma_px=1.0,
+    line_sigma_px=1.0,
+    tilt_sigma_rad=None,
+    line_effective_samples=None,
+    tower_axis_sigma_m=0.0,
+    nacelle_axis_sigma_m=0.0,
+    blade_axis_sigma_m=0.0,
+    point_body_sigma_m=0.0,
+)
 
 
 @dataclass(frozen=True)
@@ -306,9 +357,7 @@ def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
 
     p = gtsam.ISAM2Params()
     thr = gtsam.ISAM2ThresholdMap()
-    thr.insert(
-        (_KEY_CHAR, np.array([config.relinearize_threshold_rad] * 3 + [config.relinearize_threshold_m] * 3))
-    )
+    thr.insert((_KEY_CHAR, np.array([config.relinearize_threshold_rad] * 3 + [config.relinearize_threshold_m] * 3)))
     p.setRelinearizeThreshold(thr)
     p.relinearizeSkip = config.relinearize_skip
     p.findUnusedFactorSlots = False  # keep factor indices stable (they identify image factors to replace)
@@ -395,9 +444,7 @@ class _Isam2Backend(_Backend):
         try:
             res = self._isam.update(graph, values)
         except RuntimeError as exc:
-            raise ValidationError(
-                f"pose graph solve failed even after dropping the offending factors: {exc}"
-            ) from exc
+            raise ValidationError(f"pose graph solve failed even after dropping the offending factors: {exc}") from exc
         self._to_isam = {i: int(idx) for i, idx in zip(ids, res.getNewFactorsIndices(), strict=True)}
 
     def estimate(self, key: int) -> gtsam.Pose3:
@@ -441,9 +488,7 @@ class _FixedLagBackend(_Backend):
         try:
             self._smoother.update(factors, values, stamps, remove)
         except RuntimeError as exc:
-            raise _SolverFailureError(
-                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), []
-            ) from exc
+            raise _SolverFailureError(str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), []) from exc
         return [int(i) for i in self._smoother.getISAM2Result().getNewFactorsIndices()]
 
     def estimate(self, key: int) -> gtsam.Pose3:
@@ -489,9 +534,7 @@ class _BatchBackend(_Backend):
         try:
             self.iterate()
         except RuntimeError as exc:
-            raise _SolverFailureError(
-                str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), ids
-            ) from exc
+            raise _SolverFailureError(str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc), ids) from exc
         return ids
 
     def rebuild(self, values: gtsam.Values, exclude: list[int]) -> None:
@@ -501,9 +544,7 @@ class _BatchBackend(_Backend):
         try:
             self.iterate()
         except RuntimeError as exc:
-            raise ValidationError(
-                f"pose graph solve failed even after dropping the offending factors: {exc}"
-            ) from exc
+            raise ValidationError(f"pose graph solve failed even after dropping the offending factors: {exc}") from exc
 
     def iterate(self) -> None:
         import gtsam
@@ -526,9 +567,7 @@ class _BatchBackend(_Backend):
 class _PoseGraphEstimator:
     """Front end shared by the incremental and batch estimators (same factors, same association loop)."""
 
-    def __init__(
-        self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig, backend: _Backend
-    ) -> None:
+    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig, backend: _Backend) -> None:
         self.cam = cam
         self.T_body_cam = T_body_cam
         self.config = config
@@ -550,9 +589,10 @@ class _PoseGraphEstimator:
         return self._n
 
     # ---- measurements ---------------------------------------------------------------------------
-    def measurements(self, corr: Correspondences) -> ImageMeasurements:
-        """Validate and filter one keyframe's correspondences (raises ValidationError on NaN/inf or bad
-        shapes)."""
+    def measurements(self, corr: Correspondences, T_world_body: Pose | None = None) -> ImageMeasurements:
+        """Validate, filter and weight one keyframe's correspondences (raises ValidationError on NaN/inf or
+        bad shapes). ``T_world_body``: the pose they were associated at, for the depths of the body-width
+        sigmas (None: no body-width term)."""
         if not isinstance(corr, Correspondences):
             raise ValidationError(f"measure() must return Correspondences, got {type(corr).__name__}")
         li = np.asarray(corr.line_index).reshape(-1)
@@ -573,11 +613,49 @@ class _PoseGraphEstimator:
             self.config.line_residual,
             self.config.min_depth_m,
         )
+        if T_world_body is not None:
+            meas = self._add_body_sigma(meas, np.asarray(corr.point_index).reshape(-1), li, T_world_body)
         keep_line = _lines_not_along_search(li, ul, nl, self.config.min_line_search_angle_deg)
         if not keep_line.all():
             keep = np.concatenate([np.ones(meas.n_points, dtype=bool), keep_line])
             meas = meas.subset(keep)
+            li = li[keep_line]
+        n_eff = self.config.line_effective_samples
+        if n_eff is not None and len(li):
+            _, inverse, counts = np.unique(li, return_inverse=True, return_counts=True)
+            scale = np.sqrt(np.maximum(1.0, counts[inverse] / n_eff))
+            sigma = meas.sigma_px.copy()
+            sigma[meas.n_points :] *= scale
+            meas = replace(meas, sigma_px=sigma)
         return meas
+
+    def _add_body_sigma(
+        self,
+        meas: ImageMeasurements,
+        point_index: NDArray[np.integer],
+        line_index: NDArray[np.integer],
+        T_world_body: Pose,
+    ) -> ImageMeasurements:
+        """Add each body's off-axis uncertainty (metres, at the correspondence's depth) to its pixel sigma."""
+        cfg = self.config
+        by_line = np.array(
+            [
+                {
+                    LineClass.TOWER: cfg.tower_axis_sigma_m,
+                    LineClass.TOWER_HUB: cfg.nacelle_axis_sigma_m,
+                    LineClass.BLADE: cfg.blade_axis_sigma_m,
+                }[c]
+                for c in LINE_CLASSES
+            ]
+        )
+        body_m = np.concatenate([np.full(len(point_index), cfg.point_body_sigma_m), by_line[line_index]])
+        if not np.any(body_m > 0.0):
+            return meas
+        T_cam_world = (T_world_body @ self.T_body_cam).inverse()
+        z = T_cam_world.apply(meas.world_ned_m)[:, 2]
+        f = 0.5 * (self.cam.fx_px + self.cam.fy_px)
+        extra = f * body_m / np.maximum(z, cfg.min_depth_m)
+        return replace(meas, sigma_px=np.sqrt(meas.sigma_px**2 + extra**2))
 
     def _image_graph(self, key: int, meas: ImageMeasurements) -> gtsam.NonlinearFactorGraph:
         import gtsam
@@ -736,9 +814,7 @@ class _PoseGraphEstimator:
             raise ValidationError(f"time_usec must be an integer (microseconds), got {time_usec!r}")
         time_usec = int(time_usec)
         if self._last_time_usec is not None and time_usec <= self._last_time_usec:
-            raise ValidationError(
-                f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}"
-            )
+            raise ValidationError(f"keyframe time_usec must increase: {time_usec} after {self._last_time_usec}")
         if not isinstance(T_world_body_gps, Pose):
             raise ValidationError(f"T_world_body_gps must be a Pose, got {type(T_world_body_gps).__name__}")
         cfg = self.config
@@ -750,9 +826,7 @@ class _PoseGraphEstimator:
         if k == 0 or self._last_gps is None or self._last_estimate is None:
             predicted = T_world_body_gps
             factors.add(
-                pose_prior_factor(
-                    key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
-                )
+                pose_prior_factor(key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad)
             )
         else:
             rel = self._last_gps.inverse() @ T_world_body_gps
@@ -762,11 +836,13 @@ class _PoseGraphEstimator:
                     keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
                 )
             )
+        if cfg.tilt_sigma_rad is not None:
+            factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
         P_pred = self.predicted_covariance(rel)
         self.prediction_covariance = P_pred
 
         t_m = time.perf_counter()
-        meas = self.measurements(measure(predicted))
+        meas = self.measurements(measure(predicted), predicted)
         measure_time = time.perf_counter() - t_m
         associations = 1
 
@@ -778,7 +854,7 @@ class _PoseGraphEstimator:
                 break
             t_m = time.perf_counter()
             try:
-                new_meas = self.measurements(measure(start))
+                new_meas = self.measurements(measure(start), start)
             except ValidationError as exc:
                 measure_time += time.perf_counter() - t_m
                 log.warning("keyframe %d: re-association rejected (%s)", k, exc)
@@ -807,12 +883,10 @@ class _PoseGraphEstimator:
         for _ in range(cfg.reassociation_iterations):
             t_m = time.perf_counter()
             try:
-                new_meas = self.measurements(measure(estimate))
+                new_meas = self.measurements(measure(estimate), estimate)
             except ValidationError as exc:
                 measure_time += time.perf_counter() - t_m
-                log.warning(
-                    "keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc
-                )
+                log.warning("keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc)
                 break
             measure_time += time.perf_counter() - t_m
             associations += 1

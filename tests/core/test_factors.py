@@ -21,6 +21,7 @@ from companion.core.factors import (
     relative_motion_factor,
     reprojection_errors,
     robust_rho_weight,
+    tilt_factor,
     to_gtsam_pose,
 )
 from companion.core.frames import CameraMount, Pose, look_at, so3_exp
@@ -58,9 +59,7 @@ def test_image_jacobian_matches_numerical(line_residual: LineResidual, cam: Came
     P = to_gtsam_pose(T).retract(np.array([0.01, -0.02, 0.015, 0.3, -0.2, 0.1]))
 
     def h(p: gtsam.Pose3) -> np.ndarray:
-        return image_residual(meas, p.rotation().matrix(), p.translation(), RobustLoss.NONE, jacobian=False)[
-            0
-        ]
+        return image_residual(meas, p.rotation().matrix(), p.translation(), RobustLoss.NONE, jacobian=False)[0]
 
     r, H = image_residual(meas, P.rotation().matrix(), P.translation(), RobustLoss.NONE)
     assert r.shape == (meas.dim,) and H is not None and H.shape == (meas.dim, 6)
@@ -115,9 +114,7 @@ def test_robust_factor_error_is_sum_of_losses_and_downweights_outliers() -> None
     values.insert(0, P)
     f = image_factor(0, meas, RobustLoss.HUBER)
     e, _, _ = reprojection_errors(meas, T.R, T.t, jacobian=False)
-    rho, w = robust_rho_weight(
-        RobustLoss.HUBER, DEFAULT_ROBUST_K[RobustLoss.HUBER], np.linalg.norm(e, axis=1)
-    )
+    rho, w = robust_rho_weight(RobustLoss.HUBER, DEFAULT_ROBUST_K[RobustLoss.HUBER], np.linalg.norm(e, axis=1))
     assert f.error(values) == pytest.approx(float(rho.sum()), rel=1e-10)
     assert w[0] < 0.1 and w[0] == pytest.approx(DEFAULT_ROBUST_K[RobustLoss.HUBER] / np.linalg.norm(e[0]))
     # Its linearisation carries the IRLS weights: the outlier's rows are scaled by sqrt(w).
@@ -139,13 +136,30 @@ def test_between_and_prior_factor_errors_follow_gtsam_conventions() -> None:
     f = relative_motion_factor(0, 1, T0.inverse() @ T1, 0.1, 0.01)
     assert f.error(values) == pytest.approx(0.0, abs=1e-18)
     # A 0.2 m body-frame translation error with sigma 0.1 m gives a whitened error of 2 -> error() = 2.
-    f_off = relative_motion_factor(
-        0, 1, T0.inverse() @ T1 @ Pose(np.eye(3), np.array([0.0, 0.2, 0.0])), 0.1, 0.01
-    )
+    f_off = relative_motion_factor(0, 1, T0.inverse() @ T1 @ Pose(np.eye(3), np.array([0.0, 0.2, 0.0])), 0.1, 0.01)
     assert f_off.error(values) == pytest.approx(2.0, rel=1e-9)
     p = pose_prior_factor(0, T0, 0.5, 0.05)
     assert p.error(values) == pytest.approx(0.0, abs=1e-18)
     assert from_gtsam_pose(to_gtsam_pose(T1)).is_close(T1, 1e-12, 1e-12)
+
+
+def test_tilt_factor_holds_roll_and_pitch_but_not_yaw_or_position() -> None:
+    T = Pose(so3_exp([0.05, -0.08, 1.2]), np.array([10.0, -4.0, -30.0]))
+    f = tilt_factor(0, T, 0.01)
+
+    def error(P: Pose) -> float:
+        v = gtsam.Values()
+        v.insert(0, to_gtsam_pose(P))
+        return float(f.error(v))
+
+    assert error(T) == pytest.approx(0.0, abs=1e-18)
+    # Yaw about the world's down axis and any translation leave gravity in the body where it was.
+    assert error(Pose(so3_exp([0.0, 0.0, 0.4]) @ T.R, T.t + 5.0)) == pytest.approx(0.0, abs=1e-12)
+    # A 0.02 rad tilt (about a horizontal world axis) with sigma 0.01 rad: whitened 2, error() = 2.
+    assert error(Pose(so3_exp([0.02, 0.0, 0.0]) @ T.R, T.t)) == pytest.approx(2.0, rel=1e-3)
+    assert error(Pose(so3_exp([0.0, -0.02, 0.0]) @ T.R, T.t)) == pytest.approx(2.0, rel=1e-3)
+    with pytest.raises(ValidationError):
+        tilt_factor(0, T, 0.0)
 
 
 def test_prepare_measurements_rejects_bad_input() -> None:
@@ -160,13 +174,9 @@ def test_prepare_measurements_rejects_bad_input() -> None:
     with pytest.raises(ValidationError, match="line_world_ned_m"):
         prepare_measurements(CAM, MOUNT.T_body_cam, P, up, Lb, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT)
     with pytest.raises(ValidationError, match="zero vector"):
-        prepare_measurements(
-            CAM, MOUNT.T_body_cam, P, up, L, ul, nl * 0.0, 2.0, 2.0, LineResidual.POINT_TO_LINE
-        )
+        prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul, nl * 0.0, 2.0, 2.0, LineResidual.POINT_TO_LINE)
     with pytest.raises(ValidationError, match="length"):
-        prepare_measurements(
-            CAM, MOUNT.T_body_cam, P, up, L, ul[:-1], nl, 2.0, 2.0, LineResidual.POINT_TO_LINE
-        )
+        prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul[:-1], nl, 2.0, 2.0, LineResidual.POINT_TO_LINE)
     with pytest.raises(ValidationError, match="sigmas"):
         prepare_measurements(CAM, MOUNT.T_body_cam, P, up, L, ul, nl, 0.0, 2.0, LineResidual.POINT_TO_LINE)
 
@@ -177,9 +187,7 @@ def test_distorted_measurements_are_undistorted_to_ideal_pixels() -> None:
     T_cam_world = (T @ MOUNT.T_body_cam).inverse()
     up = project_points(CAM_DIST, T_cam_world, P).uv_px  # exact distorted projections
     ul = project_points(CAM_DIST, T_cam_world, L).uv_px
-    meas = prepare_measurements(
-        CAM_DIST, MOUNT.T_body_cam, P, up, L, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT
-    )
+    meas = prepare_measurements(CAM_DIST, MOUNT.T_body_cam, P, up, L, ul, nl, 2.0, 2.0, LineResidual.POINT_TO_POINT)
     e, _, _ = reprojection_errors(meas, T.R, T.t)
     np.testing.assert_allclose(e, 0.0, atol=1e-5)  # OpenCV's iterative undistortion converges to ~1e-5 px
     np.testing.assert_allclose(np.linalg.norm(meas.normal_px[meas.is_line], axis=1), 1.0, rtol=1e-12)

@@ -10,8 +10,9 @@ import pytest
 
 from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.factors import LineResidual
-from companion.core.frames import CameraMount, Pose, euler_rpy_from_rotation, look_at, so3_exp
+from companion.core.frames import CameraMount, FloatArray, Pose, euler_rpy_from_rotation, look_at, so3_exp
 from companion.core.graph import (
+    PAPER_GRAPH,
     BatchGaussNewton,
     GraphConfig,
     KeyframeEstimator,
@@ -28,7 +29,7 @@ SKELETON = TURBINE.skeleton()
 DT_USEC = 500_000
 #: The synthetic correspondences below are exact projections of the same 3D samples, so the paper's
 #: point-to-point line residual is exact for them; tests about the graph (not the line model) use it.
-P2P = GraphConfig(line_residual=LineResidual.POINT_TO_POINT)
+P2P = replace(PAPER_GRAPH, line_residual=LineResidual.POINT_TO_POINT)
 
 
 def _arc_path(n: int, radius_m: float = 45.0) -> list[Pose]:
@@ -103,9 +104,7 @@ def _empty_measure(_: Pose) -> Correspondences:
 
 
 def _run(estimator, gt, gps, measures):
-    return [
-        estimator.add_keyframe(i * DT_USEC, g, m) for i, (g, m) in enumerate(zip(gps, measures, strict=True))
-    ]
+    return [estimator.add_keyframe(i * DT_USEC, g, m) for i, (g, m) in enumerate(zip(gps, measures, strict=True))]
 
 
 def _mean_errors(poses: list[Pose], gt: list[Pose]) -> tuple[float, float]:
@@ -153,7 +152,7 @@ def test_simulated_flight_error_far_below_input(line_residual: LineResidual) -> 
     gt = _arc_path(40)
     gps = _gps_chain(gt, np.random.default_rng(5), 0.05, 2.0)
     measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
-    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(line_residual=line_residual))
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(PAPER_GRAPH, line_residual=line_residual))
     res = _run(est, gt, gps, measures)
     in_t, in_r = _mean_errors(gps, gt)
     out_t, out_r = _mean_errors([r.T_world_body for r in res], gt)
@@ -162,9 +161,7 @@ def test_simulated_flight_error_far_below_input(line_residual: LineResidual) -> 
     assert sum(r.degenerate for r in res) <= len(res) // 3
     assert all(r.n_points >= 1 and r.n_lines >= 10 for r in res)
     cfg = est.config
-    assert all(
-        r.associations == 1 + cfg.local_association_iterations + cfg.reassociation_iterations for r in res
-    )
+    assert all(r.associations == 1 + cfg.local_association_iterations + cfg.reassociation_iterations for r in res)
     cov = res[-1].covariance_6x6
     assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0.0)
 
@@ -211,7 +208,7 @@ def test_one_correspondence_adds_no_image_factor() -> None:
         return measure
 
     measures = [_exact_measure(T) if i < 8 else one_point(T) for i, T in enumerate(gt)]
-    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, PAPER_GRAPH), gt, gps, measures)
     for i in range(8, 12):
         assert res[i].degenerate and res[i].n_points == 0
         # Follows the chain: the prediction, up to the last Gauss-Newton steps of the keyframes before it.
@@ -227,7 +224,7 @@ def test_tower_line_only_is_degenerate_without_a_jump() -> None:
     gps = _gps_chain(gt, np.random.default_rng(8), 0.03, 0.5)
     dense = TURBINE.skeleton(s_tower=60)
     measures = [_exact_measure(T, jitter_px=0.2, seed=i, skeleton=dense) for i, T in enumerate(gt)]
-    cfg = GraphConfig(line_residual=LineResidual.POINT_TO_LINE)
+    cfg = replace(PAPER_GRAPH, line_residual=LineResidual.POINT_TO_LINE)
     res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, measures)
     chain = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, [_empty_measure] * len(gt))
     assert all(r.n_points == 0 and r.n_lines >= 5 for r in res)
@@ -306,15 +303,15 @@ def test_fixed_lag_smoother_keeps_a_bounded_window_and_tracks_isam2() -> None:
     gt = _arc_path(30)
     gps = _gps_chain(gt, np.random.default_rng(9), 0.05, 1.0)
     measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
-    lag = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_keyframes=8))
-    full = KeyframeEstimator(CAM, MOUNT.T_body_cam)
+    lag = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(PAPER_GRAPH, fixed_lag_keyframes=8))
+    full = KeyframeEstimator(CAM, MOUNT.T_body_cam, PAPER_GRAPH)
     r_lag = _run(lag, gt, gps, measures)
     r_full = _run(full, gt, gps, measures)
     assert sorted(lag.estimates()) == list(range(22, 30))
     assert len(full.estimates()) == 30
     err = [a.T_world_body.distance_to(b.T_world_body)[0] for a, b in zip(r_lag, r_full, strict=True)]
     assert max(err) < 0.02
-    lag_s = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_s=2.0))
+    lag_s = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(PAPER_GRAPH, fixed_lag_s=2.0))
     _run(lag_s, gt[:12], gps[:12], measures[:12])
     assert sorted(lag_s.estimates()) == list(range(7, 12))  # 2 s at 2 Hz: 5 keyframes (t >= t_last - 2 s)
 
@@ -411,3 +408,74 @@ def test_solver_failure_drops_the_image_factor_and_recovers() -> None:
     assert np.all(np.isfinite(bad.covariance_6x6)) and bad.T_world_body.distance_to(gt[6])[0] < 0.5
     assert not any(r.solver_failure for i, r in enumerate(res) if i != _BrokenImageFactor.bad)
     assert res[-1].T_world_body.distance_to(gt[-1])[0] < 0.3 and len(est.estimates()) == 12
+
+
+def _heading_drift_chain(gt: list[Pose], yaw_deg_per_step: float, offset_ned_m: FloatArray) -> list[Pose]:
+    """An autopilot's GPS/IMU poses: tilt exact (accelerometer-levelled), heading drifting, position offset."""
+    out = []
+    for i, T in enumerate(gt):
+        R_drift = so3_exp([0.0, 0.0, np.radians(yaw_deg_per_step) * i])
+        out.append(Pose(R_drift @ T.R, T.t + offset_ned_m * (i + 1) / len(gt)))
+    return out
+
+
+def _tilt_deg(P: Pose, Q: Pose) -> float:
+    """Angle (deg) between the two poses' body-frame gravity directions (roll/pitch difference)."""
+    down = np.array([0.0, 0.0, 1.0])
+    c = float(np.clip((P.R.T @ down) @ (Q.R.T @ down), -1.0, 1.0))
+    return float(np.degrees(np.arccos(c)))
+
+
+def test_tilt_factor_keeps_the_autopilots_roll_and_pitch_and_images_fix_heading() -> None:
+    gt = _arc_path(30)
+    gps = _heading_drift_chain(gt, 0.1, np.array([1.0, -0.8, 0.4]))
+    measures = [_exact_measure(T, jitter_px=0.5, seed=i) for i, T in enumerate(gt)]
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    in_t, in_r = _mean_errors(gps, gt)
+    out_t, out_r = _mean_errors([r.T_world_body for r in res], gt)
+    assert in_t > 0.4 and in_r > 1.0
+    # At 45 m the skeleton fixes heading and the image-plane position well, depth only weakly (point-to-line).
+    assert out_t < in_t / 2.0 and out_r < in_r / 3.0, (in_t, out_t, in_r, out_r)
+    assert max(_tilt_deg(r.T_world_body, g) for r, g in zip(res, gt, strict=True)) < 0.1
+
+
+def test_tilt_factor_resists_images_that_would_tilt_the_pose() -> None:
+    """Every line measured 3 px off in one image direction (a biased network): with the autopilot's exact
+    tilt as a factor, the pose absorbs it in position/heading and stays level; the paper's graph tilts."""
+    gt = _arc_path(20)
+    gps = _heading_drift_chain(gt, 0.0, np.zeros(3))
+
+    def biased(T_gt: Pose):
+        full = _exact_measure(T_gt)
+
+        def measure(T: Pose) -> Correspondences:
+            c = full(T)
+            return replace(c, line_uv_px=c.line_uv_px + np.array([0.0, 3.0]), point_uv_px=c.point_uv_px + [0, 3.0])
+
+        return measure
+
+    measures = [biased(T) for T in gt]
+    tilted = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, PAPER_GRAPH), gt, gps, measures)
+    level = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    worst_paper = max(_tilt_deg(r.T_world_body, g) for r, g in zip(tilted, gt, strict=True))
+    worst = max(_tilt_deg(r.T_world_body, g) for r, g in zip(level, gt, strict=True))
+    assert worst_paper > 0.3 and worst < worst_paper / 3.0, (worst_paper, worst)
+
+
+def test_line_samples_are_weighted_as_a_few_independent_measurements() -> None:
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    counts = np.bincount(corr.line_index)
+    n_eff = 4.0
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(line_sigma_px=1.5, line_effective_samples=n_eff))
+    meas = est.measurements(corr)
+    sig = meas.sigma_px[meas.n_points :]
+    expected = 1.5 * np.sqrt(np.maximum(1.0, counts[corr.line_index] / n_eff))
+    np.testing.assert_allclose(sig, expected)
+    # The total information of each line is that of n_eff samples at line_sigma_px (or all, when fewer).
+    for li, n in enumerate(counts):
+        if n:
+            info = np.sum(1.0 / sig[corr.line_index == li] ** 2)
+            assert info == pytest.approx(min(n, n_eff) / 1.5**2)
+    paper = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(PAPER_GRAPH, line_sigma_px=1.5)).measurements(corr)
+    np.testing.assert_allclose(paper.sigma_px[paper.n_points :], 1.5)
