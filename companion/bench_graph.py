@@ -3,8 +3,14 @@ GN.
 
 Synthetic flights (no rendering, so only the graph is timed): keyframes every 0.75 m on a climbing orbit
 around a turbine at 35 m from the tower, the camera aimed at the tower/rotor; each keyframe's correspondences
-are the true projections of the skeleton points and line samples (s^t=30, s^h=3, s^b=20) plus 0.5 px noise,
-the GPS/IMU poses the true relative motions with 0.05 m / 1 deg of error per keyframe. ``measure()`` is cheap
+are the true projections of the skeleton points and line samples (s^t=30, s^h=3, s^b=20) plus 0.5 px noise.
+The GPS/IMU poses follow the error model the graph assumes (:class:`GpsErrorModel`, ``autopilot``): position
+a random walk of 0.05 m per keyframe, heading a random walk of 0.1 deg per keyframe (gyro-integrated), roll and
+pitch a bounded 0.2 deg wander (accelerometer-levelled, like ``sitl.gps_imu_error``). ``chain`` is the model of
+the first version of this benchmark, 0.05 m / 1 deg of relative-motion error per keyframe on all three rotation
+axes: its tilt random-walks by tens of degrees, which the graph's tilt factor then trusts, so the estimate
+fights its own priors (metres off the ground truth) and iSAM2 relinearises every pose in its window at every
+update: a stress case, not a flight. ``measure()`` is cheap
 and its time is excluded: "update" = everything :meth:`~companion.core.graph.KeyframeEstimator.add_keyframe`
 does besides it (factor building, 1 + ``reassociation_iterations`` solver updates, the marginal covariance).
 
@@ -18,6 +24,7 @@ factors, warm start from the iSAM2 solution), which is what each of its updates 
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import multiprocessing as mp
@@ -28,6 +35,7 @@ import resource
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +55,13 @@ _MOUNT = CameraMount()
 _CAM = CameraIntrinsics.from_fov(320, 240, 90.0)
 
 
+class GpsErrorModel(Enum):
+    """How the synthetic GPS/IMU poses err (see the module docstring)."""
+
+    AUTOPILOT = "autopilot"
+    CHAIN = "chain"
+
+
 @dataclass(frozen=True)
 class BenchGraphConfig:
     sizes: tuple[int, ...] = (100, 1000, 3600)
@@ -55,6 +70,7 @@ class BenchGraphConfig:
     batch_full_max: int = 100
     batch_tail: int = 2
     seed: int = 0
+    gps_error: GpsErrorModel = GpsErrorModel.AUTOPILOT
     graph: GraphConfig = field(default_factory=GraphConfig)
 
     def __post_init__(self) -> None:
@@ -85,11 +101,15 @@ class BenchRun:
     total_s: float
     peak_rss_mib: float
     rss_growth_mib: float
+    #: Python garbage collections during the timed keyframes (all generations) and the longest one (ms). The
+    #: harness leaves the collector as it is (no gc.freeze(), default thresholds), as the estimator does.
+    gc_collections: int = 0
+    gc_max_pause_ms: float = 0.0
 
 
 # ---- synthetic flight ---------------------------------------------------------------------------------
 def synthetic_flight(
-    n: int, seed: int = 0
+    n: int, seed: int = 0, gps_error: GpsErrorModel = GpsErrorModel.AUTOPILOT
 ) -> tuple[list[Pose], list[Pose], list[Callable[[Pose], Correspondences]]]:
     """(ground truth, GPS/IMU poses, measure functions) of an ``n``-keyframe orbiting flight (see module
     doc)."""
@@ -105,14 +125,37 @@ def synthetic_flight(
         eye = np.array([radius * np.cos(ang), radius * np.sin(ang), -alt])
         target = np.array([0.0, 0.0, -min(alt + 10.0, 75.0)])
         gt.append(look_at(eye, target) @ _MOUNT.T_body_cam.inverse())
-    gps = [gt[0]]
-    for i in range(1, n):
-        err = Pose(
-            so3_exp(rng.normal(0.0, np.radians(1.0) / np.sqrt(3), 3)), rng.normal(0.0, 0.05 / np.sqrt(3), 3)
-        )
-        gps.append(gps[-1] @ (gt[i - 1].inverse() @ gt[i]) @ err)
+    if gps_error is GpsErrorModel.CHAIN:
+        gps = [gt[0]]
+        for i in range(1, n):
+            err = Pose(
+                so3_exp(rng.normal(0.0, np.radians(1.0) / np.sqrt(3), 3)), rng.normal(0.0, 0.05 / np.sqrt(3), 3)
+            )
+            gps.append(gps[-1] @ (gt[i - 1].inverse() @ gt[i]) @ err)
+    else:
+        gps = _autopilot_poses(gt, rng)
     measures = [_projection_measure(T, skeleton, rng) for T in gt]
     return gt, gps, measures
+
+
+def _autopilot_poses(gt: list[Pose], rng: np.random.Generator) -> list[Pose]:
+    """GPS/IMU poses ``(R_err R, t + drift)``: drift and heading random walks, bounded tilt (world frame)."""
+    n = len(gt)
+    drift = np.cumsum(rng.normal(0.0, 0.05 / np.sqrt(3), (n, 3)), axis=0)
+    yaw = np.cumsum(rng.normal(0.0, np.radians(0.1), n))
+    a, tilt_sigma = 0.95, np.radians(0.2)  # AR(1): stationary 0.2 deg, ~0.06 deg per keyframe
+    tilt = np.zeros((n, 2))
+    tilt[0] = rng.normal(0.0, tilt_sigma, 2)
+    for i in range(1, n):
+        tilt[i] = a * tilt[i - 1] + np.sqrt(1.0 - a * a) * rng.normal(0.0, tilt_sigma, 2)
+    drift -= drift[0]
+    yaw -= yaw[0]
+    tilt -= tilt[0]  # the first keyframe (the prior) exact, as in the chain model
+    out = []
+    for i, T in enumerate(gt):
+        R_err = so3_exp(np.array([0.0, 0.0, yaw[i]])) @ so3_exp(np.array([tilt[i, 0], tilt[i, 1], 0.0]))
+        out.append(Pose(R_err @ T.R, T.t + drift[i]))
+    return out
 
 
 def _projection_measure(
@@ -164,18 +207,29 @@ def run_one(solver: str, size: int, config: BenchGraphConfig) -> BenchRun:
 
     from companion.core.graph import BatchGaussNewton, KeyframeEstimator
 
-    gt, gps, measures = synthetic_flight(size, config.seed)
+    gt, gps, measures = synthetic_flight(size, config.seed, config.gps_error)
     base_rss = _current_rss_mib()
     cfg = config.graph
     wall: list[float] = []
     cpu: list[float] = []
 
     def timed(est: Any, i: int) -> None:
+        gc.callbacks.append(on_gc)
         c0 = time.process_time()
         r = est.add_keyframe(i * 500_000, gps[i], measures[i])
         c1 = time.process_time()
+        gc.callbacks.remove(on_gc)
         wall.append(r.solve_time_s)
         cpu.append(max(c1 - c0 - r.measure_time_s, 0.0))
+
+    gc_pauses: list[float] = []
+    gc_start = [0.0]
+
+    def on_gc(phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            gc_start[0] = time.perf_counter()
+        else:
+            gc_pauses.append(time.perf_counter() - gc_start[0])
 
     t0 = time.perf_counter()
     mode = "full"
@@ -219,6 +273,8 @@ def run_one(solver: str, size: int, config: BenchGraphConfig) -> BenchRun:
         total_s=total,
         peak_rss_mib=_rss_mib(),
         rss_growth_mib=max(_rss_mib() - base_rss, 0.0),
+        gc_collections=len(gc_pauses),
+        gc_max_pause_ms=max(gc_pauses, default=0.0) * 1e3,
     )
 
 
@@ -291,6 +347,8 @@ def run_bench_graph(
             "batch_full_max": config.batch_full_max,
             "batch_tail": config.batch_tail,
             "seed": config.seed,
+            "gps_error": config.gps_error.value,
+            "gc": "untouched: no gc.freeze() or threshold change in the harness or the estimator",
             "graph": {k: (v.value if hasattr(v, "value") else v) for k, v in asdict(config.graph).items()},
         },
         "machine": {

@@ -33,10 +33,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--batch-tail", type=int, default=2, help="longer flights: time batch GN on their last N keyframes"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--gps-error",
+        choices=("autopilot", "chain"),
+        default="autopilot",
+        help="synthetic GPS/IMU error: the model the graph assumes (default), or the 1 deg/keyframe stress chain",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.bench_graph import BenchGraphConfig, BenchRun, run_bench_graph
+    from companion.bench_graph import BenchGraphConfig, BenchRun, GpsErrorModel, run_bench_graph
 
     cfg = BenchGraphConfig(
         sizes=args.sizes,
@@ -45,17 +51,18 @@ def run(args: argparse.Namespace) -> int:
         batch_full_max=args.batch_full_max,
         batch_tail=args.batch_tail,
         seed=args.seed,
+        gps_error=GpsErrorModel(args.gps_error),
     )
     print(
-        f"{'solver':10s} {'keyframes':>9s} {'timed':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'cpu p99':>8s} "
-        f"{'peak MiB':>9s}"
+        f"{'solver':10s} {'keyframes':>9s} {'timed':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'cpu p50':>8s} "
+        f"{'cpu p99':>8s} {'peak MiB':>9s}"
     )
 
     def show(r: BenchRun) -> None:
         tail = " (last keyframes only)" if r.mode == "tail" else ""
         print(
             f"{r.solver:10s} {r.size:9d} {r.timed_keyframes:6d} {r.p50_ms:8.2f} {r.p99_ms:8.2f} "
-            f"{r.cpu_p99_ms:8.2f} {r.peak_rss_mib:9.1f}{tail}",
+            f"{r.cpu_p50_ms:8.2f} {r.cpu_p99_ms:8.2f} {r.peak_rss_mib:9.1f}{tail}",
             flush=True,
         )
 

@@ -387,13 +387,32 @@ class _Isam2Backend(_Backend):
         import gtsam
 
         self._params = _isam2_params(config)
-        self._isam = gtsam.ISAM2(self._params)
+        self._set_isam(gtsam.ISAM2(self._params))
         self._window = config.relinearize_window_keyframes
-        self._frozen = gtsam.KeyList()  # keys outside the relinearisation window
+        # One update-parameter object for the whole flight: its ``noRelinKeys`` (the keys outside the
+        # relinearisation window) grows by push_back in place. Assigning a KeyList copies it (O(flight length)
+        # per update), and a std::list's size() is O(length) in this build: count the frozen keys here.
+        self._uparams = gtsam.ISAM2UpdateParams()
+        self._uparams.noRelinKeys = gtsam.KeyList()
+        self._frozen = self._uparams.noRelinKeys  # a reference into _uparams (pybind11 reference_internal)
+        self._n_frozen = 0
         self._keys: list[int] = []  # every variable key, in insertion order
         self._store: dict[int, gtsam.NonlinearFactor] = {}  # id -> factor, every factor in the graph
         self._to_isam: dict[int, int] = {}  # id -> iSAM2 factor index
         self._next_id = 0
+
+    def _set_isam(self, isam: gtsam.ISAM2) -> None:
+        """Use ``isam``, holding a Python reference to its linearisation point.
+
+        The image factors are ``gtsam.CustomFactor``: GTSAM calls back into Python with the Values it
+        linearises at, its own ``theta_`` (every keyframe). pybind11 copies a C++ object it passes to Python
+        unless a Python object already wraps that very object; ``getLinearizationPoint()`` returns such a
+        wrapper (a reference, not a copy), and while it lives every callback receives it instead of a fresh
+        copy of all the keyframes (0.5 ms per image-factor linearisation at 3,600 keyframes: the O(flight
+        length) part of an update). Nothing else changes.
+        """
+        self._isam = isam
+        self._theta = isam.getLinearizationPoint()
 
     def update(
         self,
@@ -402,8 +421,6 @@ class _Isam2Backend(_Backend):
         remove: list[int],
         timestamp: float | None,
     ) -> list[int]:
-        import gtsam
-
         isam_remove = [self._to_isam.pop(i) for i in remove]
         for i in remove:
             del self._store[i]
@@ -413,14 +430,13 @@ class _Isam2Backend(_Backend):
             self._store[i] = factors.at(j)
         self._keys.extend(int(k) for k in values.keys())  # noqa: SIM118 (gtsam.Values)
         if self._window is not None:
-            while self._frozen.size() < len(self._keys) - self._window:
-                self._frozen.push_back(self._keys[self._frozen.size()])
+            while self._n_frozen < len(self._keys) - self._window:
+                self._frozen.push_back(self._keys[self._n_frozen])
+                self._n_frozen += 1
         try:
-            if self._frozen.size():
-                p = gtsam.ISAM2UpdateParams()
-                p.removeFactorIndices = isam_remove
-                p.noRelinKeys = self._frozen
-                res = self._isam.update(factors, values, p)
+            if self._n_frozen:
+                self._uparams.removeFactorIndices = isam_remove
+                res = self._isam.update(factors, values, self._uparams)
             else:
                 res = self._isam.update(factors, values, isam_remove)
         except RuntimeError as exc:
@@ -440,7 +456,7 @@ class _Isam2Backend(_Backend):
         graph = gtsam.NonlinearFactorGraph()
         for i in ids:
             graph.add(self._store[i])
-        self._isam = gtsam.ISAM2(self._params)
+        self._set_isam(gtsam.ISAM2(self._params))
         try:
             res = self._isam.update(graph, values)
         except RuntimeError as exc:
@@ -475,6 +491,8 @@ class _FixedLagBackend(_Backend):
             else float(config.fixed_lag_s or 0.0)
         )
         self._smoother = gtsam.IncrementalFixedLagSmoother(lag, _isam2_params(config))
+        # See _Isam2Backend._set_isam: image-factor callbacks then get this object, not a copy of the window.
+        self._theta = self._smoother.getLinearizationPoint()
 
     def update(
         self,

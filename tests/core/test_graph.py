@@ -479,3 +479,43 @@ def test_line_samples_are_weighted_as_a_few_independent_measurements() -> None:
             assert info == pytest.approx(min(n, n_eff) / 1.5**2)
     paper = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(PAPER_GRAPH, line_sigma_px=1.5)).measurements(corr)
     np.testing.assert_allclose(paper.sigma_px[paper.n_points :], 1.5)
+
+
+def test_image_factor_callbacks_get_the_live_linearisation_point_not_a_copy(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """GTSAM hands each image-factor linearisation its whole linearisation point; pybind11 would copy it
+    (every keyframe: O(flight length) per call) unless the backend holds a Python reference to it. Also across
+    a rebuild after a solver failure, and the frozen (outside the relinearisation window) keys are counted."""
+    import gtsam
+
+    import companion.core.graph as graph_mod
+    from companion.core.factors import ImageKernel
+
+    seen: list[bool] = []
+    holder: dict[str, KeyframeEstimator] = {}
+
+    def recording_image_factor(key, meas, loss, k):  # type: ignore[no-untyped-def]
+        kern = ImageKernel(meas, loss, k)
+
+        def err(this, values, H):  # type: ignore[no-untyped-def]
+            seen.append(values is holder["est"]._backend._theta)
+            P = values.atPose3(this.keys()[0])
+            r, J = kern.residual(P.rotation().matrix(), P.translation(), jacobian=H is not None)
+            if H is not None:
+                H[0] = J
+            return r
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(kern.dim), [key], err)
+
+    monkeypatch.setattr(graph_mod, "image_factor", recording_image_factor)
+    gt = _arc_path(12)
+    gps = _gps_chain(gt, np.random.default_rng(2), 0.03, 0.5)
+    measures = [_exact_measure(T) for T in gt]
+    est = _BrokenImageFactor(CAM, MOUNT.T_body_cam, replace(P2P, relinearize_window_keyframes=4))
+    holder["est"] = est
+    res = _run(est, gt, gps, measures)
+    est.refine(max_iterations=3)
+    assert res[_BrokenImageFactor.bad].solver_failure  # the rebuild path ran
+    assert len(seen) >= 11 and all(seen)
+    backend = est._backend
+    assert backend._theta.size() == 12  # the live point, not a snapshot
+    assert backend._n_frozen == backend._uparams.noRelinKeys.size() == 12 - 4
