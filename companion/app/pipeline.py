@@ -23,7 +23,7 @@ import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.frames import CameraMount, Pose
-from companion.core.graph import GraphConfig, KeyframeEstimator
+from companion.core.graph import BodyWidths, GraphConfig, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
@@ -107,9 +107,10 @@ class LocalisationPipeline:
         w, h = perception.size_px
         self.cam_hm = cam.scaled(w, h)
         self.graph_config = graph
+        self.body_widths = BodyWidths.of(turbine.appearance)
         self.keyframe_policy = keyframes
         self.selector = KeyframeSelector(keyframes)
-        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph)
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph, self.body_widths)
         self.n_keyframes = 0
         self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
         self._reinit_pending = False
@@ -125,7 +126,7 @@ class LocalisationPipeline:
     def reinitialise(self) -> None:
         """Drop the graph: the next keyframe starts a new one from the GPS/IMU prior (after tracking loss)."""
         log.info("pipeline re-initialised after %d keyframes", self.n_keyframes)
-        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config)
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths)
         self.selector.reset()
         self._last = None
         self._reinit_pending = True

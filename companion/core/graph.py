@@ -13,8 +13,8 @@ One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED, key ``Symbol('x',
   skeleton's lines and points are idealisations of thick bodies: the network finds the middle of what it sees
   (a blade's silhouette, the visible hub), which in perspective lies off the axis by a fraction of the body's
   width. Each correspondence's sigma therefore adds that metric uncertainty at its depth ``z``:
-  ``sigma = sqrt(sigma_px^2 + (f * sigma_body_m / z)^2)`` (``tower_axis_sigma_m``, ``nacelle_axis_sigma_m``,
-  ``blade_axis_sigma_m``, ``point_body_sigma_m``): a blade seen from 8 m weighs little, the tower from 30 m
+  ``sigma = sqrt(sigma_px^2 + (f * sigma_body_m / z)^2)``, ``sigma_body_m`` a fraction of the body's size
+  (:class:`BodyWidths`, from the turbine description): a blade seen from 8 m weighs little, the tower from 30 m
   weighs fully.
 
 **The keyframe step** (:meth:`KeyframeEstimator.add_keyframe`): predict the pose (previous estimate composed
@@ -74,12 +74,13 @@ from companion.core.factors import (
     pose_sigmas,
     prepare_measurements,
     relative_motion_factor,
+    reprojection_errors,
     tilt_factor,
     to_gtsam_pose,
 )
 from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
 from companion.core.search import Correspondences
-from companion.core.skeleton import LINE_CLASSES, LineClass
+from companion.core.skeleton import LINE_CLASSES, LineClass, TurbineAppearance
 from companion.errors import ConfigError, ValidationError, require_finite
 
 if TYPE_CHECKING:
@@ -126,13 +127,15 @@ class GraphConfig:
     #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
     #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
     line_effective_samples: float | None = 4.0
-    #: How far (m, 1 sigma) the visible middle of each body may lie off its skeleton line or point (0: an
-    #: ideal thin skeleton, as the paper and the oracle heatmaps assume). A round tower's silhouette is
-    #: centred on its axis; a blade's (flat, elliptic) and the nacelle's are not, seen obliquely.
-    tower_axis_sigma_m: float = 0.1
-    nacelle_axis_sigma_m: float = 0.8
-    blade_axis_sigma_m: float = 0.4
-    point_body_sigma_m: float = 0.5
+    #: How far (1 sigma) the visible middle of each body may lie off its skeleton line or point, as a fraction
+    #: of the body's size (0: an ideal thin skeleton, as the paper and the oracle heatmaps assume). A round
+    #: tower's silhouette is centred on its axis; a blade's (flat, elliptic) and the nacelle's are not, seen
+    #: obliquely; the hub centre and the tower top are inside bodies. For a 2 MW turbine: 0.1 m (tower),
+    #: 0.8 m (nacelle), 0.4 m (blade), 0.5 m (points).
+    tower_axis_sigma_diameters: float = 0.03  # of the tower's mean diameter
+    nacelle_axis_sigma_heights: float = 0.22  # of the nacelle's height
+    blade_axis_sigma_chords: float = 0.125  # of the blade's root chord
+    point_body_sigma_hub_diameters: float = 0.16  # of the hub's diameter
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
     robust_k: float | None = None
@@ -146,6 +149,11 @@ class GraphConfig:
     min_correspondences: int = 3
     #: Drop a line whose matched samples run within this angle of the search direction.
     min_line_search_angle_deg: float = 30.0
+    #: After its update, a keyframe whose correspondences still miss its estimate by more than this RMS
+    #: (heatmap pixels: points by distance, lines along their normal) loses its image factor and follows the
+    #: GPS/IMU chain (None: no check). Catches network outputs no pose near the prediction explains, which
+    #: would otherwise drag the graph (a CNN fits to ~2 px where it sees the turbine right).
+    max_fit_rms_px: float | None = 4.0
     #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF)
     #: against the predicted covariance (None: no gate).
     innovation_gate_chi2: float | None = 50.0
@@ -188,16 +196,17 @@ class GraphConfig:
         if self.innovation_gate_chi2 is not None and not self.innovation_gate_chi2 > 0.0:
             raise ConfigError(f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}")
         for name, v in (
-            ("tower_axis_sigma_m", self.tower_axis_sigma_m),
-            ("nacelle_axis_sigma_m", self.nacelle_axis_sigma_m),
-            ("blade_axis_sigma_m", self.blade_axis_sigma_m),
-            ("point_body_sigma_m", self.point_body_sigma_m),
+            ("tower_axis_sigma_diameters", self.tower_axis_sigma_diameters),
+            ("nacelle_axis_sigma_heights", self.nacelle_axis_sigma_heights),
+            ("blade_axis_sigma_chords", self.blade_axis_sigma_chords),
+            ("point_body_sigma_hub_diameters", self.point_body_sigma_hub_diameters),
         ):
             if not (np.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
         for name, opt in (
             ("tilt_sigma_rad", self.tilt_sigma_rad),
             ("line_effective_samples", self.line_effective_samples),
+            ("max_fit_rms_px", self.max_fit_rms_px),
         ):
             if opt is not None and not (np.isfinite(opt) and opt > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {opt}")
@@ -261,11 +270,33 @@ PAPER_GRAPH = GraphConfig(
     line_sigma_px=1.0,
     tilt_sigma_rad=None,
     line_effective_samples=None,
-    tower_axis_sigma_m=0.0,
-    nacelle_axis_sigma_m=0.0,
-    blade_axis_sigma_m=0.0,
-    point_body_sigma_m=0.0,
+    tower_axis_sigma_diameters=0.0,
+    nacelle_axis_sigma_heights=0.0,
+    blade_axis_sigma_chords=0.0,
+    point_body_sigma_hub_diameters=0.0,
+    max_fit_rms_px=None,
 )
+
+
+@dataclass(frozen=True)
+class BodyWidths:
+    """Sizes (m) of the turbine's bodies that scale the off-axis sigmas (:class:`GraphConfig`): the tower's
+    mean diameter, the nacelle's height, a blade's root chord, the hub's diameter."""
+
+    tower_m: float
+    nacelle_m: float
+    blade_m: float
+    hub_m: float
+
+    @classmethod
+    def of(cls, appearance: TurbineAppearance) -> BodyWidths:
+        a = appearance
+        return cls(
+            0.5 * (a.tower_base_diameter_m + a.tower_top_diameter_m),
+            a.nacelle_height_m,
+            a.blade_root_chord_m,
+            a.hub_diameter_m,
+        )
 
 
 @dataclass(frozen=True)
@@ -276,10 +307,10 @@ class KeyframeResult:
     ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added);
     ``image_condition``: see :meth:`KeyframeEstimator.image_condition` (inf without an image factor);
     ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of
-    the correction they asked for, against the predicted covariance); ``solver_failure``: the solver threw on
-    this keyframe's image factor (e.g. an indeterminate system), which was dropped and the graph re-solved.
-    ``solve_time_s``: time spent in the
-    graph (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
+    the correction they asked for, against the predicted covariance) or by the post-fit check
+    (``max_fit_rms_px``); ``solver_failure``: the solver threw on this keyframe's image factor (e.g. an
+    indeterminate system), which was dropped and the graph re-solved. ``solve_time_s``: time spent in the graph
+    (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
     ``measure()``.
     """
 
@@ -585,10 +616,19 @@ class _BatchBackend(_Backend):
 class _PoseGraphEstimator:
     """Front end shared by the incremental and batch estimators (same factors, same association loop)."""
 
-    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig, backend: _Backend) -> None:
+    def __init__(
+        self,
+        cam: CameraIntrinsics,
+        T_body_cam: Pose,
+        config: GraphConfig,
+        backend: _Backend,
+        body_widths: BodyWidths | None = None,
+    ) -> None:
         self.cam = cam
         self.T_body_cam = T_body_cam
         self.config = config
+        #: The turbine's body sizes (default: those of the default turbine description).
+        self.body_widths = body_widths if body_widths is not None else BodyWidths.of(TurbineAppearance())
         self._backend = backend
         self._n = 0
         self._last_time_usec: int | None = None
@@ -655,18 +695,19 @@ class _PoseGraphEstimator:
         T_world_body: Pose,
     ) -> ImageMeasurements:
         """Add each body's off-axis uncertainty (metres, at the correspondence's depth) to its pixel sigma."""
-        cfg = self.config
+        cfg, bw = self.config, self.body_widths
         by_line = np.array(
             [
                 {
-                    LineClass.TOWER: cfg.tower_axis_sigma_m,
-                    LineClass.TOWER_HUB: cfg.nacelle_axis_sigma_m,
-                    LineClass.BLADE: cfg.blade_axis_sigma_m,
+                    LineClass.TOWER: cfg.tower_axis_sigma_diameters * bw.tower_m,
+                    LineClass.TOWER_HUB: cfg.nacelle_axis_sigma_heights * bw.nacelle_m,
+                    LineClass.BLADE: cfg.blade_axis_sigma_chords * bw.blade_m,
                 }[c]
                 for c in LINE_CLASSES
             ]
         )
-        body_m = np.concatenate([np.full(len(point_index), cfg.point_body_sigma_m), by_line[line_index]])
+        point_m = cfg.point_body_sigma_hub_diameters * bw.hub_m
+        body_m = np.concatenate([np.full(len(point_index), point_m), by_line[line_index]])
         if not np.any(body_m > 0.0):
             return meas
         T_cam_world = (T_world_body @ self.T_body_cam).inverse()
@@ -925,6 +966,14 @@ class _PoseGraphEstimator:
                 image_idx = [i for i in idx if i is not None]
                 used = new_meas if image_idx else None
             estimate = from_gtsam_pose(self._backend.estimate(key))
+        if used is not None and cfg.max_fit_rms_px is not None:
+            rms = fit_rms_px(used, estimate)
+            if not rms <= cfg.max_fit_rms_px:
+                # The skeleton cannot explain what the network saw near the prediction: not this pose's image.
+                log.debug("keyframe %d: image factor dropped, fit RMS %.1f px", k, rms)
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), image_idx, None, [], key, estimate)
+                image_idx, used, rejected = [], None, True
+                estimate = from_gtsam_pose(self._backend.estimate(key))
         self._last_estimate = estimate
         self._online.append(estimate)
         marginal = self._backend.marginal(key)
@@ -993,17 +1042,30 @@ class KeyframeEstimator(_PoseGraphEstimator):
     """Online estimator: iSAM2, or GTSAM's IncrementalFixedLagSmoother when a fixed-lag window is
     configured."""
 
-    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
+    def __init__(
+        self,
+        cam: CameraIntrinsics,
+        T_body_cam: Pose,
+        config: GraphConfig | None = None,
+        body_widths: BodyWidths | None = None,
+    ) -> None:
         cfg = config or GraphConfig()
-        super().__init__(cam, T_body_cam, cfg, _FixedLagBackend(cfg) if cfg.fixed_lag else _Isam2Backend(cfg))
+        backend = _FixedLagBackend(cfg) if cfg.fixed_lag else _Isam2Backend(cfg)
+        super().__init__(cam, T_body_cam, cfg, backend, body_widths)
 
 
 class BatchGaussNewton(_PoseGraphEstimator):
     """The paper's solver (reference): the whole graph re-solved by Gauss-Newton after every update."""
 
-    def __init__(self, cam: CameraIntrinsics, T_body_cam: Pose, config: GraphConfig | None = None) -> None:
+    def __init__(
+        self,
+        cam: CameraIntrinsics,
+        T_body_cam: Pose,
+        config: GraphConfig | None = None,
+        body_widths: BodyWidths | None = None,
+    ) -> None:
         cfg = config or GraphConfig()
-        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg))
+        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg), body_widths)
 
     @classmethod
     def from_estimator(cls, est: KeyframeEstimator) -> BatchGaussNewton:
@@ -1016,7 +1078,7 @@ class BatchGaussNewton(_PoseGraphEstimator):
             raise ValidationError("BatchGaussNewton.from_estimator needs a full iSAM2 KeyframeEstimator")
         import gtsam
 
-        out = cls(est.cam, est.T_body_cam, est.config)
+        out = cls(est.cam, est.T_body_cam, est.config, est.body_widths)
         backend = out._backend
         assert isinstance(backend, _BatchBackend)
         backend._graph = gtsam.NonlinearFactorGraph(est._backend._isam.getFactorsUnsafe())
@@ -1026,6 +1088,22 @@ class BatchGaussNewton(_PoseGraphEstimator):
         out._last_marginal = est._last_marginal
         out._online = list(est._online)
         return out
+
+
+def fit_rms_px(meas: ImageMeasurements, T_world_body: Pose) -> float:
+    """RMS (pixels) of ``meas`` re-projected at ``T_world_body``: points by distance, lines along their normal
+    (point-to-line) or by distance (point-to-point); correspondences behind the camera are left out (inf when
+    none is in front; NaN without correspondences)."""
+    if meas.n == 0:
+        return float("nan")
+    e, _, valid = reprojection_errors(meas, T_world_body.R, T_world_body.t, jacobian=False)
+    px = e * meas.sigma_px[:, None]
+    r = np.linalg.norm(px, axis=1)
+    if meas.line_residual is LineResidual.POINT_TO_LINE:
+        lines = np.asarray(meas.is_line)
+        r[lines] = np.abs(np.sum(px[lines] * meas.normal_px[lines], axis=1))
+    r = r[valid]
+    return float(np.sqrt(np.mean(r**2))) if len(r) else float("inf")
 
 
 def _lines_not_along_search(

@@ -12,7 +12,8 @@ Format (see ``companion/data/turbine_onshore_2mw.toml``)::
     blade_length_m = 45.0
     rotor_phase_deg = 15.0
     rotor_tilt_deg = 5.0               # optional
-    [turbine.appearance]               # optional, synthetic camera only
+    [turbine.appearance]               # optional: body sizes (the synthetic camera draws them, the graph
+                                       # scales its off-axis sigmas by them)
 
 A geodetic base is converted to local NED about the autopilot's home point, which must then be given.
 """

@@ -14,6 +14,7 @@ from companion.core.frames import CameraMount, FloatArray, Pose, euler_rpy_from_
 from companion.core.graph import (
     PAPER_GRAPH,
     BatchGaussNewton,
+    BodyWidths,
     GraphConfig,
     KeyframeEstimator,
     px4_pose_covariance,
@@ -519,3 +520,49 @@ def test_image_factor_callbacks_get_the_live_linearisation_point_not_a_copy(monk
     backend = est._backend
     assert backend._theta.size() == 12  # the live point, not a snapshot
     assert backend._n_frozen == backend._uparams.noRelinKeys.size() == 12 - 4
+
+
+def test_body_off_axis_sigma_scales_with_the_turbine_and_shrinks_with_depth() -> None:
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    cfg = replace(GraphConfig(line_effective_samples=None), point_sigma_px=1.0, line_sigma_px=1.0)
+    small = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, BodyWidths(3.4, 3.6, 3.2, 3.2))
+    big = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, BodyWidths(6.8, 7.2, 6.4, 6.4))
+    ms, mb = small.measurements(corr, T), big.measurements(corr, T)
+    z = (T @ MOUNT.T_body_cam).inverse().apply(ms.world_ned_m)[:, 2]
+    f = 0.5 * (CAM.fx_px + CAM.fy_px)
+    blade = np.concatenate([np.zeros(ms.n_points, bool), corr.line_index >= 2])
+    expected = np.sqrt(1.0 + (f * cfg.blade_axis_sigma_chords * 3.2 / z[blade]) ** 2)
+    np.testing.assert_allclose(ms.sigma_px[blade], expected)
+    assert np.all(mb.sigma_px > ms.sigma_px)  # twice the bodies: every sigma grows
+    # Without the association pose (no depth) or with the paper's ideal skeleton: the pixel sigmas alone.
+    np.testing.assert_allclose(small.measurements(corr).sigma_px, 1.0)
+    paper = KeyframeEstimator(CAM, MOUNT.T_body_cam, PAPER_GRAPH).measurements(corr, T)
+    np.testing.assert_allclose(paper.sigma_px, 1.0)
+
+
+def test_keyframe_whose_image_no_pose_explains_loses_its_image_factor() -> None:
+    """Half the lines 12 px one way, half the other (a network seeing something else): after the update the
+    fit stays far above max_fit_rms_px, so the image factor is removed and the keyframe follows the chain."""
+    gt = _arc_path(12)
+    gps = _heading_drift_chain(gt, 0.0, np.zeros(3))
+
+    def scrambled(T_gt: Pose):
+        full = _exact_measure(T_gt)
+
+        def measure(T: Pose) -> Correspondences:
+            c = full(T)
+            sign = np.where(np.arange(c.n_lines) % 2 == 0, 1.0, -1.0)[:, None]
+            return replace(c, line_uv_px=c.line_uv_px + 12.0 * sign * c.line_normal_px)
+
+        return measure
+
+    measures = [_exact_measure(T) if i < 8 else scrambled(T) for i, T in enumerate(gt)]
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    assert all(r.n_lines > 0 and not r.image_rejected for r in res[:8])
+    for r in res[8:]:
+        assert r.image_rejected and r.n_lines == 0 and r.n_points == 0 and r.degenerate
+        assert r.T_world_body.distance_to(r.T_world_body_predicted)[0] < 0.05
+    # The same inputs with the check off: the scrambled lines stay in the graph.
+    off = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(max_fit_rms_px=None)), gt, gps, measures)
+    assert all(r.n_lines > 0 for r in off[8:])
