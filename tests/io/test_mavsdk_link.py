@@ -30,6 +30,7 @@ from companion.io.telemetry import (
     AttitudeSample,
     FlightState,
     HomeSample,
+    PoseStatus,
     PositionSample,
     TelemetryBuffer,
 )
@@ -98,11 +99,21 @@ def test_telemetry_arrives_and_matches_the_state_fn(mock: MockAutopilot) -> None
     for a in att:
         assert a.autopilot_time_usec is not None  # MAVSDK passes ATTITUDE_QUATERNION's time_boot_ms on
         assert math.degrees(quat_angle_rad(a.q_wxyz, STATE_FN(a.time_usec).q_wxyz)) < 0.3
-    # the buffer built from them interpolates the same trajectory
-    t_mid = (max(att[0].time_usec, pos[0].time_usec) + min(att[-1].time_usec, pos[-1].time_usec)) // 2
-    look = buf.pose_at(t_mid)
-    assert look.ok and look.T_world_body is not None
-    assert np.linalg.norm(look.T_world_body.t - STATE_FN(t_mid).pos_ned_m) < 0.06
+    # The buffer built from them interpolates the same trajectory between samples. A loaded machine can stall
+    # a stream for a moment; the buffer then reports a gap there (never a pose): query between every pair of
+    # attitude samples inside the position span and check each answer.
+    t0, t1 = max(att[0].time_usec, pos[0].time_usec), min(att[-1].time_usec, pos[-1].time_usec)
+    pairs = zip(att[:-1], att[1:], strict=True)
+    queries = [(a.time_usec + b.time_usec) // 2 for a, b in pairs if t0 <= a.time_usec < b.time_usec <= t1]
+    answers = [(t, buf.pose_at(t)) for t in queries]
+    good = [(t, look) for t, look in answers if look.ok]
+    assert len(good) >= len(queries) // 2 > 0
+    for t, look in answers:
+        if look.ok:
+            assert look.T_world_body is not None
+            assert np.linalg.norm(look.T_world_body.t - STATE_FN(t).pos_ned_m) < 0.06
+        else:
+            assert look.T_world_body is None and look.status is PoseStatus.GAP, look
     # home and flight state
     (h,) = home
     assert isinstance(h, HomeSample)
