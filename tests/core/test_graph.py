@@ -420,6 +420,12 @@ def _heading_drift_chain(gt: list[Pose], yaw_deg_per_step: float, offset_ned_m: 
     return out
 
 
+def _altered_measure(T_gt: Pose, alter):
+    """``_exact_measure(T_gt)`` with ``alter`` applied to every answer (a network that gets something wrong)."""
+    full = _exact_measure(T_gt)
+    return lambda T: alter(full(T))
+
+
 def _tilt_deg(P: Pose, Q: Pose) -> float:
     """Angle (deg) between the two poses' body-frame gravity directions (roll/pitch difference)."""
     down = np.array([0.0, 0.0, 1.0])
@@ -446,16 +452,10 @@ def test_tilt_factor_resists_images_that_would_tilt_the_pose() -> None:
     gt = _arc_path(20)
     gps = _heading_drift_chain(gt, 0.0, np.zeros(3))
 
-    def biased(T_gt: Pose):
-        full = _exact_measure(T_gt)
+    def biased(c: Correspondences) -> Correspondences:
+        return replace(c, line_uv_px=c.line_uv_px + np.array([0.0, 3.0]), point_uv_px=c.point_uv_px + [0, 3.0])
 
-        def measure(T: Pose) -> Correspondences:
-            c = full(T)
-            return replace(c, line_uv_px=c.line_uv_px + np.array([0.0, 3.0]), point_uv_px=c.point_uv_px + [0, 3.0])
-
-        return measure
-
-    measures = [biased(T) for T in gt]
+    measures = [_altered_measure(T, biased) for T in gt]
     tilted = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, PAPER_GRAPH), gt, gps, measures)
     level = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
     worst_paper = max(_tilt_deg(r.T_world_body, g) for r, g in zip(tilted, gt, strict=True))
@@ -547,17 +547,11 @@ def test_keyframe_whose_image_no_pose_explains_loses_its_image_factor() -> None:
     gt = _arc_path(12)
     gps = _heading_drift_chain(gt, 0.0, np.zeros(3))
 
-    def scrambled(T_gt: Pose):
-        full = _exact_measure(T_gt)
+    def scrambled(c: Correspondences) -> Correspondences:
+        sign = np.where(np.arange(c.n_lines) % 2 == 0, 1.0, -1.0)[:, None]
+        return replace(c, line_uv_px=c.line_uv_px + 12.0 * sign * c.line_normal_px)
 
-        def measure(T: Pose) -> Correspondences:
-            c = full(T)
-            sign = np.where(np.arange(c.n_lines) % 2 == 0, 1.0, -1.0)[:, None]
-            return replace(c, line_uv_px=c.line_uv_px + 12.0 * sign * c.line_normal_px)
-
-        return measure
-
-    measures = [_exact_measure(T) if i < 8 else scrambled(T) for i, T in enumerate(gt)]
+    measures = [_exact_measure(T) if i < 8 else _altered_measure(T, scrambled) for i, T in enumerate(gt)]
     res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
     assert all(r.n_lines > 0 and not r.image_rejected for r in res[:8])
     for r in res[8:]:
