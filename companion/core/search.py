@@ -246,8 +246,9 @@ def _search_points(
     n_ok = (nx >= 0) & (nx < W) & (ny >= 0) & (ny < H)
     n = heat[chan[:, None, None], np.clip(ny, 0, H - 1), np.clip(nx, 0, W - 1)].astype(np.float64)
     n = np.where(n_ok, n, np.nan)  # (N, 3 rows v, 3 cols u)
+    found &= n_ok[:, 1, 1]  # a peak outside the image is no peak
     if cfg.require_local_max:
-        found &= score >= np.nanmax(n.reshape(len(idx), 9), axis=1)
+        found &= score >= np.max(np.where(n_ok, n, -np.inf).reshape(len(idx), 9), axis=1)
     meas = np.stack([pu, pv], axis=1).astype(np.float64)
     if cfg.subpixel:
         cx = n[:, 1, 1]
