@@ -629,6 +629,15 @@ class _PoseGraphEstimator:
         self.config = config
         #: The turbine's body sizes (default: those of the default turbine description).
         self.body_widths = body_widths if body_widths is not None else BodyWidths.of(TurbineAppearance())
+        bw = self.body_widths
+        by_class = {
+            LineClass.TOWER: config.tower_axis_sigma_diameters * bw.tower_m,
+            LineClass.TOWER_HUB: config.nacelle_axis_sigma_heights * bw.nacelle_m,
+            LineClass.BLADE: config.blade_axis_sigma_chords * bw.blade_m,
+        }
+        #: Off-axis sigma (m) of each skeleton line (``LINES`` order) and of every point.
+        self._line_body_sigma_m = np.array([by_class[c] for c in LINE_CLASSES])
+        self._point_body_sigma_m = config.point_body_sigma_hub_diameters * bw.hub_m
         self._backend = backend
         self._n = 0
         self._last_time_usec: int | None = None
@@ -672,7 +681,7 @@ class _PoseGraphEstimator:
             self.config.min_depth_m,
         )
         if T_world_body is not None:
-            meas = self._add_body_sigma(meas, np.asarray(corr.point_index).reshape(-1), li, T_world_body)
+            meas = self._add_body_sigma(meas, li, T_world_body)
         keep_line = _lines_not_along_search(li, ul, nl, self.config.min_line_search_angle_deg)
         if not keep_line.all():
             keep = np.concatenate([np.ones(meas.n_points, dtype=bool), keep_line])
@@ -688,26 +697,13 @@ class _PoseGraphEstimator:
         return meas
 
     def _add_body_sigma(
-        self,
-        meas: ImageMeasurements,
-        point_index: NDArray[np.integer],
-        line_index: NDArray[np.integer],
-        T_world_body: Pose,
+        self, meas: ImageMeasurements, line_index: NDArray[np.integer], T_world_body: Pose
     ) -> ImageMeasurements:
         """Add each body's off-axis uncertainty (metres, at the correspondence's depth) to its pixel sigma."""
-        cfg, bw = self.config, self.body_widths
-        by_line = np.array(
-            [
-                {
-                    LineClass.TOWER: cfg.tower_axis_sigma_diameters * bw.tower_m,
-                    LineClass.TOWER_HUB: cfg.nacelle_axis_sigma_heights * bw.nacelle_m,
-                    LineClass.BLADE: cfg.blade_axis_sigma_chords * bw.blade_m,
-                }[c]
-                for c in LINE_CLASSES
-            ]
+        cfg = self.config
+        body_m = np.concatenate(
+            [np.full(meas.n_points, self._point_body_sigma_m), self._line_body_sigma_m[line_index]]
         )
-        point_m = cfg.point_body_sigma_hub_diameters * bw.hub_m
-        body_m = np.concatenate([np.full(len(point_index), point_m), by_line[line_index]])
         if not np.any(body_m > 0.0):
             return meas
         T_cam_world = (T_world_body @ self.T_body_cam).inverse()
@@ -856,6 +852,15 @@ class _PoseGraphEstimator:
             return None, chi2
         return fit, chi2
 
+    def _reassociate(self, measure: MeasureFn, T_world_body: Pose) -> tuple[ImageMeasurements | ValidationError, float]:
+        """``measure()`` again at ``T_world_body``: its measurements, or the error that refused them, and the
+        seconds spent."""
+        t = time.perf_counter()
+        try:
+            return self.measurements(measure(T_world_body), T_world_body), time.perf_counter() - t
+        except ValidationError as exc:
+            return exc, time.perf_counter() - t
+
     # ---- the keyframe step -------------------------------------------------------------------------
     def add_keyframe(self, time_usec: int, T_world_body_gps: Pose, measure: MeasureFn) -> KeyframeResult:
         """Add one keyframe with its GPS/IMU pose; ``measure(T_world_body)`` associates at a pose estimate.
@@ -911,14 +916,11 @@ class _PoseGraphEstimator:
         for _ in range(cfg.local_association_iterations):
             if start is None:
                 break
-            t_m = time.perf_counter()
-            try:
-                new_meas = self.measurements(measure(start), start)
-            except ValidationError as exc:
-                measure_time += time.perf_counter() - t_m
-                log.warning("keyframe %d: re-association rejected (%s)", k, exc)
+            new_meas, dt = self._reassociate(measure, start)
+            measure_time += dt
+            if isinstance(new_meas, ValidationError):
+                log.warning("keyframe %d: re-association rejected (%s)", k, new_meas)
                 break
-            measure_time += time.perf_counter() - t_m
             associations += 1
             fit, chi2_new = self._gate(new_meas, start, predicted, P_pred)
             if fit is None:
@@ -940,14 +942,13 @@ class _PoseGraphEstimator:
         self._times.append(time_usec)
         estimate = from_gtsam_pose(self._backend.estimate(key))
         for _ in range(cfg.reassociation_iterations):
-            t_m = time.perf_counter()
-            try:
-                new_meas = self.measurements(measure(estimate), estimate)
-            except ValidationError as exc:
-                measure_time += time.perf_counter() - t_m
-                log.warning("keyframe %d: re-association rejected (%s); keeping the previous image factor", k, exc)
+            new_meas, dt = self._reassociate(measure, estimate)
+            measure_time += dt
+            if isinstance(new_meas, ValidationError):
+                log.warning(
+                    "keyframe %d: re-association rejected (%s); keeping the previous image factor", k, new_meas
+                )
                 break
-            measure_time += time.perf_counter() - t_m
             associations += 1
             fit, chi2_new = self._gate(new_meas, estimate, predicted, P_pred)
             if fit is None:
