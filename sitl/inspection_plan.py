@@ -60,6 +60,9 @@ class PlanOptions:
     ``start_distance_m`` beyond the foot of the tower climb.
     ``standoff_m``: minimum distance kept from the rotor plane (blades, hub) during the inspection.
     ``blades``: which blades to inspect (1..3, in the skeleton's tip order), in this order.
+    ``climb_azimuth_deg``: the tower climb is flown this far around the tower from the rotor axis (positive
+    clockwise seen from above), still clearing the rotor disc by ``standoff_m``; seen from the side, the
+    tower and a blade hanging in front of it no longer fall on one image column (0: straight in front).
     ``root_in_view_deg``: during blade passes keep the hub within this angle of the optical axis (None: look
     straight at the blade beside the drone). ``max_body_pitch_deg``: limit on the body pitch used to aim the
     camera (roll is always 0).
@@ -70,6 +73,7 @@ class PlanOptions:
     start_distance_m: float = 30.0
     takeoff_altitude_m: float = 8.0
     tower_start_altitude_m: float = 10.0
+    climb_azimuth_deg: float = 0.0
     blades: tuple[int, ...] = (1, 2, 3)
     blade_root_offset_m: float = 4.0
     blade_tip_margin_m: float = 2.0
@@ -86,6 +90,7 @@ class PlanOptions:
             self.start_distance_m,
             self.takeoff_altitude_m,
             self.tower_start_altitude_m,
+            self.climb_azimuth_deg,
             self.blade_root_offset_m,
             self.blade_tip_margin_m,
             self.blade_side_offset_m,
@@ -103,6 +108,7 @@ class PlanOptions:
             ("start_distance_m", self.start_distance_m, 0.0, 2000.0),
             ("takeoff_altitude_m", self.takeoff_altitude_m, 1.0, 300.0),
             ("tower_start_altitude_m", self.tower_start_altitude_m, 1.0, 300.0),
+            ("climb_azimuth_deg", self.climb_azimuth_deg, -60.0, 60.0),
             ("blade_root_offset_m", self.blade_root_offset_m, 0.0, 50.0),
             ("blade_tip_margin_m", self.blade_tip_margin_m, -20.0, 50.0),
             ("blade_side_offset_m", self.blade_side_offset_m, 0.0, 30.0),
@@ -296,10 +302,14 @@ def plan_inspection(turbine: TurbineModel, options: PlanOptions | None = None) -
     L = turbine.blade_length_m
     tilt = np.radians(turbine.rotor_tilt_deg)
 
-    # Tower climb radius from the tower axis: in front of the rotor plane by >= standoff everywhere on the disc.
+    # Tower climb radius from the tower axis: in front of the rotor plane by >= standoff everywhere on the disc
+    # (along the rotor axis; at an azimuth the radius grows so that its component along the axis stays).
     r_climb = turbine.hub_overhang_m + (o.standoff_m + L * abs(np.sin(tilt))) / max(np.cos(tilt), 1e-3)
+    az = np.radians(o.climb_azimuth_deg)
+    side_h = np.cross(np.array([0.0, 0.0, 1.0]), axis_h)  # 90 deg clockwise from the rotor axis (seen from above)
+    climb_dir = np.cos(az) * axis_h + np.sin(az) * side_h
     ground_z = float(base[2])
-    climb_foot = base + r_climb * axis_h + np.array([0.0, 0.0, -o.tower_start_altitude_m])
+    climb_foot = base + (r_climb / np.cos(az)) * climb_dir + np.array([0.0, 0.0, -o.tower_start_altitude_m])
     climb_top = np.array([climb_foot[0], climb_foot[1], float(top[2])])
     if o.start_ned_m is None:
         start = base + (r_climb + o.start_distance_m) * axis_h
@@ -342,7 +352,6 @@ def plan_inspection(turbine: TurbineModel, options: PlanOptions | None = None) -
         add(f"blade_{k}_in", SegmentKind.BLADE_PASS, (in_p, in_g))
 
     radius = o.hub_survey_radius_m if o.hub_survey_radius_m is not None else o.standoff_m
-    side_h = np.cross(np.array([0.0, 0.0, 1.0]), axis_h)  # 90 deg clockwise from the rotor axis (seen from above)
     half = np.radians(o.hub_arc_deg) / 2.0
     n_arc = max(2, int(np.ceil(o.hub_arc_deg / o.arc_step_deg)) + 1)
     ang = np.linspace(-half, half, n_arc)

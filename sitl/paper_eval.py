@@ -4,6 +4,10 @@ correction.
 **Flights.** Ground-truth keyframes every ``spacing_m`` (0.75 m) along the inspection plan of
 :mod:`sitl.inspection_plan`: the tower climb, the passes along each blade, the hub survey and the transfers
 between them (take-off, approach, return and landing are left out: the turbine is not the subject there).
+The plan is flown so that every view fixes all six degrees of freedom (see ``PaperEvalConfig.plan``): from
+straight in front, the tower climb sees the tower, the blade hanging before it and their end points on one
+image column, and a blade pass 3 m beside the lower blade sees the same; such views leave a direction that only
+the drifting GPS/IMU chain fixes, and the error-free goal cannot be met through them.
 
 **Progressive error** (the paper: "a random 3D offset ... and a random angle about a random normalised axis"
 per node, so that the error grows through the flight). Node ``i``'s GPS/IMU relative motion is the true one
@@ -23,11 +27,15 @@ segments of random classes, Poisson per frame).
 
 **Estimator.** :class:`~companion.core.graph.KeyframeEstimator` (iSAM2). By default the relative-motion sigmas
 follow the cell's noise (the paper sets ``C`` "based on the expected error in the IMU/GPS measurements"), with
-floors. Reported per flight: mean translation error (m) and rotation error (deg) over all keyframes of the
-GPS/IMU input, of the **online** estimate (each keyframe's pose when it was added: what the autopilot gets)
-and of the **final** smoothed trajectory (after the last keyframe, as the paper's batch solver ends). A short
-flight is also solved with :class:`~companion.core.graph.BatchGaussNewton` (the paper's solver) for agreement
-and time.
+floors, and so do the point and line sigmas: the sweep's jitter, or 0.05 px for error-free heatmaps (what the
+sub-pixel search resolves on them). At 1 px, images of a structure 30-50 m away fix a keyframe to only 0.3-0.7 m
+along its weakest direction, so the 0.1 m/node odometry kept a 0.2 m error in the estimate. The first
+association of each keyframe, at a prediction up to tens of degrees off, is fitted on the single-instance
+landmarks first and weighted at 1 px at least (``GraphConfig.single_instance_first``, ``prediction_sigma_px``).
+Reported per flight: mean translation error (m) and rotation error (deg) over all keyframes of the GPS/IMU
+input, of the **online** estimate (each keyframe's pose when it was added: what the autopilot gets) and of the
+**final** smoothed trajectory (after the last keyframe, as the paper's batch solver ends). A short flight is
+also solved with :class:`~companion.core.graph.BatchGaussNewton` (the paper's solver) for agreement and time.
 """
 
 from __future__ import annotations
@@ -133,9 +141,14 @@ class PaperEvalConfig:
     hfov_deg: float = 90.0
     mount: CameraMount = CameraMount(offset_frd_m=(0.1, 0.0, 0.05), pitch_deg=0.0)
     turbine: TurbineModel = field(default_factory=default_turbine)
-    #: 30 m from the rotor plane: more of the skeleton in view (fewer degenerate views) than the SITL default
-    #: 15 m, at half the pixels per metre.
-    plan: PlanOptions = PlanOptions(standoff_m=30.0)
+    #: The flight is designed so that every view fixes all 6 DoF (as an inspection crew would fly for this
+    #: method): 30 m from the rotor plane (more of the skeleton in view than the SITL default 15 m, at half the
+    #: pixels per metre); the tower climb 45 deg around the tower from the rotor axis (from straight in front,
+    #: the tower and the blade hanging before it fall on one image column); blade passes 12 m to the side of
+    #: each blade and a gimbal-like camera elevation up to 45 deg, so the hub stays in view at the lower tip.
+    plan: PlanOptions = PlanOptions(
+        standoff_m=30.0, climb_azimuth_deg=45.0, blade_side_offset_m=12.0, max_body_pitch_deg=45.0
+    )
     heatmap_sigma_px: float = LABEL_SIGMA_PX
     #: Denser line samples than the search defaults (more correspondences per view; see the report).
     search: SearchConfig = SearchConfig(s_tower=30, s_hub=3, s_blade=20)
@@ -144,13 +157,32 @@ class PaperEvalConfig:
     adaptive_search: bool = True
     adaptive_sigmas: float = 3.0
     adaptive_depth_m: float = 15.0
-    adaptive_max_px: float = 80.0
-    #: The first keyframe's GPS/IMU pose is the true one (the error starts at 0): tight prior (the gauge).
-    graph: GraphConfig = replace(PAPER_GRAPH, prior_sigma_translation_m=0.01, prior_sigma_rotation_rad=0.002)
+    #: 120 px = 37 deg at this camera: the 10 deg/node cells draw 25-30 deg prediction errors a few times a flight.
+    adaptive_max_px: float = 120.0
+    #: The first keyframe's GPS/IMU pose is the true one (the error starts at 0): tight prior (the gauge). The
+    #: first association of each keyframe, at a GPS/IMU prediction up to tens of degrees off, is fitted with its
+    #: single-instance landmarks first (tower, nacelle, base, top, hub: no blade can be taken for another) and
+    #: weighted as the paper's 1 px at least (``prediction_sigma_px``: it only seeds the re-associations; see
+    #: ``match_measurement_sigmas``).
+    graph: GraphConfig = replace(
+        PAPER_GRAPH,
+        prior_sigma_translation_m=0.01,
+        prior_sigma_rotation_rad=0.002,
+        prediction_sigma_px=1.0,
+        single_instance_first=True,
+        # A 10 deg/node cell draws a 35 deg prediction error a few times a flight: a sanity limit of 34 deg would
+        # refuse the image that corrects it (the chi2 gate still judges every correction).
+        max_correction_rad=1.0,
+    )
     #: Relative-motion sigmas = the cell's per-node noise (floored), else ``graph``'s own.
     match_odometry_sigmas: bool = True
     odom_sigma_floor_m: float = 0.01
     odom_sigma_floor_deg: float = 0.5
+    #: Point and line sigmas = the sweep's measurement noise (its jitter, px), floored at what the search
+    #: resolves on error-free heatmaps (sub-pixel peaks within 0.06 px at the true pose, 99th percentile), else
+    #: ``graph``'s own. The paper weights its residuals by the expected error of each measurement too.
+    match_measurement_sigmas: bool = True
+    measurement_sigma_floor_px: float = 0.05
     realistic: MeasurementNoise = REALISTIC_NOISE
     #: Also run the error-free sweep with the other line residual (point-to-line vs point-to-point), on the
     #: grid's diagonal cells.
@@ -169,6 +201,10 @@ class PaperEvalConfig:
             raise ConfigError(f"paper eval: spacing_m must be within [0.05, 10], got {self.spacing_m}")
         if self.max_keyframes is not None and self.max_keyframes < 2:
             raise ConfigError("paper eval: max_keyframes must be >= 2")
+        if not self.measurement_sigma_floor_px > 0.0:
+            raise ConfigError(
+                f"paper eval: measurement_sigma_floor_px must be positive, got {self.measurement_sigma_floor_px}"
+            )
 
     def camera(self) -> CameraIntrinsics:
         return CameraIntrinsics.from_fov(self.width_px, self.height_px, self.hfov_deg)
@@ -287,9 +323,16 @@ class FlightTrajectories:
 
 
 def _graph_config(
-    config: PaperEvalConfig, sigma_t: float, sigma_r_deg: float, line_residual: LineResidual | None
-):
+    config: PaperEvalConfig,
+    sigma_t: float,
+    sigma_r_deg: float,
+    line_residual: LineResidual | None,
+    noise: MeasurementNoise | None = None,
+) -> GraphConfig:
     g = config.graph
+    if config.match_measurement_sigmas and noise is not None:
+        s = max(noise.jitter_px, config.measurement_sigma_floor_px)
+        g = replace(g, point_sigma_px=s, line_sigma_px=s)
     if config.match_odometry_sigmas:
         g = replace(
             g,
@@ -382,7 +425,7 @@ def run_flight(
     est = solver(
         config.camera(),
         config.mount.T_body_cam,
-        _graph_config(config, sigma_translation_m, sigma_rotation_deg, line_residual),
+        _graph_config(config, sigma_translation_m, sigma_rotation_deg, line_residual, noise),
     )
     factory = make_measure_factory(config, noise, np.random.default_rng([seed, 7]), lambda: est)
     results = [

@@ -92,6 +92,35 @@ log = logging.getLogger(__name__)
 _KEY_CHAR = "x"
 
 
+#: Skeleton points and lines of which a turbine has exactly one (base, top, hub; tower, tower top to hub).
+SINGLE_INSTANCE_POINTS = (0, 1, 2)
+SINGLE_INSTANCE_LINES = (0, 1)
+
+
+def single_instance_subset(corr: Correspondences) -> Correspondences:
+    """The correspondences of the landmarks of which the turbine has one (not the blades and their tips)."""
+    kp = np.isin(np.asarray(corr.point_index).reshape(-1), SINGLE_INSTANCE_POINTS)
+    kl = np.isin(np.asarray(corr.line_index).reshape(-1), SINGLE_INSTANCE_LINES)
+    if len(kp) != len(np.asarray(corr.point_uv_px).reshape(-1, 2)) or len(kl) != len(
+        np.asarray(corr.line_uv_px).reshape(-1, 2)
+    ):
+        return corr  # malformed: measurements() reports it
+    return replace(
+        corr,
+        point_index=np.asarray(corr.point_index)[kp],
+        point_world_ned_m=np.asarray(corr.point_world_ned_m)[kp],
+        point_pred_uv_px=np.asarray(corr.point_pred_uv_px)[kp],
+        point_uv_px=np.asarray(corr.point_uv_px)[kp],
+        point_score=np.asarray(corr.point_score)[kp],
+        line_index=np.asarray(corr.line_index)[kl],
+        line_world_ned_m=np.asarray(corr.line_world_ned_m)[kl],
+        line_pred_uv_px=np.asarray(corr.line_pred_uv_px)[kl],
+        line_uv_px=np.asarray(corr.line_uv_px)[kl],
+        line_normal_px=np.asarray(corr.line_normal_px)[kl],
+        line_score=np.asarray(corr.line_score)[kl],
+    )
+
+
 def keyframe_key(index: int) -> int:
     """GTSAM key of keyframe ``index``."""
     import gtsam
@@ -146,6 +175,17 @@ class GraphConfig:
     #: factor through ``removeFactorIndices``.
     local_association_iterations: int = 1
     reassociation_iterations: int = 1
+    #: When the first association of a keyframe (at the GPS/IMU prediction) is to be fitted, fit first only the
+    #: landmarks of which the turbine has one (tower base, top, hub; tower and nacelle lines), then associate
+    #: everything at that fit. The three blades share a class and are associated by proximity: a prediction
+    #: tens of degrees off can lay one blade's projection on another's (the paper eval's 10 deg/node cells).
+    #: Off: one association of all classes at the prediction (the live app's predictions are within ~1 deg).
+    single_instance_first: bool = False
+    #: Sigma floor (px) of the first association of each keyframe, made at the GPS/IMU prediction: found that
+    #: far from the truth, a correspondence may belong to a neighbouring line or tip. The fit it gives only
+    #: seeds the re-associations, which use the sigmas above (None: no floor; set it when those sigmas are far
+    #: below a pixel, as for the paper eval's error-free heatmaps).
+    prediction_sigma_px: float | None = None
     min_correspondences: int = 3
     #: Drop a line whose matched samples run within this angle of the search direction.
     min_line_search_angle_deg: float = 30.0
@@ -207,6 +247,7 @@ class GraphConfig:
             ("tilt_sigma_rad", self.tilt_sigma_rad),
             ("line_effective_samples", self.line_effective_samples),
             ("max_fit_rms_px", self.max_fit_rms_px),
+            ("prediction_sigma_px", self.prediction_sigma_px),
         ):
             if opt is not None and not (np.isfinite(opt) and opt > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {opt}")
@@ -490,8 +531,19 @@ class _Isam2Backend(_Backend):
         self._set_isam(gtsam.ISAM2(self._params))
         try:
             res = self._isam.update(graph, values)
-        except RuntimeError as exc:
-            raise ValidationError(f"pose graph solve failed even after dropping the offending factors: {exc}") from exc
+        except RuntimeError:
+            # Cholesky refuses a nearly indeterminate system (a long run of keyframes without image factors
+            # under loose rotation odometry leaves directions with ~1e-11 relative information); QR solves it.
+            log.warning("pose graph rebuild: Cholesky failed; solving with QR from now on")
+            self._params.setFactorization("QR")
+            self._set_isam(gtsam.ISAM2(self._params))
+            try:
+                res = self._isam.update(graph, values)
+            except RuntimeError as exc:
+                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+                raise ValidationError(
+                    f"pose graph solve failed even after dropping the offending factors: {msg}"
+                ) from exc
         self._to_isam = {i: int(idx) for i, idx in zip(ids, res.getNewFactorsIndices(), strict=True)}
 
     def estimate(self, key: int) -> gtsam.Pose3:
@@ -656,10 +708,12 @@ class _PoseGraphEstimator:
         return self._n
 
     # ---- measurements ---------------------------------------------------------------------------
-    def measurements(self, corr: Correspondences, T_world_body: Pose | None = None) -> ImageMeasurements:
+    def measurements(
+        self, corr: Correspondences, T_world_body: Pose | None = None, sigma_floor_px: float | None = None
+    ) -> ImageMeasurements:
         """Validate, filter and weight one keyframe's correspondences (raises ValidationError on NaN/inf or
         bad shapes). ``T_world_body``: the pose they were associated at, for the depths of the body-width
-        sigmas (None: no body-width term)."""
+        sigmas (None: no body-width term); ``sigma_floor_px``: the least sigma of any of them (None: none)."""
         if not isinstance(corr, Correspondences):
             raise ValidationError(f"measure() must return Correspondences, got {type(corr).__name__}")
         li = np.asarray(corr.line_index).reshape(-1)
@@ -694,6 +748,8 @@ class _PoseGraphEstimator:
             sigma = meas.sigma_px.copy()
             sigma[meas.n_points :] *= scale
             meas = replace(meas, sigma_px=sigma)
+        if sigma_floor_px is not None:
+            meas = replace(meas, sigma_px=np.maximum(meas.sigma_px, sigma_floor_px))
         return meas
 
     def _add_body_sigma(
@@ -906,11 +962,19 @@ class _PoseGraphEstimator:
         self.prediction_covariance = P_pred
 
         t_m = time.perf_counter()
-        meas = self.measurements(measure(predicted), predicted)
+        corr0 = measure(predicted)
+        meas = self.measurements(corr0, predicted, cfg.prediction_sigma_px)
         measure_time = time.perf_counter() - t_m
         associations = 1
 
-        start, chi2 = self._gate(meas, predicted, predicted, P_pred)
+        start, chi2 = None, 0.0
+        if cfg.single_instance_first:
+            single = self.measurements(single_instance_subset(corr0), predicted, cfg.prediction_sigma_px)
+            start, chi2 = self._gate(single, predicted, predicted, P_pred)
+            if start is not None:
+                meas = single
+        if start is None:
+            start, chi2 = self._gate(meas, predicted, predicted, P_pred)
         rejected = start is None and meas.n >= cfg.min_correspondences
         # Cheap re-associations at this keyframe's own fit before it enters the graph.
         for _ in range(cfg.local_association_iterations):

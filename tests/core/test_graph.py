@@ -560,3 +560,57 @@ def test_keyframe_whose_image_no_pose_explains_loses_its_image_factor() -> None:
     # The same inputs with the check off: the scrambled lines stay in the graph.
     off = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(max_fit_rms_px=None)), gt, gps, measures)
     assert all(r.n_lines > 0 for r in off[8:])
+
+
+def test_first_association_sigma_floor_applies_to_measurements_made_at_the_prediction() -> None:
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    cfg = replace(PAPER_GRAPH, point_sigma_px=0.05, line_sigma_px=0.05, prediction_sigma_px=1.0)
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
+    np.testing.assert_allclose(est.measurements(corr).sigma_px, 0.05)
+    np.testing.assert_allclose(est.measurements(corr, sigma_floor_px=cfg.prediction_sigma_px).sigma_px, 1.0)
+    with pytest.raises(ConfigError, match="prediction_sigma_px"):
+        GraphConfig(prediction_sigma_px=0.0)
+
+
+def test_rebuild_falls_back_to_qr_when_cholesky_refuses_a_nearly_indeterminate_graph() -> None:
+    import gtsam
+
+    from companion.core.graph import _Isam2Backend, _SolverFailureError, keyframe_key
+
+    # A tight prior, then a chain whose rotations are fixed only through millimetre translations over metre
+    # lever arms: information spread over ~1e12, which GTSAM's Cholesky reports as indeterminate.
+    n = 50
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(keyframe_key(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+    step = gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [1e-3] * 3))
+    for i in range(1, n):
+        graph.add(
+            gtsam.BetweenFactorPose3(keyframe_key(i - 1), keyframe_key(i), gtsam.Pose3(gtsam.Rot3(), [1, 0, 0]), step)
+        )
+    for i in range(n):
+        values.insert(keyframe_key(i), gtsam.Pose3(gtsam.Rot3.Rx(0.3 * i), [1.1 * i, 0.2, 0.0]))
+    backend = _Isam2Backend(GraphConfig(relinearize_window_keyframes=None))
+    with pytest.raises(_SolverFailureError):
+        backend.update(graph, values, [], None)
+    backend.rebuild(values, [])  # must not raise
+    for _ in range(5):
+        backend.iterate()
+    est = backend.estimates()
+    assert len(est) == n
+    last = est[keyframe_key(n - 1)]
+    np.testing.assert_allclose(last.translation(), [n - 1.0, 0.0, 0.0], atol=0.05)
+
+
+def test_single_instance_subset_keeps_the_landmarks_a_turbine_has_one_of() -> None:
+    from companion.core.graph import single_instance_subset
+
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    assert set(corr.point_index) & {1, 2} and set(corr.point_index) - {0, 1, 2} and set(corr.line_index) > {0, 1}
+    sub = single_instance_subset(corr)
+    assert set(sub.point_index) <= {0, 1, 2} and set(sub.line_index) <= {0, 1}
+    keep = np.isin(corr.line_index, [0, 1])
+    np.testing.assert_array_equal(sub.line_uv_px, corr.line_uv_px[keep])
+    np.testing.assert_array_equal(sub.line_world_ned_m, corr.line_world_ned_m[keep])
+    np.testing.assert_array_equal(sub.point_uv_px, corr.point_uv_px[np.isin(corr.point_index, [0, 1, 2])])

@@ -53,8 +53,9 @@ def test_plan_segments_start_and_end_on_the_ground_at_the_start_point() -> None:
     assert 400.0 < plan.length_m < 700.0
 
 
-def test_plan_keeps_clear_of_the_structure_and_passes_the_blades_at_standoff() -> None:
-    opts = PlanOptions(standoff_m=15.0)
+@pytest.mark.parametrize("climb_azimuth_deg", [0.0, 45.0])
+def test_plan_keeps_clear_of_the_structure_and_passes_the_blades_at_standoff(climb_azimuth_deg: float) -> None:
+    opts = PlanOptions(standoff_m=15.0, climb_azimuth_deg=climb_azimuth_deg)
     plan = plan_inspection(TURBINE, opts)
     smp = plan.sample(0.5)
     pts = TURBINE.skeleton().points_ned_m
@@ -75,6 +76,23 @@ def test_plan_keeps_clear_of_the_structure_and_passes_the_blades_at_standoff() -
             # the pass covers the blade from root to past the tip
             s = (seg.points_ned_m - hub) @ u
             assert s.min() <= opts.blade_root_offset_m + 1e-6 and s.max() >= TURBINE.blade_length_m
+
+
+def test_tower_climb_is_flown_at_its_azimuth_around_the_tower() -> None:
+    base = TURBINE.skeleton().points_ned_m[0]
+    axis_h = TURBINE.rotor_axis_ned * [1.0, 1.0, 0.0]
+    axis_h /= np.linalg.norm(axis_h)
+    for az in (-30.0, 0.0, 45.0):
+        climb = next(
+            s for s in plan_inspection(TURBINE, PlanOptions(climb_azimuth_deg=az)).segments
+            if s.kind is SegmentKind.TOWER_CLIMB
+        )
+        d = climb.points_ned_m[-1, :2] - base[:2]
+        # clockwise seen from above (NED: x north, y east) is positive
+        ang = np.degrees(np.arctan2(axis_h[0] * d[1] - axis_h[1] * d[0], axis_h[:2] @ d))
+        assert ang == pytest.approx(az, abs=1e-6)
+        # the camera still looks at the tower at the drone's altitude
+        np.testing.assert_allclose(climb.look_at_ned_m[:, :2], np.repeat(base[None, :2], len(climb.look_at_ned_m), 0))
 
 
 def test_keyframes_are_level_spaced_and_see_the_turbine() -> None:
@@ -135,6 +153,7 @@ def test_plan_works_for_other_turbines_and_options() -> None:
         {"blades": ()},
         {"max_body_pitch_deg": float("nan")},
         {"root_in_view_deg": 0.0},
+        {"climb_azimuth_deg": 75.0},
         {"start_ned_m": (1.0, 2.0)},
     ],
 )

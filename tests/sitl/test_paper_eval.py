@@ -98,6 +98,35 @@ def test_short_flight_error_free_corrects_the_drift(keyframes: list) -> None:
     assert all(np.all(np.isfinite(r.covariance_6x6)) for r in res)
 
 
+def test_sub_pixel_weights_keep_the_track_at_ten_degrees_per_node_only_with_the_first_association_floor() -> None:
+    # Error-free heatmaps are weighted at the search's sub-pixel precision (0.05 px). The first association of
+    # each keyframe, made at a GPS/IMU prediction up to ~20 deg off, is floored at the paper's 1 px: without
+    # the floor its partly wrong correspondences pull the fit away and the track is lost (shown here without
+    # the single-instance-first fit, which alone also keeps this track).
+    base = PaperEvalConfig()
+    cfg = replace(base, max_keyframes=100, graph=replace(base.graph, single_instance_first=False))
+    gt = inspection_keyframes(cfg)
+    m, _, _ = run_flight(cfg, gt, 0.03, 10.0, 0, MeasurementNoise())
+    assert m.input_translation_m > 10.0
+    assert m.final_translation_m < 0.05 and m.final_rotation_deg < 0.1
+    no_floor = replace(cfg, graph=replace(cfg.graph, prediction_sigma_px=None))
+    lost, _, _ = run_flight(no_floor, gt, 0.03, 10.0, 0, MeasurementNoise())
+    assert lost.final_translation_m > 1.0
+
+
+def test_single_instance_landmarks_first_keep_blades_apart_at_twenty_degrees_off() -> None:
+    # Seed 2 at 10 deg/node: keyframe 15 is predicted 22 deg off, where proximity puts blade 1 and its tip on
+    # blade 2. Fitting the tower and the base first (one of each on a turbine) and then associating everything
+    # keeps the track; associating all classes at the prediction loses it.
+    cfg = replace(PaperEvalConfig(), max_keyframes=30)
+    gt = inspection_keyframes(cfg)
+    m, _, _ = run_flight(cfg, gt, 0.1, 10.0, 2, MeasurementNoise())
+    assert m.final_translation_m < 0.15 and m.final_rotation_deg < 0.2
+    proximity = replace(cfg, graph=replace(cfg.graph, single_instance_first=False))
+    lost, _, _ = run_flight(proximity, gt, 0.1, 10.0, 2, MeasurementNoise())
+    assert lost.final_translation_m > 1.0
+
+
 @pytest.mark.slow
 def test_paper_eval_writes_json_and_figures(tmp_path: Path) -> None:
     cfg = replace(
