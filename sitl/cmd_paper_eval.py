@@ -16,7 +16,9 @@ def _floats(text: str) -> tuple[float, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="a 2x2 grid, one seed, 100 keyframes (seconds)")
+    parser.add_argument(
+        "--quick", action="store_true", help="a 2x2 grid, one seed, the first 60 keyframes: the tower climb (seconds)"
+    )
     parser.add_argument("--out", type=Path, default=Path("paper_eval_out"), help="output folder")
     parser.add_argument("--seeds", type=int, help="seeds per cell (default 3; quick 1)")
     parser.add_argument("--translation-noise", type=_floats, help="per-node translation noise grid, m")

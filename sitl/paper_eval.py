@@ -155,7 +155,8 @@ class PaperEvalConfig:
     #: First association of each keyframe (at the GPS/IMU prediction, the farthest from the truth): windows
     #: sized from the predicted covariance (see ``adaptive_search``); re-associations use ``search``.
     adaptive_search: bool = True
-    adaptive_sigmas: float = 3.0
+    #: 4 sigma: at 10 deg/node a 3-sigma window misses the landmarks of a 2.5-sigma prediction a few times a flight.
+    adaptive_sigmas: float = 4.0
     adaptive_depth_m: float = 15.0
     #: 120 px = 37 deg at this camera: the 10 deg/node cells draw 25-30 deg prediction errors a few times a flight.
     adaptive_max_px: float = 120.0
