@@ -98,26 +98,12 @@ SINGLE_INSTANCE_LINES = (0, 1)
 
 
 def single_instance_subset(corr: Correspondences) -> Correspondences:
-    """The correspondences of the landmarks of which the turbine has one (not the blades and their tips)."""
-    kp = np.isin(np.asarray(corr.point_index).reshape(-1), SINGLE_INSTANCE_POINTS)
-    kl = np.isin(np.asarray(corr.line_index).reshape(-1), SINGLE_INSTANCE_LINES)
-    if len(kp) != len(np.asarray(corr.point_uv_px).reshape(-1, 2)) or len(kl) != len(
-        np.asarray(corr.line_uv_px).reshape(-1, 2)
-    ):
-        return corr  # malformed: measurements() reports it
-    return replace(
-        corr,
-        point_index=np.asarray(corr.point_index)[kp],
-        point_world_ned_m=np.asarray(corr.point_world_ned_m)[kp],
-        point_pred_uv_px=np.asarray(corr.point_pred_uv_px)[kp],
-        point_uv_px=np.asarray(corr.point_uv_px)[kp],
-        point_score=np.asarray(corr.point_score)[kp],
-        line_index=np.asarray(corr.line_index)[kl],
-        line_world_ned_m=np.asarray(corr.line_world_ned_m)[kl],
-        line_pred_uv_px=np.asarray(corr.line_pred_uv_px)[kl],
-        line_uv_px=np.asarray(corr.line_uv_px)[kl],
-        line_normal_px=np.asarray(corr.line_normal_px)[kl],
-        line_score=np.asarray(corr.line_score)[kl],
+    """The correspondences of the landmarks of which the turbine has one (not the blades and their tips).
+
+    ``corr`` must be well formed (as :meth:`_PoseGraphEstimator.measurements` checks)."""
+    return corr.subset(
+        np.isin(np.asarray(corr.point_index), SINGLE_INSTANCE_POINTS),
+        np.isin(np.asarray(corr.line_index), SINGLE_INSTANCE_LINES),
     )
 
 

@@ -146,6 +146,24 @@ class Correspondences:
     def n_lines(self) -> int:
         return int(len(self.line_index))
 
+    def subset(self, keep_points: NDArray[np.bool_], keep_lines: NDArray[np.bool_]) -> Correspondences:
+        """The point matches where ``keep_points`` (N,) and the line matches where ``keep_lines`` (M,) is true."""
+        p, q = np.asarray(keep_points, dtype=bool), np.asarray(keep_lines, dtype=bool)
+        a = np.asarray
+        return Correspondences(
+            a(self.point_index)[p],
+            a(self.point_world_ned_m)[p],
+            a(self.point_pred_uv_px)[p],
+            a(self.point_uv_px)[p],
+            a(self.point_score)[p],
+            a(self.line_index)[q],
+            a(self.line_world_ned_m)[q],
+            a(self.line_pred_uv_px)[q],
+            a(self.line_uv_px)[q],
+            a(self.line_normal_px)[q],
+            a(self.line_score)[q],
+        )
+
     @staticmethod
     def empty() -> Correspondences:
         z2, z3, z1, zi = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64)
