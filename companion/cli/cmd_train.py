@@ -53,6 +53,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, help="torch intra-op threads")
     parser.add_argument("--workers", type=int, default=1, help="data loader worker processes")
     parser.add_argument("--fg-weight", type=float, default=4.0, help="foreground weight of the MSE loss")
+    parser.add_argument(
+        "--prior-error-scale",
+        type=float,
+        default=1.0,
+        help="training priors: the paper's affine error ranges times this (validation keeps 1)",
+    )
+    parser.add_argument(
+        "--prior-jitter-px",
+        type=float,
+        default=0.0,
+        help="training priors: also shift each landmark and line by its own Gaussian offset (px, 1 sigma)",
+    )
+    parser.add_argument(
+        "--lr-schedule",
+        choices=["plateau", "cosine"],  # LrSchedule (not imported here: it would import torch)
+        default="plateau",
+        help="plateau: halve after 2 flat epochs; cosine: anneal to 2 %% of --lr over --epochs",
+    )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tuning)")
     parser.add_argument("--keep-epochs", action="store_true", help="also keep CKPT_DIR/epoch_NNN.pt for every epoch")
@@ -61,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from companion.errors import ValidationError
     from companion.perception.model import SkeletonCNNConfig
-    from companion.perception.train import RealPhotos, TrainConfig, train
+    from companion.perception.train import LrSchedule, RealPhotos, TrainConfig, train
 
     real = None
     if args.coco is not None:
@@ -99,6 +117,9 @@ def run(args: argparse.Namespace) -> int:
         init_from=args.init,
         keep_epochs=args.keep_epochs,
         progress=not args.no_progress,
+        prior_error_scale=args.prior_error_scale,
+        prior_jitter_px=args.prior_jitter_px,
+        lr_schedule=LrSchedule(args.lr_schedule),
     )
     res = train(cfg)
     why = "" if res.stop_reason == "epochs" else " (" + res.stop_reason.replace("_", " ") + ")"

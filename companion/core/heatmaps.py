@@ -36,7 +36,6 @@ LABEL_SIGMA_PX = 5.0
 PRIOR_SIGMA_PX = 20.0
 
 
-
 def line_channel(c: LineClass) -> int:
     return int(c)
 
@@ -210,13 +209,18 @@ def render_heatmaps(
     return out
 
 
+#: :func:`affine_perturb`'s default ranges: (translation as a fraction of the width, rotation deg, log scale,
+#: shear), the training and evaluation prior error.
+PRIOR_AFFINE_RANGES = (0.06, 6.0, 0.08, 0.03)
+
+
 def affine_perturb(
     proj: ProjectedSkeleton,
     rng: np.random.Generator,
-    max_translation_frac: float = 0.06,
-    max_rotation_deg: float = 6.0,
-    max_log_scale: float = 0.08,
-    max_shear: float = 0.03,
+    max_translation_frac: float = PRIOR_AFFINE_RANGES[0],
+    max_rotation_deg: float = PRIOR_AFFINE_RANGES[1],
+    max_log_scale: float = PRIOR_AFFINE_RANGES[2],
+    max_shear: float = PRIOR_AFFINE_RANGES[3],
 ) -> ProjectedSkeleton:
     """Apply one random 2D affine map (about the image centre) to every landmark and line.
 
@@ -260,6 +264,24 @@ def apply_affine(proj: ProjectedSkeleton, A: FloatArray, b: FloatArray) -> Proje
                 pieces.extend([c[0], c[1]])
         lines.append(np.stack(pieces) if pieces else None)
     return replace(proj, points_uv_px=pts, points_in_image=inside, lines_uv_px=tuple(lines))
+
+
+def jitter_landmarks(proj: ProjectedSkeleton, rng: np.random.Generator, sigma_px: float) -> ProjectedSkeleton:
+    """Shift each of the 6 landmarks and each of the 5 lines by its own Gaussian offset (``sigma_px`` per axis).
+
+    A non-rigid prior error on top of :func:`affine_perturb`'s rigid one: a network trained with it cannot take
+    a landmark's position from the prior at this scale and must find it in the image. Lines are re-clipped.
+    """
+    if sigma_px <= 0.0:
+        return proj
+    d_pts = rng.normal(0.0, sigma_px, size=proj.points_uv_px.shape)
+    d_lines = rng.normal(0.0, sigma_px, size=(len(proj.lines_uv_px), 2))
+    shifted = replace(
+        proj,
+        points_uv_px=proj.points_uv_px + d_pts,
+        lines_uv_px=tuple(None if seg is None else seg + d_lines[k] for k, seg in enumerate(proj.lines_uv_px)),
+    )
+    return apply_affine(shifted, np.eye(2), np.zeros(2))
 
 
 def perturb_pose(

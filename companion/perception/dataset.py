@@ -26,10 +26,12 @@ from torch.utils.data import Dataset
 
 from companion.core.heatmaps import (
     LABEL_SIGMA_PX,
+    PRIOR_AFFINE_RANGES,
     PRIOR_SIGMA_PX,
     ProjectedSkeleton,
     affine_perturb,
     apply_affine,
+    jitter_landmarks,
     render_heatmaps,
 )
 from companion.errors import DataError
@@ -50,6 +52,11 @@ class AugmentConfig:
     channel_gain: float = 0.08
     noise_std: float = 0.03
     blur_prob: float = 0.2
+    #: Training priors: :func:`~companion.core.heatmaps.affine_perturb`'s ranges times this (1: the paper's
+    #: recipe as used for validation and evaluation) ...
+    prior_error_scale: float = 1.0
+    #: ... plus an independent shift of each landmark and line (px at the network input, 1 sigma; 0: none).
+    prior_jitter_px: float = 0.0
 
     def scaled(self, k: float) -> AugmentConfig:
         """Stronger (k > 1) or weaker geometric / colour ranges (used for the few real photos)."""
@@ -64,6 +71,8 @@ class AugmentConfig:
             self.channel_gain * k,
             self.noise_std,
             self.blur_prob,
+            self.prior_error_scale,
+            self.prior_jitter_px,
         )
 
 
@@ -197,7 +206,7 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         if self.train:
             rgb, proj = _geometric(rgb, proj, cfg, rng)
         label = render_heatmaps(proj, LABEL_SIGMA_PX)
-        prior = render_heatmaps(affine_perturb(proj, rng), PRIOR_SIGMA_PX)
+        prior = render_heatmaps(self._prior_error(proj, cfg, rng), PRIOR_SIGMA_PX)
         if crop and self.crop is not None:
             cw, ch = self.crop
             x0 = int(rng.integers(0, self.W - cw + 1))
@@ -209,6 +218,17 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         if self.train:
             img = _colour(img, cfg, rng)
         return img, prior, label, proj
+
+    def _prior_error(self, proj: ProjectedSkeleton, cfg: AugmentConfig, rng: np.random.Generator) -> ProjectedSkeleton:
+        """The landmarks the prior is rendered from: the paper's affine error (validation: always exactly that)."""
+        k = cfg.prior_error_scale if self.train else 1.0
+        if k == 1.0:
+            out = affine_perturb(proj, rng)  # the defaults, drawn exactly as before these options existed
+        else:
+            out = affine_perturb(proj, rng, *(k * r for r in PRIOR_AFFINE_RANGES))
+        if self.train and cfg.prior_jitter_px > 0.0:
+            out = jitter_landmarks(out, rng, cfg.prior_jitter_px)
+        return out
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         img, prior, label, _ = self.sample_arrays(index, crop=self.train)

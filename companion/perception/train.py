@@ -19,6 +19,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -31,13 +32,21 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from companion.errors import DataError, ModelError, ValidationError
 from companion.perception.checkpoint import load_checkpoint, save_checkpoint
 from companion.perception.coco import LabelledImage, load_coco
-from companion.perception.dataset import SampleSpec, SkeletonDataset
+from companion.perception.dataset import AugmentConfig, SampleSpec, SkeletonDataset
 from companion.perception.model import SkeletonCNN, SkeletonCNNConfig
 
 log = logging.getLogger(__name__)
 
 LAST = "last.pt"
 BEST = "best.pt"
+
+
+class LrSchedule(StrEnum):
+    """``plateau``: halve the learning rate after ``lr_patience`` epochs without a better validation MSE;
+    ``cosine``: anneal it per epoch from ``lr`` to 2 % of it over ``epochs`` (for a fixed time budget)."""
+
+    PLATEAU = "plateau"
+    COSINE = "cosine"
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     patience: int = 5
     lr_patience: int = 2
+    lr_schedule: LrSchedule = LrSchedule.PLATEAU
     fg_weight: float = 4.0
     crop: tuple[int, int] | None = (160, 112)
     model: SkeletonCNNConfig = field(default_factory=SkeletonCNNConfig)
@@ -77,6 +87,10 @@ class TrainConfig:
     progress: bool = True
     init_from: Path | None = None
     keep_epochs: bool = False
+    #: Training prior error (see :class:`~companion.perception.dataset.AugmentConfig`): the paper's affine ranges
+    #: times ``prior_error_scale``, plus ``prior_jitter_px`` per landmark. Validation keeps the paper's recipe.
+    prior_error_scale: float = 1.0
+    prior_jitter_px: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.data_dirs and self.real is None:
@@ -85,6 +99,11 @@ class TrainConfig:
             raise ValidationError("epochs and batch_size must be >= 1")
         if not 0.0 < self.lr < 1.0:
             raise ValidationError(f"lr must be within (0, 1), got {self.lr}")
+        if not 0.0 < self.prior_error_scale <= 5.0 or not 0.0 <= self.prior_jitter_px <= 50.0:
+            raise ValidationError(
+                f"prior_error_scale must be within (0, 5] and prior_jitter_px within [0, 50], got "
+                f"{self.prior_error_scale} and {self.prior_jitter_px}"
+            )
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValidationError(f"val_fraction must be within [0, 1), got {self.val_fraction}")
         if self.model.use_prior != self.use_prior:
@@ -244,14 +263,21 @@ def train(cfg: TrainConfig) -> TrainResult:
     train_specs, val_specs, real_val_specs, desc = build_samples(cfg)
     mcfg = cfg.model
     W, H = mcfg.input_width_px, mcfg.input_height_px
-    train_ds = SkeletonDataset(train_specs, W, H, cfg.use_prior, train=True, crop=cfg.crop, seed=cfg.seed)
+    augment = AugmentConfig(prior_error_scale=cfg.prior_error_scale, prior_jitter_px=cfg.prior_jitter_px)
+    train_ds = SkeletonDataset(
+        train_specs, W, H, cfg.use_prior, train=True, crop=cfg.crop, seed=cfg.seed, augment=augment
+    )
     val_ds = SkeletonDataset(val_specs, W, H, cfg.use_prior, train=False, seed=cfg.seed + 1000)
     real_val_ds = SkeletonDataset(real_val_specs, W, H, cfg.use_prior, train=False, seed=cfg.seed + 2000)
 
     torch.manual_seed(cfg.seed)
     model: nn.Module = SkeletonCNN(mcfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
+    sched: torch.optim.lr_scheduler.ReduceLROnPlateau | torch.optim.lr_scheduler.CosineAnnealingLR
+    if cfg.lr_schedule is LrSchedule.COSINE:
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=0.02 * cfg.lr)
+    else:
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
     start_epoch, best, bad, history, elapsed0 = 0, math.inf, 0, [], 0.0
     last_path, best_path = out / LAST, out / BEST
     if cfg.resume and last_path.is_file():
@@ -341,7 +367,10 @@ def train(cfg: TrainConfig) -> TrainResult:
             real_mse = (
                 evaluate_mse(model, real_val_ds, cfg.batch_size, device, cfg.fg_weight)[0] if len(real_val_ds) else None
             )
-            sched.step(val_mse)
+            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+                sched.step(val_mse)
+            else:
+                sched.step()
             improved = val_mse < best
             if improved:
                 best, bad = val_mse, 0

@@ -9,6 +9,7 @@ from companion.core.heatmaps import (
     CHANNEL_NAMES,
     LABEL_SIGMA_PX,
     affine_perturb,
+    jitter_landmarks,
     line_channel,
     perturb_pose,
     point_channel,
@@ -82,6 +83,29 @@ def test_affine_prior_is_displaced_and_wider():
     prior = render_heatmaps(moved, 20.0)
     label = render_heatmaps(proj, 5.0)
     assert (prior[line_channel(LineClass.TOWER)] > 0.5).sum() > 2 * (label[line_channel(LineClass.TOWER)] > 0.5).sum()
+
+
+def test_landmark_jitter_moves_each_landmark_and_line_by_its_own_offset():
+    proj = project_skeleton(CAM, WHOLE, SK)
+    assert jitter_landmarks(proj, np.random.default_rng(0), 0.0) is proj
+    moved = jitter_landmarks(proj, np.random.default_rng(0), 4.0)
+    d = moved.points_uv_px - proj.points_uv_px
+    vis = proj.points_in_image
+    assert np.all(np.linalg.norm(d[vis], axis=1) > 0) and np.all(np.linalg.norm(d[vis], axis=1) < 25)
+    assert np.ptp(d[vis], axis=0).max() > 1.0  # not one rigid shift
+    offsets = []
+    for seg, new in zip(proj.lines_uv_px, moved.lines_uv_px, strict=True):
+        inner = seg is not None and bool(np.all((seg > 25) & (seg < np.array([CAM.width_px, CAM.height_px]) - 25)))
+        if not inner:  # a line that runs to the image border is re-clipped there
+            continue
+        assert new is not None and seg.shape == new.shape
+        off = new - seg
+        assert np.allclose(off, off[0], atol=1e-9) and np.linalg.norm(off[0]) > 0  # the line moves rigidly
+        offsets.append(off[0])
+    assert len(offsets) >= 2 and len({tuple(np.round(o, 6)) for o in offsets}) == len(offsets)  # own offsets
+    # far off the image, a landmark stops counting as in the image
+    far = jitter_landmarks(proj, np.random.default_rng(1), 5000.0)
+    assert far.points_in_image.sum() < vis.sum()
 
 
 def test_prior_from_perturbed_pose_is_close_to_truth():

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from companion.errors import ValidationError
 from companion.perception.checkpoint import load_checkpoint
 from companion.perception.coco import load_coco
-from companion.perception.dataset import SampleSpec, SkeletonDataset
+from companion.perception.dataset import AugmentConfig, SampleSpec, SkeletonDataset
 from companion.perception.model import SkeletonCNNConfig
-from companion.perception.train import TrainConfig, train
+from companion.perception.train import LrSchedule, TrainConfig, train
 
 SMALL = SkeletonCNNConfig(widths=(8, 12, 16, 24, 32), input_width_px=64, input_height_px=48)
 
@@ -50,6 +51,29 @@ def test_dataset_samples_are_consistent_and_seeded(tiny_dataset: Path) -> None:
     bright = rgb.mean(axis=2)
     assert bright[lines > 0.9].mean() > bright[lines < 0.05].mean() + 0.1
     assert prior.shape == (7, 48, 64) and not np.array_equal(prior, label)
+
+
+def test_prior_error_options_change_training_priors_only(tiny_dataset: Path) -> None:
+    specs = [SampleSpec(it) for it in load_coco(tiny_dataset).items]
+    rough = AugmentConfig(prior_error_scale=2.0, prior_jitter_px=3.0)
+
+    def prior(train: bool, augment: AugmentConfig | None) -> np.ndarray:
+        return SkeletonDataset(specs, 64, 48, train=train, seed=4, augment=augment).sample_arrays(0)[1]
+
+    assert not np.array_equal(prior(True, rough), prior(True, None))
+    # validation and evaluation keep the paper's recipe, whatever the training options
+    assert np.array_equal(prior(False, rough), prior(False, None))
+    assert AugmentConfig(prior_jitter_px=3.0).scaled(1.5).prior_jitter_px == 3.0
+    with pytest.raises(ValidationError, match="prior_jitter_px"):
+        _cfg(tiny_dataset, Path("/nonexistent"), prior_jitter_px=-1.0)
+
+
+def test_cosine_schedule_anneals_the_learning_rate_per_epoch(tiny_dataset: Path, tmp_path: Path) -> None:
+    res = train(_cfg(tiny_dataset, tmp_path / "run", epochs=3, lr_schedule=LrSchedule.COSINE))
+    lrs = [h["lr"] for h in res.history]  # the rate the next epoch runs at
+    assert lrs[0] < 3e-3 and all(b < a for a, b in zip(lrs, lrs[1:], strict=False))
+    assert lrs[-1] == pytest.approx(0.02 * 3e-3)
+    assert load_checkpoint(res.best_checkpoint).metadata["training"]["lr_schedule"] == "cosine"
 
 
 @pytest.mark.slow
