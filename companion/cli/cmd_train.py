@@ -48,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--widths", type=int, nargs="+", help="channels per level (default 8 16 32 64 96)")
     parser.add_argument("--depths", type=int, nargs="+", help="convs per level (default 1 1 2 2 2)")
+    parser.add_argument(
+        "--prior-level",
+        type=int,
+        default=0,
+        help="encoder level the prior heatmaps join (0: the input, as in the paper; 2: at 1/4 resolution)",
+    )
     parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this time budget")
     parser.add_argument("--max-images", type=int, help="use only the first N images of each --data folder")
     parser.add_argument("--threads", type=int, help="torch intra-op threads")
@@ -93,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         depths=tuple(args.depths) if args.depths else base.depths,
         input_width_px=int(args.size[0]),
         input_height_px=int(args.size[1]),
+        prior_level=args.prior_level,
     )
     crop = None if tuple(args.crop) == (0, 0) else (int(args.crop[0]), int(args.crop[1]))
     cfg = TrainConfig(

@@ -8,6 +8,12 @@ Architecture: an encoder of ``len(widths)`` levels (3x3 conv + BN + ReLU blocks,
 levels) down to a bottleneck at 1/2**(levels-1) resolution, then a decoder of bilinear upsampling,
 concatenation with the encoder feature of the same level (skip connection) and 3x3 conv blocks back to
 full resolution, and a 1x1 convolution to the 7 heatmaps. H and W must be multiples of 2**(levels-1).
+
+Where the prior enters (``prior_level``): 0 concatenates it with the RGB input, as the paper does. ``k`` > 0
+feeds the encoder RGB only down to level ``k`` and concatenates the prior there, average-pooled to that
+level's resolution (1/2**k). The full-resolution features and skip connections above level ``k`` then
+carry image evidence only, so the precise position of every ridge and peak must come from the image, and
+the prior (sigma 20 px, i.e. 20/2**k px at level ``k``) says which structure is the one to mark.
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ class SkeletonCNNConfig:
         widths: channels of each encoder level, full resolution first (the last one is the bottleneck).
         depths: 3x3 conv blocks at each encoder level and at the decoder level of the same resolution.
         input_width_px, input_height_px: the frame size the network is trained and run at (320x240).
+        prior_level: the encoder level the prior joins (0: the input, the paper's network; see the module
+            docstring). Ignored without priors.
     """
 
     use_prior: bool = True
@@ -44,6 +52,7 @@ class SkeletonCNNConfig:
     depths: tuple[int, ...] = (1, 1, 2, 2, 2)
     input_width_px: int = 320
     input_height_px: int = 240
+    prior_level: int = 0
     out_channels: int = N_CHANNELS
     architecture: str = ARCHITECTURE
     version: int = ARCHITECTURE_VERSION
@@ -54,6 +63,8 @@ class SkeletonCNNConfig:
             raise ValidationError(f"widths must be >= 2 positive ints, got {self.widths}")
         if len(self.depths) != len(self.widths) or any(int(d) < 1 for d in self.depths):
             raise ValidationError(f"depths must be one int >= 1 per level, got {self.depths} for widths {self.widths}")
+        if not 0 <= int(self.prior_level) < len(self.widths):
+            raise ValidationError(f"prior_level must be within [0, {len(self.widths) - 1}], got {self.prior_level}")
         m = self.size_multiple
         if self.input_width_px % m or self.input_height_px % m:
             raise ValidationError(
@@ -91,7 +102,7 @@ class SkeletonCNNConfig:
             raise ModelError(f"checkpoint architecture is {d.get('architecture')!r}, expected {ARCHITECTURE!r}")
         if d.get("version") != ARCHITECTURE_VERSION:
             raise ModelError(f"checkpoint architecture version {d.get('version')!r}, expected {ARCHITECTURE_VERSION}")
-        known = {"use_prior", "widths", "depths", "input_width_px", "input_height_px", "out_channels"}
+        known = {"use_prior", "widths", "depths", "input_width_px", "input_height_px", "prior_level", "out_channels"}
         unknown = set(d) - known - {"architecture", "version"}
         if unknown:
             raise ModelError(f"model config has unknown fields {sorted(unknown)}")
@@ -102,6 +113,7 @@ class SkeletonCNNConfig:
                 depths=tuple(int(k) for k in d["depths"]),
                 input_width_px=int(d["input_width_px"]),
                 input_height_px=int(d["input_height_px"]),
+                prior_level=int(d.get("prior_level", 0)),  # absent in checkpoints from before the option
                 out_channels=int(d["out_channels"]),
             )
         except (KeyError, TypeError, ValueError, ValidationError) as exc:
@@ -125,9 +137,12 @@ class SkeletonCNN(nn.Module):
         w = self.config.widths
         n = self.config.depths
         self.enc = nn.ModuleList()
-        c_prev = self.config.in_channels
+        #: encoder level the prior channels join (None: no prior)
+        self.prior_level: int | None = self.config.prior_level if self.config.use_prior else None
+        c_prev = 3 if self.prior_level else self.config.in_channels
         for i, c in enumerate(w):
-            self.enc.append(_stage(c_prev, c, n[i]))
+            extra = N_CHANNELS if self.prior_level and i == self.prior_level else 0
+            self.enc.append(_stage(c_prev + extra, c, n[i]))
             c_prev = c
         self.pool = nn.MaxPool2d(2)
         self.dec = nn.ModuleList()
@@ -158,9 +173,15 @@ class SkeletonCNN(nn.Module):
         if not torch.jit.is_tracing() and not torch.compiler.is_compiling():
             self.check_input(x)
         skips: list[torch.Tensor] = []
+        prior: torch.Tensor | None = None
+        if self.prior_level:
+            x, prior = x[:, :3], x[:, 3:]
         for i, stage in enumerate(self.enc):
             if i > 0:
                 x = self.pool(x)
+            if prior is not None and i == self.prior_level:
+                k = 2**i
+                x = torch.cat([x, nn.functional.avg_pool2d(prior, kernel_size=k, stride=k)], dim=1)
             x = stage(x)
             skips.append(x)
         skips.pop()

@@ -134,6 +134,7 @@ def _cfg_kwargs(c: SkeletonCNNConfig) -> dict[str, Any]:
         "depths": c.depths,
         "input_width_px": c.input_width_px,
         "input_height_px": c.input_height_px,
+        "prior_level": c.prior_level,
     }
 
 

@@ -50,3 +50,30 @@ def test_config_validation_and_round_trip() -> None:
     bad = c.to_dict() | {"architecture": "resnet"}
     with pytest.raises(ModelError, match="architecture"):
         SkeletonCNNConfig.from_dict(bad)
+
+
+def test_prior_level_feeds_the_prior_at_a_coarser_level_only() -> None:
+    cfg = SkeletonCNNConfig(widths=(8, 12, 16, 24), depths=(1, 1, 1, 1), input_width_px=64, input_height_px=48)
+    late = SkeletonCNNConfig(**{**cfg.to_dict(), "prior_level": 2})  # type: ignore[arg-type]
+    assert SkeletonCNNConfig.from_dict(late.to_dict()) == late and late != cfg
+    old = cfg.to_dict()
+    old.pop("prior_level")  # checkpoints from before the option: the prior at the input
+    assert SkeletonCNNConfig.from_dict(old).prior_level == 0
+    with pytest.raises(ValidationError, match="prior_level"):
+        SkeletonCNNConfig(prior_level=5)
+    torch.manual_seed(0)
+    net = SkeletonCNN(late).eval()
+    x = torch.rand(1, 10, 48, 64)
+    # Swapping two prior pixels inside one 4x4 block changes nothing (the prior enters at 1/4 resolution) ...
+    y = x.clone()
+    y[:, 3:, 8, 8], y[:, 3:, 11, 10] = x[:, 3:, 11, 10], x[:, 3:, 8, 8]
+    # ... moving prior mass to another block does, and so does the image at full resolution.
+    z = x.clone()
+    z[:, 3:, 8, 8], z[:, 3:, 12, 8] = x[:, 3:, 12, 8], x[:, 3:, 8, 8]
+    with torch.inference_mode():
+        out, same, other = net(x), net(y), net(z)
+    assert torch.allclose(out, same, atol=1e-6)
+    assert not torch.allclose(out, other, atol=1e-6)
+    early = SkeletonCNN(cfg).eval()
+    with torch.inference_mode():
+        assert not torch.allclose(early(x), early(y), atol=1e-6)  # the paper's input fusion sees every pixel
