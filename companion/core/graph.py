@@ -90,6 +90,8 @@ log = logging.getLogger(__name__)
 
 #: Keyframe ``i`` is the GTSAM variable ``Symbol('x', i)``.
 _KEY_CHAR = "x"
+#: Sigma of a prior axis left free (metres or rad): a million times looser than anything the graph measures.
+_UNCONSTRAINED = 1e6
 
 
 #: Skeleton points and lines of which a turbine has exactly one (base, top, hub; tower, tower top to hub).
@@ -139,6 +141,12 @@ class GraphConfig:
     line_sigma_px: float = 1.5  # beta^q of the line correspondences
     #: Roll/pitch prior on every keyframe from its GPS/IMU attitude (rad; None: none, the paper's graph).
     tilt_sigma_rad: float | None = 0.01
+    #: A weak prior on every keyframe from its own GPS/IMU pose (metres, rad; None: none, the paper's graph,
+    #: where only the first keyframe has one). Where the images fix a direction weakly (the tower alone in
+    #: view: its column trades heading against sideways position), a small consistent bias of the network
+    #: would otherwise move the whole chain along that direction, anchored only by the first prior.
+    telemetry_sigma_translation_m: float | None = None
+    telemetry_sigma_rotation_rad: float | None = None
     #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
     #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
     line_effective_samples: float | None = 4.0
@@ -231,6 +239,8 @@ class GraphConfig:
                 raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
         for name, opt in (
             ("tilt_sigma_rad", self.tilt_sigma_rad),
+            ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
+            ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
             ("line_effective_samples", self.line_effective_samples),
             ("max_fit_rms_px", self.max_fit_rms_px),
             ("prediction_sigma_px", self.prediction_sigma_px),
@@ -944,6 +954,15 @@ class _PoseGraphEstimator:
             )
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
+        if rel is not None and (cfg.telemetry_sigma_translation_m or cfg.telemetry_sigma_rotation_rad):
+            factors.add(
+                pose_prior_factor(
+                    key,
+                    T_world_body_gps,
+                    cfg.telemetry_sigma_translation_m or _UNCONSTRAINED,
+                    cfg.telemetry_sigma_rotation_rad or _UNCONSTRAINED,
+                )
+            )
         P_pred = self.predicted_covariance(rel)
         self.prediction_covariance = P_pred
 

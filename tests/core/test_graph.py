@@ -3,6 +3,7 @@ input."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -614,3 +615,35 @@ def test_single_instance_subset_keeps_the_landmarks_a_turbine_has_one_of() -> No
     np.testing.assert_array_equal(sub.line_uv_px, corr.line_uv_px[keep])
     np.testing.assert_array_equal(sub.line_world_ned_m, corr.line_world_ned_m[keep])
     np.testing.assert_array_equal(sub.point_uv_px, corr.point_uv_px[np.isin(corr.point_index, [0, 1, 2])])
+
+
+def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pose() -> None:
+    """Only the tower in view, and the network's tower line slightly sheared (a consistent 2-4 px error
+    along its length). With roll held by the tilt factor, only a large sideways move and turn explain it:
+    the images fix that direction weakly. A weak prior from every keyframe's (here exact) GPS/IMU pose
+    holds it; the first keyframe's prior alone does not."""
+    gt = []
+    for i in range(30):
+        eye = np.array([-12.0, 0.3 * i, -30.0 - 0.5 * i])
+        gt.append(look_at(eye, [0.0, 0.3 * i, -30.0 - 0.5 * i]) @ MOUNT.T_body_cam.inverse())
+    dense = TURBINE.skeleton(s_tower=60)
+
+    def sheared(T: Pose) -> Callable[[Pose], Correspondences]:
+        full = _exact_measure(T, skeleton=dense)
+
+        def measure(q: Pose) -> Correspondences:
+            c = full(q)
+            du = 0.03 * (c.line_uv_px[:, 1] - CAM.cy_px)
+            return replace(c, line_uv_px=c.line_uv_px + np.stack([du, np.zeros_like(du)], axis=1))
+
+        return measure
+
+    def worst_error_m(cfg: GraphConfig) -> float:
+        res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gt, [sheared(T) for T in gt])
+        return max(r.T_world_body.distance_to(g)[0] for r, g in zip(res, gt, strict=True))
+
+    free = worst_error_m(GraphConfig())
+    held = worst_error_m(GraphConfig(telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
+    assert free > 0.4 and held < 0.5 * free, (free, held)
+    with pytest.raises(ConfigError, match="telemetry_sigma_rotation_rad"):
+        GraphConfig(telemetry_sigma_rotation_rad=-1.0)
