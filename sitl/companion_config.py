@@ -8,9 +8,11 @@ exercises exactly the configuration path a drone uses.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from companion.core.skeleton import TurbineModel
+from sitl.gps_imu_error import ErrorConfig
 from sitl.scenario import Scenario
 
 
@@ -67,6 +69,18 @@ ORACLE_MEASUREMENT_MODEL: dict[str, object] = {
 }
 
 
+def telemetry_prior_sigmas(errors: ErrorConfig) -> dict[str, float]:
+    """The graph's per-keyframe GPS/IMU prior (``[graph] telemetry_sigma_*``) for a scenario's error model.
+
+    On a drone the user sets it from the autopilot's absolute accuracy (GNSS position, compass heading); the
+    simulated autopilot's is the scenario's drift size with its GPS white noise on top.
+    """
+    return {
+        "telemetry_sigma_translation_m": round(max(math.hypot(errors.position_drift_m, errors.gps_noise_m), 0.1), 3),
+        "telemetry_sigma_rotation_rad": round(math.radians(max(errors.heading_drift_deg, 0.1)), 5),
+    }
+
+
 def companion_config_text(
     scenario: Scenario,
     *,
@@ -100,9 +114,10 @@ def companion_config_text(
         },
         "perception": {"mode": perception_mode},
         "log": {"enabled": log_path is not None},
+        "graph": telemetry_prior_sigmas(scenario.errors),
     }
     if perception_mode == "oracle":
-        sections["graph"] = dict(ORACLE_MEASUREMENT_MODEL)
+        sections["graph"].update(ORACLE_MEASUREMENT_MODEL)
     if model is not None:
         sections["perception"]["model"] = str(model)
     if log_path is not None:
