@@ -114,7 +114,7 @@ def companion_config_text(
         },
         "perception": {"mode": perception_mode},
         "log": {"enabled": log_path is not None},
-        "graph": telemetry_prior_sigmas(scenario.errors),
+        "graph": dict[str, object](telemetry_prior_sigmas(scenario.errors)),
     }
     if perception_mode == "oracle":
         sections["graph"].update(ORACLE_MEASUREMENT_MODEL)
