@@ -221,14 +221,10 @@ class SkeletonDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
 
     def _prior_error(self, proj: ProjectedSkeleton, cfg: AugmentConfig, rng: np.random.Generator) -> ProjectedSkeleton:
         """The landmarks the prior is rendered from: the paper's affine error (validation: always exactly that)."""
-        k = cfg.prior_error_scale if self.train else 1.0
-        if k == 1.0:
-            out = affine_perturb(proj, rng)  # the defaults, drawn exactly as before these options existed
-        else:
-            out = affine_perturb(proj, rng, *(k * r for r in PRIOR_AFFINE_RANGES))
-        if self.train and cfg.prior_jitter_px > 0.0:
-            out = jitter_landmarks(out, rng, cfg.prior_jitter_px)
-        return out
+        if not self.train:
+            return affine_perturb(proj, rng)
+        out = affine_perturb(proj, rng, *(cfg.prior_error_scale * r for r in PRIOR_AFFINE_RANGES))
+        return jitter_landmarks(out, rng, cfg.prior_jitter_px)  # no draw at all when the jitter is 0
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         img, prior, label, _ = self.sample_arrays(index, crop=self.train)
