@@ -59,7 +59,14 @@ def run_offline(
     traj, errors = camera.trajectory, scenario.error_model()
     perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
     pipeline = LocalisationPipeline(
-        config.turbine, config.camera, config.mount, perception, config.search, config.graph, config.keyframes
+        config.turbine,
+        config.camera,
+        config.mount,
+        perception,
+        config.search,
+        config.graph,
+        config.keyframes,
+        edges=config.edges,
     )
     publisher = EstimatePublisher(config.filter, config.health)
     smoother = PositionSmoother(config.smoother)

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.edges import EdgeConfig, body_width_range_m, prepare_gray, refine_lines
 from companion.core.frames import CameraMount, Pose
 from companion.core.graph import BodyWidths, GraphConfig, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
@@ -97,8 +98,10 @@ class LocalisationPipeline:
         search: SearchConfig,
         graph: GraphConfig,
         keyframes: KeyframePolicy,
+        edges: EdgeConfig | None = None,
     ) -> None:
         self.turbine = turbine
+        self.edges = edges if edges is not None else EdgeConfig()
         self.search = search
         self.skeleton = turbine.skeleton(search.s_tower, search.s_hub, search.s_blade)
         self.cam = cam
@@ -187,12 +190,18 @@ class LocalisationPipeline:
         t_cnn = time.perf_counter()
 
         last: list[Correspondences] = [Correspondences.empty()]
+        gray_full = prepare_gray(frame.rgb, self.edges) if self.edges.enabled else None
 
         def measure(T_world_body: Pose) -> Correspondences:
-            last[0] = find_correspondences(
-                heatmaps, self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton, self.search
-            )
-            return last[0]
+            T_world_cam = T_world_body @ self.T_body_cam
+            c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
+            if gray_full is not None and c.n_lines:
+                widths = body_width_range_m(
+                    self.turbine.appearance, self.skeleton.points_ned_m, c.line_index, c.line_world_ned_m
+                )
+                c, _ = refine_lines(gray_full, self.cam, self.cam_hm, c, T_world_cam, widths, self.edges)
+            last[0] = c
+            return c
 
         result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
         t_graph = time.perf_counter()

@@ -119,7 +119,14 @@ class CompanionApp:
         self.slot = LatestFrame()
         perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
         self.pipeline = LocalisationPipeline(
-            config.turbine, config.camera, config.mount, perception, config.search, config.graph, config.keyframes
+            config.turbine,
+            config.camera,
+            config.mount,
+            perception,
+            config.search,
+            config.graph,
+            config.keyframes,
+            edges=config.edges,
         )
         self.publisher = EstimatePublisher(config.filter, config.health)
         self.recorder = self._open_recorder()

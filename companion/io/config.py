@@ -11,6 +11,7 @@ and the key. Paths are relative to the config file. Sections::
     [turbine]         file = "turbine.toml" or the turbine table inline (see companion.io.turbine_file)
     [keyframes]       companion.core.keyframes.KeyframePolicy
     [search]          companion.core.search.SearchConfig
+    [edges]           companion.core.edges.EdgeConfig (line refinement on the image's silhouettes; off by default)
     [graph]           companion.core.graph.GraphConfig
     [perception]      companion.app.perception.PerceptionConfig
     [output]          estimate message, rate, frame
@@ -31,6 +32,7 @@ from pathlib import Path
 from companion.app.perception import PerceptionConfig
 from companion.core.camera import CameraIntrinsics
 from companion.core.correction_filter import CorrectionFilterConfig
+from companion.core.edges import EdgeConfig
 from companion.core.frames import CameraMount, GeodeticPoint
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
@@ -112,10 +114,11 @@ class AppConfig:
     log: LogConfig
     smoother: SmootherConfig = SmootherConfig()
     home: GeodeticPoint | None = None
+    edges: EdgeConfig = EdgeConfig()
 
 
 _SECTIONS = {"connection", "camera", "turbine", "keyframes", "search", "graph", "perception", "output", "filter"}
-_SECTIONS |= {"health", "log", "home", "smoother"}
+_SECTIONS |= {"health", "log", "home", "smoother", "edges"}
 
 
 def load_config(path: str | Path) -> AppConfig:
@@ -164,6 +167,7 @@ def load_config(path: str | Path) -> AppConfig:
         log=LogConfig(log_own.enabled, log_own.dir, log_own.path, recorder),
         home=home,
         smoother=parse_dataclass(SmootherConfig, root.sub("smoother"), base),
+        edges=parse_dataclass(EdgeConfig, root.sub("edges"), base),
     )
     unknown = sorted(set(root.keys()) - _SECTIONS)
     if unknown:

@@ -31,6 +31,9 @@ rate_hz = 40.0
 point_radius_px = 15.0
 [graph]
 line_residual = "point_to_line"
+[edges]
+enabled = true
+margin_px = 3.0
 """
 
 
@@ -49,6 +52,12 @@ def test_good_config(tmp_path: Path):
     assert cfg.search.point_radius_px == 15.0 and cfg.search.s_tower == 30  # default kept
     assert cfg.graph.line_residual.value == "point_to_line"
     assert cfg.perception.mode is PerceptionMode.CNN  # the default is never the oracle
+    assert cfg.edges.enabled and cfg.edges.margin_px == 3.0 and cfg.edges.min_line_samples == 4
+
+
+def test_edge_refinement_is_off_unless_asked_for(tmp_path: Path):
+    cfg = load_config(_write(tmp_path, GOOD.replace("enabled = true\n", "")))
+    assert not cfg.edges.enabled
 
 
 @pytest.mark.parametrize(
@@ -62,6 +71,7 @@ def test_good_config(tmp_path: Path):
         (("pitch_deg = 15.0", "pitch_deg = 120.0"), "camera.mount.pitch_deg"),
         (('file = "onshore"', 'file = "missing.toml"'), "missing.toml: file not found"),
         (("[output]", "[outptu]"), "outptu: unknown section"),
+        (("margin_px = 3.0", "margin_px = 0.0"), "edges margin_px must be within"),
         (('url = "udpin://0.0.0.0:14540"', 'url = "bluetooth://x"'), "url"),
     ],
 )
