@@ -22,7 +22,14 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
-from companion.core.edges import EdgeConfig, body_width_range_m, prepare_gray, refine_lines
+from companion.core.edges import (
+    EdgeConfig,
+    ambiguous_samples,
+    body_max_width_m,
+    body_width_range_m,
+    prepare_gray,
+    refine_lines,
+)
 from companion.core.frames import CameraMount, Pose
 from companion.core.graph import BodyWidths, GraphConfig, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
@@ -196,9 +203,19 @@ class LocalisationPipeline:
             T_world_cam = T_world_body @ self.T_body_cam
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
             if gray_full is not None and c.n_lines:
-                widths = body_width_range_m(
-                    self.turbine.appearance, self.skeleton.points_ned_m, c.line_index, c.line_world_ned_m
-                )
+                ap, pts = self.turbine.appearance, self.skeleton.points_ned_m
+                widths = body_width_range_m(ap, pts, c.line_index, c.line_world_ned_m)
+                widths[
+                    ambiguous_samples(
+                        self.cam,
+                        T_world_cam,
+                        pts,
+                        c.line_index,
+                        c.line_world_ned_m,
+                        body_max_width_m(ap),
+                        self.edges.margin_px,
+                    )
+                ] = np.nan
                 c, _ = refine_lines(gray_full, self.cam, self.cam_hm, c, T_world_cam, widths, self.edges)
             last[0] = c
             return c

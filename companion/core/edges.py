@@ -137,6 +137,78 @@ def body_width_range_m(
     return out
 
 
+def body_max_width_m(appearance: TurbineAppearance) -> FloatArray:
+    """(5,) the widest silhouette (m) of each line's body (``LINES`` order): tower base, nacelle, blade root."""
+    a = appearance
+    nacelle = max(a.nacelle_height_m, a.nacelle_width_m)
+    blade = a.blade_root_chord_m
+    return np.array([a.tower_base_diameter_m, nacelle, blade, blade, blade])
+
+
+def _segment_distance(p: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """(N,) distance of the points ``p`` (N, 2) from the segment ``a``-``b``."""
+    d = b - a
+    t = np.clip(((p - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * d), axis=1)
+
+
+def ambiguous_samples(
+    cam: CameraIntrinsics,
+    T_world_cam: Pose,
+    points_ned_m: FloatArray,
+    line_index: NDArray[np.integer],
+    world_ned_m: FloatArray,
+    max_width_m: FloatArray,
+    margin_px: float,
+) -> NDArray[np.bool_]:
+    """(M,) line samples whose silhouette could be confused with another body's.
+
+    A sample is ambiguous when another skeleton line (not sharing its endpoints) passes within the two bodies'
+    half widths plus ``margin_px`` of it in the image at ``T_world_cam`` (``max_width_m`` (5,) from
+    :func:`body_max_width_m`), and near the hub where the blades and the nacelle meet. There, an edge pair of the
+    right width may be the other body (the blade pointing down in front of the tower is the usual case), so
+    such samples keep the network's position. Pinhole geometry (no distortion): this is a margin, not a
+    measurement.
+    """
+    li = np.asarray(line_index).reshape(-1)
+    X = np.asarray(world_ned_m, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(li), dtype=bool)
+    if len(li) == 0:
+        return out
+    T_cw = T_world_cam.inverse()
+    f = 0.5 * (cam.fx_px + cam.fy_px)
+    near = 0.1
+    Xc = T_cw.apply(X)
+    z = np.maximum(Xc[:, 2], near)
+    uv = Xc[:, :2] / z[:, None] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+    Pc = T_cw.apply(np.asarray(points_ned_m, dtype=np.float64))
+    for k2, (i2, j2) in enumerate(LINES):
+        a, b = Pc[i2], Pc[j2]
+        if a[2] < near and b[2] < near:
+            continue
+        if a[2] < near or b[2] < near:  # clip to the near plane
+            t = (near - a[2]) / (b[2] - a[2])
+            cut = a + t * (b - a)
+            a, b = (cut, b) if a[2] < near else (a, cut)
+        a2 = a[:2] / a[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+        b2 = b[:2] / b[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+        for k, (i, j) in enumerate(LINES):
+            m = li == k
+            if k == k2 or not m.any():
+                continue
+            reach = 0.5 * (max_width_m[k] + max_width_m[k2]) * f / z[m] + margin_px
+            if {i, j} & {i2, j2}:  # lines that meet (at the hub, the tower top): only near the joint
+                joint = Pc[({i, j} & {i2, j2}).pop()]
+                if joint[2] < near:
+                    continue
+                j2d = joint[:2] / joint[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+                d = np.linalg.norm(uv[m] - j2d, axis=1)
+            else:
+                d = _segment_distance(uv[m], a2, b2)
+            out[np.flatnonzero(m)[d < reach]] = True
+    return out
+
+
 def _hm_to_full(uv_hm: FloatArray, cam_hm: CameraIntrinsics, cam: CameraIntrinsics) -> FloatArray:
     s = np.array([cam.width_px / cam_hm.width_px, cam.height_px / cam_hm.height_px])
     return (uv_hm + 0.5) * s - 0.5
