@@ -141,3 +141,26 @@ def test_body_widths_follow_the_turbine_description():
 def test_config_errors_name_the_key(kwargs: dict[str, float], match: str):
     with pytest.raises(ValidationError, match=match):
         EdgeConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_samples_where_another_body_could_be_seen_are_ambiguous():
+    from companion.core.edges import ambiguous_samples, body_max_width_m
+
+    # camera frame = world: x right, y down, z forward. A tower 30 m ahead, the blade pointing down hangs
+    # 2 m in front of it and ends 10 m above the tower base.
+    pts = np.array(
+        [
+            [0.0, 10.0, 30.0],  # base
+            [0.0, -10.0, 30.0],  # top
+            [0.0, -11.0, 28.0],  # hub
+            [-15.0, -25.0, 28.0],  # tip 1, up left
+            [0.3, 0.0, 28.0],  # tip 2, down in front of the tower
+            [15.0, -25.0, 28.0],  # tip 3, up right
+        ]
+    )
+    samples = np.array([[0.0, 8.0, 30.0], [0.0, -5.0, 30.0], [0.0, -9.8, 30.0], [-9.0, -19.4, 28.0]])
+    li = np.array([0, 0, 0, 2])
+    amb = ambiguous_samples(CAM, Pose.identity(), pts, li, samples, body_max_width_m(TurbineModel().appearance), 4.0)
+    # the lower tower is clear; behind the blade and at the tower top (nacelle joint) it is not;
+    # the middle of the up-left blade is clear of everything
+    np.testing.assert_array_equal(amb, [False, True, True, False])

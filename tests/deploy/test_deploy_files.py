@@ -18,6 +18,7 @@ from companion.core.frames import CameraMount, GeodeticPoint, geodetic_to_ned
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
+from companion.core.edges import EdgeConfig
 from companion.core.search import SearchConfig
 from companion.core.telemetry_filter import SmootherConfig
 from companion.errors import ConfigError
@@ -102,6 +103,7 @@ def _sections(cfg: AppConfig) -> dict[str, tuple[object, object]]:
         "camera.mount": (cfg.mount, CameraMount()),
         "keyframes": (cfg.keyframes, KeyframePolicy()),
         "search": (cfg.search, SearchConfig()),
+        "edges": (cfg.edges, EdgeConfig()),
         "graph": (cfg.graph, GraphConfig()),
         "perception": (cfg.perception, PerceptionConfig()),
         "output": (cfg.output, OutputConfig()),
