@@ -14,11 +14,11 @@ import pytest
 
 from companion.app.perception import PerceptionConfig, PerceptionMode
 from companion.core.correction_filter import CorrectionFilterConfig
+from companion.core.edges import EdgeConfig
 from companion.core.frames import CameraMount, GeodeticPoint, geodetic_to_ned
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
-from companion.core.edges import EdgeConfig
 from companion.core.search import SearchConfig
 from companion.core.telemetry_filter import SmootherConfig
 from companion.errors import ConfigError
