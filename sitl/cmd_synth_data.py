@@ -16,6 +16,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=320, help="image width, px (default 320)")
     parser.add_argument("--height", type=int, default=240, help="image height, px (default 240)")
     parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
+    parser.add_argument(
+        "--inspection-fraction",
+        type=float,
+        default=0.0,
+        help="share of views taken from along random inspection flights instead of free views (default 0)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -24,8 +30,15 @@ def run(args: argparse.Namespace) -> int:
     from sitl.synth_data import write_synthetic_dataset
 
     t0 = time.perf_counter()
-    path = write_synthetic_dataset(args.out, args.n, seed=args.seed, width=args.width, height=args.height,
-                                   workers=args.workers)
+    path = write_synthetic_dataset(
+        args.out,
+        args.n,
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        workers=args.workers,
+        inspection_fraction=args.inspection_fraction,
+    )
     dt = time.perf_counter() - t0
     print(f"{args.n} images in {dt:.1f} s ({args.n / max(dt, 1e-9):.1f} images/s) -> {path}")
     return 0

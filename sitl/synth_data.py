@@ -60,10 +60,11 @@ MIN_HEIGHT_M = 2.0
 
 
 class ViewKind(Enum):
-    """Whole turbine in view, or a close partial view of one part."""
+    """Whole turbine in view, a close partial view of one part, or a view from along an inspection flight."""
 
     WHOLE = "whole"
     PARTIAL = "partial"
+    INSPECTION = "inspection"
 
 
 @dataclass(frozen=True)
@@ -231,8 +232,10 @@ def sample_view(
                 target = hub.copy()
             else:
                 part = Part.NACELLE
-                target = top + up * (0.5 * model.appearance.nacelle_height_m) - model.rotor_axis_ned * float(
-                    rng.uniform(-0.3, 0.6) * model.appearance.nacelle_length_m
+                target = (
+                    top
+                    + up * (0.5 * model.appearance.nacelle_height_m)
+                    - model.rotor_axis_ned * float(rng.uniform(-0.3, 0.6) * model.appearance.nacelle_length_m)
                 )
             dist = float(np.exp(rng.uniform(np.log(8.0), np.log(80.0))))
         az = rng.uniform(0.0, 2.0 * np.pi)
@@ -254,20 +257,59 @@ def sample_view(
     raise ValidationError(f"could not sample a clear {kind.value} view of turbine {model.name!r}")
 
 
+def sample_inspection_view(rng: np.random.Generator, model: TurbineModel) -> ViewSample:
+    """A camera pose from along an inspection of ``model`` (:func:`sitl.inspection_plan.plan_inspection`).
+
+    The plan's options are drawn at random (standoff 10-25 m, blade side offset 1.5-5 m, tower climb 0-40 deg
+    round from the rotor axis, blades in random order, the hub kept 12-35 deg from the optical axis during
+    blade passes), and so is the camera mount (pitched up 0-25 deg). A random point of the path is taken and
+    the camera aimed a little off the plan's look-at (up to 4 deg, plus a degree of roll), as a drone does. These
+    are the views a flight brings, many of which the free-view sampler rarely draws: the blade hanging in front
+    of the tower, close blade passes with the hub at the image edge, the hub survey.
+    """
+    from companion.core.frames import CameraMount
+    from sitl.inspection_plan import PlanOptions, sample_keyframe_poses
+
+    opts = PlanOptions(
+        standoff_m=float(rng.uniform(10.0, 25.0)),
+        climb_azimuth_deg=float(rng.choice([0.0, 0.0, rng.uniform(-40.0, 40.0)])),
+        blades=tuple(int(b) for b in rng.permutation([1, 2, 3])),
+        blade_side_offset_m=float(rng.uniform(1.5, 5.0)),
+        root_in_view_deg=float(rng.uniform(12.0, 35.0)),
+        hub_arc_deg=float(rng.uniform(60.0, 140.0)),
+    )
+    mount = CameraMount(pitch_deg=float(rng.uniform(0.0, 25.0)))
+    poses = sample_keyframe_poses(model, spacing_m=2.0, options=opts, mount=mount)
+    T = poses[int(rng.integers(len(poses)))] @ mount.T_body_cam
+    off = np.radians(rng.normal(0.0, 2.0, 3)) * np.array([1.0, 1.0, 0.5])
+    T = Pose(T.R @ so3_exp(off), T.t)
+    hub = model.skeleton().points_ned_m[2]
+    return ViewSample(
+        T,
+        ViewKind.INSPECTION,
+        Part.HUB,
+        (float(hub[0]), float(hub[1]), float(hub[2])),
+        float(np.linalg.norm(T.t - hub)),
+    )
+
+
 # ---- annotations ----------------------------------------------------------------------------------------
 def _point_margins_m(model: TurbineModel) -> NDArray[np.float64]:
     """How far in front of each skeleton point the turbine's own surface may lie and still 'show' it."""
     ap = model.appearance
-    return np.array(
-        [
-            ap.tower_base_diameter_m,
-            0.75 * max(ap.nacelle_length_m, ap.nacelle_width_m),
-            1.2 * ap.hub_diameter_m,
-            2.0 * ap.blade_tip_chord_m + 0.5,
-            2.0 * ap.blade_tip_chord_m + 0.5,
-            2.0 * ap.blade_tip_chord_m + 0.5,
-        ]
-    ) + 0.5
+    return (
+        np.array(
+            [
+                ap.tower_base_diameter_m,
+                0.75 * max(ap.nacelle_length_m, ap.nacelle_width_m),
+                1.2 * ap.hub_diameter_m,
+                2.0 * ap.blade_tip_chord_m + 0.5,
+                2.0 * ap.blade_tip_chord_m + 0.5,
+                2.0 * ap.blade_tip_chord_m + 0.5,
+            ]
+        )
+        + 0.5
+    )
 
 
 def keypoint_flags(
@@ -307,8 +349,11 @@ def coco_annotation(
         if v[i] == 0:
             kps += [0.0, 0.0, 0]
         else:
-            kps += [round(float(proj.points_uv_px[i, 0]) + 0.5, 3), round(float(proj.points_uv_px[i, 1]) + 0.5, 3),
-                    int(v[i])]
+            kps += [
+                round(float(proj.points_uv_px[i, 0]) + 0.5, 3),
+                round(float(proj.points_uv_px[i, 1]) + 0.5, 3),
+                int(v[i]),
+            ]
     mask = result.instance_mask == instance
     rows = np.nonzero(mask.any(axis=1))[0]
     cols = np.nonzero(mask.any(axis=0))[0]
@@ -356,8 +401,13 @@ class SyntheticSample:
     appearance: SceneAppearance
 
 
-def sample_scene(rng: np.random.Generator, width_px: int, height_px: int) -> SyntheticSample:
-    """Draw a turbine (an example or a random size), a camera, a view, an appearance and maybe neighbours."""
+def sample_scene(
+    rng: np.random.Generator, width_px: int, height_px: int, inspection_fraction: float = 0.0
+) -> SyntheticSample:
+    """Draw a turbine (an example or a random size), a camera, a view, an appearance and maybe neighbours.
+
+    ``inspection_fraction``: share of views taken from along an inspection flight
+    (:func:`sample_inspection_view`) instead of the free-view sampler (:func:`sample_view`)."""
     ex = example_turbines()
     r = rng.random()
     if r < 0.25:
@@ -370,7 +420,10 @@ def sample_scene(rng: np.random.Generator, width_px: int, height_px: int) -> Syn
         model = random_turbine(rng)
         surface = None
     cam = sample_intrinsics(rng, width_px, height_px)
-    view = sample_view(rng, model, cam)
+    if inspection_fraction > 0.0 and rng.random() < inspection_fraction:
+        view = sample_inspection_view(rng, model)
+    else:
+        view = sample_view(rng, model, cam)
     app = sample_appearance(rng, surface)
     turbines = [model]
     if rng.random() < 0.3:  # a wind farm: neighbours in a row, 4-8 rotor diameters apart
@@ -402,11 +455,11 @@ def _image_seed(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
-def _make_one(task: tuple[Path, int, int, int, int]) -> tuple[dict[str, Any], dict[str, Any], float]:
-    images_dir, seed, index, width, height = task
+def _make_one(task: tuple[Path, int, int, int, int, float]) -> tuple[dict[str, Any], dict[str, Any], float]:
+    images_dir, seed, index, width, height, inspection_fraction = task
     t0 = time.perf_counter()
     rng = _image_seed(seed, index)
-    sample = sample_scene(rng, width, height)
+    sample = sample_scene(rng, width, height, inspection_fraction)
     res = render_sample(sample, jpeg=False)
     name = f"{index:06d}.jpg"
     quality = sample.appearance.jpeg_quality if sample.appearance.jpeg_quality is not None else 92
@@ -427,12 +480,18 @@ def _worker_init() -> None:
 
 
 def write_synthetic_dataset(
-    out_dir: Path | str, n: int, seed: int = 0, width: int = 320, height: int = 240, workers: int = 1
+    out_dir: Path | str,
+    n: int,
+    seed: int = 0,
+    width: int = 320,
+    height: int = 240,
+    workers: int = 1,
+    inspection_fraction: float = 0.0,
 ) -> Path:
     """Render ``n`` synthetic images into ``out_dir/images`` and write ``out_dir/annotations.json``.
 
     Returns the path of ``annotations.json``. ``workers`` > 1 renders in that many processes (the
-    result does not depend on it).
+    result does not depend on it). ``inspection_fraction``: see :func:`sample_scene`.
     """
     if n < 0:
         raise ValidationError(f"n must be >= 0, got {n}")
@@ -440,13 +499,15 @@ def write_synthetic_dataset(
         raise ValidationError(f"image size must be at least 16x16, got {width}x{height}")
     if workers < 1:
         raise ValidationError(f"workers must be >= 1, got {workers}")
+    if not 0.0 <= inspection_fraction <= 1.0:
+        raise ValidationError(f"inspection_fraction must be within [0, 1], got {inspection_fraction}")
     out = Path(out_dir)
     images_dir = out / "images"
     try:
         images_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"{images_dir}: cannot create the image folder ({exc.strerror})") from None
-    tasks = [(images_dir, seed, i, width, height) for i in range(n)]
+    tasks = [(images_dir, seed, i, width, height, inspection_fraction) for i in range(n)]
     t0 = time.perf_counter()
     if workers == 1 or n < 2:
         _worker_init()
@@ -476,6 +537,7 @@ def write_synthetic_dataset(
             "n_images": n,
             "width": width,
             "height": height,
+            "inspection_fraction": inspection_fraction,
         },
         "categories": [COCO_CATEGORY],
         "images": [r[0] for r in results],

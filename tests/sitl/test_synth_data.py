@@ -12,6 +12,7 @@ import pytest
 from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.frames import Pose
 from companion.core.heatmaps import project_skeleton
+from companion.errors import ValidationError
 from sitl.synth_data import (
     COCO_CATEGORY,
     MIN_CLEARANCE_M,
@@ -19,6 +20,7 @@ from sitl.synth_data import (
     clearance_m,
     example_turbines,
     random_turbine,
+    sample_inspection_view,
     sample_scene,
     sample_view,
     write_synthetic_dataset,
@@ -86,8 +88,9 @@ def test_annotations_round_trip_to_the_scene(dataset: Path) -> None:
     for i, ann in enumerate(coco["annotations"]):
         scene = sample_scene(np.random.default_rng([SEED, i]), W, H)
         intr = ann["turbine_loc"]["intrinsics"]
-        cam = CameraIntrinsics(intr["width"], intr["height"], intr["fx"], intr["fy"], intr["cx"], intr["cy"],
-                               tuple(intr["dist"]))
+        cam = CameraIntrinsics(
+            intr["width"], intr["height"], intr["fx"], intr["fy"], intr["cx"], intr["cy"], tuple(intr["dist"])
+        )
         assert cam == scene.cam
         T = Pose.from_matrix(ann["turbine_loc"]["T_world_cam"])
         assert T.is_close(scene.view.T_world_cam, 1e-9, 1e-9)
@@ -148,3 +151,32 @@ def test_sampled_views_keep_clear_and_see_their_target() -> None:
         dists[vs.kind].append(vs.distance_m)
     assert min(dists[ViewKind.PARTIAL]) < 12.0 and max(dists[ViewKind.WHOLE]) > 200.0
     assert np.median(dists[ViewKind.WHOLE]) > 3 * np.median(dists[ViewKind.PARTIAL])
+
+
+def test_inspection_views_fly_the_plan_clear_of_the_turbine_and_see_it() -> None:
+    from companion.core.heatmaps import project_skeleton
+
+    rng = np.random.default_rng(5)
+    cam = CameraIntrinsics.from_fov(320, 240, 90.0)
+    models = [*example_turbines().values(), random_turbine(rng)]
+    seen, dists = 0, []
+    for k in range(60):
+        model = models[k % 3]
+        vs = sample_inspection_view(rng, model)
+        assert vs.kind is ViewKind.INSPECTION
+        eye = vs.T_world_cam.t
+        assert clearance_m(model, eye) >= 3.0  # the plan keeps its standoff (>= 10 m) from the rotor
+        assert eye[2] <= model.base_ned_m[2] + 0.1  # not under the ground (take-off starts on it)
+        seen += project_skeleton(cam, vs.T_world_cam, model.skeleton()).visible_fraction() > 0.0
+        dists.append(vs.distance_m)
+    assert seen >= 55  # an inspection looks at the turbine (take-off and landing may look past it)
+    assert min(dists) < 25.0 and max(dists) > 40.0  # close blade passes and the approach
+
+
+def test_inspection_fraction_mixes_in_inspection_views(tmp_path: Path) -> None:
+    path = write_synthetic_dataset(tmp_path, 6, seed=SEED, width=W, height=H, inspection_fraction=1.0)
+    coco = json.loads(path.read_text())
+    assert {a["turbine_loc"]["view"] for a in coco["annotations"]} == {"inspection"}
+    assert coco["info"]["inspection_fraction"] == 1.0
+    with pytest.raises(ValidationError, match="inspection_fraction must be within"):
+        write_synthetic_dataset(tmp_path, 1, inspection_fraction=1.5)
