@@ -118,6 +118,8 @@ def companion_config_text(
     }
     if perception_mode == "oracle":
         sections["graph"].update(ORACLE_MEASUREMENT_MODEL)
+        # error-free heatmaps place every point exactly: search all four classes, as the paper does
+        sections["search"] = {"point_classes": ["base", "top", "hub", "tip"]}
     if model is not None:
         sections["perception"]["model"] = str(model)
     if log_path is not None:

@@ -75,6 +75,13 @@ class SearchConfig:
     line_max_angle_deg: float = 70.0
     #: Two tips whose measured peaks are closer than this claim the same peak.
     tip_merge_px: float = 2.0
+    #: Point classes searched (of ``base``, ``top``, ``hub``, ``tip``); the lines are always searched. The tower
+    #: base and top are left out by default: the shipped network places them 7-9 px RMS off their true
+    #: projections with a consistent bias (the base at the corners where the tower meets the ground, the top
+    #: inside the nacelle), which no robust kernel removes, while hub and tips are within 3-6 px. Without
+    #: them, every offline SITL flight is better in position (4-13 %). Add them back for a network that finds
+    #: them.
+    point_classes: tuple[str, ...] = ("hub", "tip")
 
     def __post_init__(self) -> None:
         require_finite(
@@ -108,6 +115,12 @@ class SearchConfig:
         if not 0.0 < self.line_max_angle_deg <= 90.0:
             raise ValidationError(
                 f"search line_max_angle_deg must be within (0, 90], got {self.line_max_angle_deg}"
+            )
+        names = {c.name.lower() for c in PointClass}
+        bad = [c for c in self.point_classes if c not in names]
+        if bad or len(set(self.point_classes)) != len(self.point_classes):
+            raise ValidationError(
+                f"search point_classes must be distinct names among {sorted(names)}, got {list(self.point_classes)}"
             )
         for name, s in (("s_tower", self.s_tower), ("s_hub", self.s_hub), ("s_blade", self.s_blade)):
             if not 0 <= s <= 1000:
@@ -231,6 +244,8 @@ def _search_points(
     proj = project_camera_points(cam, T_cam_world.apply(world), cfg.min_depth_m)
     r = cfg.point_radius_px
     near_image = proj.in_front & cam.in_image(np.nan_to_num(proj.uv_px, nan=-1e9), margin_px=r)
+    wanted = {int(PointClass[c.upper()]) for c in cfg.point_classes}
+    near_image &= np.array([int(c) in wanted for c in POINT_CLASSES])
     idx = np.nonzero(near_image)[0].astype(np.int64)
     if len(idx) == 0:
         e = Correspondences.empty()

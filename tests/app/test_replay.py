@@ -105,7 +105,12 @@ def test_replay_with_another_config_reports_the_difference(
 ):
     cfg = session.parent / "companion.toml"
     changed = tmp_path / "changed.toml"
-    changed.write_text(cfg.read_text() + "\n[search]\ns_tower = 10\n")  # fewer samples on the tower line
+    text = cfg.read_text()  # fewer samples on the tower line:
+    if "[search]\n" in text:
+        text = text.replace("[search]\n", "[search]\ns_tower = 10\n", 1)
+    else:
+        text += "\n[search]\ns_tower = 10\n"
+    changed.write_text(text)
     r = replay_session(session, tmp_path / "c.mcap", changed)
     assert r.config_differences == ("search",)
     assert r.config_path == str(changed)

@@ -14,6 +14,7 @@ from companion.errors import ValidationError
 
 CAM = CameraIntrinsics.from_fov(320, 240, 70.0)
 _CFG = SearchConfig()
+ALL_POINTS = SearchConfig(point_classes=("base", "top", "hub", "tip"))
 SKELETON = TurbineModel(nacelle_yaw_deg=180.0, rotor_phase_deg=20.0).skeleton(_CFG.s_tower, _CFG.s_hub, _CFG.s_blade)
 _T0 = look_at([-170.0, 20.0, -60.0], [0.0, 0.0, -55.0])
 T_TRUE = Pose(_T0.R @ so3_exp([0.0, 0.0, np.radians(8.0)]), _T0.t)  # rolled: no axis-aligned lines
@@ -52,9 +53,24 @@ def _heat_from_landmarks(uv: list[tuple[float, float] | None], visible: list[boo
     return render_heatmaps(projected_from_landmarks(arr, np.array(visible), CAM.width_px, CAM.height_px))
 
 
+def test_default_searches_hub_and_tips_only(truth):
+    _, heat = truth
+    c = find_correspondences(heat, CAM, T_SEARCH, SKELETON, SearchConfig())
+    assert c.point_index.tolist() == [2, 3, 4, 5]  # the tower base and top are left out
+    assert c.n_lines == find_correspondences(heat, CAM, T_SEARCH, SKELETON, ALL_POINTS).n_lines
+    c = find_correspondences(heat, CAM, T_SEARCH, SKELETON, SearchConfig(point_classes=("base",)))
+    assert c.point_index.tolist() == [0]
+
+
+@pytest.mark.parametrize("classes", [("hub", "hubs"), ("tip", "tip")])
+def test_point_classes_must_be_known_and_distinct(classes: tuple[str, ...]):
+    with pytest.raises(ValidationError, match="search point_classes must be distinct names"):
+        SearchConfig(point_classes=classes)
+
+
 def test_points_found_from_perturbed_pose(truth):
     proj, heat = truth
-    c = find_correspondences(heat, CAM, T_SEARCH, SKELETON, SearchConfig())
+    c = find_correspondences(heat, CAM, T_SEARCH, SKELETON, ALL_POINTS)
     assert c.point_index.tolist() == [0, 1, 2, 3, 4, 5]
     pred = project_points(CAM, T_SEARCH.inverse(), SKELETON.points_ned_m).uv_px
     assert np.allclose(c.point_pred_uv_px, pred)
@@ -224,7 +240,7 @@ def test_distorted_camera_lines():
     cam = CameraIntrinsics(320, 240, 230.0, 232.0, 161.0, 118.5, (-0.15, 0.04, 0.0005, -0.0003, 0.0))
     proj = project_skeleton(cam, T_TRUE, SKELETON)
     heat = render_heatmaps(proj)
-    c = find_correspondences(heat, cam, T_SEARCH, SKELETON, SearchConfig())
+    c = find_correspondences(heat, cam, T_SEARCH, SKELETON, ALL_POINTS)
     assert c.n_points >= 5 and c.n_lines >= 30
     for p, i in zip(c.line_uv_px, c.line_index, strict=True):
         poly = proj.lines_uv_px[i]
