@@ -107,7 +107,10 @@ class MeasurementNoise:
     @property
     def is_error_free(self) -> bool:
         return not (
-            self.jitter_px or self.miss_probability or self.false_points_per_frame or self.false_lines_per_frame
+            self.jitter_px
+            or self.miss_probability
+            or self.false_points_per_frame
+            or self.false_lines_per_frame
         )
 
 
@@ -361,7 +364,9 @@ def adaptive_search(
     a = float(np.clip(2.0 * px, base.line_search_length_px, 2.0 * cfg.adaptive_max_px))
     if r <= base.point_radius_px and a <= base.line_search_length_px:
         return base
-    return replace(base, point_radius_px=r, line_search_length_px=a, line_samples=max(base.line_samples, int(a) + 1))
+    return replace(
+        base, point_radius_px=r, line_search_length_px=a, line_samples=max(base.line_samples, int(a) + 1)
+    )
 
 
 def make_measure_factory(
@@ -415,7 +420,9 @@ def run_flight(
     solver: type[KeyframeEstimator] | type[BatchGaussNewton] = KeyframeEstimator,
 ) -> tuple[FlightMetrics, FlightTrajectories, list[KeyframeResult]]:
     """Simulate one flight of the sweep and score it (see the module docstring)."""
-    rng = np.random.default_rng([seed, int(round(sigma_translation_m * 1e6)), int(round(sigma_rotation_deg * 1e3))])
+    rng = np.random.default_rng(
+        [seed, int(round(sigma_translation_m * 1e6)), int(round(sigma_rotation_deg * 1e3))]
+    )
     gps = progressive_error_poses(gt, sigma_translation_m, sigma_rotation_deg, rng)
     est = solver(
         config.camera(),
@@ -424,7 +431,8 @@ def run_flight(
     )
     factory = make_measure_factory(config, noise, np.random.default_rng([seed, 7]), lambda: est)
     results = [
-        est.add_keyframe(i * KEYFRAME_DT_USEC, g, factory(T)) for i, (g, T) in enumerate(zip(gps, gt, strict=True))
+        est.add_keyframe(i * KEYFRAME_DT_USEC, g, factory(T))
+        for i, (g, T) in enumerate(zip(gps, gt, strict=True))
     ]
     est.refine(max_iterations=10, tol=1e-8)
     final = est.estimates()
@@ -520,7 +528,9 @@ def _summarise(flights: Sequence[FlightMetrics], t: float, r: float) -> CellSumm
 
 
 def _flight_task(
-    args: tuple[PaperEvalConfig, tuple[Pose, ...], float, float, int, MeasurementNoise, LineResidual | None, bool],
+    args: tuple[
+        PaperEvalConfig, tuple[Pose, ...], float, float, int, MeasurementNoise, LineResidual | None, bool
+    ],
 ) -> tuple[FlightMetrics, FlightTrajectories | None]:
     config, gt, t, r, s, noise, lr, keep = args
     m, traj, _ = run_flight(config, gt, t, r, s, noise, lr)
@@ -583,7 +593,9 @@ def run_sweep(
     summary = tuple(_summarise(flights, t, r) for t, r in grid)
     lr = line_residual or config.graph.line_residual
     meas = Measurements.ERROR_FREE if noise.is_error_free else Measurements.REALISTIC
-    return SweepResult(name, meas.value, lr.value, noise, summary, tuple(flights), time.perf_counter() - t0), example
+    return SweepResult(
+        name, meas.value, lr.value, noise, summary, tuple(flights), time.perf_counter() - t0
+    ), example
 
 
 @dataclass(frozen=True)
@@ -606,7 +618,9 @@ class SolverAgreement:
     batch_final_translation_m: float
 
 
-def compare_solvers(config: PaperEvalConfig, gt: Sequence[Pose], sigma_t: float, sigma_r: float) -> SolverAgreement:
+def compare_solvers(
+    config: PaperEvalConfig, gt: Sequence[Pose], sigma_t: float, sigma_r: float
+) -> SolverAgreement:
     gt = list(gt[: config.batch_keyframes])
     mi, ti, ri = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise())
     mb, tb, rb = run_flight(config, gt, sigma_t, sigma_r, 0, MeasurementNoise(), solver=BatchGaussNewton)
@@ -716,14 +730,22 @@ def run_paper_eval(
     base_lr = config.graph.line_residual
     s, example = run_sweep(config, gt, "error_free", MeasurementNoise(), None, mid, progress, jobs=jobs)
     sweeps.append(s)
-    s_real, example_real = run_sweep(config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs)
+    s_real, example_real = run_sweep(
+        config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs
+    )
     sweeps.append(s_real)
     if config.compare_line_residuals:
-        other = LineResidual.POINT_TO_LINE if base_lr is LineResidual.POINT_TO_POINT else LineResidual.POINT_TO_POINT
+        other = (
+            LineResidual.POINT_TO_LINE
+            if base_lr is LineResidual.POINT_TO_POINT
+            else LineResidual.POINT_TO_POINT
+        )
         ts, rs = config.translation_noise_m, config.rotation_noise_deg
         diag = [(ts[i], rs[i]) for i in range(min(len(ts), len(rs)))]  # the grid's diagonal
         sweeps.append(
-            run_sweep(config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs)[0]
+            run_sweep(
+                config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs
+            )[0]
         )
     agreement = compare_solvers(config, gt, *mid) if config.batch_keyframes > 0 else None
     goals = evaluate_goals(sweeps)
@@ -744,7 +766,11 @@ def run_paper_eval(
             figures.append(str(plot_fig7(sw, out_dir / f"fig7_{sw.name}.png")))
         if example is not None:
             figures.append(
-                str(plot_fig8(example, out_dir / "fig8_paths.png", f"error-free, {mid[0]} m / {mid[1]} deg per node"))
+                str(
+                    plot_fig8(
+                        example, out_dir / "fig8_paths.png", f"error-free, {mid[0]} m / {mid[1]} deg per node"
+                    )
+                )
             )
         if example_real is not None:
             figures.append(

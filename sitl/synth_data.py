@@ -36,11 +36,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.camera import CameraIntrinsics
-from companion.core.frames import FloatArray, Pose, look_at, so3_exp
+from companion.core.frames import CameraMount, FloatArray, Pose, look_at, so3_exp
 from companion.core.heatmaps import ProjectedSkeleton, project_skeleton
 from companion.core.skeleton import LINES, POINT_NAMES, TurbineAppearance, TurbineModel
 from companion.errors import DataError, ValidationError
 from sitl.appearance import SceneAppearance, SurfaceKind, sample_appearance
+from sitl.inspection_plan import PlanOptions, sample_keyframe_poses
 from sitl.render import Part, RenderResult, render
 
 log = logging.getLogger(__name__)
@@ -232,10 +233,8 @@ def sample_view(
                 target = hub.copy()
             else:
                 part = Part.NACELLE
-                target = (
-                    top
-                    + up * (0.5 * model.appearance.nacelle_height_m)
-                    - model.rotor_axis_ned * float(rng.uniform(-0.3, 0.6) * model.appearance.nacelle_length_m)
+                target = top + up * (0.5 * model.appearance.nacelle_height_m) - model.rotor_axis_ned * float(
+                    rng.uniform(-0.3, 0.6) * model.appearance.nacelle_length_m
                 )
             dist = float(np.exp(rng.uniform(np.log(8.0), np.log(80.0))))
         az = rng.uniform(0.0, 2.0 * np.pi)
@@ -267,9 +266,6 @@ def sample_inspection_view(rng: np.random.Generator, model: TurbineModel) -> Vie
     are the views a flight brings, many of which the free-view sampler rarely draws: the blade hanging in front
     of the tower, close blade passes with the hub at the image edge, the hub survey.
     """
-    from companion.core.frames import CameraMount
-    from sitl.inspection_plan import PlanOptions, sample_keyframe_poses
-
     opts = PlanOptions(
         standoff_m=float(rng.uniform(10.0, 25.0)),
         climb_azimuth_deg=float(rng.choice([0.0, 0.0, rng.uniform(-40.0, 40.0)])),
@@ -284,32 +280,24 @@ def sample_inspection_view(rng: np.random.Generator, model: TurbineModel) -> Vie
     off = np.radians(rng.normal(0.0, 2.0, 3)) * np.array([1.0, 1.0, 0.5])
     T = Pose(T.R @ so3_exp(off), T.t)
     hub = model.skeleton().points_ned_m[2]
-    return ViewSample(
-        T,
-        ViewKind.INSPECTION,
-        Part.HUB,
-        (float(hub[0]), float(hub[1]), float(hub[2])),
-        float(np.linalg.norm(T.t - hub)),
-    )
+    hub_t = (float(hub[0]), float(hub[1]), float(hub[2]))
+    return ViewSample(T, ViewKind.INSPECTION, Part.HUB, hub_t, float(np.linalg.norm(T.t - hub)))
 
 
 # ---- annotations ----------------------------------------------------------------------------------------
 def _point_margins_m(model: TurbineModel) -> NDArray[np.float64]:
     """How far in front of each skeleton point the turbine's own surface may lie and still 'show' it."""
     ap = model.appearance
-    return (
-        np.array(
-            [
-                ap.tower_base_diameter_m,
-                0.75 * max(ap.nacelle_length_m, ap.nacelle_width_m),
-                1.2 * ap.hub_diameter_m,
-                2.0 * ap.blade_tip_chord_m + 0.5,
-                2.0 * ap.blade_tip_chord_m + 0.5,
-                2.0 * ap.blade_tip_chord_m + 0.5,
-            ]
-        )
-        + 0.5
-    )
+    return np.array(
+        [
+            ap.tower_base_diameter_m,
+            0.75 * max(ap.nacelle_length_m, ap.nacelle_width_m),
+            1.2 * ap.hub_diameter_m,
+            2.0 * ap.blade_tip_chord_m + 0.5,
+            2.0 * ap.blade_tip_chord_m + 0.5,
+            2.0 * ap.blade_tip_chord_m + 0.5,
+        ]
+    ) + 0.5
 
 
 def keypoint_flags(
@@ -349,11 +337,8 @@ def coco_annotation(
         if v[i] == 0:
             kps += [0.0, 0.0, 0]
         else:
-            kps += [
-                round(float(proj.points_uv_px[i, 0]) + 0.5, 3),
-                round(float(proj.points_uv_px[i, 1]) + 0.5, 3),
-                int(v[i]),
-            ]
+            kps += [round(float(proj.points_uv_px[i, 0]) + 0.5, 3), round(float(proj.points_uv_px[i, 1]) + 0.5, 3),
+                    int(v[i])]
     mask = result.instance_mask == instance
     rows = np.nonzero(mask.any(axis=1))[0]
     cols = np.nonzero(mask.any(axis=0))[0]
