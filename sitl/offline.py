@@ -58,16 +58,7 @@ def run_offline(
     camera = SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
     perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
-    pipeline = LocalisationPipeline(
-        config.turbine,
-        config.camera,
-        config.mount,
-        perception,
-        config.search,
-        config.graph,
-        config.keyframes,
-        edges=config.edges,
-    )
+    pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
     smoother = PositionSmoother(config.smoother)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -40,6 +41,9 @@ from companion.errors import ValidationError
 from companion.io.frame_source import Frame
 
 from .perception import Perception
+
+if TYPE_CHECKING:
+    from companion.io.config import AppConfig
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +113,7 @@ class LocalisationPipeline:
     ) -> None:
         self.turbine = turbine
         self.edges = edges if edges is not None else EdgeConfig()
+        self._body_max_width_m = body_max_width_m(turbine.appearance)
         self.search = search
         self.skeleton = turbine.skeleton(search.s_tower, search.s_hub, search.s_blade)
         self.cam = cam
@@ -124,6 +129,12 @@ class LocalisationPipeline:
         self.n_keyframes = 0
         self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
         self._reinit_pending = False
+
+    @classmethod
+    def from_config(cls, config: AppConfig, perception: Perception) -> LocalisationPipeline:
+        """The pipeline an app config describes (``companion run``, replay and the offline SITL flight)."""
+        c = config
+        return cls(c.turbine, c.camera, c.mount, perception, c.search, c.graph, c.keyframes, edges=c.edges)
 
     # ---- state ------------------------------------------------------------------------------------
     def predict(self, T_world_body_telemetry: Pose) -> Pose:
@@ -203,8 +214,8 @@ class LocalisationPipeline:
             T_world_cam = T_world_body @ self.T_body_cam
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
             if gray_full is not None and c.n_lines:
-                ap, pts = self.turbine.appearance, self.skeleton.points_ned_m
-                widths = body_width_range_m(ap, pts, c.line_index, c.line_world_ned_m)
+                pts = self.skeleton.points_ned_m
+                widths = body_width_range_m(self.turbine.appearance, pts, c.line_index, c.line_world_ned_m)
                 widths[
                     ambiguous_samples(
                         self.cam,
@@ -212,7 +223,7 @@ class LocalisationPipeline:
                         pts,
                         c.line_index,
                         c.line_world_ned_m,
-                        body_max_width_m(ap),
+                        self._body_max_width_m,
                         self.edges.margin_px,
                     )
                 ] = np.nan

@@ -337,16 +337,7 @@ class _Replayer:
         self.config = config
         self.inputs = inputs
         perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
-        self.pipeline = LocalisationPipeline(
-            config.turbine,
-            config.camera,
-            config.mount,
-            perception,
-            config.search,
-            config.graph,
-            config.keyframes,
-            edges=config.edges,
-        )
+        self.pipeline = LocalisationPipeline.from_config(config, perception)
         self.publisher = EstimatePublisher(config.filter, config.health)
         rc = dataclasses.replace(config.log.recorder, fsync=False, queue_max_messages=100_000, queue_max_bytes=1 << 30)
         self.rec = SessionRecorder(out_path, rc, session={"app": "companion replay", "replay_of": str(log_path)})

@@ -118,16 +118,7 @@ class CompanionApp:
         self.smoother = PositionSmoother(config.smoother)
         self.slot = LatestFrame()
         perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
-        self.pipeline = LocalisationPipeline(
-            config.turbine,
-            config.camera,
-            config.mount,
-            perception,
-            config.search,
-            config.graph,
-            config.keyframes,
-            edges=config.edges,
-        )
+        self.pipeline = LocalisationPipeline.from_config(config, perception)
         self.publisher = EstimatePublisher(config.filter, config.health)
         self.recorder = self._open_recorder()
         self._stop = asyncio.Event()

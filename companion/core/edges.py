@@ -178,9 +178,14 @@ def ambiguous_samples(
     T_cw = T_world_cam.inverse()
     f = 0.5 * (cam.fx_px + cam.fy_px)
     near = 0.1
+    focal, centre = np.array([cam.fx_px, cam.fy_px]), np.array([cam.cx_px, cam.cy_px])
+
+    def pinhole(Xc: FloatArray, z: FloatArray) -> FloatArray:
+        return Xc[..., :2] / z[..., None] * focal + centre
+
     Xc = T_cw.apply(X)
     z = np.maximum(Xc[:, 2], near)
-    uv = Xc[:, :2] / z[:, None] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+    uv = pinhole(Xc, z)
     Pc = T_cw.apply(np.asarray(points_ned_m, dtype=np.float64))
     for k2, (i2, j2) in enumerate(LINES):
         a, b = Pc[i2], Pc[j2]
@@ -190,8 +195,7 @@ def ambiguous_samples(
             t = (near - a[2]) / (b[2] - a[2])
             cut = a + t * (b - a)
             a, b = (cut, b) if a[2] < near else (a, cut)
-        a2 = a[:2] / a[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
-        b2 = b[:2] / b[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
+        a2, b2 = pinhole(a, a[2]), pinhole(b, b[2])
         for k, (i, j) in enumerate(LINES):
             m = li == k
             if k == k2 or not m.any():
@@ -201,8 +205,7 @@ def ambiguous_samples(
                 joint = Pc[({i, j} & {i2, j2}).pop()]
                 if joint[2] < near:
                     continue
-                j2d = joint[:2] / joint[2] * np.array([cam.fx_px, cam.fy_px]) + np.array([cam.cx_px, cam.cy_px])
-                d = np.linalg.norm(uv[m] - j2d, axis=1)
+                d = np.linalg.norm(uv[m] - pinhole(joint, joint[2]), axis=1)
             else:
                 d = _segment_distance(uv[m], a2, b2)
             out[np.flatnonzero(m)[d < reach]] = True
