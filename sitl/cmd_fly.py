@@ -29,6 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="live only: the mock autopilot fuses the estimates it receives (closed loop, simplified EKF2)",
     )
+    parser.add_argument(
+        "--render-live",
+        action="store_true",
+        help="live only: render each camera frame during the flight (on the companion's CPU, and late by the "
+        "render time) instead of before it",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
 
 
@@ -45,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             record=not args.no_record,
             fusion=args.fusion,
+            prerender_camera=not args.render_live,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -2,7 +2,9 @@
 
 Live (default): the mock PX4 (pymavlink, real MAVLink 2 on loopback UDP) and the simulated camera (TCP frame
 stream) run here; ``companion run --config`` runs as a separate process, exactly as on a drone, talking
-MAVLink through MAVSDK. The flight starts once the companion is connected and flies in real time.
+MAVLink through MAVSDK. The camera's frames are rendered first (worker processes; the trajectory is known),
+so that during the flight the renderer neither takes the companion's CPU nor delays the frames: a real camera
+forms its images in its own hardware. The flight starts once the companion is connected and flies in real time.
 Offline (``--offline``): the same pipeline in-process on simulated time (:mod:`sitl.offline`).
 
 Writes ``OUT/report.json`` (APE of telemetry and estimate, vision messages, publish rate, keyframes, keyframe
@@ -56,6 +58,11 @@ class FlyOptions:
     startup_timeout_s: float = 90.0
     #: live only: the mock autopilot fuses the received estimates (sitl.ekf_fusion), closing the loop
     fusion: bool = False
+    #: live only: render the camera's frames before the flight (see :mod:`sitl.sim_camera`), at most the first
+    #: ``prerender_max_s`` seconds of them (~55 kB a frame); later frames, or all with False, are rendered
+    #: during the flight
+    prerender_camera: bool = True
+    prerender_max_s: float = 600.0
 
 
 def _free_port(kind: int) -> int:
@@ -171,7 +178,7 @@ def fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
 async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig
     from sitl.mock_autopilot import VehicleState as MockState
-    from sitl.sim_camera import CameraServer, SimCamera
+    from sitl.sim_camera import CameraServer, RenderedFrame, SimCamera, prerender
 
     out = opts.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -203,7 +210,16 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         log_path=session.resolve() if opts.record else None,
     )
     camera = SimCamera(scenario)
-    server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
+    frames: list[RenderedFrame] = []
+    if opts.prerender_camera:
+        t_render = time.perf_counter()
+        workers = max(1, min(4, os.cpu_count() or 1))
+        frames = await asyncio.get_running_loop().run_in_executor(
+            None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers
+        )
+        dt_s = time.perf_counter() - t_render
+        log.info("%d camera frames rendered in %.1f s (%d processes)", len(frames), dt_s, workers)
+    server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec, frames)
     fusion = None
     if opts.fusion:
         from sitl.ekf_fusion import FusionConfig, VisionFusion
@@ -274,6 +290,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         "camera_frames_sent": server.sent,
         "camera_frames_skipped": server.skipped,
         "render_ms_p50": float(np.median(server.render_ms)) if server.render_ms else None,
+        "camera_prerendered_frames": len(frames),
         "session_log": str(session) if opts.record else None,
         "companion_exit_code": proc.returncode,
         "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),

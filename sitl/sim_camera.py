@@ -3,15 +3,21 @@
 Shared by the offline runner (called in-process) and the live camera server (streamed to the companion
 over the SITL frame protocol of :mod:`companion.io.frame_source`). The scene's look (sky, ground or sea,
 sun, paint, noise) is drawn once per scenario from its seed, so both runs see the same world.
+
+The live flight renders its frames before the clock starts (:func:`prerender`, the trajectory is known in
+advance): a real camera forms its images in its own hardware, so the renderer (tens of ms a frame) must not
+compete with the companion for the CPU, nor count in its frame-to-estimate latency.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import multiprocessing as mp
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -65,18 +71,76 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One frame ready to stream: the JPEG, its frame metadata (ground truth for scoring) and the render cost."""
+
+    t_usec: int
+    jpeg: bytes
+    meta: dict
+    render_ms: float
+
+
+def render_frame(camera: SimCamera, t_usec: int) -> RenderedFrame:
+    """Render and JPEG-encode the frame at flight time ``t_usec``."""
+    t_render = time.perf_counter()
+    f = camera.frame_at(t_usec)
+    jpeg = encode_jpeg(f.rgb)
+    meta = {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "flight_usec": t_usec, "blank": f.blank}
+    return RenderedFrame(t_usec, jpeg, meta, (time.perf_counter() - t_render) * 1e3)
+
+
+_WORKER_CAMERA: SimCamera | None = None
+
+
+def _prerender_init(scenario: Scenario) -> None:
+    global _WORKER_CAMERA
+    _WORKER_CAMERA = SimCamera(scenario)
+
+
+def _prerender_one(t_usec: int) -> RenderedFrame:
+    assert _WORKER_CAMERA is not None
+    return render_frame(_WORKER_CAMERA, t_usec)
+
+
+def frame_times_usec(fps: float, duration_usec: int) -> list[int]:
+    """Exposure times of the camera's frames ``k / fps`` over ``[0, duration_usec]``."""
+    period = 1_000_000 / fps
+    return [int(k * period) for k in range(int(duration_usec // period) + 1)]
+
+
+def prerender(scenario: Scenario, duration_usec: int, workers: int = 2) -> list[RenderedFrame]:
+    """Every frame of the first ``duration_usec`` of the flight, rendered by ``workers`` processes."""
+    times = frame_times_usec(scenario.camera.fps, duration_usec)
+    if workers <= 1:
+        camera = SimCamera(scenario)
+        return [render_frame(camera, t) for t in times]
+    ctx = mp.get_context("spawn")  # no fork of a process with an event loop and threads
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_prerender_init, initargs=(scenario,)) as pool:
+        return list(pool.map(_prerender_one, times, chunksize=16))
+
+
 class CameraServer:
     """Streams the simulated camera at its frame rate to one TCP client (the companion's SITL frame source).
 
-    Frames are rendered in a thread at flight time ``clock()`` (seconds since the flight's start, real time)
-    and stamped with the host monotonic time of the exposure, ``t0_monotonic_usec + t_usec``. When rendering
-    falls behind, frames are skipped (the camera runs at its rate, not slower).
+    A thread releases frame ``k`` once the flight time ``flight_usec()`` (microseconds since the flight's
+    start, real time) reaches its exposure time ``k / fps``, stamped with the host monotonic time of the
+    exposure, ``t0_monotonic_usec + t_usec``. The frames come from ``frames`` (:func:`prerender`, for the same
+    frame rate) or, past its end or without it, are rendered then, which delays them by the render time. When
+    the thread falls behind, frames are skipped (the camera runs at its rate, not slower).
     """
 
     def __init__(
-        self, camera: SimCamera, host: str, port: int, t0_monotonic_usec: int, flight_usec: Callable[[], int]
+        self,
+        camera: SimCamera,
+        host: str,
+        port: int,
+        t0_monotonic_usec: int,
+        flight_usec: Callable[[], int],
+        frames: Sequence[RenderedFrame] = (),
     ) -> None:
         self.camera, self.host, self.port = camera, host, port
+        self.frames = frames
         self.t0 = t0_monotonic_usec
         self.flight_usec = flight_usec
         self.fps = camera.scenario.camera.fps
@@ -105,17 +169,13 @@ class CameraServer:
                 self.skipped += skip
                 k += skip
                 due = int(k * period)
-            t_render = time.perf_counter()
-            f = self.camera.frame_at(due)
-            jpeg = encode_jpeg(f.rgb)
-            self.render_ms.append((time.perf_counter() - t_render) * 1e3)
+            if k < len(self.frames) and self.frames[k].t_usec == due:
+                f = self.frames[k]
+            else:
+                f = render_frame(self.camera, due)
+            self.render_ms.append(f.render_ms)
             msg = encode_frame_message(
-                self.t0 + due,
-                k,
-                jpeg,
-                self.camera.cam.width_px,
-                self.camera.cam.height_px,
-                {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "flight_usec": due, "blank": f.blank},
+                self.t0 + due, k, f.jpeg, self.camera.cam.width_px, self.camera.cam.height_px, f.meta
             )
             with self._cond:
                 self._latest = msg

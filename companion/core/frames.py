@@ -14,6 +14,7 @@ Conventions (used by every other module):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TypeAlias
 
@@ -37,6 +38,18 @@ def _as_rotation_matrix(R: ArrayLike) -> FloatArray:
     return Rm
 
 
+def _is_rotation(r: list[float], atol: float = 1e-6) -> bool:
+    """``R^T R == I`` within ``atol`` (entrywise) and ``det R > 0`` for the row-major entries ``r`` of R."""
+    a, b, c, d, e, f, g, h, i = r
+    gram = (
+        (a * a + d * d + g * g - 1.0, a * b + d * e + g * h, a * c + d * f + g * i),
+        (b * b + e * e + h * h - 1.0, b * c + e * f + h * i, c * c + f * f + i * i - 1.0),
+    )
+    if not all(abs(x) <= atol for row in gram for x in row):
+        return False
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0
+
+
 def quat_wxyz_normalized(q_wxyz: ArrayLike) -> FloatArray:
     """Unit quaternion (w, x, y, z) with ``w >= 0`` (canonical sign); rejects zero or non-finite input."""
     q = np.asarray(q_wxyz, dtype=np.float64).reshape(4)
@@ -48,16 +61,54 @@ def quat_wxyz_normalized(q_wxyz: ArrayLike) -> FloatArray:
     return -q if q[0] < 0 else q
 
 
+# The conversions below are closed forms on plain floats: they run on every telemetry message, published
+# estimate and pose-graph step, where scipy's Rotation costs 50-200 us a call. Their tests check them
+# against scipy.
+
+
+def _matrix_from_unit_quat(w: float, x: float, y: float, z: float) -> FloatArray:
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    )
+
+
+def _unit_quat_from_matrix(R: FloatArray) -> tuple[float, float, float, float]:
+    """(w, x, y, z), unit, ``w >= 0`` (Shepperd's method: the largest of w, x, y, z is found first)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    tr = a + e + i
+    if tr > 0.0:
+        k = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * k, (h - f) / k, (c - g) / k, (d - b) / k
+    elif a > e and a > i:
+        k = 2.0 * math.sqrt(max(1.0 + a - e - i, 1e-300))
+        w, x, y, z = (h - f) / k, 0.25 * k, (b + d) / k, (c + g) / k
+    elif e > i:
+        k = 2.0 * math.sqrt(max(1.0 + e - a - i, 1e-300))
+        w, x, y, z = (c - g) / k, (b + d) / k, 0.25 * k, (f + h) / k
+    else:
+        k = 2.0 * math.sqrt(max(1.0 + i - a - e, 1e-300))
+        w, x, y, z = (d - b) / k, (c + g) / k, (f + h) / k, 0.25 * k
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return w / n, x / n, y / n, z / n
+
+
 def rotation_from_quat_wxyz(q_wxyz: ArrayLike) -> FloatArray:
     """3x3 rotation matrix of a (not necessarily unit) quaternion in w, x, y, z order."""
-    q = quat_wxyz_normalized(q_wxyz)
-    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    w, x, y, z = quat_wxyz_normalized(q_wxyz).tolist()
+    return _matrix_from_unit_quat(w, x, y, z)
 
 
 def quat_wxyz_from_rotation(R: ArrayLike) -> FloatArray:
     """Unit quaternion (w, x, y, z), ``w >= 0``, of a rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(_as_rotation_matrix(R)).as_quat()
-    return quat_wxyz_normalized([w, x, y, z])
+    Rm = _as_rotation_matrix(R)
+    require_finite("rotation matrix", Rm)
+    return np.array(_unit_quat_from_matrix(Rm))
 
 
 def quat_angle_rad(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> float:
@@ -70,28 +121,50 @@ def quat_angle_rad(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> float:
 def rotation_angle_rad(R_a: ArrayLike, R_b: ArrayLike) -> float:
     """Angle of ``R_a^T R_b`` in radians, in [0, pi]."""
     Rd = _as_rotation_matrix(R_a).T @ _as_rotation_matrix(R_b)
-    # via the rotation vector: accurate near 0, unlike arccos((trace - 1) / 2)
-    return float(Rotation.from_matrix(Rd).magnitude())
+    # via the quaternion: accurate near 0, unlike arccos((trace - 1) / 2)
+    w, x, y, z = _unit_quat_from_matrix(Rd)
+    return 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), w)
 
 
 def euler_rpy_from_rotation(R: ArrayLike) -> FloatArray:
     """Roll, pitch, yaw in radians (aerospace Z-Y-X convention, as MAVLink uses) of ``R_world_body``."""
-    return Rotation.from_matrix(_as_rotation_matrix(R)).as_euler("ZYX")[::-1].copy()
+    (a, b, _), (d, e, _), (g, h, i) = _as_rotation_matrix(R).tolist()
+    if abs(g) < 1.0 - 1e-9:
+        return np.array([math.atan2(h, i), math.asin(-g), math.atan2(d, a)])
+    # gimbal lock (pitch +-90 deg): roll and yaw turn about the same axis; roll 0, as scipy does
+    return np.array([0.0, -math.copysign(math.pi / 2, g), math.atan2(-b, e)])
 
 
 def rotation_from_euler_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
     """``R_world_body`` from roll, pitch, yaw in radians (Z-Y-X, MAVLink convention)."""
-    return Rotation.from_euler("ZYX", [yaw_rad, pitch_rad, roll_rad]).as_matrix()
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def so3_exp(rotvec_rad: ArrayLike) -> FloatArray:
     """Rotation matrix of an axis-angle vector (radians)."""
-    return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=np.float64).reshape(3)).as_matrix()
+    vx, vy, vz = np.asarray(rotvec_rad, dtype=np.float64).reshape(3).tolist()
+    theta = math.sqrt(vx * vx + vy * vy + vz * vz)
+    # sin(theta / 2) / theta, by its series where the division would lose digits
+    k = math.sin(0.5 * theta) / theta if theta > 1e-4 else 0.5 - theta * theta / 48.0
+    return _matrix_from_unit_quat(math.cos(0.5 * theta), k * vx, k * vy, k * vz)
 
 
 def so3_log(R: ArrayLike) -> FloatArray:
     """Axis-angle vector (radians) of a rotation matrix."""
-    return Rotation.from_matrix(_as_rotation_matrix(R)).as_rotvec()
+    w, x, y, z = _unit_quat_from_matrix(_as_rotation_matrix(R))
+    s = math.sqrt(x * x + y * y + z * z)
+    # theta / sin(theta / 2), by its series near 0 (w >= 0, so theta is in [0, pi])
+    k = 2.0 * math.atan2(s, w) / s if s > 1e-8 else 2.0 / w
+    return np.array([k * x, k * y, k * z])
 
 
 @dataclass(frozen=True)
@@ -107,9 +180,14 @@ class Pose:
     def __post_init__(self) -> None:
         R = _as_rotation_matrix(self.R)
         t = np.asarray(self.t, dtype=np.float64).reshape(3)
-        require_finite("pose rotation", R)
-        require_finite("pose translation", t)
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        # Poses are made tens of thousands of times a flight: the checks use plain float arithmetic on the
+        # 9 entries (np.allclose and np.linalg.det cost ~80 us a pose).
+        r = R.ravel().tolist()
+        if not all(map(math.isfinite, r)):
+            require_finite("pose rotation", R)
+        if not all(map(math.isfinite, t.tolist())):
+            require_finite("pose translation", t)
+        if not _is_rotation(r):
             raise ValidationError("pose rotation is not orthonormal with det +1")
         R.setflags(write=False)
         t.setflags(write=False)

@@ -164,3 +164,55 @@ def test_bad_quaternions_rejected(bad):
 def test_non_finite_translation_rejected():
     with pytest.raises(ValidationError, match="translation"):
         Pose(np.eye(3), [0.0, np.nan, 0.0])
+
+
+# The closed-form conversions against scipy's Rotation (the oracle), including the special rotations.
+_SPECIAL = [
+    np.eye(3),
+    np.diag([1.0, -1.0, -1.0]),
+    np.diag([-1.0, 1.0, -1.0]),
+    np.diag([-1.0, -1.0, 1.0]),
+]
+
+
+def _oracle_rotations() -> list[np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    tiny = Rotation.from_rotvec([1e-9, -2e-9, 0.5e-9]).as_matrix()
+    near_pi = Rotation.from_rotvec([0.0, np.pi - 1e-9, 0.0]).as_matrix()
+    return [*Rotation.random(300, random_state=3).as_matrix(), *_SPECIAL, tiny, near_pi]
+
+
+def test_conversions_match_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from companion.core.frames import rotation_angle_rad, so3_exp, so3_log
+
+    for R in _oracle_rotations():
+        ref = Rotation.from_matrix(R)
+        x, y, z, w = ref.as_quat()
+        q = quat_wxyz_from_rotation(R)
+        assert q[0] >= 0.0 and np.isclose(np.linalg.norm(q), 1.0)
+        assert min(np.abs(q - [w, x, y, z]).max(), np.abs(q + [w, x, y, z]).max()) < 1e-12  # q and -q
+        assert np.allclose(rotation_from_quat_wxyz(q), R, atol=1e-12)
+        assert rotation_angle_rad(np.eye(3), R) == pytest.approx(ref.magnitude(), abs=1e-12)
+        assert np.allclose(so3_exp(so3_log(R)), R, atol=1e-12)
+        assert np.allclose(so3_exp(ref.as_rotvec()), R, atol=1e-12)
+        rpy = euler_rpy_from_rotation(R)
+        assert np.allclose(rotation_from_euler_rpy(*rpy), R, atol=1e-12)
+        if abs(R[2, 0]) < 1.0 - 1e-6:  # away from gimbal lock the angles are unique
+            assert np.allclose(rpy, ref.as_euler("ZYX")[::-1], atol=1e-12)
+
+
+@pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
+def test_euler_at_gimbal_lock_puts_the_turn_in_yaw(pitch):
+    R = rotation_from_euler_rpy(0.3, pitch, 0.5)
+    roll, p, yaw = euler_rpy_from_rotation(R)
+    assert roll == 0.0 and p == pytest.approx(pitch)
+    assert np.allclose(rotation_from_euler_rpy(roll, p, yaw), R, atol=1e-9)
+
+
+def test_pose_rejects_reflections_and_scaled_rotations():
+    for R in (np.diag([1.0, 1.0, -1.0]), 1.01 * np.eye(3), np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0, 0, 1]])):
+        with pytest.raises(ValidationError, match="orthonormal"):
+            Pose(R, np.zeros(3))

@@ -32,6 +32,7 @@ def test_report_fields_and_improvement(run_dir: Path):
     assert r["keyframe_latency_ms"]["p50"] is not None
     assert r["companion_exit_code"] == 0  # clean shutdown on SIGINT
     assert r["estimates_rejected_frame"] == 0  # every estimate was a VISION_POSITION_ESTIMATE (local NED)
+    assert r["camera_prerendered_frames"] == 81  # 8 s at 10 fps, rendered before the clock started
     t = r["ape_translation_rmse_m"]
     assert t["estimate"] < t["telemetry"]
 

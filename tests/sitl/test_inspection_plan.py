@@ -121,7 +121,8 @@ def test_camera_faces_the_target() -> None:
     R = body_rotation_towards(eye, target, mount, max_body_pitch_deg=10.0)
     optical = R @ mount.T_body_cam.R[:, 2]
     want = (target - eye) / np.linalg.norm(target - eye)
-    assert np.degrees(np.arccos(np.clip(optical @ want, -1, 1))) < 1e-6  # elevation 22.6 = 20 mount + 2.6 body
+    # the angle by atan2 (arccos cannot resolve below ~1e-6 deg); elevation 22.6 = 20 mount + 2.6 body
+    assert np.degrees(np.arctan2(np.linalg.norm(np.cross(optical, want)), optical @ want)) < 1e-6
     # far above: pitch saturates, the camera still points at the target's azimuth
     R2 = body_rotation_towards(eye, eye + [1.0, 1.0, -50.0], mount, max_body_pitch_deg=10.0)
     assert np.degrees(euler_rpy_from_rotation(R2))[1] == pytest.approx(10.0)
