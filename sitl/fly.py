@@ -210,16 +210,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         log_path=session.resolve() if opts.record else None,
     )
     camera = SimCamera(scenario)
-    frames: list[RenderedFrame] = []
-    if opts.prerender_camera:
-        t_render = time.perf_counter()
-        workers = max(1, min(4, os.cpu_count() or 1))
-        frames = await asyncio.get_running_loop().run_in_executor(
-            None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers
-        )
-        dt_s = time.perf_counter() - t_render
-        log.info("%d camera frames rendered in %.1f s (%d processes)", len(frames), dt_s, workers)
-    server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec, frames)
+    server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
     fusion = None
     if opts.fusion:
         from sitl.ekf_fusion import FusionConfig, VisionFusion
@@ -235,6 +226,15 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         cmd, stdout=companion_log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
     )
     try:
+        if opts.prerender_camera:  # while the companion starts up
+            t_render = time.perf_counter()
+            workers = max(1, min(4, os.cpu_count() or 1))
+            frames: list[RenderedFrame] = await asyncio.get_running_loop().run_in_executor(
+                None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers
+            )
+            dt_s = time.perf_counter() - t_render
+            log.info("%d camera frames rendered in %.1f s (%d processes)", len(frames), dt_s, workers)
+            server.frames = frames
         # Wait for the companion's MAVSDK to connect before the clock starts.
         deadline = time.monotonic() + opts.startup_timeout_s
         while not autopilot.companions():
@@ -290,7 +290,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         "camera_frames_sent": server.sent,
         "camera_frames_skipped": server.skipped,
         "render_ms_p50": float(np.median(server.render_ms)) if server.render_ms else None,
-        "camera_prerendered_frames": len(frames),
+        "camera_prerendered_frames": len(server.frames),
         "session_log": str(session) if opts.record else None,
         "companion_exit_code": proc.returncode,
         "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),

@@ -140,7 +140,7 @@ class CameraServer:
         frames: Sequence[RenderedFrame] = (),
     ) -> None:
         self.camera, self.host, self.port = camera, host, port
-        self.frames = frames
+        self.frames: Sequence[RenderedFrame] = frames
         self.t0 = t0_monotonic_usec
         self.flight_usec = flight_usec
         self.fps = camera.scenario.camera.fps
