@@ -59,10 +59,10 @@ class FlyOptions:
     #: live only: the mock autopilot fuses the received estimates (sitl.ekf_fusion), closing the loop
     fusion: bool = False
     #: live only: render the camera's frames before the flight (see :mod:`sitl.sim_camera`), at most the first
-    #: ``prerender_max_s`` seconds of them (~55 kB a frame); later frames, or all with False, are rendered
-    #: during the flight
+    #: ``prerender_max_s`` seconds of them (~55 kB a frame at 640x480: 250 MB at 15 fps); later frames, or all
+    #: with False, are rendered during the flight
     prerender_camera: bool = True
-    prerender_max_s: float = 600.0
+    prerender_max_s: float = 300.0
 
 
 def _free_port(kind: int) -> int:
