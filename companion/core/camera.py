@@ -20,6 +20,13 @@ from companion.errors import ValidationError, require_finite
 DEFAULT_NEAR_M = 0.2
 
 
+def rescale_uv_px(uv_px: ArrayLike, from_size_px: tuple[int, int], to_size_px: tuple[int, int]) -> FloatArray:
+    """Pixel coordinates (..., 2) in a ``from_size_px`` (width, height) image -> the same points in the image
+    resized to ``to_size_px`` (pixel centres at integers, so ``(uv + 0.5) * scale - 0.5``)."""
+    s = np.array([to_size_px[0] / from_size_px[0], to_size_px[1] / from_size_px[1]])
+    return (np.asarray(uv_px, dtype=np.float64) + 0.5) * s - 0.5
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Image size in pixels, focal lengths and principal point in pixels, OpenCV distortion coefficients.
@@ -69,15 +76,8 @@ class CameraIntrinsics:
     def scaled(self, width_px: int, height_px: int) -> CameraIntrinsics:
         """The same lens at another image resolution (focal lengths and principal point scaled)."""
         sx, sy = width_px / self.width_px, height_px / self.height_px
-        return CameraIntrinsics(
-            width_px,
-            height_px,
-            self.fx_px * sx,
-            self.fy_px * sy,
-            (self.cx_px + 0.5) * sx - 0.5,
-            (self.cy_px + 0.5) * sy - 0.5,
-            self.dist,
-        )
+        cx, cy = rescale_uv_px((self.cx_px, self.cy_px), (self.width_px, self.height_px), (width_px, height_px))
+        return CameraIntrinsics(width_px, height_px, self.fx_px * sx, self.fy_px * sy, float(cx), float(cy), self.dist)
 
     # ---- normalised <-> pixel ---------------------------------------------------------------------
     def max_normalized_radius(self) -> float:

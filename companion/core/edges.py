@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.camera import CameraIntrinsics
+from companion.core.camera import CameraIntrinsics, rescale_uv_px
 from companion.core.frames import FloatArray, Pose
 from companion.core.search import Correspondences
 from companion.core.skeleton import LINES, TurbineAppearance
@@ -212,16 +212,6 @@ def ambiguous_samples(
     return out
 
 
-def _hm_to_full(uv_hm: FloatArray, cam_hm: CameraIntrinsics, cam: CameraIntrinsics) -> FloatArray:
-    s = np.array([cam.width_px / cam_hm.width_px, cam.height_px / cam_hm.height_px])
-    return (uv_hm + 0.5) * s - 0.5
-
-
-def _full_to_hm(uv: FloatArray, cam_hm: CameraIntrinsics, cam: CameraIntrinsics) -> FloatArray:
-    s = np.array([cam.width_px / cam_hm.width_px, cam.height_px / cam_hm.height_px])
-    return (uv + 0.5) / s - 0.5
-
-
 def refine_lines(
     gray: NDArray[np.float32],
     cam: CameraIntrinsics,
@@ -260,7 +250,8 @@ def refine_lines(
     if len(rows) == 0:
         return corr, refined
 
-    c = _hm_to_full(np.asarray(corr.line_uv_px, dtype=np.float64)[rows], cam_hm, cam)
+    size, size_hm = (cam.width_px, cam.height_px), (cam_hm.width_px, cam_hm.height_px)
+    c = rescale_uv_px(np.asarray(corr.line_uv_px, dtype=np.float64)[rows], size_hm, size)
     n = np.asarray(corr.line_normal_px, dtype=np.float64)[rows]
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     half = 0.5 * float(np.max(w_hi[rows])) + config.margin_px + 2.0 * config.step_px
@@ -316,6 +307,6 @@ def refine_lines(
     new_full = c + shift[:, None] * n
     uv = np.asarray(corr.line_uv_px, dtype=np.float64).copy()
     sel = rows[found]
-    uv[sel] = _full_to_hm(new_full[found], cam_hm, cam)
+    uv[sel] = rescale_uv_px(new_full[found], size, size_hm)
     refined[sel] = True
     return replace(corr, line_uv_px=uv), refined

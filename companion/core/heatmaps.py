@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.camera import DEFAULT_NEAR_M, CameraIntrinsics, project_points, project_segment
+from companion.core.camera import DEFAULT_NEAR_M, CameraIntrinsics, project_points, project_segment, rescale_uv_px
 from companion.core.frames import FloatArray, Pose, so3_exp
 from companion.core.skeleton import (
     LINE_CLASSES,
@@ -65,10 +65,9 @@ class ProjectedSkeleton:
 
     def scaled(self, width_px: int, height_px: int) -> ProjectedSkeleton:
         """The same projection in an image resized to ``width_px`` x ``height_px``."""
-        s = np.array([width_px / self.width_px, height_px / self.height_px])
 
         def f(uv: FloatArray) -> FloatArray:
-            return (uv + 0.5) * s - 0.5
+            return rescale_uv_px(uv, (self.width_px, self.height_px), (width_px, height_px))
 
         return ProjectedSkeleton(
             f(self.points_uv_px),
