@@ -16,7 +16,7 @@ from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
 from companion.core.frames import Pose
-from companion.core.health import HealthInputs
+from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
@@ -74,6 +74,7 @@ def run_offline(
     outputs: list[KeyframeOutput] = []
     next_pub = 0
     visible = 0.0
+    reinit = False
     t = 0
     seq = 0
     while t <= end_usec:
@@ -82,6 +83,9 @@ def run_offline(
         frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
         rec.frames += 1
         t0 = time.perf_counter()
+        if reinit:  # health asked for it since the last frame: before this one, as companion run does
+            reinit = False
+            pipeline.reinitialise(publisher.reinit_seed(t, tel))
         out = pipeline.process(frame, tel)
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
@@ -90,7 +94,7 @@ def run_offline(
             verdict = publisher.on_keyframe(out, HealthInputs(t, 0.0, 0.0, visible))
             rec.keyframes += 1
             rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)
-            _after_health(verdict.health, pipeline, rec)
+            reinit |= _after_health(verdict.health, rec)
             if keep_outputs:
                 outputs.append(out)
         # publish ticks until the next frame
@@ -98,7 +102,7 @@ def run_offline(
             gt_p = traj.pose_at(next_pub)
             raw_p, tel_p = telemetry(next_pub)
             status = publisher.tick(HealthInputs(next_pub, 0.0, 0.0, visible))
-            _after_health(status, pipeline, rec)
+            reinit |= _after_health(status, rec)
             est = publisher.estimate(next_pub, tel_p)
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
@@ -113,8 +117,8 @@ def run_offline(
     return rec, outputs
 
 
-def _after_health(status, pipeline: LocalisationPipeline, rec: FlightRecord) -> None:  # type: ignore[no-untyped-def]
+def _after_health(status: HealthStatus, rec: FlightRecord) -> bool:
+    """Record the health events; whether the pipeline must re-initialise."""
     for ev in status.events:
         rec.health_events.append(f"{ev.time_usec / 1e6:7.2f}s {ev.previous.name} -> {ev.state.name}: {ev.reason}")
-    if status.reinitialise:
-        pipeline.reinitialise()
+    return status.reinitialise

@@ -32,7 +32,7 @@ from companion.core.edges import (
     refine_lines,
 )
 from companion.core.frames import CameraMount, Pose
-from companion.core.graph import BodyWidths, GraphConfig, KeyframeEstimator
+from companion.core.graph import BodyWidths, GraphConfig, GraphSeed, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
@@ -129,6 +129,7 @@ class LocalisationPipeline:
         self.n_keyframes = 0
         self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
         self._reinit_pending = False
+        self._seed_correction: Pose | None = None  # of a seeded re-initialisation, until its first keyframe
 
     @classmethod
     def from_config(cls, config: AppConfig, perception: Perception) -> LocalisationPipeline:
@@ -140,16 +141,24 @@ class LocalisationPipeline:
     def predict(self, T_world_body_telemetry: Pose) -> Pose:
         """Last optimised keyframe pose composed with the GPS/IMU motion since (telemetry if none yet)."""
         if self._last is None:
+            if self._seed_correction is not None:
+                return self._seed_correction @ T_world_body_telemetry
             return T_world_body_telemetry
         T_tel_last, T_opt_last = self._last
         return T_opt_last @ (T_tel_last.inverse() @ T_world_body_telemetry)
 
-    def reinitialise(self) -> None:
-        """Drop the graph: the next keyframe starts a new one from the GPS/IMU prior (after tracking loss)."""
-        log.info("pipeline re-initialised after %d keyframes", self.n_keyframes)
-        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths)
+    def reinitialise(self, seed: GraphSeed | None = None) -> None:
+        """Drop the graph: the next keyframe starts a new one (after a loss of tracking or of the link).
+
+        From the GPS/IMU pose, or with ``seed`` from that pose corrected by the last trusted correction
+        (:meth:`companion.app.publisher.EstimatePublisher.reinit_seed`), which then also predicts the next
+        keyframe's pose.
+        """
+        log.info("pipeline re-initialised after %d keyframes (%s)", self.n_keyframes, "seeded" if seed else "GPS/IMU")
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths, seed)
         self.selector.reset()
         self._last = None
+        self._seed_correction = seed.correction if seed is not None else None
         self._reinit_pending = True
 
     def prior_visible_fraction(self, T_world_body: Pose) -> float:
@@ -234,6 +243,7 @@ class LocalisationPipeline:
         result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
         t_graph = time.perf_counter()
         self._last = (T_world_body_telemetry, result.T_world_body)
+        self._seed_correction = None
         reinit, self._reinit_pending = self._reinit_pending, False
         out = KeyframeOutput(
             index=self.n_keyframes,

@@ -4,7 +4,8 @@ Between keyframes the latest correction ``C = T_opt @ T_telemetry^-1`` (a Kalman
 gates keyframe corrections, :mod:`companion.core.correction_filter`) is carried forward with the telemetry
 motion: ``T_published(t) = C @ T_telemetry(t)``. The health machine (:mod:`companion.core.health`) decides
 whether anything is sent; when tracking is lost nothing is, and the next acquisition re-initialises with
-``reset_counter`` + 1.
+``reset_counter`` + 1. After a tracking loss (not a link loss) the new graph starts from the last trusted
+correction, carried over the gap with its uncertainty grown (:meth:`EstimatePublisher.reinit_seed`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,16 @@ from companion.core.correction_filter import (
     xi_from_pose,
 )
 from companion.core.frames import Pose, euler_rpy_from_rotation, rotation_from_euler_rpy
-from companion.core.health import HealthConfig, HealthInputs, HealthMonitor, HealthStatus, KeyframeHealth
+from companion.core.graph import GraphSeed
+from companion.core.health import (
+    HealthConfig,
+    HealthInputs,
+    HealthMonitor,
+    HealthState,
+    HealthStatus,
+    KeyframeHealth,
+    ReinitCause,
+)
 
 from .pipeline import KeyframeOutput
 
@@ -94,6 +104,10 @@ class EstimatePublisher:
         self._status: HealthStatus | None = None
         self._last_predict_usec: int | None = None
         self.implausible = 0
+        self._last_accepted_usec: int | None = None  # the filter's last accepted keyframe
+        self._accepted_before_loss_usec: int | None = None  # ... when tracking was last lost
+        self._reinit_cause: ReinitCause | None = None  # of the pending re-initialisation
+        self._keep_filter = False  # the pending re-initialisation was seeded with the filter's correction
 
     @property
     def status(self) -> HealthStatus | None:
@@ -136,8 +150,10 @@ class EstimatePublisher:
             )
             return KeyframeVerdict(gate, status)
         xi, cov = correction_from_keyframe(out.T_world_body, out.covariance_6x6, out.T_world_body_telemetry)
-        if out.reinitialised:  # a new graph: forget the old correction
+        if out.reinitialised and not self._keep_filter:  # a new graph from GPS/IMU: forget the old correction
             self.filter = CorrectionFilter(self.filter.config)
+        if out.reinitialised:
+            self._keep_filter = False
         if not self.filter.initialised:  # start from "no correction, GPS/IMU uncertainty", then fuse
             self.filter.reset(*self._prior(out.T_world_body_telemetry))
         gate = self.filter.update(xi, cov)
@@ -154,6 +170,8 @@ class EstimatePublisher:
                 self.filter.reinitialised_total,
             )
             self.reset_counter += 1
+        if gate.accepted:
+            self._last_accepted_usec = out.time_usec
         trace = float(np.trace(out.covariance_6x6[:3, :3]))
         kf = KeyframeHealth(
             out.n_points, out.n_lines, trace if math.isfinite(trace) else math.inf, gate.accepted, out.fit_rms_px
@@ -174,10 +192,48 @@ class EstimatePublisher:
     def tick(self, inputs: HealthInputs) -> HealthStatus:
         """Advance health (every publish tick, and after each keyframe)."""
         status = self.health.update(inputs)
+        if any(ev.state is HealthState.LOST for ev in status.events):
+            self._accepted_before_loss_usec = self._last_accepted_usec
         if status.reinitialise:
             self.reset_counter += 1
+            self._reinit_cause = status.reinit_cause
         self._status = status
         return status
+
+    def reinit_seed(self, time_usec: int, T_world_body_telemetry: Pose) -> GraphSeed | None:
+        """Where the graph restarted now (after health asked for it) should begin; None: the bare GPS/IMU pose.
+
+        After a tracking loss the filter's correction still describes the GPS/IMU error, which changes slowly:
+        if the loss lasted at most ``carry_over_loss_s`` (from the last keyframe accepted before it), the seed
+        is the filter's correction (which has fused the keyframes that reacquired the turbine, if its gate
+        accepted them) with its covariance predicted to ``time_usec`` and propagated to the body pose at
+        ``T_world_body_telemetry`` (isotropic: the largest position and attitude sigmas). The filter then keeps
+        its state. After a link loss (the autopilot may have reset its local frame) or a longer gap: None, and
+        the filter restarts.
+        """
+        cause, self._reinit_cause = self._reinit_cause, None
+        self._keep_filter = False
+        limit_s = self.filter.config.carry_over_loss_s
+        before = self._accepted_before_loss_usec
+        if cause is not ReinitCause.TRACKING_LOST or not self.filter.initialised or before is None or limit_s <= 0.0:
+            return None
+        age_s = (time_usec - before) * 1e-6
+        if age_s > limit_s:
+            log.info("correction not carried over a %.1f s loss (carry_over_loss_s = %.1f)", age_s, limit_s)
+            return None
+        self._predict_to(time_usec)
+        cov = self._published_covariance(T_world_body_telemetry)
+        sigma_t = math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3]).max()), 1e-12))
+        sigma_r = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:]).max()), 1e-12))
+        seed = GraphSeed(self.filter.correction, sigma_t, sigma_r)
+        self._keep_filter = True
+        log.info(
+            "correction carried over a %.1f s loss: sigma %.2f m / %.2f deg",
+            age_s,
+            sigma_t,
+            math.degrees(sigma_r),
+        )
+        return seed
 
     def estimate(self, time_usec: int, T_world_body_telemetry: Pose) -> Estimate | None:
         """The estimate to send now, or None when health forbids sending or no correction exists yet."""
@@ -196,7 +252,8 @@ class EstimatePublisher:
         )
 
     def _published_covariance(self, T_tel: Pose, eps: float = 1e-6) -> np.ndarray:
-        """Covariance of (position, roll, pitch, yaw) of ``C @ T_tel`` from the filter's covariance of C."""
+        """Covariance of (position, roll, pitch, yaw) of ``C @ T_tel``: the filter's covariance of C mapped to
+        the vehicle, plus the persistent error (``persistent_sigma_*``) that it cannot show."""
         xi0 = self.filter.xi
         P = self.filter.covariance
 
@@ -212,5 +269,8 @@ class EstimatePublisher:
             dy = f(xi0 + d) - y0
             dy[3:] = (dy[3:] + np.pi) % (2 * np.pi) - np.pi
             J[:, k] = dy / eps
-        cov = J @ P @ J.T
+        c = self.filter.config
+        rp, yaw = math.radians(c.persistent_sigma_roll_pitch_deg), math.radians(c.persistent_sigma_yaw_deg)
+        persistent = np.array([c.persistent_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
+        cov = J @ P @ J.T + np.diag(persistent)
         return 0.5 * (cov + cov.T)

@@ -47,7 +47,7 @@ import numpy as np
 from companion.app.perception import PerceptionMode, make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
-from companion.app.session_log import log_keyframe
+from companion.app.session_log import log_keyframe, log_reinit
 from companion.core.frames import Pose, rotation_angle_rad
 from companion.core.health import HealthInputs, HealthStatus
 from companion.errors import ConfigError, LogError
@@ -396,10 +396,12 @@ class _Replayer:
     def process(self, frame: Frame, start_usec: int) -> int:
         """Process one frame that starts at ``start_usec``; returns its completion time."""
         self.run_ticks_before(start_usec)
+        T_tel = self.inputs.frame_telemetry[frame.time_usec]
         if self.reinit_requested:
             self.reinit_requested = False
-            self.pipeline.reinitialise()
-        T_tel = self.inputs.frame_telemetry[frame.time_usec]
+            seed = self.publisher.reinit_seed(frame.time_usec, T_tel)
+            self.pipeline.reinitialise(seed)
+            log_reinit(self.rec, frame.time_usec, seed)
         out = self.pipeline.process(frame, T_tel)
         rec = self.rec
         rec.log_image(ls.TOPIC_CAMERA_IMAGE, frame.time_usec, frame.jpeg if frame.jpeg else frame.rgb)

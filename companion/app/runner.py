@@ -32,7 +32,7 @@ import numpy as np
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
-from companion.app.session_log import log_keyframe
+from companion.app.session_log import log_keyframe, log_reinit
 from companion.core.frames import Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
@@ -263,10 +263,13 @@ class CompanionApp:
             if lookup.T_world_body is None:
                 log.debug("frame %d: no telemetry pose (%s)", frame.seq, lookup.status.value)
                 continue
+            T_tel = lookup.T_world_body
             if self._reinit_requested:
                 self._reinit_requested = False
-                self.pipeline.reinitialise()
-            T_tel = lookup.T_world_body
+                seed = self.publisher.reinit_seed(frame.time_usec, T_tel)
+                self.pipeline.reinitialise(seed)
+                if self.recorder is not None:
+                    log_reinit(self.recorder, frame.time_usec, seed)
             try:
                 out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
             except ValidationError as exc:  # a bad frame is skipped, never turned into a pose

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from companion.core.graph import GraphSeed
 from companion.io import log_schema as ls
 from companion.io.mcap_log import SessionRecorder
 
@@ -53,3 +54,14 @@ def log_keyframe(
     path.append(out.T_world_body.t)
     if out.index % 10 == 0:
         rec.log_scene(ls.TOPIC_SCENE_PATH, t, path_m=np.array(path))
+
+
+def log_reinit(rec: SessionRecorder, time_usec: int, seed: GraphSeed | None) -> None:
+    """The estimator restarted (``/diagnostics`` "reinit"): from the bare GPS/IMU pose, or seeded with the carried
+    correction (its sigmas in metres and degrees)."""
+    values: dict[str, float | int | str | bool | None] = {"seeded": seed is not None}
+    if seed is not None:
+        values["sigma_translation_m"] = seed.sigma_translation_m
+        values["sigma_rotation_deg"] = float(np.degrees(seed.sigma_rotation_rad))
+        values["correction_m"] = float(np.linalg.norm(seed.correction.t))
+    rec.log_diagnostics(time_usec, "reinit", values)

@@ -53,6 +53,20 @@ class CorrectionFilterConfig:
     prior_sigma_position_m: float = 3.0
     prior_sigma_roll_pitch_deg: float = 0.5
     prior_sigma_yaw_deg: float = 3.0
+    #: After a tracking loss (not a link loss), the new graph starts from the GPS/IMU pose corrected by this
+    #: filter's correction, with the uncertainty the random walks have grown it to, if its last accepted
+    #: keyframe is at most this old (seconds); the filter keeps its state, so the first keyframes after the
+    #: loss are gated against it. 0: restart from the bare GPS/IMU pose, as the paper does.
+    carry_over_loss_s: float = 60.0
+    #: 1-sigma of the error that persists over many keyframes (at the vehicle: position per axis; roll and
+    #: pitch; yaw): the network's consistent offsets and the directions the images fix weakly. Neither the
+    #: graph nor this filter can show it, as both take keyframes as independent measurements, so it is added
+    #: in quadrature to the published covariance and to a carried correction's sigmas (0: none). Defaults:
+    #: measured with the shipped v1 network on 9 SITL flights (3 scenarios x 3 seeds), where the covariance
+    #: without them claimed 0.2 m against 0.4-0.9 m of actual error per axis (mean NEES 63 instead of 3).
+    persistent_sigma_position_m: float = 0.6
+    persistent_sigma_roll_pitch_deg: float = 0.18
+    persistent_sigma_yaw_deg: float = 0.6
 
     def __post_init__(self) -> None:
         vals = [
@@ -68,6 +82,16 @@ class CorrectionFilterConfig:
         require_finite("correction filter config", vals)
         if min(vals) <= 0.0:
             raise ValidationError("correction filter random walks and gate_chi2 must be positive")
+        for name in (
+            "carry_over_loss_s",
+            "persistent_sigma_position_m",
+            "persistent_sigma_roll_pitch_deg",
+            "persistent_sigma_yaw_deg",
+        ):
+            v = getattr(self, name)
+            require_finite(f"correction filter {name}", v)
+            if v < 0.0:
+                raise ValidationError(f"correction filter {name} must be >= 0, got {v}")
         if self.max_consecutive_rejections < 1:
             raise ValidationError(
                 f"correction filter max_consecutive_rejections must be >= 1, got {self.max_consecutive_rejections}"

@@ -2,7 +2,9 @@
 
 One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED, key ``Symbol('x', i)``). Keyframe ``i`` gets:
 
-- a prior from its GPS/IMU pose (first keyframe only), or a relative-motion factor to keyframe ``i - 1`` from
+- a prior from its GPS/IMU pose (first keyframe only; a graph restarted after a tracking loss may instead be
+  seeded with the last trusted correction of that pose, :class:`GraphSeed`), or a relative-motion factor to
+  keyframe ``i - 1`` from
   the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad);
 - a tilt factor holding its roll and pitch to the autopilot's (``tilt_sigma_rad``; the autopilot levels its
   attitude with the accelerometers, so tilt stays within a fraction of a degree while heading and position
@@ -124,6 +126,29 @@ def keyframe_index(key: int) -> int:
 
 #: ``measure(T_world_body) -> Correspondences``: the association step, called at the predicted/updated pose.
 MeasureFn = Callable[[Pose], Correspondences]
+
+
+@dataclass(frozen=True)
+class GraphSeed:
+    """Where a restarted graph begins: its first keyframe's prior is ``correction @ T_world_body_gps``.
+
+    ``correction`` is ``T_opt @ T_gps^-1`` (world frame) as last trusted before the restart, with the 1-sigma
+    uncertainty (metres, radians; isotropic) it has grown to since. GPS/IMU errors change slowly, so after a
+    loss of seconds this is a far better start than the bare GPS/IMU pose (metres off late in a flight).
+    """
+
+    correction: Pose
+    sigma_translation_m: float
+    sigma_rotation_rad: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.correction, Pose):
+            raise ValidationError(f"graph seed correction must be a Pose, got {type(self.correction).__name__}")
+        require_finite("graph seed sigmas", [self.sigma_translation_m, self.sigma_rotation_rad])
+        if self.sigma_translation_m <= 0.0 or self.sigma_rotation_rad <= 0.0:
+            raise ValidationError(
+                f"graph seed sigmas must be positive, got {self.sigma_translation_m} m / {self.sigma_rotation_rad} rad"
+            )
 
 
 @dataclass(frozen=True)
@@ -671,10 +696,13 @@ class _PoseGraphEstimator:
         config: GraphConfig,
         backend: _Backend,
         body_widths: BodyWidths | None = None,
+        seed: GraphSeed | None = None,
     ) -> None:
         self.cam = cam
         self.T_body_cam = T_body_cam
         self.config = config
+        #: The first keyframe's prior (None: its GPS/IMU pose with ``prior_sigma_*``).
+        self.seed = seed
         #: The turbine's body sizes (default: those of the default turbine description).
         self.body_widths = body_widths if body_widths is not None else BodyWidths.of(TurbineAppearance())
         bw = self.body_widths
@@ -832,10 +860,12 @@ class _PoseGraphEstimator:
         """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
 
         The previous keyframe's marginal carried through the GPS/IMU motion ``rel`` (adjoint) plus one
-        relative- motion step; for the first keyframe, the prior.
+        relative- motion step; for the first keyframe, the prior (or the seed's).
         """
         cfg = self.config
         if rel is None or self._last_marginal is None:
+            if self.seed is not None:
+                return np.diag(pose_sigmas(self.seed.sigma_translation_m, self.seed.sigma_rotation_rad) ** 2)
             return np.diag(pose_sigmas(cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad) ** 2)
         Ad = np.asarray(to_gtsam_pose(rel.inverse()).AdjointMap())
         Q = np.diag(pose_sigmas(cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad) ** 2)
@@ -940,10 +970,14 @@ class _PoseGraphEstimator:
         factors = gtsam.NonlinearFactorGraph()
         rel: Pose | None = None
         if k == 0 or self._last_gps is None or self._last_estimate is None:
-            predicted = T_world_body_gps
-            factors.add(
-                pose_prior_factor(key, T_world_body_gps, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad)
-            )
+            seed = self.seed
+            if seed is None:
+                predicted = T_world_body_gps
+                sigma_t, sigma_r = cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
+            else:
+                predicted = seed.correction @ T_world_body_gps
+                sigma_t, sigma_r = seed.sigma_translation_m, seed.sigma_rotation_rad
+            factors.add(pose_prior_factor(key, predicted, sigma_t, sigma_r))
         else:
             rel = self._last_gps.inverse() @ T_world_body_gps
             predicted = self._last_estimate @ rel
@@ -1118,10 +1152,11 @@ class KeyframeEstimator(_PoseGraphEstimator):
         T_body_cam: Pose,
         config: GraphConfig | None = None,
         body_widths: BodyWidths | None = None,
+        seed: GraphSeed | None = None,
     ) -> None:
         cfg = config or GraphConfig()
         backend = _FixedLagBackend(cfg) if cfg.fixed_lag else _Isam2Backend(cfg)
-        super().__init__(cam, T_body_cam, cfg, backend, body_widths)
+        super().__init__(cam, T_body_cam, cfg, backend, body_widths, seed)
 
 
 class BatchGaussNewton(_PoseGraphEstimator):
@@ -1133,9 +1168,10 @@ class BatchGaussNewton(_PoseGraphEstimator):
         T_body_cam: Pose,
         config: GraphConfig | None = None,
         body_widths: BodyWidths | None = None,
+        seed: GraphSeed | None = None,
     ) -> None:
         cfg = config or GraphConfig()
-        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg), body_widths)
+        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg), body_widths, seed)
 
     @classmethod
     def from_estimator(cls, est: KeyframeEstimator) -> BatchGaussNewton:
@@ -1148,7 +1184,7 @@ class BatchGaussNewton(_PoseGraphEstimator):
             raise ValidationError("BatchGaussNewton.from_estimator needs a full iSAM2 KeyframeEstimator")
         import gtsam
 
-        out = cls(est.cam, est.T_body_cam, est.config, est.body_widths)
+        out = cls(est.cam, est.T_body_cam, est.config, est.body_widths, est.seed)
         backend = out._backend
         assert isinstance(backend, _BatchBackend)
         backend._graph = gtsam.NonlinearFactorGraph(est._backend._isam.getFactorsUnsafe())
@@ -1211,6 +1247,7 @@ def _lines_not_along_search(
 __all__ = [
     "BatchGaussNewton",
     "GraphConfig",
+    "GraphSeed",
     "KeyframeEstimator",
     "KeyframeResult",
     "LineResidual",

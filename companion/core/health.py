@@ -10,8 +10,8 @@ States (:class:`HealthState`)::
 
 Estimates may be sent only in TRACKING and DEGRADED (``send_allowed``): once no good keyframe has been
 seen for ``lost_after_s`` sending stops, so the autopilot never gets stale poses. Coming back to TRACKING
-after LOST, or after the link dropped while tracking, sets ``reinitialise``: the caller restarts the
-estimator and increments the estimate's ``reset_counter``.
+after LOST, or after the link dropped while tracking, sets ``reinitialise`` (and ``reinit_cause``: which of
+the two): the caller restarts the estimator and increments the estimate's ``reset_counter``.
 
 A keyframe is *good* when it has at least ``min_correspondences`` correspondences (points + lines), its
 correction passed the filter's gate, and its position covariance trace is at most
@@ -39,6 +39,17 @@ class HealthState(Enum):
     TRACKING = "tracking"
     DEGRADED = "degraded"
     LOST = "lost"
+
+
+class ReinitCause(Enum):
+    """Why the estimator must restart (:attr:`HealthStatus.reinit_cause`)."""
+
+    #: The turbine was lost (LOST) and found again: the vehicle's telemetry went on meanwhile, so the last
+    #: trusted correction of it may seed the new graph (see ``[filter] carry_over_loss_s``).
+    TRACKING_LOST = "tracking_lost"
+    #: The autopilot link or its telemetry dropped while tracking: the autopilot may have reset its local frame,
+    #: so the new graph starts from the bare GPS/IMU pose.
+    LINK_LOST = "link_lost"
 
 
 class Severity(IntEnum):
@@ -156,6 +167,8 @@ class HealthStatus:
     events: tuple[HealthEvent, ...]
     #: Why the machine is in this state (human-readable, short).
     reason: str
+    #: Why ``reinitialise`` is set (None when it is not).
+    reinit_cause: ReinitCause | None = None
 
 
 class HealthMonitor:
@@ -203,6 +216,7 @@ class HealthMonitor:
         self._time_usec = t
         events: list[HealthEvent] = []
         reinitialise = False
+        cause: ReinitCause | None = None
 
         kf = inp.keyframe
         if kf is not None:
@@ -238,6 +252,8 @@ class HealthMonitor:
         if s in (HealthState.WAITING_FOR_TURBINE, HealthState.LOST):
             if self._good_run >= c.min_good_keyframes_to_track and age_s == 0.0:
                 reinitialise = self._need_reinit or s is HealthState.LOST
+                if reinitialise:
+                    cause = ReinitCause.LINK_LOST if self._need_reinit else ReinitCause.TRACKING_LOST
                 self._need_reinit = False
                 self._has_tracked = True
                 self._go(HealthState.TRACKING, "reacquired, reinit" if reinitialise else "turbine found", events)
@@ -256,7 +272,7 @@ class HealthMonitor:
                     self._go(HealthState.DEGRADED, f"{self._bad_run} bad keyframes", events)
                 elif age_s > c.degraded_after_s:
                     self._go(HealthState.DEGRADED, f"no good keyframe {_age(age_s)}", events)
-        return self._status(events, reinitialise, age_s)
+        return self._status(events, reinitialise, age_s, cause)
 
     # ---- internals --------------------------------------------------------------------------------
     def _check(self, inp: HealthInputs) -> None:
@@ -279,7 +295,13 @@ class HealthMonitor:
         events.append(ev)
         self._state = state
 
-    def _status(self, events: list[HealthEvent], reinitialise: bool, age_s: float = math.inf) -> HealthStatus:
+    def _status(
+        self,
+        events: list[HealthEvent],
+        reinitialise: bool,
+        age_s: float = math.inf,
+        cause: ReinitCause | None = None,
+    ) -> HealthStatus:
         send = self._state in (HealthState.TRACKING, HealthState.DEGRADED)
         quality = 0.0
         if send:
@@ -287,7 +309,7 @@ class HealthMonitor:
             quality = self._last_quality * fresh
             if self._state is HealthState.DEGRADED:
                 quality = min(quality, 50.0)
-        return HealthStatus(self._state, send, int(round(quality)), reinitialise, tuple(events), self._reason)
+        return HealthStatus(self._state, send, int(round(quality)), reinitialise, tuple(events), self._reason, cause)
 
 
 def _age(age_s: float) -> str:

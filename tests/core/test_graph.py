@@ -17,6 +17,7 @@ from companion.core.graph import (
     BatchGaussNewton,
     BodyWidths,
     GraphConfig,
+    GraphSeed,
     KeyframeEstimator,
     px4_pose_covariance,
 )
@@ -647,3 +648,37 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
     assert free > 0.4 and held < 0.5 * free, (free, held)
     with pytest.raises(ConfigError, match="telemetry_sigma_rotation_rad"):
         GraphConfig(telemetry_sigma_rotation_rad=-1.0)
+
+
+def test_seeded_graph_starts_from_the_carried_correction_and_isam2_equals_batch() -> None:
+    """A graph restarted after a tracking loss begins at ``correction @ T_gps``, not at the bare GPS/IMU pose."""
+    gt = _arc_path(12)
+    gps = _gps_chain(gt, np.random.default_rng(21), 0.05, 1.0)
+    correction = gt[0] @ gps[0].inverse()  # what the previous graph had learnt of the GPS/IMU error
+    seed = GraphSeed(correction, 0.2, np.radians(0.3))
+    # out of view: the seeded graph carries the correction along the GPS/IMU chain
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P, seed=seed)
+    res = _run(est, gt[:3], gps[:3], [_empty_measure] * 3)
+    for r, g in zip(res, gps, strict=False):
+        assert r.T_world_body.is_close(correction @ g, 1e-6, 1e-7)
+    bare = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P), gt[:3], gps[:3], [_empty_measure] * 3)
+    assert bare[0].T_world_body.is_close(gps[0], 1e-6, 1e-7)
+    # the seed's sigmas are the first keyframe's prior: that is its covariance when nothing else is known
+    P0 = est.covariance(0)
+    np.testing.assert_allclose(np.sqrt(np.diag(P0)), [0.2] * 3 + [np.radians(0.3)] * 3, rtol=0.05)  # (t, r) order
+    # with images, iSAM2 and batch Gauss-Newton agree on the seeded graph
+    cfg = replace(P2P, relinearize_threshold_rad=1e-9, relinearize_threshold_m=1e-9, relinearize_window_keyframes=None)
+    measures = [_exact_measure(T, jitter_px=0.5, seed=i) for i, T in enumerate(gt)]
+    isam = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, seed=seed)
+    batch = BatchGaussNewton(CAM, MOUNT.T_body_cam, replace(cfg, batch_relative_error_tol=1e-14), seed=seed)
+    _run(isam, gt, gps, measures)
+    _run(batch, gt, gps, measures)
+    isam.refine(max_iterations=30, tol=1e-12)
+    batch.refine(max_iterations=5, tol=1e-12)
+    for k, T in isam.estimates().items():
+        dt, dr = T.distance_to(batch.estimates()[k])
+        assert dt < 1e-6 and dr < 1e-6, (k, dt, dr)
+    with pytest.raises(ValidationError, match="seed sigmas"):
+        GraphSeed(correction, 0.0, 0.01)
+    with pytest.raises(ValidationError, match="seed sigmas"):
+        GraphSeed(correction, float("nan"), 0.01)

@@ -14,6 +14,7 @@ from companion.core.health import (
     HealthState,
     HealthStatus,
     KeyframeHealth,
+    ReinitCause,
     Severity,
 )
 from companion.errors import ValidationError
@@ -126,9 +127,10 @@ def test_turbine_leaves_view_sending_stops_comes_back_reinitialises():
     assert s.state is HealthState.LOST and not s.send_allowed
     s = c.tick(GOOD)
     assert s.state is HealthState.TRACKING and s.send_allowed and s.reinitialise
+    assert s.reinit_cause is ReinitCause.TRACKING_LOST
     assert "reinit" in s.events[0].reason
     s = c.tick(GOOD)
-    assert s.state is HealthState.TRACKING and not s.reinitialise
+    assert s.state is HealthState.TRACKING and not s.reinitialise and s.reinit_cause is None
 
 
 def test_good_keyframes_far_apart_do_not_count_as_consecutive():
@@ -151,6 +153,7 @@ def test_link_loss_stops_sending_and_reinitialises_on_return():
     assert s.state is HealthState.WAITING_FOR_TURBINE
     s = c.tick(GOOD)
     assert s.state is HealthState.TRACKING and s.reinitialise
+    assert s.reinit_cause is ReinitCause.LINK_LOST  # the autopilot may have reset its frame: no carried correction
 
 
 def test_stale_telemetry_stops_sending():
