@@ -36,7 +36,7 @@ from companion.io.tum import make_trajectory, write_tum
 from sitl.companion_config import write_companion_config
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
-from sitl.scoring import check_goals, plot_flight, score
+from sitl.scoring import check_goals, covariance_consistency, plot_flight, score
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +108,12 @@ def write_outputs(
     rate = publish_rate_hz([s.t_usec for s in rec.estimates])
     lat = _percentiles(rec.keyframe_latency_ms)
     goals = check_goals(scenario.goals, sc, rate, configured_rate_hz, lat["p99"])
+    consistency = covariance_consistency(
+        flight,
+        [s.t_usec for s in rec.estimates],
+        [s.T_world_body for s in rec.estimates],
+        [s.covariance_6x6 for s in rec.estimates],
+    )
     gaps = [(g.start_s, g.end_s) for g in scenario.view_gaps]
     plot_flight(out_dir / "flight.png", flight, tel, est, title=f"{scenario.name}", gaps_s=gaps)
     report: dict[str, Any] = {
@@ -119,6 +125,7 @@ def write_outputs(
         "keyframes": rec.keyframes,
         "frames": rec.frames,
         "keyframe_latency_ms": lat,
+        "covariance_consistency": consistency,
         "reset_counter_max": max(rec.reset_counters) if rec.reset_counters else 0,
         "health_events": rec.health_events,
         "goals": [{"name": g.name, "value": g.value, "limit": g.limit, "ok": g.passed} for g in goals],
@@ -145,6 +152,13 @@ def format_table(report: dict[str, Any]) -> str:
         f"keyframes {report['keyframes']}, keyframe latency p50/p99 "
         f"{f(report['keyframe_latency_ms']['p50'], '.0f')}/{f(report['keyframe_latency_ms']['p99'], '.0f')} ms",
     ]
+    cc = report.get("covariance_consistency") or {}
+    if cc.get("n"):
+        lines.append(
+            f"covariance sent: position sigma {f(cc['position_sigma_median_m'], '.2f')} m, NEES "
+            f"{f(cc['position_nees_mean'], '.1f')} (3 if honest), {f(cc['position_beyond_95'], '.0%')} beyond "
+            f"its 95 % bound; yaw NEES {f(cc['yaw_nees_mean'], '.1f')} (1 if honest)"
+        )
     for g in report["goals"]:
         lines.append(f"  goal {g['name']:30s} {f(g['value'])} vs {g['limit']}: {'ok' if g['ok'] else 'MISSED'}")
     return "\n".join(lines)
@@ -272,7 +286,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     for e in autopilot.estimates():
         t = e.arrival_time_usec - start
         if 0 <= t <= duration_usec:
-            rec.estimates.append(PosedSample(t, Pose.from_quat_wxyz(e.q_wxyz, e.pos_m)))
+            rec.estimates.append(PosedSample(t, Pose.from_quat_wxyz(e.q_wxyz, e.pos_m), e.covariance_6x6()))
             rec.reset_counters.append(e.reset_counter)
     tick = 1_000_000 // 30
     for t in range(0, duration_usec + 1, tick):

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
-from companion.core.frames import Pose
+from companion.core.frames import FloatArray, Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.io.config import AppConfig
@@ -32,6 +32,8 @@ class PosedSample:
 
     t_usec: int
     T_world_body: Pose
+    #: Estimates only: the covariance sent with it, x, y, z (m^2), roll, pitch, yaw (rad^2); None: unknown.
+    covariance_6x6: FloatArray | None = None
 
 
 @dataclass
@@ -108,7 +110,7 @@ def run_offline(
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
             rec.telemetry.append(PosedSample(next_pub, raw_p))
             if est is not None:
-                rec.estimates.append(PosedSample(next_pub, est.T_world_body))
+                rec.estimates.append(PosedSample(next_pub, est.T_world_body, est.covariance_6x6))
                 rec.reset_counters.append(est.reset_counter)
             next_pub += pub_dt
         t += frame_dt

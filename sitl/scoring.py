@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from companion.core.frames import FloatArray, Pose
+from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
 from companion.errors import DataError, ValidationError
 from companion.io import tum
 from companion.io.tum import make_trajectory, write_tum
@@ -44,6 +44,7 @@ __all__ = [
     "Score",
     "ape_series",
     "check_goals",
+    "covariance_consistency",
     "groundtruth_at",
     "plot_flight",
     "read_tum",
@@ -193,6 +194,51 @@ def score(gt: Flight | Stamped, telemetry: Stamped, estimate: Stamped) -> Score:
     sc = Score(PairedMetric(tt, et), PairedMetric(tr, er), improvement, len(tel.time_usec), len(est.time_usec))
     log.info("APE translation RMSE: telemetry %s m, estimate %s m", _fmt(tt), _fmt(et))
     return sc
+
+
+#: chi-square 95 % quantiles for 3 (position) and 1 (yaw) degrees of freedom.
+_CHI2_95 = {3: 7.8147, 1: 3.8415}
+
+
+def covariance_consistency(
+    gt: Flight, time_usec: Sequence[int], T_world_body: Sequence[Pose], covariance_6x6: Sequence[FloatArray | None]
+) -> dict[str, float | int | None]:
+    """Does the covariance sent with each estimate cover its actual error? (NEES against the ground truth).
+
+    ``covariance_6x6``: x, y, z (m^2), roll, pitch, yaw (rad^2), as the autopilot received it (None: unknown).
+    Returns the mean normalised estimation error squared of the position (consistent: 3) and of the yaw
+    (consistent: 1), the fraction of estimates beyond their chi-square 95 % bound (consistent: 0.05) and the
+    median position sigma sent (m, per axis). An autopilot weighs the estimate by this covariance, so a mean
+    NEES far above its degrees of freedom means it trusts the estimate more than it deserves.
+    """
+    nees_p: list[float] = []
+    nees_y: list[float] = []
+    sig: list[float] = []
+    for t, T, C in zip(time_usec, T_world_body, covariance_6x6, strict=True):
+        if C is None or not np.all(np.isfinite(C)):
+            continue
+        G = gt.pose_at(int(t))
+        d = T.t - G.t
+        dyaw = float(euler_rpy_from_rotation(T.R)[2] - euler_rpy_from_rotation(G.R)[2])
+        dyaw = (dyaw + math.pi) % (2.0 * math.pi) - math.pi  # yaw error (rad), as the covariance has it
+        try:
+            nees_p.append(float(d @ np.linalg.solve(C[:3, :3], d)))
+        except np.linalg.LinAlgError:
+            continue
+        nees_y.append(dyaw**2 / float(C[5, 5]) if C[5, 5] > 0.0 else math.inf)
+        sig.append(math.sqrt(float(np.trace(C[:3, :3])) / 3.0))
+    if not nees_p:
+        return {"n": 0, "position_nees_mean": None, "position_beyond_95": None, "yaw_nees_mean": None,
+                "yaw_beyond_95": None, "position_sigma_median_m": None}
+    p, y = np.array(nees_p), np.array(nees_y)
+    return {
+        "n": len(p),
+        "position_nees_mean": float(p.mean()),
+        "position_beyond_95": float(np.mean(p > _CHI2_95[3])),
+        "yaw_nees_mean": float(y.mean()),
+        "yaw_beyond_95": float(np.mean(y > _CHI2_95[1])),
+        "position_sigma_median_m": float(np.median(sig)),
+    }
 
 
 def check_goals(

@@ -153,3 +153,25 @@ def test_rotation_error_matches_evo(flight: Trajectory) -> None:
     ape.process_data((ref_e, est_e))
     mine = rotation_error_deg(np.stack([g.R for g in gt]), np.stack([e.R for e in est]))
     np.testing.assert_allclose(mine, ape.error, atol=1e-6)
+
+
+def test_covariance_consistency_tells_an_honest_covariance_from_an_overconfident_one():
+    from sitl.scoring import covariance_consistency
+
+    flight = load_scenario("onshore_default").trajectory()
+    rng = np.random.default_rng(4)
+    times = list(range(0, 60_000_000, 100_000))
+    sigma_m, sigma_yaw = 0.5, np.radians(0.5)
+    poses = []
+    for t in times:
+        G = flight.pose_at(t)
+        poses.append(Pose(so3_exp([0.0, 0.0, rng.normal(0.0, sigma_yaw)]) @ G.R, G.t + rng.normal(0.0, sigma_m, 3)))
+    honest = np.diag([sigma_m**2] * 3 + [1e-6, 1e-6, sigma_yaw**2])
+    c = covariance_consistency(flight, times, poses, [honest] * len(times))
+    assert c["n"] == len(times)
+    assert 2.5 < c["position_nees_mean"] < 3.5 and 0.7 < c["yaw_nees_mean"] < 1.3
+    assert c["position_beyond_95"] < 0.1 and c["position_sigma_median_m"] == pytest.approx(sigma_m)
+    bold = covariance_consistency(flight, times, poses, [honest / 9.0] * len(times))  # claims 3x better
+    assert bold["position_nees_mean"] > 20 and bold["position_beyond_95"] > 0.5
+    unknown = covariance_consistency(flight, times, poses, [None] * len(times))
+    assert unknown["n"] == 0 and unknown["position_nees_mean"] is None
