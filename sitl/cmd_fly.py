@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="CNN checkpoint (default: shipped)")
     parser.add_argument("--duration", type=float, help="fly only the first SECONDS of the scenario")
+    parser.add_argument(
+        "--seed", type=int, help="replace the scenario's seed (another GPS/IMU error realisation and scenery)"
+    )
     parser.add_argument("--no-record", action="store_true", help="do not write the session MCAP log")
     parser.add_argument(
         "--fusion",
@@ -52,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
             record=not args.no_record,
             fusion=args.fusion,
             prerender_camera=not args.render_live,
+            seed=args.seed,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -23,7 +23,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,8 @@ class FlyOptions:
     #: with False, are rendered during the flight
     prerender_camera: bool = True
     prerender_max_s: float = 300.0
+    #: replace the scenario's seed (GPS/IMU error realisation, scenery); None: the scenario's own
+    seed: int | None = None
 
 
 def _free_port(kind: int) -> int:
@@ -118,6 +120,7 @@ def write_outputs(
     plot_flight(out_dir / "flight.png", flight, tel, est, title=f"{scenario.name}", gaps_s=gaps)
     report: dict[str, Any] = {
         "scenario": scenario.name,
+        "seed": scenario.seed,
         **sc.to_report(),
         "vision_messages_received": len(rec.estimates),
         "publish_rate_hz": rate,
@@ -315,6 +318,10 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
 def fly(opts: FlyOptions) -> dict[str, Any]:
     """Fly ``opts.scenario``; returns the report (also written to ``opts.out_dir/report.json``)."""
     scenario = load_scenario(opts.scenario)
+    if opts.seed is not None:
+        if not 0 <= opts.seed < 2**32:
+            raise TurbineLocError(f"--seed must be within [0, 2^32), got {opts.seed}")
+        scenario = replace(scenario, seed=opts.seed)
     if opts.perception == "cnn" and not opts.model.is_file():
         raise TurbineLocError(f"{opts.model}: shipped model not found (train one with `companion train`)")
     return fly_offline(scenario, opts) if opts.offline else fly_live(scenario, opts)
