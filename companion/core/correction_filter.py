@@ -54,9 +54,9 @@ class CorrectionFilterConfig:
     prior_sigma_roll_pitch_deg: float = 0.5
     prior_sigma_yaw_deg: float = 3.0
     #: After a tracking loss (not a link loss), the new graph starts from the GPS/IMU pose corrected by this
-    #: filter's correction, with the uncertainty the random walks have grown it to, if its last accepted
-    #: keyframe is at most this old (seconds); the filter keeps its state, so the first keyframes after the
-    #: loss are gated against it. 0: restart from the bare GPS/IMU pose, as the paper does.
+    #: filter's correction, with the uncertainty the random walks have grown it to, if the loss lasted at most
+    #: this long (seconds, from the last keyframe accepted before it); the filter keeps its state, so the first
+    #: keyframes after the loss are gated against it. 0: restart from the bare GPS/IMU pose, as the paper does.
     carry_over_loss_s: float = 60.0
     #: 1-sigma of the error that persists over many keyframes (at the vehicle: position per axis; roll and
     #: pitch; yaw): the network's consistent offsets and the directions the images fix weakly. Neither the

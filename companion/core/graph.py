@@ -856,6 +856,12 @@ class _PoseGraphEstimator:
             self._backend.rebuild(init, exclude)
             return [None if j in image_positions else i for j, i in enumerate(failure.new_ids)]
 
+    def _first_prior_sigmas(self) -> tuple[float, float]:
+        """(metres, radians) of the first keyframe's prior: the seed's, or ``prior_sigma_*`` around GPS/IMU."""
+        if self.seed is not None:
+            return self.seed.sigma_translation_m, self.seed.sigma_rotation_rad
+        return self.config.prior_sigma_translation_m, self.config.prior_sigma_rotation_rad
+
     def predicted_covariance(self, rel: Pose | None) -> FloatArray:
         """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
 
@@ -864,9 +870,7 @@ class _PoseGraphEstimator:
         """
         cfg = self.config
         if rel is None or self._last_marginal is None:
-            if self.seed is not None:
-                return np.diag(pose_sigmas(self.seed.sigma_translation_m, self.seed.sigma_rotation_rad) ** 2)
-            return np.diag(pose_sigmas(cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad) ** 2)
+            return np.diag(pose_sigmas(*self._first_prior_sigmas()) ** 2)
         Ad = np.asarray(to_gtsam_pose(rel.inverse()).AdjointMap())
         Q = np.diag(pose_sigmas(cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad) ** 2)
         return Ad @ self._last_marginal @ Ad.T + Q
@@ -970,14 +974,8 @@ class _PoseGraphEstimator:
         factors = gtsam.NonlinearFactorGraph()
         rel: Pose | None = None
         if k == 0 or self._last_gps is None or self._last_estimate is None:
-            seed = self.seed
-            if seed is None:
-                predicted = T_world_body_gps
-                sigma_t, sigma_r = cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad
-            else:
-                predicted = seed.correction @ T_world_body_gps
-                sigma_t, sigma_r = seed.sigma_translation_m, seed.sigma_rotation_rad
-            factors.add(pose_prior_factor(key, predicted, sigma_t, sigma_r))
+            predicted = T_world_body_gps if self.seed is None else self.seed.correction @ T_world_body_gps
+            factors.add(pose_prior_factor(key, predicted, *self._first_prior_sigmas()))
         else:
             rel = self._last_gps.inverse() @ T_world_body_gps
             predicted = self._last_estimate @ rel
