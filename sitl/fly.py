@@ -83,10 +83,24 @@ def publish_rate_hz(arrivals_usec: list[int], gap_usec: int = 500_000) -> float 
     return None if span <= 0 else float(ok.sum()) / span
 
 
+def sending_fraction(arrivals_usec: list[int], start_usec: int, end_usec: int, gap_usec: int = 500_000) -> float:
+    """Fraction of the flight ``[start_usec, end_usec]`` during which estimates arrived: time covered by
+    inter-arrival intervals shorter than ``gap_usec`` (the time health allowed sending), 0..1."""
+    span = end_usec - start_usec
+    if span <= 0 or len(arrivals_usec) < 2:
+        return 0.0
+    d = np.diff(np.sort(np.asarray(arrivals_usec, dtype=np.int64)))
+    return float(min(1.0, d[d < gap_usec].sum() / span))
+
+
 def _percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"p50": None, "p99": None}
     return {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99))}
+
+
+def _span(samples: list[PosedSample]) -> tuple[int, int]:
+    return (samples[0].t_usec, samples[-1].t_usec) if samples else (0, 0)
 
 
 def write_outputs(
@@ -124,6 +138,7 @@ def write_outputs(
         **sc.to_report(),
         "vision_messages_received": len(rec.estimates),
         "publish_rate_hz": rate,
+        "sending_fraction": sending_fraction([s.t_usec for s in rec.estimates], *_span(rec.telemetry)),
         "configured_rate_hz": configured_rate_hz,
         "keyframes": rec.keyframes,
         "frames": rec.frames,
@@ -155,6 +170,10 @@ def format_table(report: dict[str, Any]) -> str:
         f"keyframes {report['keyframes']}, keyframe latency p50/p99 "
         f"{f(report['keyframe_latency_ms']['p50'], '.0f')}/{f(report['keyframe_latency_ms']['p99'], '.0f')} ms",
     ]
+    if report.get("sending_fraction") is not None:
+        lines.append(
+            f"estimates sent during {report['sending_fraction']:.0%} of the flight (health stops them when lost)"
+        )
     cc = report.get("covariance_consistency") or {}
     if cc.get("n"):
         lines.append(

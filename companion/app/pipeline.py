@@ -5,7 +5,8 @@ Per camera frame (with the telemetry body pose interpolated at its capture time)
     predicted pose (last optimised keyframe composed with the GPS/IMU motion since)
       -> keyframe decision (time/distance/rotation, prior in view, image usable)
       -> prior heatmaps from the predicted pose -> perception (CNN) -> heatmaps
-      -> active search + iSAM2 update (re-association at the updated estimate)
+      -> active search (line samples a nearer body hides dropped) + iSAM2 update (re-association at the
+         updated estimate)
       -> KeyframeOutput (optimised pose + covariance, correspondences, timings)
 
 It holds no clock and does no I/O: the caller feeds frames and telemetry poses, so the same code runs on
@@ -35,6 +36,7 @@ from companion.core.frames import CameraMount, Pose
 from companion.core.graph import BodyWidths, GraphConfig, GraphSeed, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
+from companion.core.occlusion import occluded_line_samples
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
 from companion.core.skeleton import TurbineModel
 from companion.errors import ValidationError
@@ -222,6 +224,19 @@ class LocalisationPipeline:
         def measure(T_world_body: Pose) -> Correspondences:
             T_world_cam = T_world_body @ self.T_body_cam
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
+            if self.search.drop_occluded and c.n_lines:
+                hidden = occluded_line_samples(
+                    self.cam_hm,
+                    T_world_cam,
+                    self.skeleton.points_ned_m,
+                    self.turbine.appearance,
+                    c.line_index,
+                    c.line_world_ned_m,
+                    self.search.occlusion_margin_px,
+                    self.search.min_depth_m,
+                )
+                if hidden.any():
+                    c = c.subset(np.ones(c.n_points, dtype=bool), ~hidden)
             if gray_full is not None and c.n_lines:
                 pts = self.skeleton.points_ned_m
                 widths = body_width_range_m(self.turbine.appearance, pts, c.line_index, c.line_world_ned_m)

@@ -82,6 +82,12 @@ class SearchConfig:
     #: them, every offline SITL flight is better in position (4-13 %). Add them back for a network that finds
     #: them.
     point_classes: tuple[str, ...] = ("hub", "tip")
+    #: Drop the line samples whose body a nearer body of the turbine covers in the image at the search pose
+    #: (the blade parked pointing down in front of the tower): there the network marks the nearer body, a few
+    #: pixels off the hidden one's axis, on every keyframe of the pass (:mod:`companion.core.occlusion`).
+    drop_occluded: bool = True
+    #: Image distance (px) beyond the two bodies' half widths within which a farther sample counts as hidden.
+    occlusion_margin_px: float = 2.0
 
     def __post_init__(self) -> None:
         require_finite(
@@ -95,6 +101,7 @@ class SearchConfig:
                 self.min_line_length_px,
                 self.line_max_angle_deg,
                 self.tip_merge_px,
+                self.occlusion_margin_px,
             ],
         )
         if not 0.5 <= self.point_radius_px <= 200.0:
@@ -115,6 +122,10 @@ class SearchConfig:
         if not 0.0 < self.line_max_angle_deg <= 90.0:
             raise ValidationError(
                 f"search line_max_angle_deg must be within (0, 90], got {self.line_max_angle_deg}"
+            )
+        if not 0.0 <= self.occlusion_margin_px <= 50.0:
+            raise ValidationError(
+                f"search occlusion_margin_px must be within [0, 50], got {self.occlusion_margin_px}"
             )
         names = {c.name.lower() for c in PointClass}
         bad = [c for c in self.point_classes if c not in names]

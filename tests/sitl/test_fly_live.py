@@ -28,6 +28,7 @@ def test_report_fields_and_improvement(run_dir: Path):
         assert set(r[key]) >= {"telemetry", "estimate"}
     assert r["vision_messages_received"] > 100
     assert abs(r["publish_rate_hz"] - 30.0) / 30.0 < 0.1
+    assert 0.5 < r["sending_fraction"] <= 1.0  # oracle heatmaps: tracking from the first second on
     assert r["keyframes"] > 5
     assert r["keyframe_latency_ms"]["p50"] is not None
     assert r["companion_exit_code"] == 0  # clean shutdown on SIGINT

@@ -1,0 +1,60 @@
+"""The pipeline drops the line samples a nearer body hides (``[search] drop_occluded``)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from companion.app.perception import OraclePerception, PerceptionConfig
+from companion.app.pipeline import KeyframeOutput, LocalisationPipeline
+from companion.io.config import load_config
+from companion.io.frame_source import Frame
+from sitl.companion_config import write_companion_config
+from sitl.scenario import load_scenario
+from sitl.sim_camera import SimCamera
+
+#: On the default inspection's tower climb the blade parked pointing down hangs between camera and tower.
+T_USEC = 40_000_000
+
+
+def _tower_samples(tmp_path: Path, drop: bool) -> tuple[np.ndarray, LocalisationPipeline]:
+    sc = load_scenario("onshore_default")
+    cfg = load_config(
+        write_companion_config(
+            tmp_path / "c.toml", sc, mavlink_url="udpin://127.0.0.1:14540", camera_url="tcp://127.0.0.1:5600"
+        )
+    )
+    search = replace(cfg.search, drop_occluded=drop)
+    sk = cfg.turbine.skeleton(search.s_tower, search.s_hub, search.s_blade)
+    pipe = LocalisationPipeline(
+        cfg.turbine,
+        cfg.camera,
+        cfg.mount,
+        OraclePerception(PerceptionConfig(), cfg.camera, sk),
+        search,
+        cfg.graph,
+        cfg.keyframes,
+    )
+    simcam = SimCamera(sc)
+    f = simcam.frame_at(T_USEC)
+    meta = {"T_world_cam": f.T_world_cam.as_matrix().tolist()}
+    out = pipe.process(Frame(T_USEC, 0, f.rgb, None, meta), simcam.trajectory.pose_at(T_USEC))
+    assert isinstance(out, KeyframeOutput)
+    c = out.correspondences
+    return np.asarray(c.line_world_ned_m)[np.asarray(c.line_index) == 0], pipe
+
+
+def test_tower_samples_behind_the_blade_are_not_matched(tmp_path: Path):
+    kept, pipe = _tower_samples(tmp_path, drop=True)
+    everything, _ = _tower_samples(tmp_path, drop=False)
+    pts = pipe.skeleton.points_ned_m
+    tip_down_z = pts[3:, 2].max()  # the lowest blade tip (NED: down is +z)
+    assert pts[1, 2] < tip_down_z < pts[0, 2]  # it hangs beside the tower, above the ground
+    dropped = np.array([x for x in everything if not np.any(np.all(np.isclose(kept, x), axis=1))])
+    assert len(dropped) >= 10  # most of the tower in view is behind the blade
+    # what is dropped is the tower the blade covers, down to a little below its tip (perspective, widths);
+    # any tower still matched is not behind it
+    assert np.all(dropped[:, 2] < tip_down_z + 8.0)
+    assert np.all(kept[:, 2] > tip_down_z) if len(kept) else True
