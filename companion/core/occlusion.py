@@ -1,11 +1,11 @@
 """Which skeleton line samples a nearer body of the turbine hides in the image.
 
 The CNN marks each body where it sees it. Where a nearer body covers a farther one in the image (the blade
-parked pointing down in front of the tower is the usual case on an inspection), the farther body's silhouette
-is hidden or cut, and the network's answer for it there is the nearer body's outline: the tower line is found
-on the blade, a few pixels beside the tower's axis, on every keyframe of the pass. Searching those samples
-only adds consistent wrong correspondences, so :func:`occluded_line_samples` marks them for the pipeline to
-drop (``[search] drop_occluded``).
+parked pointing down in front of the tower is the usual case on an inspection), the farther body is not
+seen there, and the network's answer for it is the nearer body's outline: the tower line is found on the
+blade, a few pixels beside the tower's axis, on every keyframe of the pass. Searching the samples behind the
+nearer body only adds consistent wrong correspondences, so :func:`occluded_line_samples` marks them for the
+pipeline to drop (``[search] drop_occluded``).
 
 Pure geometry at the pose the search runs at (pinhole, no distortion): a margin, not a measurement. Pixels are
 those of ``cam`` (the heatmap image in the pipeline).
@@ -41,16 +41,17 @@ def occluded_line_samples(
     margin_px: float,
     min_depth_m: float = 0.5,
 ) -> NDArray[np.bool_]:
-    """(M,) line samples whose body a nearer body of the skeleton covers or touches in the image.
+    """(M,) line samples that a nearer body of the skeleton covers in the image at ``T_world_cam``.
 
-    A sample of line ``k`` at depth ``z`` (camera frame, m) is occluded when another line ``k2`` that shares no
-    endpoint with it passes within ``0.5 * (w / z + w2 / z2) * f + margin_px`` of it in the image at a depth
-    ``z2 < z``, where ``w`` and ``w2`` are the two bodies' widest silhouettes there (m: the tower's diameter, a
-    blade's chord, the nacelle's height or width; :func:`companion.core.edges.body_width_range_m`) and ``f``
-    the focal length (px). Within that reach the two silhouettes overlap, so the farther one is hidden or cut.
-    Lines that meet (the blades at the hub, the tower and the nacelle at the tower top) are not tested against
-    each other. ``points_ned_m`` (6, 3): the skeleton's points; ``line_index`` (M,) and ``world_ned_m`` (M, 3):
-    the samples (world NED, m). Samples behind the camera are not marked.
+    A sample of line ``k`` at depth ``z`` (camera frame, m) is hidden when another line ``k2`` that shares no
+    endpoint with it passes within ``0.5 * w2 / z2 * f + margin_px`` of it in the image at a depth ``z2 < z``:
+    the sample lies behind the other body's silhouette (``w2``, m: its widest there, the tower's diameter, a
+    blade's chord, the nacelle's height or width, :func:`companion.core.edges.body_width_range_m`; ``f``: the
+    focal length, px). A body only partly covered, with its axis still in view, keeps its samples: measured
+    over nine SITL flights, dropping those too (any overlap of the two silhouettes) was worse in attitude.
+    Lines that meet (the blades at the hub, the tower and the nacelle at the tower top) are not tested
+    against each other. ``points_ned_m`` (6, 3): the skeleton's points; ``line_index`` (M,) and
+    ``world_ned_m`` (M, 3): the samples (world NED, m). Samples behind the camera are not marked.
     """
     li = np.asarray(line_index).reshape(-1)
     out = np.zeros(len(li), dtype=bool)
@@ -67,10 +68,6 @@ def occluded_line_samples(
     front = z > min_depth_m
     uv = np.full((len(li), 2), np.nan)
     uv[front] = Xc[front, :2] / z[front, None] * focal + centre
-    half_w_px = np.full(len(li), np.nan)
-    for k in np.unique(li[front]):
-        m = front & (li == k)
-        half_w_px[m] = 0.5 * _widths_m(appearance, pts, int(k), X[m]) * f / z[m]
     s = np.linspace(0.0, 1.0, SAMPLES_PER_LINE)
     for k2, (i2, j2) in enumerate(LINES):
         P_world = pts[i2][None, :] + s[:, None] * (pts[j2] - pts[i2])[None, :]
@@ -89,6 +86,5 @@ def occluded_line_samples(
                 continue
             d = np.linalg.norm(uv[m, None, :] - uv2[None, :, :], axis=2)  # (m, S) px
             nearer = P[None, :, 2] < z[m, None]
-            reach = half_w_px[m, None] + half_w2_px[None, :] + margin_px
-            out[m[np.any(nearer & (d < reach), axis=1)]] = True
+            out[m[np.any(nearer & (d < half_w2_px[None, :] + margin_px), axis=1)]] = True
     return out

@@ -82,11 +82,11 @@ class SearchConfig:
     #: them, every offline SITL flight is better in position (4-13 %). Add them back for a network that finds
     #: them.
     point_classes: tuple[str, ...] = ("hub", "tip")
-    #: Drop the line samples whose body a nearer body of the turbine covers in the image at the search pose
-    #: (the blade parked pointing down in front of the tower): there the network marks the nearer body, a few
-    #: pixels off the hidden one's axis, on every keyframe of the pass (:mod:`companion.core.occlusion`).
+    #: Drop the line samples that a nearer body of the turbine covers in the image at the search pose (the
+    #: tower behind the blade parked pointing down): there the network marks the nearer body, a few pixels
+    #: off the hidden one's axis, on every keyframe of the pass (:mod:`companion.core.occlusion`).
     drop_occluded: bool = True
-    #: Image distance (px) beyond the two bodies' half widths within which a farther sample counts as hidden.
+    #: Image distance (px) beyond the nearer body's half width within which a farther sample counts as hidden.
     occlusion_margin_px: float = 2.0
 
     def __post_init__(self) -> None:

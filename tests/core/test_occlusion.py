@@ -46,7 +46,7 @@ def test_a_view_from_the_side_hides_nothing_and_the_margin_widens_the_reach():
     side = _occluded([10.0, 60.0, -50.0])  # from the east: the blade is nearer, but 5-8 m beside the tower
     assert not side[LINE == TOWER].any()
     tight, wide = _occluded([40.0, 0.0, -50.0], margin_px=0.0), _occluded([40.0, 0.0, -50.0], margin_px=30.0)
-    below_tip = (LINE == TOWER) & (X[:, 2] > TIP_DOWN_Z + 8.0) & (X[:, 2] < TIP_DOWN_Z + 12.0)
+    below_tip = (LINE == TOWER) & (X[:, 2] > TIP_DOWN_Z + 4.0) & (X[:, 2] < TIP_DOWN_Z + 9.0)
     assert not tight[below_tip].any() and wide[below_tip].all()
     assert np.all(wide >= tight)
 

@@ -1,7 +1,7 @@
 """Oracle for :func:`companion.core.occlusion.occluded_line_samples`: the renderer's part mask.
 
-Every tower sample whose silhouette the rendered image shows cut by a blade must be marked hidden, and a
-tower sample with no blade anywhere near it in the image must not be.
+A tower sample where the rendered image shows a blade instead of the tower must be marked hidden; one where
+the image shows the tower, with no blade anywhere near, must not be.
 """
 
 from __future__ import annotations
@@ -19,27 +19,24 @@ CAM = CameraIntrinsics(320, 240, 160.0, 160.0, 159.5, 119.5)
 TURBINE = TurbineModel(nacelle_yaw_deg=0.0, rotor_phase_deg=60.0)  # a blade parked pointing down
 
 
-@pytest.mark.parametrize("eye", [(40.0, 0.0, -50.0), (40.0, 3.0, -45.0), (35.0, -4.0, -50.0)])
-def test_tower_samples_cut_by_the_blade_in_the_image_are_marked(eye: tuple[float, float, float]) -> None:
+@pytest.mark.parametrize("eye", [(40.0, 0.0, -50.0), (40.0, 3.0, -45.0), (35.0, -2.0, -50.0), (30.0, 1.5, -60.0)])
+def test_tower_samples_the_image_shows_behind_a_blade_are_marked(eye: tuple[float, float, float]) -> None:
     T_world_cam = look_at(eye, (0.0, 0.0, eye[2] + 12.0))  # looking a little down: the lower tower too
     part = render(TURBINE, CAM, T_world_cam, camera_effects=False).part_mask
     sk = TURBINE.skeleton(60, 3, 20)
     X, line, _ = sk.line_samples()
     tower = np.flatnonzero(line == 0)
     hidden = occluded_line_samples(CAM, T_world_cam, sk.points_ned_m, TURBINE.appearance, line, X, 0.0)
-    pr = project_points(CAM, T_world_cam.inverse(), X[tower])
-    a = TURBINE.appearance
-    cut, clear = 0, 0
-    for k, (u, v), z, fr in zip(tower, pr.uv_px, pr.depth_m, X[tower, 2] / sk.points_ned_m[1, 2], strict=True):
-        row = int(round(v))
-        if not (0 <= row < CAM.height_px) or not 0 <= u < CAM.width_px:
+    uv = project_points(CAM, T_world_cam.inverse(), X[tower]).uv_px
+    behind, clear = 0, 0
+    for k, (u, v) in zip(tower, uv, strict=True):
+        r, c = int(round(v)), int(round(u))
+        if not (2 <= r < CAM.height_px - 2 and 2 <= c < CAM.width_px - 2):
             continue
-        half = 0.5 * (a.tower_base_diameter_m + (a.tower_top_diameter_m - a.tower_base_diameter_m) * fr) * 160.0 / z
-        lo, hi = int(np.floor(u - half)), int(np.ceil(u + half)) + 1
-        if np.any(part[row, max(lo, 0) : hi] == Part.BLADE):
-            cut += 1
-            assert hidden[k], f"tower sample at ({u:.1f}, {v:.1f}) px is cut by the blade but not marked"
-        elif not np.any(part[max(row - 15, 0) : row + 16, max(lo - 15, 0) : hi + 15] == Part.BLADE):
+        if np.all(part[r - 2 : r + 3, c - 2 : c + 3] == Part.BLADE):  # 2 px inside the blade's silhouette
+            behind += 1
+            assert hidden[k], f"the image shows a blade at tower sample ({u:.1f}, {v:.1f}) px, not marked"
+        elif part[r, c] == Part.TOWER and not np.any(part[r - 12 : r + 13, c - 12 : c + 13] == Part.BLADE):
             clear += 1
-            assert not hidden[k], f"tower sample at ({u:.1f}, {v:.1f}) px has no blade near it but is marked"
-    assert cut >= 10 and clear >= 5  # the views do show both
+            assert not hidden[k], f"the image shows the tower clear at ({u:.1f}, {v:.1f}) px, but marked"
+    assert behind >= 5 and clear >= 5  # the views do show both
