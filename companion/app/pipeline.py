@@ -5,7 +5,7 @@ Per camera frame (with the telemetry body pose interpolated at its capture time)
     predicted pose (last optimised keyframe composed with the GPS/IMU motion since)
       -> keyframe decision (time/distance/rotation, prior in view, image usable)
       -> prior heatmaps from the predicted pose -> perception (CNN) -> heatmaps
-      -> active search (line samples a nearer body hides dropped) + iSAM2 update (re-association at the
+      -> active search (line samples where one body covers another dropped) + iSAM2 update (re-association at the
          updated estimate)
       -> KeyframeOutput (optimised pose + covariance, correspondences, timings)
 
@@ -37,7 +37,7 @@ from companion.core.graph import BodyWidths, GraphConfig, GraphSeed, KeyframeEst
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
 from companion.core.occlusion import occluded_line_samples
-from companion.core.search import Correspondences, SearchConfig, find_correspondences
+from companion.core.search import Correspondences, Occlusion, SearchConfig, find_correspondences
 from companion.core.skeleton import TurbineModel
 from companion.errors import ValidationError
 from companion.io.frame_source import Frame
@@ -224,7 +224,7 @@ class LocalisationPipeline:
         def measure(T_world_body: Pose) -> Correspondences:
             T_world_cam = T_world_body @ self.T_body_cam
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
-            if self.search.drop_occluded and c.n_lines:
+            if self.search.occlusion is not Occlusion.KEEP and c.n_lines:
                 hidden = occluded_line_samples(
                     self.cam_hm,
                     T_world_cam,
@@ -234,6 +234,7 @@ class LocalisationPipeline:
                     c.line_world_ned_m,
                     self.search.occlusion_margin_px,
                     self.search.min_depth_m,
+                    nearer_too=self.search.occlusion is Occlusion.BOTH,
                 )
                 if hidden.any():
                     c = c.subset(np.ones(c.n_points, dtype=bool), ~hidden)

@@ -1,11 +1,12 @@
-"""Which skeleton line samples a nearer body of the turbine hides in the image.
+"""Which skeleton line samples a nearer body of the turbine covers in the image, or stands in front of.
 
 The CNN marks each body where it sees it. Where a nearer body covers a farther one in the image (the blade
 parked pointing down in front of the tower is the usual case on an inspection), the farther body is not
 seen there, and the network's answer for it is the nearer body's outline: the tower line is found on the
-blade, a few pixels beside the tower's axis, on every keyframe of the pass. Searching the samples behind the
-nearer body only adds consistent wrong correspondences, so :func:`occluded_line_samples` marks them for the
-pipeline to drop (``[search] drop_occluded``).
+blade, a few pixels beside the tower's axis, on every keyframe of the pass. The nearer body's own outline is
+seen there against the other body, not against the sky or the ground, and the network's answers for the two
+are not independent. :func:`occluded_line_samples` marks those samples for the pipeline to drop
+(``[search] occlusion``: the hidden ones, or both).
 
 Pure geometry at the pose the search runs at (pinhole, no distortion): a margin, not a measurement. Pixels are
 those of ``cam`` (the heatmap image in the pipeline).
@@ -40,6 +41,8 @@ def occluded_line_samples(
     world_ned_m: FloatArray,
     margin_px: float,
     min_depth_m: float = 0.5,
+    *,
+    nearer_too: bool = False,
 ) -> NDArray[np.bool_]:
     """(M,) line samples that a nearer body of the skeleton covers in the image at ``T_world_cam``.
 
@@ -50,7 +53,9 @@ def occluded_line_samples(
     focal length, px). A body only partly covered, with its axis still in view, keeps its samples: measured
     over nine SITL flights, dropping those too (any overlap of the two silhouettes) was worse in attitude.
     Lines that meet (the blades at the hub, the tower and the nacelle at the tower top) are not tested
-    against each other. ``points_ned_m`` (6, 3): the skeleton's points; ``line_index`` (M,) and
+    against each other. With ``nearer_too`` the nearer body's samples in front of the other are marked as
+    well (the same test with the roles swapped: the other line passes within this body's half width of the
+    sample, farther away). ``points_ned_m`` (6, 3): the skeleton's points; ``line_index`` (M,) and
     ``world_ned_m`` (M, 3): the samples (world NED, m). Samples behind the camera are not marked.
     """
     li = np.asarray(line_index).reshape(-1)
@@ -68,6 +73,11 @@ def occluded_line_samples(
     front = z > min_depth_m
     uv = np.full((len(li), 2), np.nan)
     uv[front] = Xc[front, :2] / z[front, None] * focal + centre
+    half_w_px = np.full(len(li), np.nan)
+    if nearer_too:
+        for k in np.unique(li[front]):
+            m = front & (li == k)
+            half_w_px[m] = 0.5 * _widths_m(appearance, pts, int(k), X[m]) * f / z[m]
     s = np.linspace(0.0, 1.0, SAMPLES_PER_LINE)
     for k2, (i2, j2) in enumerate(LINES):
         P_world = pts[i2][None, :] + s[:, None] * (pts[j2] - pts[i2])[None, :]
@@ -86,5 +96,8 @@ def occluded_line_samples(
                 continue
             d = np.linalg.norm(uv[m, None, :] - uv2[None, :, :], axis=2)  # (m, S) px
             nearer = P[None, :, 2] < z[m, None]
-            out[m[np.any(nearer & (d < half_w2_px[None, :] + margin_px), axis=1)]] = True
+            covered = nearer & (d < half_w2_px[None, :] + margin_px)
+            if nearer_too:
+                covered |= (P[None, :, 2] > z[m, None]) & (d < half_w_px[m, None] + margin_px)
+            out[m[np.any(covered, axis=1)]] = True
     return out

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
+from enum import Enum
 from typing import TypeAlias
 
 import numpy as np
@@ -49,6 +50,20 @@ IntArray: TypeAlias = NDArray[np.int64]
 
 #: Spacing in pixels of the finite differences giving the heatmap Hessian for the ridge-angle check.
 _HESSIAN_STEP_PX = 2.0
+
+
+class Occlusion(Enum):
+    """Which line samples the search drops where one body of the turbine covers another in the image
+    (:mod:`companion.core.occlusion`; ``[search] occlusion``)."""
+
+    #: Drop none (the paper's search).
+    KEEP = "keep"
+    #: Drop the samples behind a nearer body (the tower behind the blade parked pointing down): the network
+    #: marks the nearer body there, a few pixels off the hidden one's axis.
+    HIDDEN = "hidden"
+    #: Also drop the nearer body's samples in front of the other: its outline is seen against the other
+    #: body's, and the network's two answers there are not independent.
+    BOTH = "both"
 
 
 @dataclass(frozen=True)
@@ -82,11 +97,11 @@ class SearchConfig:
     #: them, every offline SITL flight is better in position (4-13 %). Add them back for a network that finds
     #: them.
     point_classes: tuple[str, ...] = ("hub", "tip")
-    #: Drop the line samples that a nearer body of the turbine covers in the image at the search pose (the
-    #: tower behind the blade parked pointing down): there the network marks the nearer body, a few pixels
-    #: off the hidden one's axis, on every keyframe of the pass (:mod:`companion.core.occlusion`).
-    drop_occluded: bool = True
-    #: Image distance (px) beyond the nearer body's half width within which a farther sample counts as hidden.
+    #: Where one body covers another in the image at the search pose: which line samples are dropped. Over
+    #: nine offline SITL flights with v1, against ``keep``: ``both`` -18 % position error (geometric mean),
+    #: -13 % attitude, estimates sent 53 % of the time instead of 40 %; ``hidden`` -10 %, -17 %, 43 %.
+    occlusion: Occlusion = Occlusion.BOTH
+    #: Image distance (px) beyond a body's half width within which another body's sample counts as covered.
     occlusion_margin_px: float = 2.0
 
     def __post_init__(self) -> None:

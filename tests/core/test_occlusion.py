@@ -59,3 +59,19 @@ def test_samples_behind_the_camera_and_empty_input():
         CAM, look_at(eye, [0.0, 0.0, -50.0]), POINTS, TURBINE.appearance, np.zeros(0, int), np.zeros((0, 3)), 2.0
     )
     assert none.shape == (0,)
+
+
+def test_nearer_too_marks_the_blade_in_front_of_the_tower_and_nothing_else():
+    front = occluded_line_samples(
+        CAM, look_at([40.0, 0.0, -50.0], [0.0, 0.0, -50.0]), POINTS, TURBINE.appearance, LINE, X, 2.0,
+        nearer_too=True,
+    )  # fmt: skip
+    hidden_only = _occluded([40.0, 0.0, -50.0])
+    assert np.all(front >= hidden_only)  # a superset
+    assert front[(LINE == DOWN_BLADE) & (FRACTION > 0.1)].all()  # below the tower top it hangs before the tower
+    assert not front[(LINE == 2) | (LINE == 4)].any()  # the other blades have nothing behind them
+    side = occluded_line_samples(
+        CAM, look_at([10.0, 60.0, -50.0], [0.0, 0.0, -50.0]), POINTS, TURBINE.appearance, LINE, X, 2.0,
+        nearer_too=True,
+    )  # fmt: skip
+    assert not side[(LINE == TOWER) | (LINE == DOWN_BLADE)].any()

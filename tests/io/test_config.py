@@ -73,7 +73,7 @@ def test_edge_refinement_is_off_unless_asked_for(tmp_path: Path):
         (("[output]", "[outptu]"), "outptu: unknown section"),
         (("margin_px = 3.0", "margin_px = 0.0"), "edges margin_px must be within"),
         (("point_radius_px = 15.0", "point_radius_px = 15.0\nocclusion_margin_px = -1.0"), "occlusion_margin_px"),
-        (("point_radius_px = 15.0", "point_radius_px = 15.0\ndrop_occluded = 'yes'"), "search.drop_occluded"),
+        (("point_radius_px = 15.0", "point_radius_px = 15.0\nocclusion = 'yes'"), "search.occlusion: must be one of"),
         (("[output]", "[filter]\ncarry_over_loss_s = -5.0\n\n[output]"), "carry_over_loss_s must be >= 0"),
         (("[output]", "[filter]\npersistent_sigma_yaw_deg = nan\n\n[output]"), "filter.persistent_sigma_yaw_deg: must"),
         (('url = "udpin://0.0.0.0:14540"', 'url = "bluetooth://x"'), "url"),
