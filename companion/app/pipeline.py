@@ -87,6 +87,8 @@ class KeyframeOutput:
     heatmaps: np.ndarray
     correspondences: Correspondences
     timings: KeyframeTimings
+    #: Line samples its last association dropped because one body covered another (``[search] occlusion``).
+    n_lines_occluded: int = 0
 
 
 @dataclass(frozen=True)
@@ -219,11 +221,13 @@ class LocalisationPipeline:
         t_cnn = time.perf_counter()
 
         last: list[Correspondences] = [Correspondences.empty()]
+        occluded = [0]
         gray_full = prepare_gray(frame.rgb, self.edges) if self.edges.enabled else None
 
         def measure(T_world_body: Pose) -> Correspondences:
             T_world_cam = T_world_body @ self.T_body_cam
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
+            occluded[0] = 0
             if self.search.occlusion is not Occlusion.KEEP and c.n_lines:
                 hidden = occluded_line_samples(
                     self.cam_hm,
@@ -238,6 +242,7 @@ class LocalisationPipeline:
                 )
                 if hidden.any():
                     c = c.subset(np.ones(c.n_points, dtype=bool), ~hidden)
+                occluded[0] = int(hidden.sum())
             if gray_full is not None and c.n_lines:
                 pts = self.skeleton.points_ned_m
                 widths = body_width_range_m(self.turbine.appearance, pts, c.line_index, c.line_world_ned_m)
@@ -283,6 +288,7 @@ class LocalisationPipeline:
                 (t_graph - t_cnn) * 1e3,
                 (t_graph - t_start) * 1e3,
             ),
+            n_lines_occluded=occluded[0],
         )
         self.n_keyframes += 1
         return out

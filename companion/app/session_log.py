@@ -38,6 +38,7 @@ def log_keyframe(
         {
             "points": out.n_points,
             "lines": out.n_lines,
+            "lines_occluded": out.n_lines_occluded,
             "degenerate": int(out.degenerate),
             "seq": out.seq,
             "reinitialised": int(out.reinitialised),

@@ -44,6 +44,7 @@ def _samples(tmp_path: Path, occlusion: Occlusion, line: int) -> tuple[np.ndarra
     out = pipe.process(Frame(T_USEC, 0, f.rgb, None, meta), simcam.trajectory.pose_at(T_USEC))
     assert isinstance(out, KeyframeOutput)
     c = out.correspondences
+    assert (out.n_lines_occluded > 0) is (occlusion is not Occlusion.KEEP)  # counted for the log
     return np.asarray(c.line_world_ned_m)[np.asarray(c.line_index) == line], pipe
 
 
