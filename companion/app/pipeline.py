@@ -229,7 +229,7 @@ class LocalisationPipeline:
             c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
             occluded[0] = 0
             if self.search.occlusion is not Occlusion.KEEP and c.n_lines:
-                hidden = occluded_line_samples(
+                covered = occluded_line_samples(
                     self.cam_hm,
                     T_world_cam,
                     self.skeleton.points_ned_m,
@@ -240,9 +240,9 @@ class LocalisationPipeline:
                     self.search.min_depth_m,
                     nearer_too=self.search.occlusion is Occlusion.BOTH,
                 )
-                if hidden.any():
-                    c = c.subset(np.ones(c.n_points, dtype=bool), ~hidden)
-                occluded[0] = int(hidden.sum())
+                if covered.any():
+                    c = c.subset(np.ones(c.n_points, dtype=bool), ~covered)
+                occluded[0] = int(covered.sum())
             if gray_full is not None and c.n_lines:
                 pts = self.skeleton.points_ned_m
                 widths = body_width_range_m(self.turbine.appearance, pts, c.line_index, c.line_world_ned_m)
