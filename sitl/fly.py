@@ -73,14 +73,19 @@ def _free_port(kind: int) -> int:
         return int(s.getsockname()[1])
 
 
+def _sending_intervals_usec(arrivals_usec: list[int], gap_usec: int) -> np.ndarray:
+    """The inter-arrival intervals (us) shorter than ``gap_usec``: the time covered while sending."""
+    d = np.diff(np.sort(np.asarray(arrivals_usec, dtype=np.int64)))
+    return d[d < gap_usec]
+
+
 def publish_rate_hz(arrivals_usec: list[int], gap_usec: int = 500_000) -> float | None:
     """Messages per second while sending: time covered by inter-arrival intervals shorter than ``gap_usec``."""
     if len(arrivals_usec) < 2:
         return None
-    d = np.diff(np.sort(np.asarray(arrivals_usec, dtype=np.int64)))
-    ok = d < gap_usec
-    span = float(d[ok].sum()) / 1e6
-    return None if span <= 0 else float(ok.sum()) / span
+    d = _sending_intervals_usec(arrivals_usec, gap_usec)
+    span = float(d.sum()) / 1e6
+    return None if span <= 0 else float(len(d)) / span
 
 
 def sending_fraction(arrivals_usec: list[int], start_usec: int, end_usec: int, gap_usec: int = 500_000) -> float:
@@ -89,8 +94,7 @@ def sending_fraction(arrivals_usec: list[int], start_usec: int, end_usec: int, g
     span = end_usec - start_usec
     if span <= 0 or len(arrivals_usec) < 2:
         return 0.0
-    d = np.diff(np.sort(np.asarray(arrivals_usec, dtype=np.int64)))
-    return float(min(1.0, d[d < gap_usec].sum() / span))
+    return float(min(1.0, _sending_intervals_usec(arrivals_usec, gap_usec).sum() / span))
 
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:
