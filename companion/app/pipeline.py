@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.correction_filter import apply_correction, correction_from_poses
 from companion.core.edges import (
     EdgeConfig,
     ambiguous_samples,
@@ -143,13 +144,17 @@ class LocalisationPipeline:
 
     # ---- state ------------------------------------------------------------------------------------
     def predict(self, T_world_body_telemetry: Pose) -> Pose:
-        """Last optimised keyframe pose composed with the GPS/IMU motion since (telemetry if none yet)."""
+        """The telemetry pose corrected as the last optimised keyframe was (telemetry if none yet).
+
+        That is the last keyframe's pose moved by the GPS/IMU motion since: its world displacement and its
+        relative rotation (:func:`companion.core.correction_filter.apply_correction`).
+        """
         if self._last is None:
             if self._seed_correction is not None:
-                return self._seed_correction @ T_world_body_telemetry
+                return apply_correction(self._seed_correction, T_world_body_telemetry)
             return T_world_body_telemetry
         T_tel_last, T_opt_last = self._last
-        return T_opt_last @ (T_tel_last.inverse() @ T_world_body_telemetry)
+        return apply_correction(correction_from_poses(T_opt_last, T_tel_last), T_world_body_telemetry)
 
     def reinitialise(self, seed: GraphSeed | None = None) -> None:
         """Drop the graph: the next keyframe starts a new one (after a loss of tracking or of the link).

@@ -1,8 +1,9 @@
 """From optimised keyframes to a steady stream of estimates for the autopilot.
 
-Between keyframes the latest correction ``C = T_opt @ T_telemetry^-1`` (a Kalman filter on it smooths and
-gates keyframe corrections, :mod:`companion.core.correction_filter`) is carried forward with the telemetry
-motion: ``T_published(t) = C @ T_telemetry(t)``. The health machine (:mod:`companion.core.health`) decides
+Between keyframes the latest correction ``C`` of the telemetry pose (rotation at the vehicle, position offset
+in world NED; a Kalman filter on it smooths and gates keyframe corrections,
+:mod:`companion.core.correction_filter`) is carried forward with the telemetry motion:
+``T_published(t) = apply_correction(C, T_telemetry(t))``. The health machine (:mod:`companion.core.health`) decides
 whether anything is sent; when tracking is lost nothing is, and the next acquisition re-initialises with
 ``reset_counter`` + 1. After a tracking loss (not a link loss) the new graph starts from the last trusted
 correction, carried over the gap with its uncertainty grown (:meth:`EstimatePublisher.reinit_seed`).
@@ -21,6 +22,7 @@ from companion.core.correction_filter import (
     CorrectionFilterConfig,
     GateOutcome,
     GateResult,
+    apply_correction,
     correction_from_poses,
     pose_from_xi,
     xi_from_pose,
@@ -66,7 +68,8 @@ class Estimate:
 def correction_from_keyframe(
     T_opt: Pose, cov_px4: np.ndarray, T_telemetry: Pose, eps: float = 1e-6
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(xi, cov)`` of the correction ``C = T_opt @ T_telemetry^-1`` in the filter's (x, y, z, rx, ry, rz).
+    """``(xi, cov)`` of the correction of ``T_telemetry`` to ``T_opt`` (``correction_from_poses``) in the filter's
+    (x, y, z, rx, ry, rz).
 
     ``cov_px4`` is the keyframe's covariance of (x, y, z, roll, pitch, yaw); telemetry is taken as exact here
     (its noise is the filter's random walk). First order, by a numerical Jacobian of (t, rpy) -> xi.
@@ -252,13 +255,13 @@ class EstimatePublisher:
         )
 
     def _published_covariance(self, T_tel: Pose, eps: float = 1e-6) -> np.ndarray:
-        """Covariance of (position, roll, pitch, yaw) of ``C @ T_tel``: the filter's covariance of C mapped to
-        the vehicle, plus the persistent error (``persistent_sigma_*``) that it cannot show."""
+        """Covariance of (position, roll, pitch, yaw) of ``apply_correction(C, T_tel)``: the filter's covariance
+        of C mapped to the vehicle, plus the persistent error (``persistent_sigma_*``) that it cannot show."""
         xi0 = self.filter.xi
         P = self.filter.covariance
 
         def f(xi: np.ndarray) -> np.ndarray:
-            T = pose_from_xi(xi) @ T_tel
+            T = apply_correction(pose_from_xi(xi), T_tel)
             return np.concatenate([T.t, euler_rpy_from_rotation(T.R)])
 
         y0 = f(xi0)

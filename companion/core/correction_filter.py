@@ -1,11 +1,20 @@
 """Kalman filter (filterpy) on the pose correction between telemetry and the pose graph.
 
 The graph's optimised body pose at a keyframe, ``T_opt`` (``T_world_body``), and the telemetry body pose
-at the same time, ``T_tel``, define the correction ``C = T_opt @ T_tel^-1``; between keyframes the
-corrected pose is ``C @ T_world_body_telemetry`` (:meth:`CorrectionFilter.apply`). GPS/compass errors
-change slowly, so ``C`` is modelled as a random walk and smoothed over keyframes.
+at the same time, ``T_tel``, define the correction ``C`` (:func:`correction_from_poses`): a rotation applied
+at the vehicle, ``C.R = R_opt @ R_tel^T`` (world frame), and a position offset in world NED,
+``C.t = p_opt - p_tel``. Between keyframes the corrected pose is :func:`apply_correction`
+``(C.R @ R_tel, p_tel + C.t)`` (:meth:`CorrectionFilter.apply`). GPS/compass errors change slowly, so ``C``
+is modelled as a random walk and smoothed over keyframes.
 
-**Vector order.** ``C`` is represented by the 6-vector ``xi = (x, y, z, rx, ry, rz)``: its translation
+Why not the pose product ``T_opt @ T_tel^-1``: it rotates the telemetry *position* about the local origin
+too, so its translation holds ``(I - C.R) p_tel``, which changes as the vehicle moves (a 2.5 deg heading
+correction at 100 m from home is 4.4 m; 1 m of flight changes it by 4 cm). An autopilot's position error
+(GNSS) and heading error (compass, gyros) are independent: they are two separate slow drifts, which is what
+this correction holds, so a correction carried over a loss of tracking stays right however far the drone
+flew meanwhile.
+
+**Vector order.** ``C`` is represented by the 6-vector ``xi = (x, y, z, rx, ry, rz)``: its position offset
 ``C.t`` in metres (world NED) then the rotation vector of ``C.R`` in radians. Covariances are 6x6 in
 that order. GTSAM's Pose3 covariances are rotation-first and in the body frame:
 :func:`correction_measurement` converts them.
@@ -142,8 +151,17 @@ def pose_from_xi(xi: np.ndarray) -> Pose:
 
 
 def correction_from_poses(T_opt: Pose, T_telemetry: Pose) -> Pose:
-    """``C = T_opt @ T_telemetry^-1`` (both ``T_world_body`` at the same time)."""
-    return T_opt @ T_telemetry.inverse()
+    """The correction of ``T_telemetry`` to ``T_opt`` (both ``T_world_body`` at the same time; module doc):
+    rotation ``R_opt @ R_tel^T``, position offset ``p_opt - p_tel`` (m, world NED)."""
+    return Pose(T_opt.R @ T_telemetry.R.T, T_opt.t - T_telemetry.t)
+
+
+def apply_correction(C: Pose, T_world_body_telemetry: Pose) -> Pose:
+    """``T_world_body`` corrected by ``C``: rotation ``C.R @ R_tel``, position ``p_tel + C.t``.
+
+    Inverse of :func:`correction_from_poses`: ``apply_correction(correction_from_poses(A, B), B) == A``.
+    """
+    return Pose(C.R @ T_world_body_telemetry.R, T_world_body_telemetry.t + C.t)
 
 
 def _skew(v: FloatArray) -> FloatArray:
@@ -161,29 +179,23 @@ def _so3_right_jacobian_inv(phi: FloatArray) -> FloatArray:
 def correction_measurement(
     T_opt: Pose, cov_opt_rot_first: np.ndarray, T_telemetry: Pose
 ) -> tuple[FloatArray, FloatArray]:
-    """``(xi, cov)`` of ``C = T_opt @ T_telemetry^-1`` for :meth:`CorrectionFilter.update`.
+    """``(xi, cov)`` of the correction :func:`correction_from_poses` ``(T_opt, T_telemetry)`` for
+    :meth:`CorrectionFilter.update`.
 
     ``cov_opt_rot_first`` is the 6x6 marginal covariance of ``T_opt`` as GTSAM gives it: tangent order
-    (rotation rad, translation m), right (body-frame) perturbation ``T_opt exp(d)``. Telemetry is treated
-    as exact here (its noise is in the random walk). First order: ``C exp(Ad_Ttel d)``, then the Jacobian
-    of ``(C.t, log C.R)`` with respect to that perturbation.
+    (rotation rad, translation m), right (body-frame) perturbation ``T_opt exp(d)``, ``d = (w, v)``. Telemetry
+    is treated as exact here (its noise is in the random walk). First order: ``C.t`` moves by ``R_opt v``;
+    ``C.R`` becomes ``C.R exp(R_tel w)``, so ``log C.R`` moves by ``Jr^-1(log C.R) R_tel w``.
     """
     cov = np.asarray(cov_opt_rot_first, dtype=np.float64)
     if cov.shape != (6, 6):
         raise ValidationError(f"pose covariance must be 6x6, got shape {cov.shape}")
     require_finite("pose covariance", cov)
     C = correction_from_poses(T_opt, T_telemetry)
-    R, t = T_telemetry.R, T_telemetry.t
-    Ad = np.zeros((6, 6))  # GTSAM Pose3 adjoint in (rot, trans) order
-    Ad[:3, :3] = R
-    Ad[3:, :3] = _skew(t) @ R
-    Ad[3:, 3:] = R
-    cov_c = Ad @ cov @ Ad.T  # right perturbation of C, (rot, trans)
-    phi = so3_log(C.R)
-    J = np.zeros((6, 6))  # d(x, y, z, rx, ry, rz) / d(rot, trans)
-    J[:3, 3:] = C.R
-    J[3:, :3] = _so3_right_jacobian_inv(phi)
-    return xi_from_pose(C), J @ cov_c @ J.T
+    J = np.zeros((6, 6))  # d(x, y, z, rx, ry, rz) / d(w, v)
+    J[:3, 3:] = T_opt.R
+    J[3:, :3] = _so3_right_jacobian_inv(so3_log(C.R)) @ T_telemetry.R
+    return xi_from_pose(C), J @ cov @ J.T
 
 
 def _check_measurement(xi: np.ndarray, cov: np.ndarray) -> tuple[FloatArray, FloatArray]:
@@ -240,8 +252,8 @@ class CorrectionFilter:
         return np.asarray(self._kf.P, dtype=np.float64).copy()
 
     def apply(self, T_world_body_telemetry: Pose) -> Pose:
-        """``T_world_body_corrected = C @ T_world_body_telemetry``."""
-        return self.correction @ T_world_body_telemetry
+        """The telemetry pose corrected by the current correction (:func:`apply_correction`)."""
+        return apply_correction(self.correction, T_world_body_telemetry)
 
     # ---- filter steps -----------------------------------------------------------------------------
     def reset(self, correction_xi: np.ndarray, cov: np.ndarray) -> None:

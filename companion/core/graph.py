@@ -5,7 +5,13 @@ One ``gtsam.Pose3`` per keyframe (``T_world_body``, world NED, key ``Symbol('x',
 - a prior from its GPS/IMU pose (first keyframe only; a graph restarted after a tracking loss may instead be
   seeded with the last trusted correction of that pose, :class:`GraphSeed`), or a relative-motion factor to
   keyframe ``i - 1`` from
-  the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad);
+  the GPS/IMU poses (paper eq. 2-3), sigmas ``beta^t`` (m) / ``beta^q`` (rad). Its rotation is the GPS/IMU
+  relative rotation; its translation, by default (``relative_motion_frame = "world"``), is the GPS/IMU
+  displacement in the world frame, expressed in the body frame of keyframe ``i - 1``'s *estimate*. An
+  autopilot's local position comes from GNSS: its error does not turn with its heading error, so the
+  displacement must not be rotated by it either, as ``T_gps[i-1]^-1 @ T_gps[i]`` would (a 2.5 deg heading
+  error bends every 1 m step by 4 cm, systematically). ``"body"`` is the paper's dead-reckoning factor
+  (right for its simulated evaluation, whose GPS/IMU poses are chains of body-frame steps);
 - a tilt factor holding its roll and pitch to the autopilot's (``tilt_sigma_rad``; the autopilot levels its
   attitude with the accelerometers, so tilt stays within a fraction of a degree while heading and position
   drift: the images then correct position and heading, not a tilt they could only explain badly);
@@ -58,12 +64,14 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.camera import CameraIntrinsics
+from companion.core.correction_filter import apply_correction
 from companion.core.factors import (
     DEFAULT_ROBUST_K,
     ImageKernel,
@@ -101,6 +109,24 @@ SINGLE_INSTANCE_POINTS = (0, 1, 2)
 SINGLE_INSTANCE_LINES = (0, 1)
 
 
+def relative_motion(
+    T_world_body_gps_prev: Pose, T_world_body_gps: Pose, T_world_body_prev: Pose, frame: RelativeMotionFrame
+) -> Pose:
+    """The relative-motion measurement from keyframe ``i - 1`` to ``i`` (body frame of ``i - 1``).
+
+    Rotation: the GPS/IMU relative rotation. Translation: with ``WORLD``, the GPS/IMU world displacement
+    expressed in the body frame of ``T_world_body_prev`` (the previous keyframe's estimate), so
+    ``T_world_body_prev @ rel`` moves by exactly the GPS/IMU displacement whatever the GPS/IMU heading error;
+    with ``BODY``, ``T_gps_prev^-1 @ T_gps``.
+    """
+    if frame is RelativeMotionFrame.BODY:
+        return T_world_body_gps_prev.inverse() @ T_world_body_gps
+    return Pose(
+        T_world_body_gps_prev.R.T @ T_world_body_gps.R,
+        T_world_body_prev.R.T @ (T_world_body_gps.t - T_world_body_gps_prev.t),
+    )
+
+
 def single_instance_subset(corr: Correspondences) -> Correspondences:
     """The correspondences of the landmarks of which the turbine has one (not the blades and their tips).
 
@@ -128,11 +154,23 @@ def keyframe_index(key: int) -> int:
 MeasureFn = Callable[[Pose], Correspondences]
 
 
+class RelativeMotionFrame(StrEnum):
+    """How the relative-motion factor takes the GPS/IMU translation between two keyframes."""
+
+    #: The GPS/IMU displacement in the world frame (GNSS positions), turned into the previous keyframe's
+    #: estimated body frame: the heading error of the GPS/IMU attitude does not bend it (the default).
+    WORLD = "world"
+    #: ``T_gps[i-1]^-1 @ T_gps[i]``: the displacement in the GPS/IMU body frame (dead reckoning; the paper).
+    BODY = "body"
+
+
 @dataclass(frozen=True)
 class GraphSeed:
-    """Where a restarted graph begins: its first keyframe's prior is ``correction @ T_world_body_gps``.
+    """Where a restarted graph begins: its first keyframe's prior is the correction applied to its GPS/IMU
+    pose (:func:`companion.core.correction_filter.apply_correction`).
 
-    ``correction`` is ``T_opt @ T_gps^-1`` (world frame) as last trusted before the restart, with the 1-sigma
+    ``correction`` (:func:`~companion.core.correction_filter.correction_from_poses`: rotation at the vehicle,
+    position offset in world NED) as last trusted before the restart, with the 1-sigma
     uncertainty (metres, radians; isotropic) it has grown to since. GPS/IMU errors change slowly, so after a
     loss of seconds this is a far better start than the bare GPS/IMU pose (metres off late in a flight).
     """
@@ -159,6 +197,8 @@ class GraphConfig:
     #: integrated from the gyros (~0.1 deg per step: heading drifts by degrees per minute, not per step).
     odom_sigma_translation_m: float = 0.1  # beta^t, per keyframe step
     odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
+    #: The frame of the relative motion's translation (see the module docstring).
+    relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
     prior_sigma_translation_m: float = 1.0  # first keyframe, from its GPS/IMU pose
     prior_sigma_rotation_rad: float = 0.05
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
@@ -337,6 +377,7 @@ PAPER_GRAPH = GraphConfig(
     blade_axis_sigma_chords=0.0,
     point_body_sigma_hub_diameters=0.0,
     max_fit_rms_px=None,
+    relative_motion_frame=RelativeMotionFrame.BODY,
 )
 
 
@@ -974,10 +1015,12 @@ class _PoseGraphEstimator:
         factors = gtsam.NonlinearFactorGraph()
         rel: Pose | None = None
         if k == 0 or self._last_gps is None or self._last_estimate is None:
-            predicted = T_world_body_gps if self.seed is None else self.seed.correction @ T_world_body_gps
+            predicted = (
+                T_world_body_gps if self.seed is None else apply_correction(self.seed.correction, T_world_body_gps)
+            )
             factors.add(pose_prior_factor(key, predicted, *self._first_prior_sigmas()))
         else:
-            rel = self._last_gps.inverse() @ T_world_body_gps
+            rel = relative_motion(self._last_gps, T_world_body_gps, self._last_estimate, cfg.relative_motion_frame)
             predicted = self._last_estimate @ rel
             factors.add(
                 relative_motion_factor(
@@ -1250,7 +1293,9 @@ __all__ = [
     "KeyframeResult",
     "LineResidual",
     "MeasureFn",
+    "RelativeMotionFrame",
     "RobustLoss",
     "px4_pose_covariance",
+    "relative_motion",
     "require_finite",
 ]

@@ -35,7 +35,7 @@ def test_seeded_reinitialisation_predicts_and_starts_from_the_carried_correction
     pipe, simcam = _pipeline(tmp_path)
     t = 2_000_000
     T_true = simcam.trajectory.pose_at(t)
-    T_tel = CORRECTION.inverse() @ T_true  # telemetry off by exactly the correction
+    T_tel = Pose(CORRECTION.R.T @ T_true.R, T_true.t - CORRECTION.t)  # telemetry off by exactly the correction
     pipe.reinitialise()
     assert pipe.predict(T_tel).is_close(T_tel, 1e-12, 1e-12)  # bare: the GPS/IMU pose
     pipe.reinitialise(GraphSeed(CORRECTION, 0.3, np.radians(0.3)))

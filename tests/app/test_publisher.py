@@ -6,7 +6,7 @@ import numpy as np
 
 from companion.app.pipeline import KeyframeOutput, KeyframeTimings
 from companion.app.publisher import EstimatePublisher, correction_from_keyframe
-from companion.core.correction_filter import CorrectionFilterConfig, pose_from_xi
+from companion.core.correction_filter import CorrectionFilterConfig, apply_correction, pose_from_xi
 from companion.core.frames import Pose, so3_exp
 from companion.core.health import HealthConfig, HealthInputs, HealthState, KeyframeHealth
 from companion.core.search import Correspondences
@@ -29,7 +29,7 @@ def _kf(i: int, t_usec: int, T_tel: Pose, reinit: bool = False) -> KeyframeOutpu
         i,
         T_tel,
         T_tel,
-        C_TRUE @ T_tel,
+        apply_correction(C_TRUE, T_tel),
         COV,
         6,
         40,
@@ -57,7 +57,7 @@ def _tracking_publisher() -> EstimatePublisher:
 
 
 def test_correction_from_keyframe_recovers_the_correction():
-    xi, cov = correction_from_keyframe(C_TRUE @ T_TEL, COV, T_TEL)
+    xi, cov = correction_from_keyframe(apply_correction(C_TRUE, T_TEL), COV, T_TEL)
     assert pose_from_xi(xi).is_close(C_TRUE, 1e-9, 1e-9)
     assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
 
@@ -76,7 +76,7 @@ def test_carry_forward_applies_the_correction_to_new_telemetry():
     pub.tick(_inputs(350_000))
     est = pub.estimate(350_000, moved)
     assert est is not None
-    assert est.T_world_body.is_close(C_TRUE @ moved, 1e-3, 1e-4)
+    assert est.T_world_body.is_close(apply_correction(C_TRUE, moved), 1e-3, 1e-4)
     assert est.reset_counter == 0
     cov = est.covariance_6x6
     assert cov.shape == (6, 6) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
@@ -88,11 +88,13 @@ def test_carry_forward_applies_the_correction_to_new_telemetry():
 def test_one_bad_keyframe_cannot_make_the_published_pose_jump():
     pub = _tracking_publisher()
     bad = _kf(3, 400_000, T_TEL)
-    bad = KeyframeOutput(**{**bad.__dict__, "T_world_body": Pose(C_TRUE.R, C_TRUE.t + [4.0, 0, 0]) @ T_TEL})
+    bad = KeyframeOutput(
+        **{**bad.__dict__, "T_world_body": apply_correction(Pose(C_TRUE.R, C_TRUE.t + [4.0, 0, 0]), T_TEL)}
+    )
     verdict = pub.on_keyframe(bad, _inputs(400_000))
     assert not verdict.gate.accepted
     est = pub.estimate(400_000, T_TEL)
-    assert est is not None and np.linalg.norm(est.T_world_body.t - (C_TRUE @ T_TEL).t) < 0.05
+    assert est is not None and np.linalg.norm(est.T_world_body.t - (apply_correction(C_TRUE, T_TEL)).t) < 0.05
 
 
 def test_stops_sending_when_lost():
@@ -114,7 +116,7 @@ def test_implausible_keyframe_is_refused_and_never_reinitialises():
         verdict = pub.on_keyframe(far, _inputs(t))
         assert verdict.gate.outcome.value == "implausible" and not verdict.gate.accepted
     est = pub.estimate(t, T_TEL)
-    assert est is None or np.linalg.norm(est.T_world_body.t - (C_TRUE @ T_TEL).t) < 0.05
+    assert est is None or np.linalg.norm(est.T_world_body.t - (apply_correction(C_TRUE, T_TEL)).t) < 0.05
     assert pub.implausible == 10
 
 
@@ -134,7 +136,7 @@ def _lose_and_reacquire(pub: EstimatePublisher, t: int, T_tel: Pose, C: Pose) ->
     i = 10
     while True:
         t += 100_000
-        kf = KeyframeOutput(**{**_kf(i, t, T_tel).__dict__, "T_world_body": C @ T_tel})
+        kf = KeyframeOutput(**{**_kf(i, t, T_tel).__dict__, "T_world_body": apply_correction(C, T_tel)})
         if pub.on_keyframe(kf, _inputs(t)).health.reinitialise:
             return t
         i += 1
@@ -151,10 +153,12 @@ def test_tracking_loss_carries_the_correction_into_the_new_graph():
     # the keyframes' 5 cm / 0.2 deg, plus the random walk over the ~5 s gap: a few decimetres, a fraction of a degree
     assert 0.02 < seed.sigma_translation_m < 0.5 and 0.001 < seed.sigma_rotation_rad < np.radians(1.0)
     # the filter keeps its state: the first keyframe of the new graph is gated against the carried correction
-    first = KeyframeOutput(**{**_kf(20, t + 100_000, moved, reinit=True).__dict__, "T_world_body": C_TRUE @ moved})
+    first = KeyframeOutput(
+        **{**_kf(20, t + 100_000, moved, reinit=True).__dict__, "T_world_body": apply_correction(C_TRUE, moved)}
+    )
     assert pub.on_keyframe(first, _inputs(t + 100_000)).gate.outcome.value == "accepted"
     other = Pose(C_TRUE.R, C_TRUE.t + [0.0, 2.0, 0.0])  # 2 m from the carried correction: an outlier
-    second = KeyframeOutput(**{**_kf(21, t + 200_000, moved).__dict__, "T_world_body": other @ moved})
+    second = KeyframeOutput(**{**_kf(21, t + 200_000, moved).__dict__, "T_world_body": apply_correction(other, moved)})
     assert not pub.on_keyframe(second, _inputs(t + 200_000)).gate.accepted
 
 
@@ -172,7 +176,9 @@ def test_link_loss_restarts_from_the_bare_gps_imu_pose():
     assert pub.reinit_seed(t, T_TEL) is None
     # a fresh filter (GPS/IMU prior): a first keyframe 2 m from the old correction is accepted
     other = Pose(C_TRUE.R, C_TRUE.t + [0.0, 2.0, 0.0])
-    first = KeyframeOutput(**{**_kf(20, t + 100_000, T_TEL, reinit=True).__dict__, "T_world_body": other @ T_TEL})
+    first = KeyframeOutput(
+        **{**_kf(20, t + 100_000, T_TEL, reinit=True).__dict__, "T_world_body": apply_correction(other, T_TEL)}
+    )
     assert pub.on_keyframe(first, _inputs(t + 100_000)).gate.accepted
 
 

@@ -10,6 +10,7 @@ from companion.core.correction_filter import (
     CorrectionFilter,
     CorrectionFilterConfig,
     GateOutcome,
+    apply_correction,
     correction_from_poses,
     correction_measurement,
     pose_from_xi,
@@ -35,8 +36,33 @@ def test_first_update_initialises_and_apply_composes():
     assert np.allclose(f.xi, TRUE_XI) and np.allclose(f.covariance, COV)
     T_tel = Pose(so3_exp([0.1, 0.2, -0.3]), [10.0, 20.0, -30.0])
     C = pose_from_xi(TRUE_XI)
-    assert f.apply(T_tel).is_close(C @ T_tel, 1e-9, 1e-9)
+    T = f.apply(T_tel)
+    assert np.allclose(T.t, T_tel.t + TRUE_XI[:3]) and np.allclose(T.R, C.R @ T_tel.R)
     assert np.allclose(C.t, TRUE_XI[:3]) and np.allclose(so3_log(C.R), TRUE_XI[3:])
+
+
+def test_correction_round_trip():
+    T_tel = Pose(so3_exp([0.1, 0.2, -0.3]), [10.0, 20.0, -30.0])
+    T_opt = Pose(so3_exp([0.12, 0.18, -0.25]), [11.0, 19.0, -29.0])
+    assert apply_correction(correction_from_poses(T_opt, T_tel), T_tel).is_close(T_opt, 1e-12, 1e-12)
+
+
+def test_correction_holds_independent_position_and_heading_errors_anywhere():
+    """GNSS position error and heading error are separate drifts: a correction measured at one place
+    corrects the telemetry exactly 150 m away. The pose product T_opt @ T_tel^-1 would rotate the position
+    about the local origin: off by the heading error times the distance flown."""
+    heading_err = so3_exp([0.0, 0.0, np.radians(2.5)])
+    pos_err = np.array([1.5, -0.8, 0.3])
+
+    def telemetry(T_true: Pose) -> Pose:
+        return Pose(heading_err @ T_true.R, T_true.t + pos_err)
+
+    A = Pose(so3_exp([0.02, -0.01, 0.7]), [20.0, 5.0, -30.0])
+    B = Pose(so3_exp([0.01, 0.03, 2.1]), [-90.0, 110.0, -60.0])
+    C = correction_from_poses(A, telemetry(A))
+    assert apply_correction(C, telemetry(B)).is_close(B, 1e-9, 1e-9)
+    product = A @ telemetry(A).inverse()
+    assert np.linalg.norm((product @ telemetry(B)).t - B.t) > 5.0
 
 
 def test_smooths_noisy_corrections():
@@ -143,7 +169,7 @@ def test_correction_measurement_maps_gtsam_covariance():
     R_opt = T_opt.R @ Rotation.from_rotvec(d[:, :3]).as_matrix()  # (n, 3, 3)
     t_opt = T_opt.t + d[:, 3:] @ T_opt.R.T
     R_c = R_opt @ T_tel.R.T
-    t_c = t_opt - R_c @ T_tel.t
+    t_c = t_opt - T_tel.t
     samples = np.concatenate([t_c, Rotation.from_matrix(R_c).as_rotvec()], axis=1)
     emp = np.cov(samples.T)
     sd = np.sqrt(np.diag(cov))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.correction_filter import apply_correction, correction_from_poses
 from companion.core.factors import LineResidual
 from companion.core.frames import CameraMount, FloatArray, Pose, euler_rpy_from_rotation, look_at, so3_exp
 from companion.core.graph import (
@@ -19,7 +20,9 @@ from companion.core.graph import (
     GraphConfig,
     GraphSeed,
     KeyframeEstimator,
+    RelativeMotionFrame,
     px4_pose_covariance,
+    relative_motion,
 )
 from companion.core.search import Correspondences
 from companion.core.skeleton import TurbineModel
@@ -651,16 +654,18 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
 
 
 def test_seeded_graph_starts_from_the_carried_correction_and_isam2_equals_batch() -> None:
-    """A graph restarted after a tracking loss begins at ``correction @ T_gps``, not at the bare GPS/IMU pose."""
+    """A graph restarted after a tracking loss begins at the carried correction applied to the GPS/IMU pose,
+    not at the bare GPS/IMU pose."""
     gt = _arc_path(12)
     gps = _gps_chain(gt, np.random.default_rng(21), 0.05, 1.0)
-    correction = gt[0] @ gps[0].inverse()  # what the previous graph had learnt of the GPS/IMU error
+    correction = correction_from_poses(gt[0], gps[0])  # what the previous graph had learnt of the GPS/IMU error
     seed = GraphSeed(correction, 0.2, np.radians(0.3))
     # out of view: the seeded graph carries the correction along the GPS/IMU chain
-    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P, seed=seed)
+    world = replace(P2P, relative_motion_frame=RelativeMotionFrame.WORLD)
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, world, seed=seed)
     res = _run(est, gt[:3], gps[:3], [_empty_measure] * 3)
     for r, g in zip(res, gps, strict=False):
-        assert r.T_world_body.is_close(correction @ g, 1e-6, 1e-7)
+        assert r.T_world_body.is_close(apply_correction(correction, g), 1e-6, 1e-7)
     bare = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, P2P), gt[:3], gps[:3], [_empty_measure] * 3)
     assert bare[0].T_world_body.is_close(gps[0], 1e-6, 1e-7)
     # the seed's sigmas are the first keyframe's prior: that is its covariance when nothing else is known
@@ -682,3 +687,35 @@ def test_seeded_graph_starts_from_the_carried_correction_and_isam2_equals_batch(
         GraphSeed(correction, 0.0, 0.01)
     with pytest.raises(ValidationError, match="seed sigmas"):
         GraphSeed(correction, float("nan"), 0.01)
+
+
+def test_relative_motion_moves_by_the_gps_displacement_in_world_frame() -> None:
+    g0 = Pose(so3_exp([0.01, -0.02, 0.4]), [10.0, -4.0, -30.0])
+    g1 = Pose(so3_exp([0.02, -0.01, 0.5]), [11.0, -3.2, -30.4])
+    est0 = Pose(so3_exp([0.01, -0.02, 0.45]), [10.6, -4.5, -30.2])  # the graph has corrected heading and position
+    rel = relative_motion(g0, g1, est0, RelativeMotionFrame.WORLD)
+    moved = est0 @ rel
+    np.testing.assert_allclose(moved.t - est0.t, g1.t - g0.t, atol=1e-12)
+    np.testing.assert_allclose(moved.R, est0.R @ g0.R.T @ g1.R, atol=1e-12)
+    assert relative_motion(g0, g1, est0, RelativeMotionFrame.BODY).is_close(g0.inverse() @ g1, 1e-12, 1e-12)
+    assert PAPER_GRAPH.relative_motion_frame is RelativeMotionFrame.BODY
+    assert GraphConfig().relative_motion_frame is RelativeMotionFrame.WORLD
+
+
+def test_heading_error_of_the_gps_imu_does_not_bend_the_chain() -> None:
+    """GNSS position and compass heading err independently (3 deg, 1.2 m here). A graph that knows both
+    corrections carries them exactly along 30 keyframes without images with world-frame relative motion;
+    the body-frame (dead-reckoning) factor turns every step by the heading error and drifts off."""
+    gt = _arc_path(30)
+    heading = so3_exp([0.0, 0.0, np.radians(3.0)])
+    offset = np.array([1.0, -0.6, 0.3])
+    gps = [Pose(heading @ T.R, T.t + offset) for T in gt]
+    seed = GraphSeed(correction_from_poses(gt[0], gps[0]), 0.05, np.radians(0.1))
+
+    def worst_m(frame: RelativeMotionFrame) -> float:
+        est = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(GraphConfig(), relative_motion_frame=frame), seed=seed)
+        res = _run(est, gt, gps, [_empty_measure] * len(gt))
+        return max(r.T_world_body.distance_to(g)[0] for r, g in zip(res, gt, strict=True))
+
+    world, body = worst_m(RelativeMotionFrame.WORLD), worst_m(RelativeMotionFrame.BODY)
+    assert world < 1e-6 and body > 0.5, (world, body)
