@@ -41,7 +41,7 @@ from sitl.scoring import check_goals, covariance_consistency, plot_flight, score
 log = logging.getLogger(__name__)
 
 #: Where the shipped model lives (a fresh clone has it; nothing downloads weights).
-SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "skeleton_cnn_v1.pt"
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "skeleton_cnn_v4.pt"
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from companion.io.frame_source import Frame
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v1.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v4.pt"
 
 
 class PerceptionMode(Enum):

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 HELP = __doc__.splitlines()[0] if __doc__ else ""
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v1.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v4.pt"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -2,7 +2,7 @@
 
 ``SkeletonNet`` is not thread-safe; the app owns one per worker thread. Typical use::
 
-    net = SkeletonNet("models/skeleton_cnn_v1.pt", Backend.ONNX, threads=2)
+    net = SkeletonNet("models/skeleton_cnn_v4.pt", Backend.ONNX, threads=2)
     W, H = net.input_size
     heat = net.infer(rgb_uint8, prior)   # (H0, W0, 3) uint8 frame, (7, H, W) float32 prior -> (7, H, W)
 """

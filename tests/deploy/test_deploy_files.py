@@ -82,7 +82,7 @@ def test_example_config_has_the_documented_site_values(cfg: AppConfig) -> None:
     assert cfg.mount == CameraMount(offset_frd_m=(0.12, 0.0, 0.06), pitch_deg=10.0)
     assert cfg.camera == load_opencv_calibration(CAMERA)
     assert cfg.perception.mode is PerceptionMode.CNN  # oracle never flies
-    assert cfg.perception.model == Path("/opt/turbine-loc/models/skeleton_cnn_v1.pt")
+    assert cfg.perception.model == Path("/opt/turbine-loc/models/skeleton_cnn_v4.pt")
     assert cfg.output.mode is OutputMode.VISION_POSITION_ESTIMATE and cfg.output.rate_hz == 30.0
     assert cfg.log.enabled and cfg.log.dir == Path("/var/lib/turbine-loc/logs")
     assert cfg.home == GeodeticPoint(53.450750, 8.122620, 45.30)

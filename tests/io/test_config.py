@@ -94,4 +94,4 @@ def test_missing_required_section(tmp_path: Path):
 def test_shipped_sitl_example_loads():
     cfg = load_config(Path(__file__).resolve().parents[2] / "deploy" / "companion.sitl.toml")
     assert cfg.stream.source is SourceKind.SITL and cfg.perception.mode is PerceptionMode.CNN
-    assert cfg.perception.model.name == "skeleton_cnn_v1.pt"
+    assert cfg.perception.model.name == "skeleton_cnn_v4.pt"
