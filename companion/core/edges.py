@@ -39,19 +39,19 @@ REFINED_LINES = (0, 2, 3, 4)
 class EdgeConfig:
     """Edge refinement settings (full-resolution camera pixels).
 
-    ``enabled``: refine line samples at all. ``margin_px``: how far the silhouette's middle may lie from the
-    CNN's sample. ``width_tolerance``: the edge pair's separation may differ from the body's expected width
-    range by this fraction. ``min_contrast``: least grey-level gradient (levels per pixel, 0..255 image)
-    of each edge. ``min_width_px``: bodies narrower than this in the image are not refined (their two
-    edges merge). ``max_width_px``: nor wider ones (too close: the search would be long and the body's
-    middle is then better seen by the network). ``blur_sigma_px``: Gaussian smoothing before the gradient.
-    ``step_px``: sampling step along the normal. ``consistency_px``: a refined sample whose shift differs
-    from its line's median shift by more than this (or 3 robust sigmas of the line's shifts, if larger) keeps
-    the CNN's position. ``min_line_samples``: a line is refined only where at least this many of its samples,
-    and half of them, agree.
+    ``enabled``: refine line samples at all (default on since v4: nine SITL flights -2 % in position, -6 % in
+    attitude; live default flight +13 ms keyframe latency at p50). ``margin_px``: how far the silhouette's middle
+    may lie from the CNN's sample. ``width_tolerance``: the edge pair's separation may differ from the body's
+    expected width range by this fraction. ``min_contrast``: least grey-level gradient (levels per pixel, 0..255
+    image) of each edge. ``min_width_px``: bodies narrower than this in the image are not refined (their two edges
+    merge). ``max_width_px``: nor wider ones (too close: the search would be long and the body's middle is then
+    better seen by the network). ``blur_sigma_px``: Gaussian smoothing before the gradient. ``step_px``: sampling
+    step along the normal. ``consistency_px``: a refined sample whose shift differs from its line's median shift by
+    more than this (or 3 robust sigmas of the line's shifts, if larger) keeps the CNN's position.
+    ``min_line_samples``: a line is refined only where at least this many of its samples, and half of them, agree.
     """
 
-    enabled: bool = False
+    enabled: bool = True
     margin_px: float = 4.0
     width_tolerance: float = 0.3
     min_contrast: float = 4.0

@@ -58,7 +58,7 @@ def _tower_residuals_px(out: KeyframeOutput, pipe: LocalisationPipeline, T_world
 
 
 def test_edge_refinement_takes_the_network_bias_out_of_the_tower_samples(tmp_path: Path):
-    off, pipe_off, T = _keyframe(tmp_path, EdgeConfig())
+    off, pipe_off, T = _keyframe(tmp_path, EdgeConfig(enabled=False))
     on, pipe_on, _ = _keyframe(tmp_path, EdgeConfig(enabled=True))
     r_off, r_on = _tower_residuals_px(off, pipe_off, T), _tower_residuals_px(on, pipe_on, T)
     assert np.sqrt(np.mean(r_off**2)) > 1.2  # the bias, as the network left it

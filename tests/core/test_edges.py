@@ -67,7 +67,7 @@ def test_offset_samples_move_to_the_silhouette_middle():
 
 def test_disabled_is_the_identity():
     corr = _corr(322.5)
-    out, moved = _refine(_band_image(), corr, config=EdgeConfig())
+    out, moved = _refine(_band_image(), corr, config=EdgeConfig(enabled=False))
     assert not moved.any() and out is corr
 
 

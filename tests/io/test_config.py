@@ -55,9 +55,9 @@ def test_good_config(tmp_path: Path):
     assert cfg.edges.enabled and cfg.edges.margin_px == 3.0 and cfg.edges.min_line_samples == 4
 
 
-def test_edge_refinement_is_off_unless_asked_for(tmp_path: Path):
-    cfg = load_config(_write(tmp_path, GOOD.replace("enabled = true\n", "")))
-    assert not cfg.edges.enabled
+def test_edge_refinement_is_on_unless_switched_off(tmp_path: Path):
+    assert load_config(_write(tmp_path, GOOD.replace("enabled = true\n", ""))).edges.enabled
+    assert not load_config(_write(tmp_path, GOOD.replace("enabled = true\n", "enabled = false\n"))).edges.enabled
 
 
 @pytest.mark.parametrize(
