@@ -24,7 +24,6 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
-from companion.core.correction_filter import apply_correction, correction_from_poses
 from companion.core.edges import (
     EdgeConfig,
     ambiguous_samples,
@@ -132,9 +131,7 @@ class LocalisationPipeline:
         self.selector = KeyframeSelector(keyframes)
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph, self.body_widths)
         self.n_keyframes = 0
-        self._last: tuple[Pose, Pose] | None = None  # (telemetry, optimised) body poses of the last keyframe
         self._reinit_pending = False
-        self._seed_correction: Pose | None = None  # of a seeded re-initialisation, until its first keyframe
 
     @classmethod
     def from_config(cls, config: AppConfig, perception: Perception) -> LocalisationPipeline:
@@ -144,17 +141,10 @@ class LocalisationPipeline:
 
     # ---- state ------------------------------------------------------------------------------------
     def predict(self, T_world_body_telemetry: Pose) -> Pose:
-        """The telemetry pose corrected as the last optimised keyframe was (telemetry if none yet).
-
-        That is the last keyframe's pose moved by the GPS/IMU motion since: its world displacement and its
-        relative rotation (:func:`companion.core.correction_filter.apply_correction`).
-        """
-        if self._last is None:
-            if self._seed_correction is not None:
-                return apply_correction(self._seed_correction, T_world_body_telemetry)
-            return T_world_body_telemetry
-        T_tel_last, T_opt_last = self._last
-        return apply_correction(correction_from_poses(T_opt_last, T_tel_last), T_world_body_telemetry)
+        """The graph's prediction of a keyframe at this telemetry pose (:meth:`KeyframeEstimator.predict`):
+        the last optimised keyframe moved by the GPS/IMU motion since, or the (seeded) GPS/IMU pose before the
+        first keyframe of a graph."""
+        return self.estimator.predict(T_world_body_telemetry)
 
     def reinitialise(self, seed: GraphSeed | None = None) -> None:
         """Drop the graph: the next keyframe starts a new one (after a loss of tracking or of the link).
@@ -166,8 +156,6 @@ class LocalisationPipeline:
         log.info("pipeline re-initialised after %d keyframes (%s)", self.n_keyframes, "seeded" if seed else "GPS/IMU")
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths, seed)
         self.selector.reset()
-        self._last = None
-        self._seed_correction = seed.correction if seed is not None else None
         self._reinit_pending = True
 
     def prior_visible_fraction(self, T_world_body: Pose) -> float:
@@ -268,8 +256,6 @@ class LocalisationPipeline:
 
         result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
         t_graph = time.perf_counter()
-        self._last = (T_world_body_telemetry, result.T_world_body)
-        self._seed_correction = None
         reinit, self._reinit_pending = self._reinit_pending, False
         out = KeyframeOutput(
             index=self.n_keyframes,

@@ -1013,15 +1013,10 @@ class _PoseGraphEstimator:
         k = self._n
         key = keyframe_key(k)
         factors = gtsam.NonlinearFactorGraph()
-        rel: Pose | None = None
-        if k == 0 or self._last_gps is None or self._last_estimate is None:
-            predicted = (
-                T_world_body_gps if self.seed is None else apply_correction(self.seed.correction, T_world_body_gps)
-            )
+        predicted, rel = self._prediction(T_world_body_gps)
+        if rel is None:
             factors.add(pose_prior_factor(key, predicted, *self._first_prior_sigmas()))
         else:
-            rel = relative_motion(self._last_gps, T_world_body_gps, self._last_estimate, cfg.relative_motion_frame)
-            predicted = self._last_estimate @ rel
             factors.add(
                 relative_motion_factor(
                     keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
@@ -1143,6 +1138,21 @@ class _PoseGraphEstimator:
             measure_time_s=measure_time,
             associations=associations,
         )
+
+    def predict(self, T_world_body_gps: Pose) -> Pose:
+        """Where the next keyframe, at this GPS/IMU pose, is predicted (what ``add_keyframe`` first associates
+        at): the last estimate moved by the GPS/IMU relative motion (:func:`relative_motion`); for a graph's
+        first keyframe, the GPS/IMU pose, or with a seed the carried correction applied to it."""
+        return self._prediction(T_world_body_gps)[0]
+
+    def _prediction(self, T_world_body_gps: Pose) -> tuple[Pose, Pose | None]:
+        """(predicted pose, relative motion from the last keyframe, None for a graph's first keyframe)."""
+        if self._n == 0 or self._last_gps is None or self._last_estimate is None:
+            if self.seed is None:
+                return T_world_body_gps, None
+            return apply_correction(self.seed.correction, T_world_body_gps), None
+        rel = relative_motion(self._last_gps, T_world_body_gps, self._last_estimate, self.config.relative_motion_frame)
+        return self._last_estimate @ rel, rel
 
     def _timestamp(self, k: int, time_usec: int) -> float | None:
         if self.config.fixed_lag_keyframes is not None:

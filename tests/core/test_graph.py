@@ -719,3 +719,18 @@ def test_heading_error_of_the_gps_imu_does_not_bend_the_chain() -> None:
 
     world, body = worst_m(RelativeMotionFrame.WORLD), worst_m(RelativeMotionFrame.BODY)
     assert world < 1e-6 and body > 0.5, (world, body)
+
+
+def test_predict_is_where_the_next_keyframe_is_associated_first() -> None:
+    """``predict`` (the pipeline's prior heatmaps come from it) is the prediction ``add_keyframe`` then uses."""
+    gt = _arc_path(5)
+    gps = _heading_drift_chain(gt, 0.2, np.array([0.8, -0.5, 0.2]))
+    seed = GraphSeed(correction_from_poses(gt[0], gps[0]), 0.1, np.radians(0.2))
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, seed=seed)
+    assert est.predict(gps[0]).is_close(gt[0], 1e-9, 1e-9)
+    for i, (T, g) in enumerate(zip(gt, gps, strict=True)):
+        predicted = est.predict(g)
+        r = est.add_keyframe(i * DT_USEC, g, _exact_measure(T, jitter_px=0.3, seed=i))
+        assert r.T_world_body_predicted.is_close(predicted, 1e-12, 1e-12)
+        if i:
+            assert not predicted.is_close(g, 1e-3, 1e-3)  # the last estimate moved, not the bare GPS/IMU pose
