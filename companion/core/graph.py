@@ -194,8 +194,13 @@ class GraphConfig:
     """Pose-graph settings (the paper's symbols in comments). Sigmas are standard deviations."""
 
     #: The GPS/IMU relative motion between keyframes: position smoothed with the velocity (metres), attitude
-    #: integrated from the gyros (~0.1 deg per step: heading drifts by degrees per minute, not per step).
-    odom_sigma_translation_m: float = 0.1  # beta^t, per keyframe step
+    #: integrated from the gyros (~0.1 deg per step: heading drifts by degrees per minute, not per step). Taken
+    #: as a world-frame displacement it carries no heading error, only the GNSS drift since the last keyframe
+    #: and what the smoother leaves of the GPS noise: a few centimetres. 0.03 m, measured on nine SITL flights
+    #: (v4, against 0.1 m, the value for body-frame steps, which the heading error bent): position -11 %,
+    #: attitude -9 %; 0.015 m and 0.05 m gave -7 % and -6 %. With 0.1 m a network's offset that persists for a
+    #: few seconds (a weakly seen stretch of the inspection) dragged the chain along with it.
+    odom_sigma_translation_m: float = 0.03  # beta^t, per keyframe step
     odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD

@@ -82,8 +82,11 @@ class HealthConfig:
     good_correspondences: int = 30
     max_position_cov_trace_m2: float = 4.0
     #: A keyframe whose correspondences do not fit the model better than this (RMS px at the heatmap size) is
-    #: not good: the network saw something the skeleton cannot explain.
-    max_fit_rms_px: float = 2.0
+    #: not good: the network saw something the skeleton cannot explain. 2.5 px: with the GPS/IMU chain held at
+    #: its real precision (``[graph] odom_sigma_translation_m``) a keyframe no longer bends to fit a few-pixel
+    #: offset of the network, and 2.0 px stopped sending for seconds while the estimate was right (nine SITL
+    #: flights: estimates sent 94 % of the time instead of 85 %, the same position error).
+    max_fit_rms_px: float = 2.5
     #: Consecutive good keyframes needed to start (or restart after LOST) tracking.
     min_good_keyframes_to_track: int = 2
     degraded_after_bad_keyframes: int = 2

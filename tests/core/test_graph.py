@@ -646,8 +646,10 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
         res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gt, [sheared(T) for T in gt])
         return max(r.T_world_body.distance_to(g)[0] for r, g in zip(res, gt, strict=True))
 
-    free = worst_error_m(GraphConfig())
-    held = worst_error_m(GraphConfig(telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
+    # A loose chain (0.1 m per step): over a long enough stretch, any chain lets a consistent bias through.
+    loose = GraphConfig(odom_sigma_translation_m=0.1)
+    free = worst_error_m(loose)
+    held = worst_error_m(replace(loose, telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
     assert free > 0.4 and held < 0.5 * free, (free, held)
     with pytest.raises(ConfigError, match="telemetry_sigma_rotation_rad"):
         GraphConfig(telemetry_sigma_rotation_rad=-1.0)
