@@ -85,7 +85,7 @@ class HealthConfig:
     #: not good: the network saw something the skeleton cannot explain. 2.5 px: with the GPS/IMU chain held at
     #: its real precision (``[graph] odom_sigma_translation_m``) a keyframe no longer bends to fit a few-pixel
     #: offset of the network, and 2.0 px stopped sending for seconds while the estimate was right (nine SITL
-    #: flights: estimates sent 94 % of the time instead of 85 %, the same position error).
+    #: flights: estimates sent 92 % of the time instead of 85 %, the same position error).
     max_fit_rms_px: float = 2.5
     #: Consecutive good keyframes needed to start (or restart after LOST) tracking.
     min_good_keyframes_to_track: int = 2

@@ -624,8 +624,8 @@ def test_single_instance_subset_keeps_the_landmarks_a_turbine_has_one_of() -> No
 def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pose() -> None:
     """Only the tower in view, and the network's tower line slightly sheared (a consistent 2-4 px error
     along its length). With roll held by the tilt factor, only a large sideways move and turn explain it:
-    the images fix that direction weakly. A weak prior from every keyframe's (here exact) GPS/IMU pose
-    holds it; the first keyframe's prior alone does not."""
+    the images fix that direction weakly. On a loose chain a weak prior from every keyframe's (here exact)
+    GPS/IMU pose holds it, the first keyframe's prior alone does not; the default chain holds it itself."""
     gt = []
     for i in range(30):
         eye = np.array([-12.0, 0.3 * i, -30.0 - 0.5 * i])
@@ -651,6 +651,8 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
     free = worst_error_m(loose)
     held = worst_error_m(replace(loose, telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
     assert free > 0.4 and held < 0.5 * free, (free, held)
+    # The default chain (0.03 m per step, the GPS/IMU displacement's real precision) resists it by itself.
+    assert worst_error_m(GraphConfig()) < 0.5 * free
     with pytest.raises(ConfigError, match="telemetry_sigma_rotation_rad"):
         GraphConfig(telemetry_sigma_rotation_rad=-1.0)
 
