@@ -224,10 +224,12 @@ class GraphConfig:
     #: of the body's size (0: an ideal thin skeleton, as the paper and the oracle heatmaps assume). A round
     #: tower's silhouette is centred on its axis; a blade's (flat, elliptic) and the nacelle's are not, seen
     #: obliquely; the hub centre and the tower top are inside bodies. For a 2 MW turbine: 0.1 m (tower),
-    #: 0.8 m (nacelle), 0.4 m (blade), 0.5 m (points).
+    #: 0.8 m (nacelle), 0.1 m (blade), 0.5 m (points). The blade's was 0.125 chords (0.4 m), set with v1 before
+    #: the edge refinement put blade samples on the silhouette's middle; with v4 and edges on, 0.03 chords,
+    #: measured on nine SITL flights: position -12 %, attitude -2 % (0.06: -9 %, -3 %).
     tower_axis_sigma_diameters: float = 0.03  # of the tower's mean diameter
     nacelle_axis_sigma_heights: float = 0.22  # of the nacelle's height
-    blade_axis_sigma_chords: float = 0.125  # of the blade's root chord
+    blade_axis_sigma_chords: float = 0.03  # of the blade's root chord
     point_body_sigma_hub_diameters: float = 0.16  # of the hub's diameter
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
