@@ -33,15 +33,13 @@ from companion.core.frames import Pose
 from companion.errors import LinkError, TurbineLocError
 from companion.io.frame_source import monotonic_usec
 from companion.io.tum import make_trajectory, write_tum
+from companion.perception import SHIPPED_MODEL
 from sitl.companion_config import write_companion_config
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
 from sitl.scoring import check_goals, covariance_consistency, plot_flight, score
 
 log = logging.getLogger(__name__)
-
-#: Where the shipped model lives (a fresh clone has it; nothing downloads weights).
-SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "skeleton_cnn_v4.pt"
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,11 @@ from companion.core.heatmaps import LABEL_SIGMA_PX, project_skeleton, render_hea
 from companion.core.skeleton import Skeleton
 from companion.errors import ConfigError, LinkError
 from companion.io.frame_source import Frame
+from companion.perception import SHIPPED_MODEL
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v4.pt"
+DEFAULT_MODEL = SHIPPED_MODEL
 
 
 class PerceptionMode(Enum):
