@@ -62,6 +62,7 @@ def _turbine_table(t: TurbineModel) -> list[str]:
 ORACLE_MEASUREMENT_MODEL: dict[str, object] = {
     "point_sigma_px": 1.0,
     "line_sigma_px": 1.0,
+    "ambiguous_line_sigma_px": 1.0,
     "tower_axis_sigma_diameters": 0.0,
     "nacelle_axis_sigma_heights": 0.0,
     "blade_axis_sigma_chords": 0.0,

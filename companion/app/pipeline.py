@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import cv2
@@ -25,6 +25,7 @@ import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.edges import (
+    REFINED_LINES,
     EdgeConfig,
     ambiguous_samples,
     body_max_width_m,
@@ -239,18 +240,20 @@ class LocalisationPipeline:
             if gray_full is not None and c.n_lines:
                 pts = self.skeleton.points_ned_m
                 widths = body_width_range_m(self.turbine.appearance, pts, c.line_index, c.line_world_ned_m)
-                widths[
-                    ambiguous_samples(
-                        self.cam,
-                        T_world_cam,
-                        pts,
-                        c.line_index,
-                        c.line_world_ned_m,
-                        self._body_max_width_m,
-                        self.edges.margin_px,
-                    )
-                ] = np.nan
+                ambiguous = ambiguous_samples(
+                    self.cam,
+                    T_world_cam,
+                    pts,
+                    c.line_index,
+                    c.line_world_ned_m,
+                    self._body_max_width_m,
+                    self.edges.margin_px,
+                )
+                widths[ambiguous] = np.nan
                 c, _ = refine_lines(gray_full, self.cam, self.cam_hm, c, T_world_cam, widths, self.edges)
+                # The graph weighs these less (``GraphConfig.ambiguous_line_sigma_px``): tower and blade samples
+                # only, as the nacelle (which meets every blade at the hub) has its own wide body sigma.
+                c = replace(c, line_ambiguous=ambiguous & np.isin(c.line_index, REFINED_LINES))
             last[0] = c
             return c
 

@@ -209,6 +209,12 @@ class GraphConfig:
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
     point_sigma_px: float = 4.0  # beta^p
     line_sigma_px: float = 1.5  # beta^q of the line correspondences
+    #: Sigma (px) of a tower or blade sample where another body's projection passes near
+    #: (``Correspondences.line_ambiguous``): the network's response there may be the other body's, and the edge
+    #: refinement leaves it alone. Measured at the true pose with v4 on two SITL flights: RMS 2.0-3.3 px
+    #: against 0.8-1.7 px for the other unrefined samples and 0.3-0.9 px for refined ones. 3 px on nine flights
+    #: (against line_sigma_px for all): attitude -10 %, position unchanged (+0.5 %) (None: line_sigma_px).
+    ambiguous_line_sigma_px: float | None = 3.0
     #: Roll/pitch prior on every keyframe from its GPS/IMU attitude (rad; None: none, the paper's graph).
     tilt_sigma_rad: float | None = 0.01
     #: A weak prior on every keyframe from its own GPS/IMU pose (metres, rad; None: none, the paper's graph,
@@ -314,6 +320,7 @@ class GraphConfig:
             ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
             ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
             ("line_effective_samples", self.line_effective_samples),
+            ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
             ("max_fit_rms_px", self.max_fit_rms_px),
             ("prediction_sigma_px", self.prediction_sigma_px),
         ):
@@ -379,6 +386,7 @@ PAPER_GRAPH = GraphConfig(
     line_sigma_px=1.0,
     tilt_sigma_rad=None,
     line_effective_samples=None,
+    ambiguous_line_sigma_px=None,
     tower_axis_sigma_diameters=0.0,
     nacelle_axis_sigma_heights=0.0,
     blade_axis_sigma_chords=0.0,
@@ -784,8 +792,9 @@ class _PoseGraphEstimator:
         self, corr: Correspondences, T_world_body: Pose | None = None, sigma_floor_px: float | None = None
     ) -> ImageMeasurements:
         """Validate, filter and weight one keyframe's correspondences (raises ValidationError on NaN/inf or
-        bad shapes). ``T_world_body``: the pose they were associated at, for the depths of the body-width
-        sigmas (None: no body-width term); ``sigma_floor_px``: the least sigma of any of them (None: none)."""
+        bad shapes). Line samples flagged ``line_ambiguous`` get ``ambiguous_line_sigma_px``. ``T_world_body``:
+        the pose they were associated at, for the depths of the body-width sigmas (None: no body-width term);
+        ``sigma_floor_px``: the least sigma of any of them (None: none)."""
         if not isinstance(corr, Correspondences):
             raise ValidationError(f"measure() must return Correspondences, got {type(corr).__name__}")
         li = np.asarray(corr.line_index).reshape(-1)
@@ -806,6 +815,14 @@ class _PoseGraphEstimator:
             self.config.line_residual,
             self.config.min_depth_m,
         )
+        amb_sigma = self.config.ambiguous_line_sigma_px
+        if amb_sigma is not None and corr.line_ambiguous is not None:
+            ambiguous = np.asarray(corr.line_ambiguous, dtype=bool).reshape(-1)
+            if len(ambiguous) != len(li):
+                raise ValidationError(f"correspondences: {len(li)} line indices but {len(ambiguous)} ambiguity flags")
+            sigma = meas.sigma_px.copy()
+            sigma[meas.n_points :][ambiguous] = amb_sigma
+            meas = replace(meas, sigma_px=sigma)
         if T_world_body is not None:
             meas = self._add_body_sigma(meas, li, T_world_body)
         keep_line = _lines_not_along_search(li, ul, nl, self.config.min_line_search_angle_deg)

@@ -162,7 +162,9 @@ class Correspondences:
     peak; ``point_score`` (N,) heatmap value at the peak pixel.
     Lines: ``line_index`` (M,) line index 0..4 (``LINES`` order); ``line_world_ned_m`` (M, 3) the sampled
     model point; ``line_pred_uv_px`` (M, 2); ``line_uv_px`` (M, 2) measured; ``line_normal_px`` (M, 2) unit
-    search direction (perpendicular to the projected line); ``line_score`` (M,).
+    search direction (perpendicular to the projected line); ``line_score`` (M,); ``line_ambiguous`` (M,) or
+    None (not known): the samples where another body's projection passes near (see
+    :func:`companion.core.edges.ambiguous_samples`), whose response may be that body's.
     """
 
     point_index: IntArray
@@ -176,6 +178,7 @@ class Correspondences:
     line_uv_px: FloatArray
     line_normal_px: FloatArray
     line_score: FloatArray
+    line_ambiguous: NDArray[np.bool_] | None = None
 
     @property
     def n_points(self) -> int:
@@ -201,6 +204,7 @@ class Correspondences:
             a(self.line_uv_px)[q],
             a(self.line_normal_px)[q],
             a(self.line_score)[q],
+            None if self.line_ambiguous is None else a(self.line_ambiguous)[q],
         )
 
     @staticmethod

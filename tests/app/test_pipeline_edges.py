@@ -67,3 +67,18 @@ def test_edge_refinement_takes_the_network_bias_out_of_the_tower_samples(tmp_pat
     moved = np.abs(r_on - r_off) > 0.1
     assert moved.mean() > 0.3
     assert np.sqrt(np.mean(r_on[moved] ** 2)) < 0.6
+
+
+def test_samples_near_another_body_are_flagged_ambiguous_for_the_graph(tmp_path: Path):
+    """The blade pointing down hangs in front of the tower: those tower and blade samples are flagged (the
+    graph weighs them with ``ambiguous_line_sigma_px``) and keep the network's position; the nacelle, which meets
+    every blade at the hub, is never flagged (its body sigma covers it)."""
+    on, _, _ = _keyframe(tmp_path, EdgeConfig(enabled=True))
+    c = on.correspondences
+    assert c.line_ambiguous is not None and len(c.line_ambiguous) == c.n_lines
+    li = np.asarray(c.line_index)
+    amb = np.asarray(c.line_ambiguous)
+    assert amb[li == 0].any() and not amb[li == 0].all()
+    assert not amb[li == 1].any()
+    off, _, _ = _keyframe(tmp_path, EdgeConfig(enabled=False))
+    assert off.correspondences.line_ambiguous is None

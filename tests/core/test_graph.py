@@ -739,3 +739,30 @@ def test_predict_is_where_the_next_keyframe_is_associated_first() -> None:
         assert r.T_world_body_predicted.is_close(predicted, 1e-12, 1e-12)
         if i:
             assert not predicted.is_close(g, 1e-3, 1e-3)  # the last estimate moved, not the bare GPS/IMU pose
+
+
+def test_ambiguous_line_samples_weigh_as_their_own_sigma() -> None:
+    """A sample flagged ambiguous (another body's projection passes near) gets ``ambiguous_line_sigma_px``;
+    the others keep ``line_sigma_px``; unflagged correspondences and the paper graph weigh every sample alike."""
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    flags = np.zeros(corr.n_lines, dtype=bool)
+    flags[::3] = True
+    flagged = replace(corr, line_ambiguous=flags)
+    cfg = GraphConfig(line_sigma_px=1.5, ambiguous_line_sigma_px=3.0, line_effective_samples=None)
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
+    sig = est.measurements(flagged).sigma_px[corr.n_points :]
+    np.testing.assert_allclose(sig[flags], 3.0)
+    np.testing.assert_allclose(sig[~flags], 1.5)
+    np.testing.assert_allclose(est.measurements(corr).sigma_px[corr.n_points :], 1.5)
+    # Subsets carry the flags with their samples.
+    keep = np.arange(corr.n_lines) % 2 == 0
+    sub = flagged.subset(np.ones(corr.n_points, dtype=bool), keep)
+    np.testing.assert_array_equal(sub.line_ambiguous, flags[keep])
+    off = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(cfg, ambiguous_line_sigma_px=None))
+    np.testing.assert_allclose(off.measurements(flagged).sigma_px[corr.n_points :], 1.5)
+    assert PAPER_GRAPH.ambiguous_line_sigma_px is None
+    with pytest.raises(ValidationError, match="ambiguity flags"):
+        est.measurements(replace(corr, line_ambiguous=flags[:-1]))
+    with pytest.raises(ConfigError, match="ambiguous_line_sigma_px"):
+        GraphConfig(ambiguous_line_sigma_px=0.0)
