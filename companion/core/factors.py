@@ -11,6 +11,13 @@ inverse ``T_{i-1}^-1 T_i`` (same information) and its error ``Log(measured^-1 T_
 order, the paper's eq. 3: the body-frame translation difference and ``2 Vec(q_hat q^-1)``. The tilt factor
 (``AttitudeFactorPose3``, 2-D) holds a keyframe's gravity direction to the autopilot's: roll and pitch, not yaw.
 
+**Drift-rate factor** (a ``gtsam.CustomFactor`` on three consecutive keyframes ``a, b, c``): the GPS/IMU
+position error drifts smoothly, so its rate between ``a`` and ``b`` carries on between ``b`` and ``c``. With
+the correction's change over a step ``(t_c - t_b) - d_bc`` (estimate displacement minus GPS/IMU displacement,
+world NED), its residual is the change of that rate, ``((t_c - t_b) - d_bc) / dt_bc - ((t_b - t_a) - d_ab) /
+dt_ab`` (m/s, 3-D), with sigma ``s sqrt((dt_ab + dt_bc) / 2)``: a random walk of the drift's velocity, ``s`` in
+m/s per sqrt(s).
+
 **Image factor** (one ``gtsam.CustomFactor`` per keyframe, holding all its point and line correspondences).
 For a correspondence with model point ``P`` (world) and measurement ``m`` (pixels)::
 
@@ -158,6 +165,46 @@ def pose_prior_factor(
 
 #: Gravity in the world frame (local NED): straight down.
 _DOWN_NED = np.array([0.0, 0.0, 1.0])
+
+
+def drift_rate_factor(
+    keys: tuple[int, int, int],
+    d_ab_ned_m: FloatArray,
+    d_bc_ned_m: FloatArray,
+    dt_ab_s: float,
+    dt_bc_s: float,
+    sigma_m_per_s_sqrt_s: float,
+) -> gtsam.CustomFactor:
+    """Drift-rate factor on keyframes ``keys = (a, b, c)`` (see the module doc): ``d_*_ned_m`` (3,) are the
+    GPS/IMU world displacements (m) over the steps ``a -> b`` and ``b -> c``, ``dt_*_s`` their durations (s)."""
+    import gtsam
+
+    d_ab = np.asarray(d_ab_ned_m, dtype=np.float64).reshape(3)
+    d_bc = np.asarray(d_bc_ned_m, dtype=np.float64).reshape(3)
+    require_finite("drift-rate displacements", np.concatenate([d_ab, d_bc]))
+    require_finite("drift-rate step durations", [dt_ab_s, dt_bc_s, sigma_m_per_s_sqrt_s])
+    if not (dt_ab_s > 0.0 and dt_bc_s > 0.0 and sigma_m_per_s_sqrt_s > 0.0):
+        raise ValidationError(
+            "drift-rate factor needs positive step durations and sigma, "
+            f"got {dt_ab_s}, {dt_bc_s}, {sigma_m_per_s_sqrt_s}"
+        )
+    w_ab, w_bc = 1.0 / dt_ab_s, 1.0 / dt_bc_s
+    sigma = sigma_m_per_s_sqrt_s * float(np.sqrt(0.5 * (dt_ab_s + dt_bc_s)))
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: Any) -> FloatArray:
+        ka, kb, kc = this.keys()
+        A, B, C = values.atPose3(ka), values.atPose3(kb), values.atPose3(kc)
+        ta, tb, tc = A.translation(), B.translation(), C.translation()
+        e: FloatArray = ((tc - tb) - d_bc) * w_bc - ((tb - ta) - d_ab) * w_ab
+        if H is not None:
+            # d t / d xi = [0, R] (the translation moves by R v)
+            for i, (P, w) in enumerate(((A, w_ab), (B, -(w_ab + w_bc)), (C, w_bc))):
+                J = np.zeros((3, 6))
+                J[:, 3:] = w * P.rotation().matrix()
+                H[i] = J
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), list(keys), error_func)
 
 
 def tilt_factor(key: int, T_world_body: Pose, sigma_rad: float) -> gtsam.NonlinearFactor:

@@ -78,6 +78,7 @@ from companion.core.factors import (
     ImageMeasurements,
     LineResidual,
     RobustLoss,
+    drift_rate_factor,
     from_gtsam_pose,
     image_factor,
     pose_prior_factor,
@@ -202,6 +203,13 @@ class GraphConfig:
     #: few seconds (a weakly seen stretch of the inspection) dragged the chain along with it.
     odom_sigma_translation_m: float = 0.03  # beta^t, per keyframe step
     odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
+    #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
+    #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
+    #: seen over the last keyframes carries on (:func:`companion.core.factors.drift_rate_factor`): where the
+    #: images fix a direction weakly, the chain follows the drift's trend instead of holding a constant offset.
+    #: 0.003, measured on nine SITL flights (whose drift is an integrated random walk, 2-5 m over a flight):
+    #: see the README. Set it from your vehicle's logs (the correction's rate over time) before trusting it.
+    drift_rate_sigma_m_per_s_sqrt_s: float | None = 0.003
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
     prior_sigma_translation_m: float = 1.0  # first keyframe, from its GPS/IMU pose
@@ -317,6 +325,7 @@ class GraphConfig:
                 raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
         for name, opt in (
             ("tilt_sigma_rad", self.tilt_sigma_rad),
+            ("drift_rate_sigma_m_per_s_sqrt_s", self.drift_rate_sigma_m_per_s_sqrt_s),
             ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
             ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
             ("line_effective_samples", self.line_effective_samples),
@@ -381,6 +390,7 @@ class GraphConfig:
 PAPER_GRAPH = GraphConfig(
     odom_sigma_translation_m=0.1,
     odom_sigma_rotation_rad=0.035,
+    drift_rate_sigma_m_per_s_sqrt_s=None,
     prior_sigma_rotation_rad=0.1,
     point_sigma_px=1.0,
     line_sigma_px=1.0,
@@ -774,6 +784,8 @@ class _PoseGraphEstimator:
         self._n = 0
         self._last_time_usec: int | None = None
         self._last_gps: Pose | None = None
+        #: The last step's GPS/IMU world displacement (m) and duration (s), for the drift-rate factor.
+        self._last_step: tuple[FloatArray, float] | None = None
         self._last_estimate: Pose | None = None
         self._times: list[int] = []
         self._last_marginal: FloatArray | None = None
@@ -1046,6 +1058,20 @@ class _PoseGraphEstimator:
                     keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
                 )
             )
+        step = None
+        if rel is not None and self._last_gps is not None and self._last_time_usec is not None:
+            step = (T_world_body_gps.t - self._last_gps.t, (time_usec - self._last_time_usec) * 1e-6)
+            if cfg.drift_rate_sigma_m_per_s_sqrt_s is not None and self._last_step is not None:
+                factors.add(
+                    drift_rate_factor(
+                        (keyframe_key(k - 2), keyframe_key(k - 1), key),
+                        self._last_step[0],
+                        step[0],
+                        self._last_step[1],
+                        step[1],
+                        cfg.drift_rate_sigma_m_per_s_sqrt_s,
+                    )
+                )
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
         if rel is not None and (cfg.telemetry_sigma_translation_m or cfg.telemetry_sigma_rotation_rad):
@@ -1102,6 +1128,7 @@ class _PoseGraphEstimator:
         self._n = k + 1
         self._last_time_usec = time_usec
         self._last_gps = T_world_body_gps
+        self._last_step = step
         self._times.append(time_usec)
         estimate = from_gtsam_pose(self._backend.estimate(key))
         for _ in range(cfg.reassociation_iterations):
@@ -1265,6 +1292,7 @@ class BatchGaussNewton(_PoseGraphEstimator):
         backend._graph = gtsam.NonlinearFactorGraph(est._backend._isam.getFactorsUnsafe())
         backend._values = est._backend._isam.calculateEstimate()
         out._n, out._last_time_usec, out._last_gps = est._n, est._last_time_usec, est._last_gps
+        out._last_step = est._last_step
         out._last_estimate, out._times = est._last_estimate, list(est._times)
         out._last_marginal = est._last_marginal
         out._online = list(est._online)

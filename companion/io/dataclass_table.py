@@ -42,6 +42,8 @@ def _convert(tp: Any, table: Table, name: str, base_dir: Path | None) -> Any:
     if origin in (typing.Union, types.UnionType):
         non_none = [a for a in typing.get_args(tp) if a is not type(None)]
         if len(non_none) == 1:
+            if non_none[0] is not str and table.is_none(name):
+                return None
             return _convert(non_none[0], table, name, base_dir)
     if tp is bool:
         return table.get(name, bool)

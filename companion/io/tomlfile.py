@@ -52,6 +52,13 @@ class Table:
     def has(self, name: str) -> bool:
         return name in self._data
 
+    def is_none(self, name: str) -> bool:
+        """Whether ``name`` is set to the string ``"none"`` (TOML has no null): an optional setting switched off."""
+        if self._data.get(name) == "none":
+            self._used.add(name)
+            return True
+        return False
+
     def get(self, name: str, kind: type | tuple[type, ...], default: Any = ...) -> Any:
         self._used.add(name)
         if name not in self._data:

@@ -13,6 +13,7 @@ from companion.core.factors import (
     DEFAULT_ROBUST_K,
     LineResidual,
     RobustLoss,
+    drift_rate_factor,
     from_gtsam_pose,
     image_factor,
     image_residual,
@@ -191,3 +192,35 @@ def test_distorted_measurements_are_undistorted_to_ideal_pixels() -> None:
     e, _, _ = reprojection_errors(meas, T.R, T.t)
     np.testing.assert_allclose(e, 0.0, atol=1e-5)  # OpenCV's iterative undistortion converges to ~1e-5 px
     np.testing.assert_allclose(np.linalg.norm(meas.normal_px[meas.is_line], axis=1), 1.0, rtol=1e-12)
+
+
+def test_drift_rate_factor_is_zero_for_a_steady_drift_and_its_jacobians_match_numerical() -> None:
+    rng = np.random.default_rng(4)
+    poses = [Pose(so3_exp(rng.normal(0.0, 0.5, 3)), rng.normal(0.0, 5.0, 3)) for _ in range(3)]
+    dt_ab, dt_bc = 0.3, 0.45
+    rate = np.array([0.02, -0.03, 0.01])  # m/s, the same over both steps
+    d_ab = poses[1].t - poses[0].t - rate * dt_ab
+    d_bc = poses[2].t - poses[1].t - rate * dt_bc
+    f = drift_rate_factor((0, 1, 2), d_ab, d_bc, dt_ab, dt_bc, 0.01)
+    values = gtsam.Values()
+    for i, P in enumerate(poses):
+        values.insert(i, to_gtsam_pose(P))
+    assert f.error(values) == pytest.approx(0.0, abs=1e-20)
+    # A rate change of 0.02 m/s along north between the steps, with sigma 0.01 sqrt((0.3 + 0.45) / 2):
+    f_off = drift_rate_factor((0, 1, 2), d_ab, d_bc - np.array([0.02 * dt_bc, 0.0, 0.0]), dt_ab, dt_bc, 0.01)
+    sigma = 0.01 * np.sqrt(0.375)
+    assert f_off.error(values) == pytest.approx(0.5 * (0.02 / sigma) ** 2, rel=1e-9)
+    A, _ = f_off.linearize(values).jacobian()
+    for i in range(3):
+
+        def e(P: gtsam.Pose3, i: int = i) -> np.ndarray:
+            v = gtsam.Values(values)
+            v.update(i, P)
+            return np.asarray(f_off.unwhitenedError(v))
+
+        H_num = numericalDerivative11(e, values.atPose3(i), 1e-6)
+        np.testing.assert_allclose(A[:, 6 * i : 6 * i + 6] * sigma, H_num, atol=1e-6)
+    with pytest.raises(ValidationError, match="drift-rate"):
+        drift_rate_factor((0, 1, 2), d_ab, d_bc, 0.0, dt_bc, 0.01)
+    with pytest.raises(ValidationError, match="drift-rate"):
+        drift_rate_factor((0, 1, 2), d_ab * np.nan, d_bc, dt_ab, dt_bc, 0.01)

@@ -766,3 +766,56 @@ def test_ambiguous_line_samples_weigh_as_their_own_sigma() -> None:
         est.measurements(replace(corr, line_ambiguous=flags[:-1]))
     with pytest.raises(ConfigError, match="ambiguous_line_sigma_px"):
         GraphConfig(ambiguous_line_sigma_px=0.0)
+
+
+def test_drift_rate_factor_carries_the_gps_drift_trend_where_the_images_stop() -> None:
+    """A steady GPS/IMU position drift (0.06 m/s): while the images fix the pose the graph learns the correction
+    and its rate; for the 7.5 s without images the drift-rate factor carries the trend on, while the chain
+    alone holds the last correction (and falls behind the drift by its rate times the time since)."""
+    gt = _arc_path(40)
+    rate = np.array([0.05, -0.03, 0.0])  # m/s, world NED
+    gps = [Pose(g.R, g.t + np.array([0.3, 0.2, 0.0]) + rate * i * DT_USEC * 1e-6) for i, g in enumerate(gt)]
+    measures = [_exact_measure(T, jitter_px=0.3, seed=i) if i < 25 else _empty_measure for i, T in enumerate(gt)]
+    # the default chain and tilt prior, with images weighted as exact (1 px) so that they fix the pose
+    defaults = GraphConfig()
+    cfg = replace(
+        P2P,
+        relative_motion_frame=defaults.relative_motion_frame,
+        odom_sigma_translation_m=defaults.odom_sigma_translation_m,
+        odom_sigma_rotation_rad=defaults.odom_sigma_rotation_rad,
+        tilt_sigma_rad=defaults.tilt_sigma_rad,
+    )
+    assert defaults.drift_rate_sigma_m_per_s_sqrt_s == 0.003 and cfg.drift_rate_sigma_m_per_s_sqrt_s is None
+    with_rate = _run(
+        KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(cfg, drift_rate_sigma_m_per_s_sqrt_s=0.003)), gt, gps, measures
+    )
+    without = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, measures)
+    for r in (with_rate, without):  # the images held both to a few centimetres
+        assert np.linalg.norm(r[24].T_world_body.t - gt[24].t) < 0.1
+    err_with = np.linalg.norm(with_rate[-1].T_world_body.t - gt[-1].t)
+    err_without = np.linalg.norm(without[-1].T_world_body.t - gt[-1].t)
+    assert err_without > 0.4  # 0.5 m measured: 0.058 m/s x 7.5 s behind the drift
+    assert err_with < 0.5 * err_without, (err_with, err_without)  # 0.2 m measured
+
+
+def test_isam2_agrees_with_batch_with_the_drift_rate_factor() -> None:
+    gt = _arc_path(20)
+    chain = _gps_chain(gt, np.random.default_rng(5), 0.03, 0.3)
+    gps = [Pose(g.R, g.t + np.array([0.02, -0.01, 0.0]) * i) for i, g in enumerate(chain)]
+    measures = [_exact_measure(T, jitter_px=0.7, seed=i) if i % 4 else _empty_measure for i, T in enumerate(gt)]
+    cfg = replace(
+        P2P,
+        drift_rate_sigma_m_per_s_sqrt_s=0.003,
+        relinearize_threshold_rad=1e-9,
+        relinearize_threshold_m=1e-9,
+        relinearize_window_keyframes=None,
+    )
+    isam = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
+    batch = BatchGaussNewton(CAM, MOUNT.T_body_cam, replace(cfg, batch_relative_error_tol=1e-14))
+    r_isam, r_batch = _run(isam, gt, gps, measures), _run(batch, gt, gps, measures)
+    isam.refine()
+    E_isam, E_batch = isam.estimates(), batch.estimates()
+    for i in E_batch:
+        dt, dr = E_isam[i].distance_to(E_batch[i])
+        assert dt < 1e-5 and dr < 1e-7, (i, dt, dr)
+    assert len(r_isam) == len(r_batch)
