@@ -506,6 +506,10 @@ class _Backend:
         """One more relinearise-and-solve step (no new factors)."""
         raise NotImplementedError
 
+    def holds(self, key: int) -> bool:
+        """Whether ``key`` is still a variable (a fixed-lag smoother marginalises old ones)."""
+        return True
+
     def rebuild(self, values: gtsam.Values, exclude: list[int]) -> None:
         """Recover from a solver failure: re-solve without the ``exclude`` factors, from ``values``."""
         raise ValidationError("the fixed-lag smoother cannot recover from a failed solve (use full iSAM2)")
@@ -681,6 +685,9 @@ class _FixedLagBackend(_Backend):
 
     def estimate(self, key: int) -> gtsam.Pose3:
         return self._smoother.calculateEstimatePose3(key)
+
+    def holds(self, key: int) -> bool:
+        return bool(self._theta.exists(key))
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._smoother.calculateEstimate()
@@ -1061,7 +1068,11 @@ class _PoseGraphEstimator:
         step = None
         if rel is not None and self._last_gps is not None and self._last_time_usec is not None:
             step = (T_world_body_gps.t - self._last_gps.t, (time_usec - self._last_time_usec) * 1e-6)
-            if cfg.drift_rate_sigma_m_per_s_sqrt_s is not None and self._last_step is not None:
+            if (
+                cfg.drift_rate_sigma_m_per_s_sqrt_s is not None
+                and self._last_step is not None
+                and self._backend.holds(keyframe_key(k - 2))  # a short fixed lag may have marginalised it
+            ):
                 factors.add(
                     drift_rate_factor(
                         (keyframe_key(k - 2), keyframe_key(k - 1), key),

@@ -819,3 +819,15 @@ def test_isam2_agrees_with_batch_with_the_drift_rate_factor() -> None:
         dt, dr = E_isam[i].distance_to(E_batch[i])
         assert dt < 1e-5 and dr < 1e-7, (i, dt, dr)
     assert len(r_isam) == len(r_batch)
+
+
+def test_drift_rate_factor_is_left_out_where_a_short_fixed_lag_has_marginalised_its_first_keyframe() -> None:
+    """A fixed lag shorter than two keyframe steps (0.3 s against 0.5 s) has dropped keyframe k-2 by the time k
+    arrives: no factor may name it (GTSAM would fail the solve, which a fixed-lag smoother cannot recover from)."""
+    gt = _arc_path(8)
+    gps = _gps_chain(gt, np.random.default_rng(5), 0.03, 0.3)
+    measures = [_exact_measure(T, jitter_px=0.7, seed=i) for i, T in enumerate(gt)]
+    short = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_s=0.3)), gt, gps, measures)
+    assert not any(r.solver_failure for r in short)
+    full = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, GraphConfig(fixed_lag_s=1.2)), gt, gps, measures)
+    assert not any(r.solver_failure for r in full)
