@@ -819,6 +819,12 @@ def test_isam2_agrees_with_batch_with_the_drift_rate_factor() -> None:
         dt, dr = E_isam[i].distance_to(E_batch[i])
         assert dt < 1e-5 and dr < 1e-7, (i, dt, dr)
     assert len(r_isam) == len(r_batch)
+    # ... and the factor is in both: without it the same flight ends elsewhere.
+    plain = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(cfg, drift_rate_sigma_m_per_s_sqrt_s=None))
+    _run(plain, gt, gps, measures)
+    plain.refine()
+    E_plain = plain.estimates()
+    assert max(E_plain[i].distance_to(E_batch[i])[0] for i in E_batch) > 1e-3
 
 
 def test_drift_rate_factor_is_left_out_where_a_short_fixed_lag_has_marginalised_its_first_keyframe() -> None:
