@@ -63,10 +63,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from companion.errors import ConfigError, LinkError, ValidationError, require_finite
-from companion.io.clock import monotonic_usec
+from companion.io.clock import ClockMapper, monotonic_usec
 from companion.io.telemetry import (
     AttitudeSample,
-    ClockMapper,
     ConnectionState,
     FlightState,
     GpsFixType,

@@ -15,10 +15,10 @@ arrival, in MAVSDK's callback thread, minus a configured one-way link latency
 (``arrival - latency_usec``). A few MAVSDK structs do carry the autopilot's time
 (``Quaternion.timestamp_us`` from ``ATTITUDE_QUATERNION.time_boot_ms``, ``Imu.timestamp_us`` from
 ``HIGHRES_IMU.time_usec``, ``RawGps.timestamp_us`` from ``GPS_RAW_INT.time_usec``); for those a
-:class:`ClockMapper` removes the arrival jitter: it tracks the smallest ``arrival - autopilot_time``
-seen over a sliding window (the least-delayed message bounds the clock offset from above) and maps
-``autopilot_time + min_offset - latency_usec``. Both paths therefore agree on the same latency
-assumption; the mapped path simply drops the scheduling jitter of the callback thread. The raw
+:class:`~companion.io.clock.ClockMapper` removes the arrival jitter: it fits the lower envelope of
+``arrival - autopilot_time`` (the least-delayed messages) over a sliding window, the autopilot clock's
+offset and rate, and maps ``autopilot_time + offset(autopilot_time) - latency_usec``. Both paths therefore
+agree on the same latency assumption; the mapped path simply drops the scheduling jitter of the callback thread. The raw
 autopilot time is kept in ``autopilot_time_usec`` for diagnostics. An autopilot reboot (its clock
 jumping back by more than a second) resets the mapper.
 """
@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.core.frames import GeodeticPoint, Pose, rotation_from_quat_wxyz
 from companion.errors import ValidationError
+from companion.io.clock import ClockMapper as ClockMapper  # re-export: it lived here before
 
 logger = logging.getLogger(__name__)
 
@@ -157,46 +158,7 @@ class ConnectionState:
     connected: bool
 
 
-# ---- clock mapping ----------------------------------------------------------------------------
-class ClockMapper:
-    """Maps autopilot timestamps (µs since its boot) onto the companion's monotonic clock (µs).
-
-    ``mapped = autopilot_usec + min(arrival - autopilot over the last window_usec) - latency_usec``.
-    Not thread-safe: use one instance per stream, fed from one thread.
-    """
-
-    def __init__(self, latency_usec: int = 0, window_usec: int = 10_000_000) -> None:
-        if latency_usec < 0 or window_usec <= 0:
-            raise ValidationError("ClockMapper latency_usec must be >= 0 and window_usec > 0")
-        self.latency_usec = int(latency_usec)
-        self.window_usec = int(window_usec)
-        # Monotonic deque of (arrival_usec, offset_usec) with increasing offsets: its head is the
-        # minimum offset within the window (classic sliding-window minimum).
-        self._win: deque[tuple[int, int]] = deque()
-        self._last_remote: int | None = None
-        self.resets = 0
-
-    def map(self, autopilot_usec: int, arrival_usec: int) -> int:
-        remote = int(autopilot_usec)
-        arrival = int(arrival_usec)
-        if self._last_remote is not None and remote < self._last_remote - 1_000_000:
-            logger.info("autopilot clock jumped back by %d us: reboot? resetting clock mapping",
-                        self._last_remote - remote)
-            self._win.clear()
-            self.resets += 1
-        self._last_remote = remote
-        offset = arrival - remote
-        while self._win and self._win[-1][1] >= offset:
-            self._win.pop()
-        self._win.append((arrival, offset))
-        while self._win[0][0] < arrival - self.window_usec:
-            self._win.popleft()
-        return remote + self._win[0][1] - self.latency_usec
-
-    @property
-    def offset_usec(self) -> int | None:
-        """Current estimate of ``companion_clock - autopilot_clock`` (before the latency), or None."""
-        return self._win[0][1] if self._win else None
+# ---- clock mapping: moved to companion.io.clock (re-exported here) ---------------------------
 
 
 # ---- pose buffer ------------------------------------------------------------------------------

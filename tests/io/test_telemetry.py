@@ -1,4 +1,4 @@
-"""TelemetryBuffer interpolation, gaps, staleness and range; ClockMapper."""
+"""TelemetryBuffer interpolation, gaps, staleness and range (ClockMapper: tests/io/test_clock.py)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ import numpy as np
 import pytest
 
 from companion.core.frames import quat_angle_rad, quat_wxyz_from_rotation, rotation_from_euler_rpy
-from companion.errors import ValidationError
 from companion.io.telemetry import (
     AttitudeSample,
-    ClockMapper,
     PoseStatus,
     PositionSample,
     TelemetryBuffer,
@@ -138,23 +136,3 @@ def test_ring_keeps_the_newest_samples_over_many_wraps() -> None:
     assert look.ok and look.T_world_body is not None
     assert look.T_world_body.t[0] == pytest.approx(998.5)
     assert quat_angle_rad(look.T_world_body.q_wxyz, q_yaw(0.001 * 998.5)) < 1e-6
-
-
-def test_clock_mapper_removes_jitter_and_detects_reboot() -> None:
-    rng = np.random.default_rng(3)
-    offset = 5_000_000_000  # companion clock - autopilot clock
-    m = ClockMapper(latency_usec=1000)
-    errors = []
-    for k in range(500):
-        remote = 2_000_000 + 20_000 * k
-        arrival = remote + offset + 800 + int(rng.exponential(3000))  # 0.8 ms floor + jitter
-        mapped = m.map(remote, arrival)
-        assert mapped <= arrival - 1000
-        if k > 50:
-            errors.append(mapped - (remote + offset))
-    # the least-delayed arrival bounds the offset: residual error is the floor minus the assumed latency
-    assert max(abs(e + 200) for e in errors) < 300
-    assert m.map(1000, 7_000_000_000) == 1000 + (7_000_000_000 - 1000) - 1000  # reboot: fresh estimate
-    assert m.resets == 1
-    with pytest.raises(ValidationError):
-        ClockMapper(latency_usec=-1)
