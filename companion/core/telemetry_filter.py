@@ -41,6 +41,13 @@ class PositionSmoother:
         self._v: FloatArray | None = None
         self.resets = 0
 
+    def reset(self) -> None:
+        """Forget the state: the next sample starts it again at its own position (after the autopilot's
+        estimate stepped, e.g. an EKF reset, which the filter must not blend in over ``tau_s``)."""
+        if self._t is not None:
+            self.resets += 1
+        self._t = self._p = self._v = None
+
     @property
     def position_ned_m(self) -> FloatArray | None:
         return None if self._p is None else self._p.copy()
