@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 
 from companion.core.skeleton import TurbineModel
-from sitl.gps_imu_error import ErrorConfig
+from sitl.gps_imu_error import RECEIVERS
 from sitl.scenario import Scenario
 
 
@@ -70,16 +70,31 @@ ORACLE_MEASUREMENT_MODEL: dict[str, object] = {
 }
 
 
-def telemetry_prior_sigmas(errors: ErrorConfig) -> dict[str, float]:
-    """The graph's per-keyframe GPS/IMU prior (``[graph] telemetry_sigma_*``) for a scenario's error model.
+#: ``[graph] telemetry_sigma_*`` per receiver class, as a user takes them from the hardware's specification
+#: (never from the simulated error): 1 sigma per axis of the autopilot's position in the turbine's frame, and
+#: of its heading.
+#:
+#: - ``standard``: a single-frequency GNSS (u-blox NEO-M9N: 1.5 m CEP horizontal = 1.3 m per axis, vertical
+#:   about twice that) on which the local origin is set, plus the turbine's +-1-2 m survey: 2.5 m; a PX4
+#:   compass heading after calibration, 2-3 deg: 3 deg.
+#: - ``rtk``: an RTK receiver (u-blox ZED-F9P: 0.01 m + 1 ppm CEP) and an RTK-surveyed turbine: 0.05 m; the
+#:   heading is still the compass's, 3 deg.
+RECEIVER_PRIOR_SIGMAS: dict[str, dict[str, float]] = {
+    "standard": {"telemetry_sigma_translation_m": 2.5, "telemetry_sigma_rotation_rad": round(math.radians(3.0), 5)},
+    "rtk": {"telemetry_sigma_translation_m": 0.05, "telemetry_sigma_rotation_rad": round(math.radians(3.0), 5)},
+}
+assert set(RECEIVER_PRIOR_SIGMAS) == set(RECEIVERS)
 
-    On a drone the user sets it from the autopilot's absolute accuracy (GNSS position, compass heading); the
-    simulated autopilot's is the scenario's drift size with its GPS white noise on top.
+
+def telemetry_prior_sigmas(receiver: str) -> dict[str, float]:
+    """The graph's per-keyframe GPS/IMU prior (``[graph] telemetry_sigma_*``) for a receiver class.
+
+    From the receiver's specification only (:data:`RECEIVER_PRIOR_SIGMAS`), as a user would set it: the
+    simulated error's true size never reaches the companion (the ``harsh`` profile is about twice worse).
     """
-    return {
-        "telemetry_sigma_translation_m": round(max(math.hypot(errors.position_drift_m, errors.gps_noise_m), 0.1), 3),
-        "telemetry_sigma_rotation_rad": round(math.radians(max(errors.heading_drift_deg, 0.1)), 5),
-    }
+    if receiver not in RECEIVER_PRIOR_SIGMAS:
+        raise ValueError(f"unknown receiver class {receiver!r} (one of {', '.join(RECEIVER_PRIOR_SIGMAS)})")
+    return dict(RECEIVER_PRIOR_SIGMAS[receiver])
 
 
 def companion_config_text(
@@ -115,7 +130,7 @@ def companion_config_text(
         },
         "perception": {"mode": perception_mode},
         "log": {"enabled": log_path is not None},
-        "graph": dict[str, object](telemetry_prior_sigmas(scenario.errors)),
+        "graph": dict[str, object](telemetry_prior_sigmas(scenario.errors.receiver)),
     }
     if perception_mode == "oracle":
         sections["graph"].update(ORACLE_MEASUREMENT_MODEL)
@@ -132,7 +147,7 @@ def companion_config_text(
         lines.append(f"[{sec}]")
         lines.extend(f"{k} = {_toml_value(v)}" for k, v in kv.items())
         lines.append("")
-    lines.extend(_turbine_table(scenario.turbine))
+    lines.extend(_turbine_table(scenario.surveyed_turbine()))  # as surveyed; the renderer has the true one
     return "\n".join(lines) + "\n"
 
 

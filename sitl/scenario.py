@@ -23,7 +23,7 @@ from companion.io.tomlfile import Table, read_toml
 from companion.io.turbine_file import EXAMPLES as TURBINE_EXAMPLES
 from companion.io.turbine_file import load_turbine, parse_turbine
 from sitl.flight import FlightOptions, Trajectory, ViewGap, build_trajectory
-from sitl.gps_imu_error import ErrorConfig, ErrorModel
+from sitl.gps_imu_error import PROFILES, ErrorConfig, ErrorModel, profile_config
 from sitl.inspection_plan import InspectionPlan, PlanOptions, plan_inspection
 
 log = logging.getLogger(__name__)
@@ -112,6 +112,8 @@ class Scenario:
     seed: int
     view_gaps: tuple[ScenarioViewGap, ...]
     goals: Goals
+    #: the ``[errors]`` profile ``errors`` was built from (``sitl.gps_imu_error.PROFILES``)
+    error_profile: str = "benign"
 
     @cached_property
     def plan(self) -> InspectionPlan:
@@ -126,7 +128,17 @@ class Scenario:
         return self._trajectory
 
     def error_model(self) -> ErrorModel:
-        return ErrorModel(self.errors, self.seed)
+        t = self.turbine
+        return ErrorModel(self.errors, self.seed, tower=(t.base_ned_m, t.tower_height_m))
+
+    def surveyed_turbine(self) -> TurbineModel:
+        """The turbine as the operator knows it (what the companion is given): the true one moved by the
+        error model's survey error (``survey_h_m``, ``survey_v_m``, ``survey_yaw_deg``; none in ``benign``).
+        The renderer and the flight use the true :attr:`turbine`."""
+        e = self.error_model().survey()
+        t = self.turbine
+        base = tuple(float(a + b) for a, b in zip(t.base_ned_m, e.base_ned_m, strict=True))
+        return replace(t, base_ned_m=base, nacelle_yaw_deg=t.nacelle_yaw_deg + e.nacelle_yaw_deg)  # type: ignore[arg-type]
 
     @property
     def duration_usec(self) -> int:
@@ -157,8 +169,33 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     return p
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load and validate a scenario file (or a packaged scenario by name)."""
+def _parse_errors(et: Table, profile_override: str | None) -> tuple[ErrorConfig, str, set[str]]:
+    """The ``[errors]`` table: ``profile`` (default ``benign``), keys that apply to any profile, and
+    ``[errors.PROFILE]`` sub-tables whose keys apply only when that profile is selected. ``profile_override``
+    (``sitl fly --errors``) replaces the file's profile. Returns the config, the profile and the keys set."""
+    head, common = et.split({"profile", *PROFILES})
+    profile = head.get("profile", str, "benign")
+    if profile not in PROFILES:
+        raise head.error("profile", f"must be one of {', '.join(PROFILES)}, got {profile!r}")
+    if profile_override is not None:
+        if profile_override not in PROFILES:
+            raise ConfigError(f"--errors must be one of {', '.join(PROFILES)}, got {profile_override!r}")
+        profile = profile_override
+    overrides: dict[str, object] = {}
+    for name in ("", *PROFILES):
+        table = common if name == "" else head.sub(name)
+        parsed = parse_dataclass(ErrorConfig, table)  # every sub-table is validated, selected or not
+        if name in ("", profile):
+            overrides.update({k: getattr(parsed, k) for k in table.keys()})  # noqa: SIM118
+    try:
+        return profile_config(profile, **overrides), profile, set(overrides)
+    except ValidationError as exc:
+        raise ConfigError(f"{et.source}: [errors] {exc}") from None
+
+
+def load_scenario(name_or_path: str | Path, errors: str | None = None) -> Scenario:
+    """Load and validate a scenario file (or a packaged scenario by name); ``errors``: an error profile
+    replacing the file's ``[errors] profile``."""
     path = resolve_scenario_path(name_or_path)
     root = Table(read_toml(path), str(path))
     base_dir = path.resolve().parent
@@ -225,16 +262,27 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise root.error("view_gaps", f"entry {i} ends at {g.end_s} s, after the flight ({flight_s:.1f} s)")
 
     et = root.sub("errors")
-    errors = parse_dataclass(ErrorConfig, et)
-    if not et.has("drift_reach_s"):
+    error_config, profile, error_keys = _parse_errors(et, errors)
+    if "drift_reach_s" not in error_keys:
         try:
-            errors = replace(errors, drift_reach_s=flight_s)
+            error_config = replace(error_config, drift_reach_s=flight_s)
         except ValidationError as exc:
             raise ConfigError(f"{path}: [errors] {exc}") from None
     goals = parse_dataclass(Goals, root.sub("goals"))
     root.check_unknown()
     scenario = Scenario(
-        name, str(path), description, turbine, plan_options, flight, camera, errors, seed, tuple(gaps), goals
+        name,
+        str(path),
+        description,
+        turbine,
+        plan_options,
+        flight,
+        camera,
+        error_config,
+        seed,
+        tuple(gaps),
+        goals,
+        profile,
     )
     log.debug("scenario %s: %.1f s flight over %.0f m", name, flight_s, traj.length_m)
     return scenario

@@ -1,4 +1,5 @@
-"""The companion config SITL writes for a scenario loads, and carries the scenario's GPS/IMU accuracy."""
+"""The companion config SITL writes for a scenario loads, carries the receiver class's datasheet accuracy (never
+the simulated error's size) and the surveyed turbine (never the true one)."""
 
 from __future__ import annotations
 
@@ -6,16 +7,22 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.io.config import load_config
-from sitl.companion_config import ORACLE_MEASUREMENT_MODEL, telemetry_prior_sigmas, write_companion_config
+from sitl.companion_config import (
+    ORACLE_MEASUREMENT_MODEL,
+    RECEIVER_PRIOR_SIGMAS,
+    telemetry_prior_sigmas,
+    write_companion_config,
+)
 from sitl.scenario import load_scenario
 
 
 @pytest.mark.parametrize("mode", ["cnn", "oracle"])
-def test_generated_config_holds_the_scenarios_telemetry_accuracy(tmp_path: Path, mode: str) -> None:
-    sc = load_scenario("hard_drift")
+def test_generated_config_holds_the_receivers_accuracy_not_the_simulated_one(tmp_path: Path, mode: str) -> None:
+    sc = load_scenario("hard_drift")  # 6 m / 6 deg of simulated drift
     path = write_companion_config(
         tmp_path / "c.toml",
         sc,
@@ -24,14 +31,47 @@ def test_generated_config_holds_the_scenarios_telemetry_accuracy(tmp_path: Path,
         perception_mode=mode,
     )
     g = load_config(path).graph
-    e = sc.errors
-    assert g.telemetry_sigma_translation_m == pytest.approx(math.hypot(e.position_drift_m, e.gps_noise_m), abs=1e-3)
-    assert g.telemetry_sigma_rotation_rad == pytest.approx(math.radians(e.heading_drift_deg), abs=1e-5)
+    std = RECEIVER_PRIOR_SIGMAS["standard"]
+    assert g.telemetry_sigma_translation_m == std["telemetry_sigma_translation_m"] == 2.5
+    assert g.telemetry_sigma_rotation_rad == pytest.approx(math.radians(3.0), abs=1e-5)
+    # the same whatever the simulated error: only the receiver class decides
+    big = replace(sc, errors=replace(sc.errors, position_drift_m=50.0, heading_drift_deg=20.0))
+    path2 = write_companion_config(
+        tmp_path / "c2.toml", big, mavlink_url="udpin://0.0.0.0:14550", camera_url="tcp://127.0.0.1:5600"
+    )
+    g2 = load_config(path2).graph
+    assert (g2.telemetry_sigma_translation_m, g2.telemetry_sigma_rotation_rad) == (
+        g.telemetry_sigma_translation_m,
+        g.telemetry_sigma_rotation_rad,
+    )
     if mode == "oracle":
         assert g.point_sigma_px == ORACLE_MEASUREMENT_MODEL["point_sigma_px"]
 
 
-def test_error_free_scenario_still_gets_a_valid_prior() -> None:
-    e = replace(load_scenario("onshore_default").errors, position_drift_m=0.0, gps_noise_m=0.0, heading_drift_deg=0.0)
-    s = telemetry_prior_sigmas(e)
-    assert s["telemetry_sigma_translation_m"] > 0 and s["telemetry_sigma_rotation_rad"] > 0
+def test_rtk_receiver_gets_the_rtk_sigmas(tmp_path: Path) -> None:
+    sc = load_scenario("onshore_default", errors="rtk")
+    assert sc.errors.receiver == "rtk"
+    path = write_companion_config(
+        tmp_path / "c.toml", sc, mavlink_url="udpin://0.0.0.0:14550", camera_url="tcp://127.0.0.1:5600"
+    )
+    assert load_config(path).graph.telemetry_sigma_translation_m == 0.05
+    with pytest.raises(ValueError, match="receiver"):
+        telemetry_prior_sigmas("dgps")
+
+
+def test_companion_gets_the_surveyed_turbine(tmp_path: Path) -> None:
+    benign = load_scenario("onshore_default")
+    real = load_scenario("onshore_default", errors="realistic")
+    for sc, moved in ((benign, False), (real, True)):
+        path = write_companion_config(
+            tmp_path / f"{sc.error_profile}.toml", sc, mavlink_url="udpin://0.0.0.0:14550", camera_url="tcp://x:1"
+        )
+        t = load_config(path).turbine
+        d = np.subtract(t.base_ned_m, sc.turbine.base_ned_m)
+        dyaw = t.nacelle_yaw_deg - sc.turbine.nacelle_yaw_deg
+        if moved:
+            assert 0.01 < float(np.linalg.norm(d)) < 8.0 and 0.0 < abs(dyaw) < 10.0
+            assert t.base_ned_m == pytest.approx(sc.surveyed_turbine().base_ned_m, abs=1e-9)
+        else:
+            assert float(np.linalg.norm(d)) == 0.0 and dyaw == 0.0
+        assert t.tower_height_m == sc.turbine.tower_height_m and t.rotor_phase_deg == sc.turbine.rotor_phase_deg

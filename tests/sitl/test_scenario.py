@@ -74,12 +74,20 @@ def test_turbine_from_a_file(tmp_path: Path) -> None:
     [
         ("standoff_m = 15.0", "standoff_m = 1.0", r"\[plan\].*standoff_m"),
         ("standoff_m = 15.0", "standof_m = 15.0", r"plan\.standof_m: unknown key"),
-        ("gps_noise_m = 0.4", 'gps_noise_m = "x"', r"errors\.gps_noise_m"),
+        ("gps_noise_m = 0.4", 'gps_noise_m = "x"', r"errors\.benign\.gps_noise_m"),
+        ('profile = "benign"', 'profile = "gentle"', r"errors\.profile: must be one of"),
+        ('profile = "benign"', 'profile = "benign"\nwander_h_m = -1.0', r"\[errors\].*wander_h_m"),
+        ('profile = "benign"', 'profile = "benign"\nreceiver = "dgps"', r"\[errors\].*receiver"),
+        (
+            "\n[errors.benign]\n",
+            "\n[errors.harsh]\nstep_rate_per_min = -1\n[errors.benign]\n",
+            r"errors\.harsh.*step_rate",
+        ),
         ("blade_length_m = 45.0", "blade_length_m = 90.0", r"\[turbine\].*blade_length_m"),
         ("duration_s = 90.0", "duration_s = 1.0", r"duration_s"),
         ("fps = 15.0", "fps = 0.0", r"camera\.fps"),
         ("pitch_deg = 15.0", "pitch_deg = 120.0", r"camera\.mount"),
-        ("[goals]", '[goals]\nfoo = 1', r"goals\.foo: unknown key"),
+        ("[goals]", "[goals]\nfoo = 1", r"goals\.foo: unknown key"),
         ("[scenario]", "[scenario]\nturbine_file = 'onshore'", r"turbine_file"),
         ("[errors]", "[errors]\ndrift_reach_s = 0.0", r"\[errors\].*drift_reach_s"),
     ],
@@ -106,6 +114,29 @@ def test_bad_view_gaps(tmp_path: Path) -> None:
     p.write_text(DEFAULT + '\n[[view_gaps]]\nstart_s = 10.0\nend_s = 20.0\nmode = "sideways"\n')
     with pytest.raises(ConfigError, match=r"view_gaps\[0\]\.mode"):
         load_scenario(p)
+
+
+def test_error_profiles_select_and_override(tmp_path: Path) -> None:
+    from sitl.gps_imu_error import PROFILES, profile_config
+
+    benign = load_scenario("onshore_default")
+    assert benign.error_profile == "benign" and benign.errors.wander_h_m == 0.0
+    for name in PROFILES:
+        sc = load_scenario("hard_drift", errors=name)
+        assert sc.error_profile == name
+        if name != "benign":  # the file's [errors.benign] keys apply to benign only
+            assert sc.errors == profile_config(name, drift_reach_s=120.0)
+    assert load_scenario("hard_drift").errors.position_drift_m == 6.0
+    # keys directly under [errors] apply to any profile; [errors.PROFILE] to that profile
+    text = DEFAULT.replace('profile = "benign"', 'profile = "realistic"\nwander_tau_s = 30.0', 1)
+    text += "\n[errors.realistic]\nstep_max_m = 1.0\n"
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    sc = load_scenario(p)
+    assert sc.errors.wander_tau_s == 30.0 and sc.errors.step_max_m == 1.0 and sc.errors.origin_offset_h_m > 0
+    assert load_scenario(p, errors="harsh").errors.step_max_m == PROFILES["harsh"]["step_max_m"]
+    with pytest.raises(ConfigError, match="--errors must be one of"):
+        load_scenario(p, errors="nope")
 
 
 def test_missing_files_and_names() -> None:
