@@ -18,6 +18,7 @@ and the key. Paths are relative to the config file. Sections::
     [filter]          companion.core.correction_filter.CorrectionFilterConfig
     [health]          companion.core.health.HealthConfig
     [smoother]        companion.core.telemetry_filter.SmootherConfig (GPS position + velocity)
+    [anchor]          companion.core.gnss_anchor.AnchorConfig (telemetry without what the autopilot fused from us)
     [log]             session recording (MCAP): enabled, dir, + companion.io.mcap_log.RecorderConfig keys
 
 See ``deploy/companion.example.toml`` for a real drone and ``sitl`` for the simulator's generated config.
@@ -34,6 +35,7 @@ from companion.core.camera import CameraIntrinsics
 from companion.core.correction_filter import CorrectionFilterConfig
 from companion.core.edges import EdgeConfig
 from companion.core.frames import CameraMount, GeodeticPoint
+from companion.core.gnss_anchor import AnchorConfig
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
@@ -115,10 +117,11 @@ class AppConfig:
     smoother: SmootherConfig = SmootherConfig()
     home: GeodeticPoint | None = None
     edges: EdgeConfig = EdgeConfig()
+    anchor: AnchorConfig = AnchorConfig()
 
 
 _SECTIONS = {"connection", "camera", "turbine", "keyframes", "search", "graph", "perception", "output", "filter"}
-_SECTIONS |= {"health", "log", "home", "smoother", "edges"}
+_SECTIONS |= {"health", "log", "home", "smoother", "edges", "anchor"}
 
 
 def load_config(path: str | Path) -> AppConfig:
@@ -150,6 +153,8 @@ def load_config(path: str | Path) -> AppConfig:
     rec_t, own_t = log_t.split(set(RecorderConfig.__dataclass_fields__))
     recorder = parse_dataclass(RecorderConfig, rec_t, base)
     log_own = parse_dataclass(LogConfig, own_t, base)
+    if log_own.enabled:
+        _check_log_location(p, log_own)
     cfg = AppConfig(
         source=p,
         connection=parse_dataclass(LinkConfig, root.sub("connection"), base),
@@ -168,11 +173,24 @@ def load_config(path: str | Path) -> AppConfig:
         home=home,
         smoother=parse_dataclass(SmootherConfig, root.sub("smoother"), base),
         edges=parse_dataclass(EdgeConfig, root.sub("edges"), base),
+        anchor=parse_dataclass(AnchorConfig, root.sub("anchor"), base),
     )
     unknown = sorted(set(root.keys()) - _SECTIONS)
     if unknown:
         raise ConfigError(f"{p}: {unknown[0]}: unknown section")
     return cfg
+
+
+def _check_log_location(p: Path, log: LogConfig) -> None:
+    """The log folder must be a folder (or not exist yet): found here, not as a traceback at start-up."""
+    folder, key = (log.path.parent, "log.path") if log.path is not None else (log.dir, "log.dir")
+    for d in (folder, *folder.parents):
+        if d.exists():
+            if not d.is_dir():
+                raise ConfigError(f"{p}: {key}: {d} exists and is not a folder")
+            break
+    if log.path is not None and log.path.is_dir():
+        raise ConfigError(f"{p}: log.path: {log.path} is a folder, expected a file name")
 
 
 def _turbine(t: Table, base: Path, home: GeodeticPoint | None) -> TurbineModel:

@@ -20,6 +20,11 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:  # TOML is UTF-8 text; a binary file or another encoding lands here
+        raise ConfigError(f"{p}: not a TOML text file (not UTF-8: byte 0x{exc.object[exc.start]:02x} at offset "
+                          f"{exc.start})") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid TOML: arrays or tables nested too deeply") from None
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
 

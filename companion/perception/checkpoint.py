@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,6 +103,20 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
+def _load_failure(exc: Exception) -> str:
+    """What matters in torch's long, multi-line refusal, first: it is not plain tensors, and why."""
+    text = str(exc)
+    detail = re.search(r"WeightsUnpickler error:\s*(.*?)\s*(?:Check the documentation|$)", text, re.S)
+    if detail or "weights_only" in text:
+        why = " ".join(detail.group(1).split())[:160] if detail else "not plain tensors"
+        return ("refused, not loaded: not a weights-only checkpoint (torch's weights-only loader: "
+                f"{why or 'not plain tensors'}); loading it fully could execute code it holds, so use a checkpoint "
+                "written by companion train")
+    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
+    first = lines[0] if lines else type(exc).__name__
+    return f"not a loadable torch checkpoint ({first[:200]})"
+
+
 def load_checkpoint(path: Path | str, expect_use_prior: bool | None = None, map_location: str = "cpu") -> Checkpoint:
     """Load and validate a checkpoint; the model is returned in eval mode.
 
@@ -111,10 +127,11 @@ def load_checkpoint(path: Path | str, expect_use_prior: bool | None = None, map_
     if not path.is_file():
         raise ModelError(f"{path}: checkpoint file does not exist")
     try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns on stderr about pickle protocols: the error says it all
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types (UnpicklingError, RuntimeError, EOFError, ...)
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"{path}: not a loadable weights-only torch checkpoint ({first[:200]})") from exc
+        raise ModelError(f"{path}: {_load_failure(exc)}") from exc
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise ModelError(f"{path}: not a turbine-loc skeleton CNN checkpoint (format field missing or foreign)")
     if obj.get("format_version") != FORMAT_VERSION:

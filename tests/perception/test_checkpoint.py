@@ -42,7 +42,7 @@ def test_refuses_foreign_and_malformed(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "missing.pt")
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"this is not a checkpoint")
-    with pytest.raises(ModelError, match="not a loadable weights-only"):
+    with pytest.raises(ModelError, match="not a loadable torch checkpoint|not a weights-only checkpoint"):
         load_checkpoint(junk)
     foreign = tmp_path / "foreign.pt"
     torch.save(m.state_dict(), foreign)  # a bare state dict from someone else's script
@@ -64,7 +64,9 @@ def test_refuses_foreign_and_malformed(tmp_path: Path) -> None:
             return (print, ("pwned",))
 
     torch.save({"format": FORMAT, "x": Evil()}, tmp_path / "evil.pt")
-    with pytest.raises(ModelError, match="weights-only"):
+    with pytest.raises(ModelError, match="weights-only") as ei:
         load_checkpoint(tmp_path / "evil.pt")
+    # The one line says what matters, whole: refused, and why loading it fully would be dangerous.
+    assert "\n" not in str(ei.value) and "could execute code" in str(ei.value) and "not loaded" in str(ei.value)
     with pytest.raises(ModelError, match="without priors"):
         load_checkpoint(p, expect_use_prior=False)
