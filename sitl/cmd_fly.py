@@ -38,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="live only: render each camera frame during the flight (on the companion's CPU, and late by the "
         "render time) instead of before it",
     )
+    parser.add_argument(
+        "--clock-rate",
+        type=float,
+        default=1.0,
+        help="live only: the mock autopilot's clock runs at RATE x the wall clock, as a lockstep simulator's "
+        "does (default %(default)s)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
 
 
@@ -56,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
             fusion=args.fusion,
             prerender_camera=not args.render_live,
             seed=args.seed,
+            clock_rate=args.clock_rate,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -63,6 +63,9 @@ class FlyOptions:
     prerender_max_s: float = 300.0
     #: replace the scenario's seed (GPS/IMU error realisation, scenery); None: the scenario's own
     seed: int | None = None
+    #: live only: the mock autopilot's clock runs at this rate x the wall clock (a lockstep simulator's
+    #: real-time factor; see ``MockAutopilotConfig.clock_rate``)
+    clock_rate: float = 1.0
 
 
 def _free_port(kind: int) -> int:
@@ -253,9 +256,9 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     if opts.fusion:
         from sitl.ekf_fusion import FusionConfig, VisionFusion
 
-        cfg = MockAutopilotConfig(port=mav_port)
+        cfg = MockAutopilotConfig(port=mav_port, clock_rate=opts.clock_rate)
         fusion = VisionFusion(FusionConfig.from_px4_params(cfg.params))
-    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port), fusion=fusion)
+    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port, clock_rate=opts.clock_rate), fusion=fusion)
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()
@@ -324,6 +327,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     extra = {
         "mode": "live",
         "fusion": opts.fusion,
+        "clock_rate": opts.clock_rate,
         "perception": opts.perception,
         "camera_frames_sent": server.sent,
         "camera_frames_skipped": server.skipped,
@@ -332,6 +336,13 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         "session_log": str(session) if opts.record else None,
         "companion_exit_code": proc.returncode,
         "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),
+        # arrival - the estimate's own time mapped onto the autopilot's clock (TIMESYNC): how old the autopilot
+        # believes each estimate is (p1/p50/p99, ms)
+        "estimate_age_ms": {
+            k: float(np.percentile(ages, q)) if (ages := [(e.arrival_time_usec - e.synced_time_usec) / 1e3
+                                                          for e in autopilot.estimates()]) else None
+            for k, q in (("p1", 1), ("p50", 50), ("p99", 99))
+        },
     }
     return write_outputs(scenario, rec, out, 30.0, extra)
 

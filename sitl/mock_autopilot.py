@@ -236,8 +236,13 @@ class MockAutopilotConfig:
     gps: GpsReport = field(default_factory=GpsReport)
     params: dict[str, tuple[float, bool]] = field(default_factory=lambda: dict(DEFAULT_PARAMS))
     nav_history_s: float = 10.0
+    #: the boot-time clock (every MAVLink time field) runs at ``clock_rate`` x the host clock, as a lockstep
+    #: simulator's does at its real-time factor (Gazebo's is rarely exactly 1; 0.973-0.98 has been measured)
+    clock_rate: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.clock_rate) and 0.5 <= self.clock_rate <= 2.0):
+            raise ValidationError(f"mock autopilot clock_rate must be within [0.5, 2], got {self.clock_rate}")
         if not 0 < self.port < 65536:
             raise ValidationError(f"mock autopilot port must be within 1..65535, got {self.port}")
         if not (1 <= self.system_id <= 255 and 1 <= self.component_id <= 255):
@@ -342,10 +347,16 @@ class _Stream:
 
 
 class _TimesyncEstimator:
-    """Offset between the companion's clock and ours from our TIMESYNC requests (PX4's scheme)."""
+    """Offset between the companion's clock and ours from our TIMESYNC requests (PX4's scheme).
+
+    Like PX4's ``Timesync::add_sample`` it smooths with a double exponential filter (the offset and its
+    drift per sample, the skew), so an offset that drifts, as it does when the clocks run at different rates,
+    is tracked without a steady lag.
+    """
 
     def __init__(self) -> None:
         self.offset_ns: float | None = None
+        self.skew_ns: float = 0.0
         self.samples = 0
 
     def update(self, ts1_ns: int, tc1_ns: int, now_ns: int) -> None:
@@ -354,10 +365,12 @@ class _TimesyncEstimator:
             return
         offset = (ts1_ns + now_ns) / 2.0 - tc1_ns  # ours = theirs + offset
         if self.offset_ns is None or abs(offset - self.offset_ns) > 100_000_000:
-            self.offset_ns, self.samples = offset, 1
+            self.offset_ns, self.skew_ns, self.samples = offset, 0.0, 1
         else:
             alpha = 0.5 if self.samples < 5 else 0.05
-            self.offset_ns += alpha * (offset - self.offset_ns)
+            prev = self.offset_ns
+            self.offset_ns = alpha * offset + (1.0 - alpha) * (prev + self.skew_ns)
+            self.skew_ns = 0.05 * (self.offset_ns - prev) + 0.95 * self.skew_ns
             self.samples += 1
 
     @property
@@ -583,10 +596,13 @@ class MockAutopilot:
 
     # ---- helpers ---------------------------------------------------------------------------------
     def _boot_ms(self, now: int) -> int:
-        return max(0, (now - self._boot_usec) // 1000) & 0xFFFFFFFF
+        return (self._boot_us(now) // 1000) & 0xFFFFFFFF
 
     def _boot_us(self, now: int) -> int:
-        return max(0, now - self._boot_usec)
+        """Time since boot on this autopilot's clock: host time elapsed x ``config.clock_rate``."""
+        elapsed = now - self._boot_usec
+        rate = self.config.clock_rate
+        return max(0, elapsed if rate == 1.0 else int(elapsed * rate))
 
     def _send(self, msg: Any) -> None:
         self._mav.send(msg)
@@ -866,8 +882,8 @@ class MockAutopilot:
         """PX4's ``sync_stamp``: the sender's time on our clock, or the arrival time without a sync."""
         with self._lock:
             ts = self._timesync
-            if ts.converged and ts.offset_ns is not None and time_usec > 0:
-                return int(round(time_usec + ts.offset_ns / 1000.0)) + self._boot_usec
+            if ts.converged and ts.offset_ns is not None and time_usec > 0:  # boot clock -> host clock
+                return int(round((time_usec + ts.offset_ns / 1000.0) / self.config.clock_rate)) + self._boot_usec
         return arrival
 
     def _record(self, est: ReceivedEstimate) -> None:
