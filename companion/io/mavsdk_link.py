@@ -40,11 +40,34 @@ PX4's ODOMETRY handler (v1.14+) accepts LOCAL_NED/ENU/FRD/FLU and silently ignor
 frame 14, so use ``OdometryFrame.LOCAL_FRD`` for ODOMETRY to PX4 (EKF2 then treats it as an FRD frame
 of arbitrary heading and aligns it itself).
 
-Why the subscriptions use ``mavsdk.plugins.telemetry.Telemetry`` (the synchronous plugin, on the
-asyncio ``System``'s underlying system, exactly as ``TelemetryAsync`` does internally) instead of
-``TelemetryAsync``'s generators: those enqueue without bound and carry no arrival time. Ours stamp in
-the callback and keep at most ``queue_size`` records per subscription (dropping the oldest, counted in
-:attr:`MavsdkLink.dropped`).
+Whom the telemetry comes from (issue 20): MAVSDK's Telemetry plugin merges every component of the
+autopilot's system id, so any component claiming system 1 (a rogue 1/99) fed its attitude and position
+straight into the estimate. The streams the estimate is built from (:meth:`attitude`, :meth:`position`,
+:meth:`imu`, :meth:`gps`, :meth:`gps_info`, :meth:`home`) therefore come through MAVSDK's
+``mavlink_direct`` plugin, which hands over each raw message with its system and component id, and only
+messages from **the bound autopilot component** are converted. At :meth:`connect` the link binds to the
+first HEARTBEAT of the autopilot's system whose ``type`` is a vehicle's ``MAV_TYPE`` and whose
+``autopilot`` is ``MAV_AUTOPILOT_PX4`` or ``MAV_AUTOPILOT_ARDUPILOTMEGA``, from component
+``LinkConfig.autopilot_component_id`` (1, ``MAV_COMP_ID_AUTOPILOT1``, which PX4's ``MAV_COMP_ID`` and
+ArduPilot default to; 0: any component), of system ``LinkConfig.autopilot_system_id`` (0: the first
+autopilot MAVSDK discovers). Everything else is ignored and counted (:meth:`trust`, one log line per
+sender and message). What cannot be separated is watched instead: MAVSDK's TIMESYNC handler accepts an
+answer from any component of the system and then shifts every outgoing ``time_usec`` by what the
+stranger claimed, so a TIMESYNC answer from another component marks the time base suspect
+(``LinkTrust.timesync_suspect``) until the autopilot's own next answer (MAVSDK asks every 5 s) has reset
+it; the app does not send meanwhile. A second component whose HEARTBEAT claims to be an autopilot is
+reported (``LinkTrust.rogue_autopilots``). :meth:`flight_state` (armed, in air, flight mode: used for the
+log only) and :meth:`connection` still come from MAVSDK's merged view.
+
+Liveness: ``LinkTrust.last_heard_usec`` is the arrival of the newest message of any kind from the bound
+autopilot, so the app judges the link by the telemetry that actually arrives, not only by MAVSDK's
+heartbeat timer (random datagrams on the port once made MAVSDK miss 3 s of heartbeats while 50 Hz
+telemetry kept arriving).
+
+Why the subscriptions stamp in MAVSDK's callback (the synchronous plugins, on the asyncio ``System``'s
+underlying system, exactly as the ``...Async`` plugins do internally) instead of ``TelemetryAsync``'s
+generators: those enqueue without bound and carry no arrival time. Ours stamp in the callback and keep
+at most ``queue_size`` records per subscription (dropping the oldest, counted in :attr:`MavsdkLink.dropped`).
 """
 
 from __future__ import annotations
@@ -52,8 +75,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import json
 import logging
 import math
+import threading
 import time
 from collections.abc import AsyncGenerator, Callable, Sequence
 from dataclasses import dataclass, field
@@ -82,6 +107,52 @@ T = TypeVar("T")
 
 #: URL schemes MAVSDK 4 accepts (``udp://`` / ``tcp://`` are its deprecated spellings of udpin/tcpout)
 URL_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
+
+
+#: MAV_AUTOPILOT values of the flight controllers the link binds to
+AUTOPILOT_TYPES = {12: "PX4", 3: "ARDUPILOTMEGA"}
+#: MAV_TYPE values of vehicles (a flight controller's HEARTBEAT ``type``); not GCS (6), onboard controller (18),
+#: gimbal (26), ADS-B (27), camera (30) and the other peripheral types
+VEHICLE_TYPES = frozenset({1, 2, 3, 4, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 19, 20, 21, 22, 23, 24, 25, 28,
+                           29, 35, 43, 45, 46, 47})
+
+
+def claims_autopilot(fields: dict[str, Any]) -> bool:
+    """Whether HEARTBEAT ``fields`` say "I am a vehicle's PX4 or ArduPilot flight controller"."""
+    return int(fields.get("autopilot", -1)) in AUTOPILOT_TYPES and int(fields.get("type", -1)) in VEHICLE_TYPES
+
+
+@dataclass(frozen=True)
+class LinkTrust:
+    """Who the link hears (a snapshot, :meth:`MavsdkLink.trust`); times on the app's clock (µs).
+
+    - ``autopilot``: the bound (system id, component id);
+    - ``last_heard_usec``: arrival of the newest message of any kind from it; ``last_heartbeat_usec``: of its
+      newest HEARTBEAT;
+    - ``foreign``: messages ignored, by ``"<sysid>/<compid> <MESSAGE>"``;
+    - ``rogue_autopilots``: other components whose HEARTBEAT claims to be a vehicle's autopilot;
+    - ``stranger_timesync_usec``: arrival of the newest TIMESYNC answer from another component (MAVSDK applies
+      it to the outgoing time base); ``timesync_usec``: of the autopilot's own newest answer.
+    """
+
+    autopilot: tuple[int, int] | None
+    last_heard_usec: int | None = None
+    last_heartbeat_usec: int | None = None
+    foreign: dict[str, int] = field(default_factory=dict)
+    rogue_autopilots: tuple[tuple[int, int], ...] = ()
+    stranger_timesync_usec: int | None = None
+    stranger_timesync_from: tuple[int, int] | None = None
+    timesync_usec: int | None = None
+
+    @property
+    def foreign_total(self) -> int:
+        return sum(self.foreign.values())
+
+    @property
+    def timesync_suspect(self) -> bool:
+        """A stranger answered TIMESYNC after the autopilot last did: MAVSDK's time base may be its."""
+        s, g = self.stranger_timesync_usec, self.timesync_usec
+        return s is not None and (g is None or g <= s)
 
 
 def validate_url(url: str) -> str:
@@ -135,6 +206,11 @@ class LinkConfig:
     - ``timesync``: run MAVLink TIMESYNC with the autopilot (``System.enable_timesync()``).
     - ``queue_size``: records kept per subscription when the consumer lags (oldest dropped).
     - ``route_mavsdk_log``: MAVSDK's log into Python logging (logger ``mavsdk``), see :func:`route_mavsdk_log`.
+    - ``autopilot_system_id``: the autopilot's MAVLink system id (PX4 ``MAV_SYS_ID``, ArduPilot
+      ``SYSID_THISMAV``); 0: the first autopilot MAVSDK discovers.
+    - ``autopilot_component_id``: its component id (1 = ``MAV_COMP_ID_AUTOPILOT1``, PX4's ``MAV_COMP_ID`` and
+      ArduPilot's default); 0: the first component of that system whose HEARTBEAT claims a vehicle's PX4 or
+      ArduPilot autopilot. Telemetry from any other component is ignored (module docstring).
     """
 
     url: str = "udpin://0.0.0.0:14540"
@@ -145,6 +221,8 @@ class LinkConfig:
     timesync: bool = True
     queue_size: int = 256
     route_mavsdk_log: bool = True
+    autopilot_system_id: int = 0
+    autopilot_component_id: int = 1
 
     def __post_init__(self) -> None:
         validate_url(self.url)
@@ -154,6 +232,9 @@ class LinkConfig:
             raise ConfigError(f"latency_usec must be >= 0, got {self.latency_usec}")
         if self.queue_size < 1:
             raise ConfigError(f"queue_size must be >= 1, got {self.queue_size}")
+        for name in ("autopilot_system_id", "autopilot_component_id"):
+            if not 0 <= getattr(self, name) <= 255:
+                raise ConfigError(f"{name} must be within 0..255 (0: the first autopilot), got {getattr(self, name)}")
 
 
 class OdometryFrame(enum.Enum):
@@ -219,6 +300,21 @@ def _time(name: str, time_usec: int) -> int:
     return t
 
 
+def _f(fields: dict[str, Any], key: str) -> float:
+    """A float field of a raw message (libmav writes a non-finite float as null): NaN when absent or null."""
+    v = fields.get(key)
+    try:
+        return float(v) if v is not None else math.nan
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _u16(fields: dict[str, Any], key: str, scale: float) -> float:
+    """A scaled uint16 field whose UINT16_MAX means "unknown" (NaN)."""
+    v = _f(fields, key)
+    return math.nan if v == 65535 else v * scale
+
+
 _mavsdk_log_routed = False
 
 
@@ -257,9 +353,22 @@ class MavsdkLink:
         self._telemetry: Any = None
         self._mocap: Any = None
         self._server_utility: Any = None
+        self._direct: Any = None  # mavsdk.plugins.mavlink_direct.MavlinkDirect
+        self._watch_handles: list[Any] = []
         self._queues: set[asyncio.Queue[Any]] = set()
         self.dropped: dict[str, int] = {}
         self.rate_results: dict[str, bool] = {}
+        # who we hear (written in MAVSDK's callback threads, read by trust())
+        self._trust_lock = threading.Lock()
+        self._bound: tuple[int, int] | None = None
+        self._bound_event = threading.Event()
+        self._last_heard: int | None = None
+        self._last_heartbeat: int | None = None
+        self._foreign: dict[str, int] = {}
+        self._rogues: list[tuple[int, int]] = []
+        self._stranger_ts: int | None = None
+        self._stranger_ts_from: tuple[int, int] | None = None
+        self._genuine_ts: int | None = None
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def connect(self) -> None:
@@ -267,6 +376,7 @@ class MavsdkLink:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.asyncio.plugins.mocap import MocapAsync
         from mavsdk.asyncio.plugins.server_utility import ServerUtilityAsync
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect
         from mavsdk.plugins.telemetry import Telemetry
 
         cfg = self.config
@@ -280,14 +390,26 @@ class MavsdkLink:
                 await self._mavsdk.add_any_connection(cfg.url)
             except MavsdkConnectionError as exc:
                 raise LinkError(f"cannot open {cfg.url}: {exc}") from exc
-            system = await self._mavsdk.first_autopilot(timeout_s=cfg.connect_timeout_s)
+            deadline = time.monotonic() + cfg.connect_timeout_s
+            system = await self._find_system(deadline)
             if system is None:
                 raise LinkError(f"no autopilot heard on {cfg.url} within {cfg.connect_timeout_s:g} s")
             self._system = system
+            sysid = await system.get_system_id()
+            self._direct = MavlinkDirect(system._system)
+            self._watch_handles = [self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat),
+                                   self._direct.subscribe_message("TIMESYNC", self._on_timesync)]
+            bound = await asyncio.to_thread(self._bound_event.wait, max(0.0, deadline - time.monotonic()))
+            if not bound:
+                comp = cfg.autopilot_component_id or "any"
+                raise LinkError(f"system {sysid} on {cfg.url}: no HEARTBEAT of a PX4/ArduPilot vehicle autopilot "
+                                f"from component {comp} within {cfg.connect_timeout_s:g} s "
+                                "([connection] autopilot_component_id)")
             self._telemetry = Telemetry(system._system)  # see the module docstring
             self._mocap = MocapAsync(system)
             self._server_utility = ServerUtilityAsync(system)
-            logger.info("autopilot system %d connected on %s", await system.get_system_id(), cfg.url)
+            logger.info("autopilot %d/%d connected on %s; telemetry from other components is ignored",
+                        *(self._bound or (sysid, 0)), cfg.url)
             if cfg.timesync:
                 await system.enable_timesync()
             if cfg.set_rates_on_connect:
@@ -302,10 +424,11 @@ class MavsdkLink:
             self._offer(q, _CLOSED, "")
         # Plugins first: they hold references into the MAVSDK instance (mavsdk destroys them too,
         # via the system, but explicit is cheaper than relying on the weak sets).
-        for plugin in (self._telemetry, self._mocap, self._server_utility):
+        for plugin in (self._telemetry, self._mocap, self._server_utility, self._direct):
             if plugin is not None:
-                plugin.destroy()
-        self._telemetry = self._mocap = self._server_utility = None
+                plugin.destroy()  # MavlinkDirect.destroy also ends its subscriptions
+        self._telemetry = self._mocap = self._server_utility = self._direct = None
+        self._watch_handles = []
         self._system = None
         if self._mavsdk is not None:
             mavsdk, self._mavsdk = self._mavsdk, None
@@ -322,6 +445,103 @@ class MavsdkLink:
         if self._telemetry is None:
             raise LinkError("autopilot link is not connected")
         return self._telemetry
+
+    # ---- binding to the autopilot component ------------------------------------------------------
+    async def _find_system(self, deadline: float) -> Any:
+        """The configured autopilot system (or MAVSDK's first autopilot), None at the deadline."""
+        assert self._mavsdk is not None
+        want = self.config.autopilot_system_id
+        if want == 0:
+            return await self._mavsdk.first_autopilot(timeout_s=max(0.1, deadline - time.monotonic()))
+        while time.monotonic() < deadline:
+            for system in await self._mavsdk.get_systems():
+                if await system.get_system_id() == want and await system.has_autopilot():
+                    return system
+            await asyncio.sleep(0.05)
+        return None
+
+    def _is_bound(self, m: Any) -> bool:
+        """Whether raw message ``m`` comes from the bound autopilot; counts (and logs once) the others."""
+        ids = (int(m.system_id), int(m.component_id))
+        if ids == self._bound:
+            self._last_heard = self._clock()
+            return True
+        key = f"{ids[0]}/{ids[1]} {m.message_name}"
+        with self._trust_lock:
+            n = self._foreign.get(key, 0) + 1
+            self._foreign[key] = n
+        if n == 1:
+            logger.warning("ignoring %s from %d/%d: not the autopilot %s (counted in LinkTrust.foreign)",
+                           m.message_name, ids[0], ids[1], f"{self._bound[0]}/{self._bound[1]}" if self._bound else "-")
+        return False
+
+    def _on_heartbeat(self, m: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
+        arrival = self._clock()
+        ids = (int(m.system_id), int(m.component_id))
+        try:
+            fields = json.loads(m.fields_json)
+        except ValueError:
+            return
+        if self._bound is None:
+            want = self.config.autopilot_component_id
+            if claims_autopilot(fields) and (want == 0 or ids[1] == want):
+                self._bound = ids
+                self._bound_event.set()
+                logger.info("bound to autopilot %d/%d (%s, MAV_TYPE %d)", ids[0], ids[1],
+                            AUTOPILOT_TYPES[int(fields["autopilot"])], int(fields["type"]))
+            return
+        if self._is_bound(m):
+            self._last_heartbeat = arrival
+        elif claims_autopilot(fields) and ids not in self._rogues:
+            with self._trust_lock:
+                self._rogues.append(ids)
+            logger.warning("component %d/%d claims to be an autopilot too: ignored", *ids)
+
+    def _on_timesync(self, m: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
+        arrival = self._clock()
+        try:
+            tc1 = int(json.loads(m.fields_json).get("tc1", 0))
+        except (ValueError, TypeError):
+            return
+        if self._bound is None:
+            return
+        if self._is_bound(m):
+            if tc1 != 0:
+                self._genuine_ts = arrival
+        elif tc1 != 0:  # an answer: MAVSDK applies it to its time base whoever sent it
+            with self._trust_lock:
+                first = self._stranger_ts_from is None
+                self._stranger_ts, self._stranger_ts_from = arrival, (int(m.system_id), int(m.component_id))
+            if first:
+                logger.warning("TIMESYNC answer from %d/%d, not the autopilot: outgoing time stamps are suspect "
+                               "until the autopilot's next answer", *self._stranger_ts_from)
+
+    def trust(self) -> LinkTrust:
+        """Who the link hears now (see :class:`LinkTrust`)."""
+        with self._trust_lock:
+            return LinkTrust(self._bound, self._last_heard, self._last_heartbeat, dict(self._foreign),
+                             tuple(self._rogues), self._stranger_ts, self._stranger_ts_from, self._genuine_ts)
+
+    def _direct_source(self, message: str) -> tuple[Callable[[Callable[[Any, Any], None]], Any], Callable[[Any], None]]:
+        """(subscribe, unsubscribe) of ``message`` from the bound autopilot only, as a dict of its fields."""
+        if self._direct is None or self._bound is None:
+            raise LinkError("autopilot link is not connected")
+        direct = self._direct
+
+        def subscribe(callback: Callable[[Any, Any], None]) -> Any:
+            def filtered(m: Any, user_data: Any) -> None:
+                if not self._is_bound(m):
+                    return
+                try:
+                    fields = json.loads(m.fields_json)
+                except ValueError:
+                    logger.warning("unreadable %s fields from the autopilot: %.80r", message, m.fields_json)
+                    return
+                callback(fields, user_data)
+
+            return direct.subscribe_message(message, filtered)
+
+        return subscribe, direct.unsubscribe_message
 
     @property
     def connected(self) -> bool:
@@ -403,82 +623,82 @@ class MavsdkLink:
         return arrival - self.config.latency_usec
 
     def attitude(self) -> AsyncGenerator[AttitudeSample, None]:
-        """ATTITUDE_QUATERNION as :class:`AttitudeSample` (time mapped from ``time_boot_ms``)."""
-        tel = self._require()
-        mapper = ClockMapper(self.config.latency_usec)
+        """ATTITUDE_QUATERNION from the bound autopilot as :class:`AttitudeSample` (time mapped from
+        ``time_boot_ms``)."""
+        sub, unsub = self._direct_source("ATTITUDE_QUATERNION")
+        mapper = ClockMapper(self.config.latency_usec, name="autopilot (ATTITUDE_QUATERNION)")
 
-        def convert(q: Any, arrival: int) -> AttitudeSample:
-            ts = int(q.timestamp_us)
-            return AttitudeSample(self._mapped(mapper, ts, arrival), (float(q.w), float(q.x), float(q.y), float(q.z)),
-                                  ts or None)
+        def convert(f: dict[str, Any], arrival: int) -> AttitudeSample:
+            ts = int(f.get("time_boot_ms") or 0) * 1000
+            q = (_f(f, "q1"), _f(f, "q2"), _f(f, "q3"), _f(f, "q4"))
+            return AttitudeSample(self._mapped(mapper, ts, arrival), q, ts or None)
 
-        return self._stream("attitude", tel.subscribe_attitude_quaternion, tel.unsubscribe_attitude_quaternion,
-                            convert)
+        return self._stream("attitude", sub, unsub, convert)
 
     def position(self) -> AsyncGenerator[PositionSample, None]:
-        """LOCAL_POSITION_NED as :class:`PositionSample` (stamped on arrival minus latency)."""
-        tel = self._require()
-        lat = self.config.latency_usec
+        """LOCAL_POSITION_NED from the bound autopilot as :class:`PositionSample` (time mapped from
+        ``time_boot_ms``)."""
+        sub, unsub = self._direct_source("LOCAL_POSITION_NED")
+        mapper = ClockMapper(self.config.latency_usec, name="autopilot (LOCAL_POSITION_NED)")
 
-        def convert(pv: Any, arrival: int) -> PositionSample:
-            p, v = pv.position, pv.velocity
-            return PositionSample(arrival - lat, (float(p.north_m), float(p.east_m), float(p.down_m)),
-                                  (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s)))
+        def convert(f: dict[str, Any], arrival: int) -> PositionSample:
+            ts = int(f.get("time_boot_ms") or 0) * 1000
+            return PositionSample(self._mapped(mapper, ts, arrival), (_f(f, "x"), _f(f, "y"), _f(f, "z")),
+                                  (_f(f, "vx"), _f(f, "vy"), _f(f, "vz")), ts or None)
 
-        return self._stream("position", tel.subscribe_position_velocity_ned,
-                            tel.unsubscribe_position_velocity_ned, convert)
+        return self._stream("position", sub, unsub, convert)
 
     def gps(self) -> AsyncGenerator[GpsSample, None]:
-        """GPS_RAW_INT as :class:`GpsSample` (time mapped from its ``time_usec``)."""
-        tel = self._require()
-        mapper = ClockMapper(self.config.latency_usec)
+        """GPS_RAW_INT from the bound autopilot as :class:`GpsSample` (time mapped from its ``time_usec``;
+        MAVLink's UINT16_MAX "unknown" becomes NaN)."""
+        sub, unsub = self._direct_source("GPS_RAW_INT")
+        mapper = ClockMapper(self.config.latency_usec, name="autopilot (GPS_RAW_INT)")
 
-        def convert(g: Any, arrival: int) -> GpsSample:
-            ts = int(g.timestamp_us)
-            return GpsSample(self._mapped(mapper, ts, arrival), float(g.latitude_deg), float(g.longitude_deg),
-                             float(g.absolute_altitude_m), float(g.hdop), float(g.vdop), float(g.velocity_m_s),
-                             float(g.cog_deg), float(g.horizontal_uncertainty_m), float(g.vertical_uncertainty_m),
-                             ts or None)
+        def convert(f: dict[str, Any], arrival: int) -> GpsSample:
+            ts = int(f.get("time_usec") or 0)
+            return GpsSample(self._mapped(mapper, ts, arrival), _f(f, "lat") * 1e-7, _f(f, "lon") * 1e-7,
+                             _f(f, "alt") * 1e-3, _u16(f, "eph", 1e-2), _u16(f, "epv", 1e-2), _u16(f, "vel", 1e-2),
+                             _u16(f, "cog", 1e-2), _f(f, "h_acc") * 1e-3, _f(f, "v_acc") * 1e-3, ts or None)
 
-        return self._stream("gps", tel.subscribe_raw_gps, tel.unsubscribe_raw_gps, convert)
+        return self._stream("gps", sub, unsub, convert)
 
     def gps_info(self) -> AsyncGenerator[GpsInfoSample, None]:
-        """Fix type and satellites as :class:`GpsInfoSample`."""
-        tel = self._require()
+        """Fix type and satellites (GPS_RAW_INT) as :class:`GpsInfoSample`; GPS_FIX_TYPE_STATIC/PPP (7, 8)
+        count as a 3D fix."""
+        sub, unsub = self._direct_source("GPS_RAW_INT")
         lat = self.config.latency_usec
 
-        def convert(g: Any, arrival: int) -> GpsInfoSample:
-            return GpsInfoSample(arrival - lat, int(g.num_satellites), GpsFixType(int(g.fix_type)))
+        def convert(f: dict[str, Any], arrival: int) -> GpsInfoSample:
+            fix = int(f.get("fix_type") or 0)
+            return GpsInfoSample(arrival - lat, int(f.get("satellites_visible") or 0),
+                                 GpsFixType(fix) if fix <= GpsFixType.RTK_FIXED else GpsFixType.FIX_3D)
 
-        return self._stream("gps_info", tel.subscribe_gps_info, tel.unsubscribe_gps_info, convert)
+        return self._stream("gps_info", sub, unsub, convert)
 
     def imu(self) -> AsyncGenerator[ImuSample, None]:
-        """HIGHRES_IMU as :class:`ImuSample` (time mapped from its ``time_usec``)."""
-        tel = self._require()
-        mapper = ClockMapper(self.config.latency_usec)
+        """HIGHRES_IMU from the bound autopilot as :class:`ImuSample` (time mapped from its ``time_usec``)."""
+        sub, unsub = self._direct_source("HIGHRES_IMU")
+        mapper = ClockMapper(self.config.latency_usec, name="autopilot (HIGHRES_IMU)")
 
-        def convert(m: Any, arrival: int) -> ImuSample:
-            a, w, b = m.acceleration_frd, m.angular_velocity_frd, m.magnetic_field_frd
-            ts = int(m.timestamp_us)
-            return ImuSample(self._mapped(mapper, ts, arrival),
-                             (float(a.forward_m_s2), float(a.right_m_s2), float(a.down_m_s2)),
-                             (float(w.forward_rad_s), float(w.right_rad_s), float(w.down_rad_s)),
-                             (float(b.forward_gauss), float(b.right_gauss), float(b.down_gauss)),
-                             float(m.temperature_degc), ts or None)
+        def convert(f: dict[str, Any], arrival: int) -> ImuSample:
+            ts = int(f.get("time_usec") or 0)
+            return ImuSample(self._mapped(mapper, ts, arrival), (_f(f, "xacc"), _f(f, "yacc"), _f(f, "zacc")),
+                             (_f(f, "xgyro"), _f(f, "ygyro"), _f(f, "zgyro")),
+                             (_f(f, "xmag"), _f(f, "ymag"), _f(f, "zmag")), _f(f, "temperature"), ts or None)
 
-        return self._stream("imu", tel.subscribe_imu, tel.unsubscribe_imu, convert)
+        return self._stream("imu", sub, unsub, convert)
 
     def home(self) -> AsyncGenerator[HomeSample, None]:
-        """HOME_POSITION as :class:`HomeSample` (lat/lon degrees, AMSL altitude)."""
-        tel = self._require()
+        """HOME_POSITION from the bound autopilot as :class:`HomeSample` (lat/lon degrees, AMSL altitude)."""
+        sub, unsub = self._direct_source("HOME_POSITION")
 
-        def convert(h: Any, arrival: int) -> HomeSample | None:
-            lat, lon, alt = float(h.latitude_deg), float(h.longitude_deg), float(h.absolute_altitude_m)
+        def convert(f: dict[str, Any], arrival: int) -> HomeSample | None:
+            lat, lon, alt = _f(f, "latitude") * 1e-7, _f(f, "longitude") * 1e-7, _f(f, "altitude") * 1e-3
             if not all(math.isfinite(x) for x in (lat, lon, alt)):
                 return None
             return HomeSample(lat, lon, alt, arrival)
 
-        return self._stream("home", tel.subscribe_home, tel.unsubscribe_home, convert)
+        return self._stream("home", sub, unsub, convert)
 
     async def flight_state(self) -> AsyncGenerator[FlightState, None]:
         """Armed, in-air and flight mode combined; yields once all three are known, then on every change."""

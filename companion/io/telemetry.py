@@ -61,11 +61,13 @@ class AttitudeSample:
 
 @dataclass(frozen=True)
 class PositionSample:
-    """Local NED position (m) and velocity (m/s) of the vehicle at ``time_usec``."""
+    """Local NED position (m) and velocity (m/s) of the vehicle at ``time_usec``; ``autopilot_time_usec``: the
+    autopilot's own stamp (LOCAL_POSITION_NED ``time_boot_ms``) when known."""
 
     time_usec: int
     pos_ned_m: Vec3
     vel_ned_m_s: Vec3
+    autopilot_time_usec: int | None = None
 
 
 class GpsFixType(enum.IntEnum):

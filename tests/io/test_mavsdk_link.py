@@ -8,7 +8,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-from collections.abc import AsyncGenerator, Coroutine, Iterator
+import socket
+import threading
+import time
+from collections.abc import AsyncGenerator, Callable, Coroutine, Iterator
 from dataclasses import replace
 from typing import Any, TypeVar
 
@@ -235,21 +238,24 @@ def test_subscriptions_clean_up_on_break_and_on_close(mock: MockAutopilot) -> No
     async def main() -> None:
         link = MavsdkLink(link_config(mock))
         await link.connect()
-        tel = link._telemetry
+        direct = link._direct  # the streams are mavlink_direct subscriptions; HEARTBEAT and TIMESYNC are watched
+        watched = len(direct._subscriptions)
+        assert watched == 2
         await take(link.attitude(), 3)  # aclosing + break -> unsubscribed at once
-        assert not tel._subscriptions
+        assert len(direct._subscriptions) == watched
         task = asyncio.ensure_future(take(link.imu(), 10_000))
         await asyncio.sleep(0.2)
-        assert tel._subscriptions
+        assert len(direct._subscriptions) == watched + 1
         task.cancel()  # cancelling the consuming task -> unsubscribed
         await asyncio.gather(task, return_exceptions=True)
-        assert not tel._subscriptions
+        assert len(direct._subscriptions) == watched
         gen = link.position()
         pending = asyncio.ensure_future(take(gen, 10_000))
         await asyncio.sleep(0.3)
-        assert tel._subscriptions  # live while iterated
+        assert len(direct._subscriptions) == watched + 1  # live while iterated
         await link.close()  # ends the open generator instead of leaving it waiting forever
         assert len(await asyncio.wait_for(pending, 2.0)) > 0
+        assert not direct._subscriptions
         with pytest.raises(LinkError):
             link.attitude()
 
@@ -325,3 +331,96 @@ def test_config_and_covariance_validation() -> None:
         covariance_21("c", asym)
     with pytest.raises(ValidationError, match="negative"):
         covariance_21("c", -np.eye(6))
+
+
+class Rogue:
+    """A pymavlink sender on the autopilot's system id (1) with another component id, on its own UDP socket: it
+    streams a wild LOCAL_POSITION_NED (x 955 m, vx -1403 m/s, issue 20), a flipped ATTITUDE_QUATERNION and a
+    HEARTBEAT claiming to be a PX4 quadrotor, and answers MAVSDK's TIMESYNC requests (which MAVSDK sends it, as
+    to any peer) with a clock 1000 s ahead."""
+
+    def __init__(self, port: int, component_id: int = 99, timesync_shift_s: float = 1000.0) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self.m = mavlink2
+        self.port = port
+        self.shift_ns = int(timesync_shift_s * 1e9)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.02)
+        self.mav = mavlink2.MAVLink(self, srcSystem=1, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.stop = threading.Event()
+        self.answered = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendto(buf, ("127.0.0.1", self.port))
+
+    def _run(self) -> None:
+        m, k = self.m, 0
+        while not self.stop.is_set():
+            k += 1
+            self.mav.send(self.mav.local_position_ned_encode(k * 50, 955.0, 0.0, -30.0, -1403.0, 0.0, 0.0))
+            self.mav.send(self.mav.attitude_quaternion_encode(k * 50, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            if k % 10 == 1:
+                self.mav.send(self.mav.heartbeat_encode(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, 4, 3))
+            with contextlib.suppress(TimeoutError, OSError):
+                data = self.sock.recv(65535)
+                for msg in self.mav.parse_buffer(data) or []:
+                    if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:  # MAVSDK's request: answer it, shifted,
+                        for _ in range(2):  # at once and again 4 ms later (after the autopilot's own answer)
+                            self.mav.send(self.mav.timesync_encode(msg.ts1 + self.shift_ns, msg.ts1))
+                            time.sleep(0.004)
+                        self.answered += 1
+
+    def __enter__(self) -> Rogue:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.sock.close()
+
+
+def test_a_rogue_component_on_the_autopilot_system_is_ignored_counted_and_its_timesync_flagged(
+        mock: MockAutopilot) -> None:
+    async def main(rogue: Rogue) -> tuple[Any, ...]:
+        async with MavsdkLink(link_config(mock)) as link:
+            att, pos = await asyncio.gather(take(link.attitude(), 60), take(link.position(), 40))
+            # MAVSDK asks for TIMESYNC every 5 s; the rogue answers too
+            assert await asyncio.to_thread(lambda: _wait(lambda: link.trust().timesync_suspect, 8.0))
+            suspect = link.trust()
+            # what that answer does: MAVSDK now stamps outgoing estimates 1000 s ahead
+            t = monotonic_usec()
+            await link.send_vision_position_estimate(t, [1.0, 2.0, -3.0], [0.0, 0.0, 0.0])
+            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= 1, 3.0)
+            rogue.stop.set()  # the stranger goes; the autopilot's next answer clears the suspicion
+            assert await asyncio.to_thread(lambda: _wait(lambda: not link.trust().timesync_suspect, 8.0))
+            return att, pos, suspect, link.trust(), t
+
+    with Rogue(mock.config.port) as rogue:
+        att, pos, suspect, after, t = run(main(rogue), 40.0)
+    for p in pos:  # nothing of the rogue's: every sample is the autopilot's circle
+        assert np.linalg.norm(np.subtract(p.pos_ned_m, STATE_FN(p.time_usec).pos_ned_m)) < 0.1
+    for a in att:
+        assert math.degrees(quat_angle_rad(a.q_wxyz, STATE_FN(a.time_usec).q_wxyz)) < 0.5
+    assert suspect.autopilot == (1, 1)
+    assert suspect.foreign["1/99 LOCAL_POSITION_NED"] > 10 and suspect.foreign["1/99 ATTITUDE_QUATERNION"] > 10
+    assert suspect.rogue_autopilots == ((1, 99),)
+    assert suspect.stranger_timesync_from == (1, 99) and rogue.answered >= 1
+    assert suspect.last_heard_usec is not None and suspect.last_heartbeat_usec is not None
+    (vpe,) = mock.estimates()
+    if abs(vpe.synced_time_usec - t) > 500_000_000:  # MAVSDK took the stranger's clock (its RTT check passed)
+        assert vpe.synced_time_usec - t == pytest.approx(1000e6, rel=0.01)
+    assert not after.timesync_suspect and after.timesync_usec is not None
+
+
+def _wait(pred: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
