@@ -14,6 +14,7 @@ COMMANDS: dict[str, str] = {
     "synth-data": "sitl.cmd_synth_data",
     "paper-eval": "sitl.cmd_paper_eval",
     "fly": "sitl.cmd_fly",
+    "matrix": "sitl.cmd_matrix",
     "autopilot": "sitl.cmd_autopilot",
 }
 
