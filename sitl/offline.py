@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
 
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
@@ -21,6 +24,7 @@ from companion.core.telemetry_filter import PositionSmoother
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
 from sitl.scenario import Scenario
+from sitl.session_record import OfflineSession
 from sitl.sim_camera import SimCamera
 
 log = logging.getLogger(__name__)
@@ -50,12 +54,67 @@ class FlightRecord:
     publish_ticks: int = 0
     health_events: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    #: Every keyframe from the first lock on: (flight time us, refused by the app, its correction good), from
+    #: :func:`refused_good_correction`.
+    keyframe_refusals: list[tuple[int, bool, bool]] = field(default_factory=list)
+
+    def refused_good_corrections(self) -> dict[str, float | int]:
+        """How long good corrections were refused, after the first lock (for the report):
+
+        ``refused_good_corrections_s``, the total time from a keyframe whose good correction was refused to the
+        next keyframe the app took; ``refused_good_corrections_max_s``, the longest such stretch;
+        ``refused_good_keyframes``, how many keyframes were refused although good. Measured against the ground
+        truth, so in ``sitl`` only.
+        """
+        total, longest, n = 0.0, 0.0, 0
+        start: int | None = None
+        for t_usec, refused, good in self.keyframe_refusals:
+            if refused and good:
+                n += 1
+                if start is None:
+                    start = t_usec
+            elif not refused and start is not None:
+                total += (t_usec - start) * 1e-6
+                longest = max(longest, (t_usec - start) * 1e-6)
+                start = None
+        if start is not None and self.keyframe_refusals:
+            span = (self.keyframe_refusals[-1][0] - start) * 1e-6
+            total, longest = total + span, max(longest, span)
+        return {
+            "refused_good_corrections_s": round(total, 3),
+            "refused_good_corrections_max_s": round(longest, 3),
+            "refused_good_keyframes": n,
+        }
+
+
+def refused_good_correction(
+    out: KeyframeOutput, gate_accepted: bool, T_world_body_sent: Pose, T_world_body_true: Pose
+) -> tuple[bool, bool]:
+    """(refused, good) for one keyframe: did the app refuse the correction it asked for, and was it good?
+
+    Refused: the graph's innovation gate or fit check dropped its image, or the correction filter's gate or
+    plausibility bound refused the keyframe. The correction it asked for is the pose its image alone fitted
+    (``T_world_body_refused``) when the graph refused it, else the graph's optimised pose. Good: that pose is
+    clearly nearer the truth than the pose being sent (corrected telemetry) at its time: nearer by at least
+    0.1 m and a quarter of the sent pose's error, so that noise on a right estimate does not count.
+    """
+    refused = out.image_rejected or not gate_accepted
+    asked = out.T_world_body_refused if out.T_world_body_refused is not None else out.T_world_body
+    e_asked = float(np.linalg.norm(asked.t - T_world_body_true.t))
+    e_sent = float(np.linalg.norm(T_world_body_sent.t - T_world_body_true.t))
+    good = e_asked + max(0.1, 0.25 * e_sent) < e_sent
+    return refused, good
 
 
 def run_offline(
-    scenario: Scenario, config: AppConfig, duration_s: float | None = None, keep_outputs: bool = False
+    scenario: Scenario,
+    config: AppConfig,
+    duration_s: float | None = None,
+    keep_outputs: bool = False,
+    session_path: Path | None = None,
 ) -> tuple[FlightRecord, list[KeyframeOutput]]:
-    """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``."""
+    """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``; with
+    ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`)."""
     t_wall = time.perf_counter()
     camera = SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
@@ -63,6 +122,7 @@ def run_offline(
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
     smoother = PositionSmoother(config.smoother)
+    session = None if session_path is None else OfflineSession(session_path, config, pipeline, scenario.name)
 
     def telemetry(t_usec: int) -> tuple[Pose, Pose]:
         """(raw telemetry pose, the pose the app uses: position smoothed with velocity) at ``t_usec``."""
@@ -89,14 +149,24 @@ def run_offline(
             reinit = False
             pipeline.reinitialise(publisher.reinit_seed(t, tel))
         out = pipeline.process(frame, tel)
+        if session is not None:
+            session.frame(t, f.rgb, tel)
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
         else:
             visible = pipeline.prior_visible_fraction(out.T_world_body)
+            sent = publisher.filter.apply(tel) if publisher.filter.initialised else tel
+            locked = publisher.status is not None and publisher.status.send_allowed
             verdict = publisher.on_keyframe(out, HealthInputs(t, 0.0, 0.0, visible))
+            if locked or rec.keyframe_refusals:
+                refused, good = refused_good_correction(out, verdict.gate.accepted, sent, traj.pose_at(t))
+                rec.keyframe_refusals.append((t, refused, good))
             rec.keyframes += 1
             rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)
             reinit |= _after_health(verdict.health, rec)
+            if session is not None:
+                session.health(verdict.health)
+                session.keyframe(out, verdict.gate.outcome.value, rec.keyframe_latency_ms[-1])
             if keep_outputs:
                 outputs.append(out)
         # publish ticks until the next frame
@@ -106,6 +176,9 @@ def run_offline(
             status = publisher.tick(HealthInputs(next_pub, 0.0, 0.0, visible))
             reinit |= _after_health(status, rec)
             est = publisher.estimate(next_pub, tel_p)
+            if session is not None:
+                session.health(status)
+                session.tick(next_pub, raw_p, tel_p, gt_p, est)
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
             rec.telemetry.append(PosedSample(next_pub, raw_p))
@@ -116,6 +189,8 @@ def run_offline(
         t += frame_dt
         seq += 1
     rec.wall_s = time.perf_counter() - t_wall
+    if session is not None:
+        session.close()
     return rec, outputs
 
 

@@ -90,6 +90,10 @@ class KeyframeOutput:
     timings: KeyframeTimings
     #: Line samples its last association dropped because one body covered another (``[search] occlusion``).
     n_lines_occluded: int = 0
+    #: The graph refused its correspondences (innovation gate or fit check, ``KeyframeResult.image_rejected``).
+    image_rejected: bool = False
+    #: The pose its image alone asked for when the innovation gate refused it (``KeyframeResult``), else None.
+    T_world_body_refused: Pose | None = None
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,8 @@ class LocalisationPipeline:
                 (t_graph - t_start) * 1e3,
             ),
             n_lines_occluded=occluded[0],
+            image_rejected=result.image_rejected,
+            T_world_body_refused=result.T_world_body_refused,
         )
         self.n_keyframes += 1
         return out

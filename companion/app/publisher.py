@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -194,6 +194,11 @@ class EstimatePublisher:
 
     def tick(self, inputs: HealthInputs) -> HealthStatus:
         """Advance health (every publish tick, and after each keyframe)."""
+        if inputs.carried_sigma_position_m is None and self.filter.initialised:
+            # Health keeps sending while the carried correction, its covariance grown with time, is trusted.
+            self._predict_to(inputs.time_usec)
+            sp, sy = self.filter.carried_sigmas()
+            inputs = replace(inputs, carried_sigma_position_m=sp, carried_sigma_yaw_deg=sy)
         status = self.health.update(inputs)
         if any(ev.state is HealthState.LOST for ev in status.events):
             self._accepted_before_loss_usec = self._last_accepted_usec

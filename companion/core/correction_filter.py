@@ -4,8 +4,21 @@ The graph's optimised body pose at a keyframe, ``T_opt`` (``T_world_body``), and
 at the same time, ``T_tel``, define the correction ``C`` (:func:`correction_from_poses`): a rotation applied
 at the vehicle, ``C.R = R_opt @ R_tel^T`` (world frame), and a position offset in world NED,
 ``C.t = p_opt - p_tel``. Between keyframes the corrected pose is :func:`apply_correction`
-``(C.R @ R_tel, p_tel + C.t)`` (:meth:`CorrectionFilter.apply`). GPS/compass errors change slowly, so ``C``
-is modelled as a random walk and smoothed over keyframes.
+``(C.R @ R_tel, p_tel + C.t)`` (:meth:`CorrectionFilter.apply`).
+
+**The frame offset has a state of its own.** ``C`` is the offset between the autopilot's frame and the
+turbine's, and it is modelled as a real GNSS/INS errs, not as one simulated drift shape: ``C = b + w``,
+
+- ``b``, a constant part: the GNSS error frozen into the local origin at the first fix, the turbine's survey
+  error and the nacelle's yaw (``prior_sigma_*``: what a fresh filter believes), allowed a slow random walk
+  (``random_walk_*``);
+- ``w``, a first-order Gauss-Markov wander (``wander_sigma_*`` stationary sigma, ``wander_tau_s`` time
+  constant): the GNSS error's slow change with satellite geometry and multipath, the heading's with the
+  magnetometer near the steel tower. Its variance over a carry of ``dt`` grows as
+  ``sigma^2 (1 - exp(-2 dt / tau))``, bounded, where a random walk's grows without bound.
+
+The filter holds ``(b, w)`` (12 states); a keyframe measures ``b + w``. GPS/compass errors change slowly, so
+the correction is smoothed over keyframes, and a carried correction's covariance grows honestly with time.
 
 Why not the pose product ``T_opt @ T_tel^-1``: it rotates the telemetry *position* about the local origin
 too, so its translation holds ``(I - C.R) p_tel``, which changes as the vehicle moves (a 2.5 deg heading
@@ -28,6 +41,7 @@ the estimate's ``reset_counter``.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -49,6 +63,15 @@ class CorrectionFilterConfig:
 
     random_walk_translation_m_per_sqrt_s: float = 0.05
     random_walk_rotation_deg_per_sqrt_s: float = 0.05
+    #: The Gauss-Markov wander of the offset (module doc): stationary 1 sigma (position per axis; roll and
+    #: pitch; yaw) and time constant. 0 sigmas: no wander state (the offset is the random walk alone).
+    #: Figures: a single-frequency GNSS receiver's position error wanders by about a metre with correlation
+    #: times of 30 s to several minutes (u-blox NEO-M9N: 1.5 m CEP; the time constant PX4's EKF2 assumes for
+    #: nothing, so one is stated here: 60 s); the compass heading by 1-3 deg, more within ~20 m of a steel tower.
+    wander_sigma_position_m: float = 0.0
+    wander_sigma_roll_pitch_deg: float = 0.0
+    wander_sigma_yaw_deg: float = 0.0
+    wander_tau_s: float = 60.0
     gate_chi2: float = CHI2_6DOF_99
     max_consecutive_rejections: int = 5
     #: Plausibility bound: a keyframe whose optimised pose lies further than this from the GPS/IMU pose (at the
@@ -87,11 +110,15 @@ class CorrectionFilterConfig:
             self.prior_sigma_position_m,
             self.prior_sigma_roll_pitch_deg,
             self.prior_sigma_yaw_deg,
+            self.wander_tau_s,
         ]
         require_finite("correction filter config", vals)
         if min(vals) <= 0.0:
             raise ValidationError("correction filter random walks and gate_chi2 must be positive")
         for name in (
+            "wander_sigma_position_m",
+            "wander_sigma_roll_pitch_deg",
+            "wander_sigma_yaw_deg",
             "carry_over_loss_s",
             "persistent_sigma_position_m",
             "persistent_sigma_roll_pitch_deg",
@@ -216,14 +243,19 @@ def _check_measurement(xi: np.ndarray, cov: np.ndarray) -> tuple[FloatArray, Flo
     return z, R
 
 
+#: Measurement matrix of the 12-state filter: a keyframe measures ``b + w``.
+_H = np.hstack([np.eye(6), np.eye(6)])
+
+
 class CorrectionFilter:
-    """Random-walk Kalman filter on ``xi = (x, y, z, rx, ry, rz)`` of the correction (see module doc)."""
+    """Kalman filter on the correction ``xi = (x, y, z, rx, ry, rz) = b + w``: a constant part with a slow
+    random walk plus a Gauss-Markov wander (see module doc)."""
 
     def __init__(self, config: CorrectionFilterConfig | None = None) -> None:
         self.config = config or CorrectionFilterConfig()
-        self._kf = KalmanFilter(dim_x=6, dim_z=6)
-        self._kf.F = np.eye(6)
-        self._kf.H = np.eye(6)
+        self._kf = KalmanFilter(dim_x=12, dim_z=6)
+        self._kf.F = np.eye(12)
+        self._kf.H = _H.copy()
         self._initialised = False
         self._consecutive = 0
         self.rejected_total = 0
@@ -236,8 +268,17 @@ class CorrectionFilter:
 
     @property
     def xi(self) -> FloatArray:
-        """Current state ``(x, y, z, rx, ry, rz)`` (zeros before the first measurement)."""
-        return np.asarray(self._kf.x, dtype=np.float64).reshape(6).copy() if self._initialised else np.zeros(6)
+        """Current correction ``(x, y, z, rx, ry, rz)``, ``b + w`` (zeros before the first measurement)."""
+        if not self._initialised:
+            return np.zeros(6)
+        return (_H @ np.asarray(self._kf.x, dtype=np.float64).reshape(12)).copy()
+
+    @property
+    def wander_xi(self) -> FloatArray:
+        """The Gauss-Markov part ``w`` of the correction (zeros before the first measurement)."""
+        if not self._initialised:
+            return np.zeros(6)
+        return np.asarray(self._kf.x, dtype=np.float64).reshape(12)[6:].copy()
 
     @property
     def correction(self) -> Pose:
@@ -249,7 +290,21 @@ class CorrectionFilter:
         """6x6 state covariance, ``(x, y, z, rx, ry, rz)`` order (infinite diagonal before initialisation)."""
         if not self._initialised:
             return np.diag(np.full(6, np.inf))
-        return np.asarray(self._kf.P, dtype=np.float64).copy()
+        P = _H @ np.asarray(self._kf.P, dtype=np.float64) @ _H.T
+        return 0.5 * (P + P.T)
+
+    def carried_sigmas(self) -> tuple[float, float]:
+        """(m, deg): the 1-sigma of the largest position axis and of the yaw that the corrected pose carries now,
+        the persistent error (``persistent_sigma_*``) included (inf before the first measurement). For health's
+        graceful degradation (:class:`companion.core.health.HealthInputs`); position and yaw map one to one to
+        the vehicle (``apply_correction``), so no vehicle pose is needed."""
+        if not self._initialised:
+            return math.inf, math.inf
+        c = self.config
+        P = self.covariance
+        var_p = float(np.linalg.eigvalsh(P[:3, :3]).max()) + c.persistent_sigma_position_m**2
+        var_y = float(P[5, 5]) + math.radians(c.persistent_sigma_yaw_deg) ** 2
+        return math.sqrt(max(var_p, 0.0)), math.degrees(math.sqrt(max(var_y, 0.0)))
 
     def apply(self, T_world_body_telemetry: Pose) -> Pose:
         """The telemetry pose corrected by the current correction (:func:`apply_correction`)."""
@@ -257,15 +312,20 @@ class CorrectionFilter:
 
     # ---- filter steps -----------------------------------------------------------------------------
     def reset(self, correction_xi: np.ndarray, cov: np.ndarray) -> None:
-        """Start again from ``correction_xi`` with covariance ``cov`` (6x6, xi order)."""
+        """Start again from ``correction_xi`` with covariance ``cov`` (6x6, xi order): all of it in the constant
+        part ``b``, the wander ``w`` at zero and known (``cov`` covers the sum; ``w``'s uncertainty grows from
+        there with its process noise)."""
         z, R = _check_measurement(correction_xi, cov)
-        self._kf.x = z.reshape(6, 1).copy()
-        self._kf.P = R.copy()
+        self._kf.x = np.concatenate([z, np.zeros(6)]).reshape(12, 1)
+        P = np.zeros((12, 12))
+        P[:6, :6] = R
+        self._kf.P = P
         self._initialised = True
         self._consecutive = 0
 
     def predict(self, dt_s: float) -> None:
-        """Random-walk prediction over ``dt_s`` seconds (no-op before the first measurement)."""
+        """Prediction over ``dt_s`` seconds: random walk of ``b``, Gauss-Markov decay of ``w`` (no-op before the
+        first measurement)."""
         require_finite("dt_s", dt_s)
         if dt_s < 0.0:
             raise ValidationError(f"correction filter dt_s must be >= 0, got {dt_s}")
@@ -278,7 +338,13 @@ class CorrectionFilter:
                 np.full(3, np.radians(c.random_walk_rotation_deg_per_sqrt_s) ** 2),
             ]
         )
-        self._kf.predict(Q=np.diag(q * dt_s))
+        rp, yaw = math.radians(c.wander_sigma_roll_pitch_deg), math.radians(c.wander_sigma_yaw_deg)
+        s2 = np.array([c.wander_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
+        phi = math.exp(-dt_s / c.wander_tau_s)
+        F = np.eye(12)
+        F[6:, 6:] *= phi
+        Q = np.diag(np.concatenate([q * dt_s, s2 * (1.0 - phi * phi)]))
+        self._kf.predict(F=F, Q=Q)
 
     def update(self, correction_xi: np.ndarray, cov: np.ndarray) -> GateResult:
         """Fuse one keyframe's correction, gated by a chi-square test on the innovation."""
@@ -289,7 +355,7 @@ class CorrectionFilter:
         x = self.xi
         # Innovation on the manifold for the rotation part, so large corrections subtract correctly.
         y = np.concatenate([z[:3] - x[:3], so3_log(so3_exp(z[3:]) @ so3_exp(x[3:]).T)])
-        S = np.asarray(self._kf.P) + R
+        S = self.covariance + R
         d2 = float(y @ np.linalg.solve(S, y))
         if d2 > self.config.gate_chi2:
             self._consecutive += 1
@@ -307,9 +373,10 @@ class CorrectionFilter:
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
         self._kf.update((x + y).reshape(6, 1), R=R)
-        state = np.asarray(self._kf.x, dtype=np.float64).reshape(6)
-        state[3:] = so3_log(so3_exp(state[3:]))  # keep the rotation vector canonical (|r| <= pi)
-        self._kf.x = state.reshape(6, 1)
+        state = np.asarray(self._kf.x, dtype=np.float64).reshape(12)
+        total = so3_log(so3_exp(state[3:6] + state[9:12]))  # keep the rotation vector canonical (|r| <= pi)
+        state[3:6] = total - state[9:12]
+        self._kf.x = state.reshape(12, 1)
         return self._result(GateOutcome.ACCEPTED, d2)
 
     def _result(self, outcome: GateOutcome, d2: float) -> GateResult:

@@ -439,7 +439,9 @@ class KeyframeResult:
     (``max_fit_rms_px``); ``solver_failure``: the solver threw on this keyframe's image factor (e.g. an
     indeterminate system), which was dropped and the graph re-solved. ``solve_time_s``: time spent in the graph
     (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
-    ``measure()``.
+    ``measure()``. ``T_world_body_refused``: when ``image_rejected`` by the innovation gate, the pose this
+    keyframe's image alone asked for (its local fit; for diagnostics and scoring: how long good corrections
+    were refused), else None.
     """
 
     index: int
@@ -457,6 +459,7 @@ class KeyframeResult:
     solve_time_s: float
     measure_time_s: float
     associations: int
+    T_world_body_refused: Pose | None = None
 
 
 # ---- covariance -----------------------------------------------------------------------------------
@@ -801,6 +804,8 @@ class _PoseGraphEstimator:
         #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set
         #: before its first ``measure()`` call: a measure function may size its search windows from it.
         self.prediction_covariance: FloatArray | None = None
+        #: The local fit the innovation gate last refused while adding the current keyframe (None: none).
+        self._refused_fit: Pose | None = None
 
     @property
     def n_keyframes(self) -> int:
@@ -1015,10 +1020,10 @@ class _PoseGraphEstimator:
             return None, 0.0
         fit, chi2 = self.local_fit(meas, start, predicted, P_pred)
         gate = self.config.innovation_gate_chi2
-        if gate is not None and not chi2 <= gate:
-            return None, chi2
         dt, dr = fit.distance_to(predicted)
-        if dt > self.config.max_correction_m or dr > self.config.max_correction_rad:
+        too_far = dt > self.config.max_correction_m or dr > self.config.max_correction_rad
+        if (gate is not None and not chi2 <= gate) or too_far:
+            self._refused_fit = fit
             return None, chi2
         return fit, chi2
 
@@ -1096,6 +1101,7 @@ class _PoseGraphEstimator:
             )
         P_pred = self.predicted_covariance(rel)
         self.prediction_covariance = P_pred
+        self._refused_fit = None
 
         t_m = time.perf_counter()
         corr0 = measure(predicted)
@@ -1199,6 +1205,7 @@ class _PoseGraphEstimator:
             solve_time_s=solve_time,
             measure_time_s=measure_time,
             associations=associations,
+            T_world_body_refused=self._refused_fit if rejected else None,
         )
 
     def predict(self, T_world_body_gps: Pose) -> Pose:

@@ -5,11 +5,19 @@ States (:class:`HealthState`)::
     WAITING_FOR_AUTOPILOT --link up--> WAITING_FOR_TURBINE --good keyframes--> TRACKING
     TRACKING --turbine out of view / bad keyframes / no good keyframe for degraded_after_s--> DEGRADED
     DEGRADED --good keyframe--> TRACKING
-    TRACKING | DEGRADED --no good keyframe for lost_after_s--> LOST --good keyframes--> TRACKING (reinitialise)
+    TRACKING | DEGRADED --carried correction no longer trustworthy--> LOST --good keyframes--> TRACKING (reinitialise)
     any --heartbeat or telemetry stale--> WAITING_FOR_AUTOPILOT
 
-Estimates may be sent only in TRACKING and DEGRADED (``send_allowed``): once no good keyframe has been
-seen for ``lost_after_s`` sending stops, so the autopilot never gets stale poses. Coming back to TRACKING
+Estimates may be sent only in TRACKING and DEGRADED (``send_allowed``). **Graceful degradation**: without good
+keyframes the app keeps sending the last trusted correction carried forward on the telemetry, whose covariance
+grows with time (the correction filter's process model, :mod:`companion.core.correction_filter`), as long as
+that carried correction is still trustworthy: its sent sigmas (``HealthInputs.carried_sigma_*``) within
+``max_carried_sigma_position_m`` / ``max_carried_sigma_yaw_deg``, and at most ``max_carry_s`` since the last good
+keyframe. Only then is the turbine LOST and sending stops, so the autopilot never gets a pose whose
+covariance understates its error, and never a self-inflicted gap: a stretch of keyframes without usable
+correspondences (the tower climb, where the parked blade hangs in front of the tower and every line sample
+is covered) no longer stops the stream. Without carried sigmas (a caller that does not know them) the old
+rule holds: LOST after ``lost_after_s`` without a good keyframe. Coming back to TRACKING
 after LOST, or after the link dropped while tracking, sets ``reinitialise`` (and ``reinit_cause``: which of
 the two): the caller restarts the estimator and increments the estimate's ``reset_counter``.
 
@@ -91,15 +99,39 @@ class HealthConfig:
     min_good_keyframes_to_track: int = 2
     degraded_after_bad_keyframes: int = 2
     degraded_after_s: float = 1.5
+    #: Without a good keyframe for this long the turbine is LOST, unless the caller says how uncertain the carried
+    #: correction is (``HealthInputs.carried_sigma_*``): then the bounds below decide.
     lost_after_s: float = 4.0
+    #: The carried correction is trusted while the sigmas sent with it (largest position axis, yaw) stay at most
+    #: these. 1.5 m: a standard GNSS receiver's horizontal accuracy (u-blox NEO-M9N datasheet: 1.5 m CEP), beyond
+    #: which the estimate tells PX4 nothing its GNSS does not; 3 deg: EKF2's yaw with a healthy magnetometer
+    #: (``EKF2_MAG_NOISE`` 0.05 gauss; PX4 warns beyond a few degrees of heading innovation).
+    max_carried_sigma_position_m: float = 1.5
+    max_carried_sigma_yaw_deg: float = 3.0
+    #: ... and for at most this long after the last good keyframe, whatever the sigmas say (a drift faster than
+    #: the correction filter models would otherwise be carried indefinitely). 30 s: half of the filter's
+    #: ``carry_over_loss_s``, a few minutes' share of GNSS wander (time constants of tens of seconds to minutes).
+    max_carry_s: float = 30.0
 
     def __post_init__(self) -> None:
-        times = [self.heartbeat_timeout_s, self.telemetry_timeout_s, self.degraded_after_s, self.lost_after_s]
+        times = [
+            self.heartbeat_timeout_s,
+            self.telemetry_timeout_s,
+            self.degraded_after_s,
+            self.lost_after_s,
+            self.max_carried_sigma_position_m,
+            self.max_carried_sigma_yaw_deg,
+            self.max_carry_s,
+        ]
         if not all(math.isfinite(t) and t > 0.0 for t in times):
-            raise ValidationError("health timeouts must be finite and positive")
+            raise ValidationError("health timeouts and carried-sigma bounds must be finite and positive")
         if self.lost_after_s < self.degraded_after_s:
             raise ValidationError(
                 f"health lost_after_s ({self.lost_after_s}) must be >= degraded_after_s ({self.degraded_after_s})"
+            )
+        if self.max_carry_s < self.lost_after_s:
+            raise ValidationError(
+                f"health max_carry_s ({self.max_carry_s}) must be >= lost_after_s ({self.lost_after_s})"
             )
         if not 0.0 <= self.min_prior_visible_fraction <= 1.0:
             raise ValidationError("health min_prior_visible_fraction must be within [0, 1]")
@@ -135,13 +167,19 @@ class KeyframeHealth:
 
 @dataclass(frozen=True)
 class HealthInputs:
-    """One tick. Ages in seconds (``math.inf``: never received); ``keyframe`` set when one was processed."""
+    """One tick. Ages in seconds (``math.inf``: never received); ``keyframe`` set when one was processed.
+
+    ``carried_sigma_position_m`` / ``carried_sigma_yaw_deg``: the 1-sigma (largest position axis; yaw) that would
+    be sent now with the carried correction (None: unknown, then ``lost_after_s`` decides LOST).
+    """
 
     time_usec: int
     heartbeat_age_s: float
     telemetry_age_s: float
     prior_visible_fraction: float
     keyframe: KeyframeHealth | None = None
+    carried_sigma_position_m: float | None = None
+    carried_sigma_yaw_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -188,6 +226,7 @@ class HealthMonitor:
         self._bad_run = 0
         self._has_tracked = False
         self._need_reinit = False
+        self._carry_limit_s = self.config.lost_after_s  # the longest carry the latest inputs allow
 
     @property
     def state(self) -> HealthState:
@@ -263,9 +302,10 @@ class HealthMonitor:
             elif s is HealthState.WAITING_FOR_TURBINE:
                 self._reason = "turbine not in view" if not in_view else "searching"
         elif s in (HealthState.TRACKING, HealthState.DEGRADED):
-            if age_s > c.lost_after_s:
+            lost = self._lost_reason(inp, age_s)
+            if lost is not None:
                 self._good_run = 0
-                self._go(HealthState.LOST, f"no good keyframe {_age(age_s)}", events)
+                self._go(HealthState.LOST, lost, events)
             elif s is HealthState.DEGRADED and age_s == 0.0:
                 self._go(HealthState.TRACKING, "recovered", events)
             elif s is HealthState.TRACKING and age_s > 0.0:
@@ -278,6 +318,24 @@ class HealthMonitor:
         return self._status(events, reinitialise, age_s, cause)
 
     # ---- internals --------------------------------------------------------------------------------
+    def _lost_reason(self, inp: HealthInputs, age_s: float) -> str | None:
+        """Why the carried correction may no longer be sent (None: it may), ``age_s`` since the last good
+        keyframe (module doc: graceful degradation)."""
+        c = self.config
+        if age_s == 0.0:
+            return None
+        sp, sy = inp.carried_sigma_position_m, inp.carried_sigma_yaw_deg
+        self._carry_limit_s = c.lost_after_s if sp is None or sy is None else c.max_carry_s
+        if sp is None or sy is None:
+            return f"no good keyframe {_age(age_s)}" if age_s > c.lost_after_s else None
+        if age_s > c.max_carry_s:
+            return f"no good keyframe {_age(age_s)}"
+        if not sp <= c.max_carried_sigma_position_m:
+            return f"carried sigma {sp:.1f}m after {_age(age_s)}"
+        if not sy <= c.max_carried_sigma_yaw_deg:
+            return f"carried yaw sigma {sy:.1f}deg after {_age(age_s)}"
+        return None
+
     def _check(self, inp: HealthInputs) -> None:
         for name, v in (
             ("heartbeat_age_s", inp.heartbeat_age_s),
@@ -288,6 +346,12 @@ class HealthMonitor:
                 raise ValidationError(f"health input {name} must be >= 0 (inf allowed), got {v}")
         if self._time_usec is not None and inp.time_usec < self._time_usec:
             raise ValidationError(f"health time_usec went backwards: {inp.time_usec} < {self._time_usec}")
+        for name, sig in (
+            ("carried_sigma_position_m", inp.carried_sigma_position_m),
+            ("carried_sigma_yaw_deg", inp.carried_sigma_yaw_deg),
+        ):
+            if sig is not None and (math.isnan(sig) or sig < 0.0):  # inf: not trustworthy at all
+                raise ValidationError(f"health input {name} must be >= 0 (inf allowed), got {sig}")
 
     def _go(self, state: HealthState, reason: str, events: list[HealthEvent]) -> None:
         self._reason = reason
@@ -308,7 +372,7 @@ class HealthMonitor:
         send = self._state in (HealthState.TRACKING, HealthState.DEGRADED)
         quality = 0.0
         if send:
-            fresh = max(0.0, 1.0 - age_s / self.config.lost_after_s)
+            fresh = max(0.0, 1.0 - age_s / self._carry_limit_s)
             quality = self._last_quality * fresh
             if self._state is HealthState.DEGRADED:
                 quality = min(quality, 50.0)

@@ -60,19 +60,22 @@ def test_publishes_at_the_configured_rate_while_tracking(flight: FlightRecord):
 
 
 @pytest.mark.slow
-def test_turbine_lost_stops_sending_then_reinitialises(flight: FlightRecord):
-    """Scenario: the camera sees fog from 9 s to 15 s. Sending must stop once tracking is lost and resume
-    after re-acquisition with reset_counter + 1."""
+def test_blank_camera_carries_the_correction_without_a_gap(flight: FlightRecord):
+    """Scenario: the camera sees fog from 9 s to 15 s. Health degrades gracefully: the carried correction is sent
+    on through it (no gap over 200 ms, PX4's EV timeout is 400 ms; no re-initialisation), its covariance grown
+    with time and still covering the error."""
     events = " | ".join(flight.health_events)
-    assert "-> LOST" in events and "LOST -> TRACKING" in events
-    t_lost = next(float(e.split("s")[0]) for e in flight.health_events if "-> LOST" in e)
-    t_back = next(float(e.split("s")[0]) for e in flight.health_events if "LOST -> TRACKING" in e)
-    assert 9.0 < t_lost < 15.0 < t_back < 20.0
+    assert "-> DEGRADED" in events and "-> LOST" not in events
     times = np.array([s.t_usec for s in flight.estimates]) / 1e6
-    resets = np.array(flight.reset_counters)
-    assert not np.any((times > t_lost + 0.05) & (times < t_back - 0.05))  # nothing stale sent while lost
-    assert set(resets[times < t_lost].tolist()) == {0}
-    assert set(resets[times > t_back + 0.1].tolist()) == {1}
+    assert np.max(np.diff(times)) < 0.2
+    assert set(flight.reset_counters) == {0}
+    gt = {s.t_usec: s.T_world_body for s in flight.groundtruth}
+    fog = [s for s in flight.estimates if 9.5e6 < s.t_usec < 15e6]
+    assert fog and all(s.covariance_6x6 is not None for s in fog)
+    sig = [float(np.sqrt(np.max(np.diag(s.covariance_6x6)[:3]))) for s in fog]  # type: ignore[index]
+    assert sig[-1] > sig[0]  # grown with time
+    for s, sg in zip(fog, sig, strict=True):
+        assert np.linalg.norm(s.T_world_body.t - gt[s.t_usec].t) < 3.0 * np.sqrt(3.0) * sg
 
 
 @pytest.mark.slow

@@ -19,6 +19,9 @@ COV = np.diag([0.05**2] * 3 + [np.radians(0.2) ** 2] * 3)
 NO_FLOOR = CorrectionFilterConfig(
     persistent_sigma_position_m=0.0, persistent_sigma_roll_pitch_deg=0.0, persistent_sigma_yaw_deg=0.0
 )
+#: Health that carries a correction without good keyframes for at most 4 s (``max_carry_s``; the default carries
+#: it while its sigma stays trusted, up to 30 s): these tests lose the turbine.
+LOSE_AFTER_4S = HealthConfig(max_carry_s=4.0)
 
 
 def _kf(i: int, t_usec: int, T_tel: Pose, reinit: bool = False) -> KeyframeOutput:
@@ -48,7 +51,7 @@ def _inputs(t: int, visible: float = 1.0) -> HealthInputs:
 
 
 def _tracking_publisher() -> EstimatePublisher:
-    pub = EstimatePublisher(NO_FLOOR, HealthConfig())
+    pub = EstimatePublisher(NO_FLOOR, LOSE_AFTER_4S)
     for i in range(3):
         t = 100_000 * (i + 1)
         pub.on_keyframe(_kf(i, t, T_TEL), _inputs(t))
@@ -63,7 +66,7 @@ def test_correction_from_keyframe_recovers_the_correction():
 
 
 def test_nothing_is_sent_before_tracking():
-    pub = EstimatePublisher(CorrectionFilterConfig(), HealthConfig())
+    pub = EstimatePublisher(CorrectionFilterConfig(), LOSE_AFTER_4S)
     assert pub.estimate(0, T_TEL) is None
     pub.on_keyframe(_kf(0, 100_000, T_TEL), _inputs(100_000))
     assert pub.health.state is not HealthState.TRACKING
@@ -183,12 +186,12 @@ def test_link_loss_restarts_from_the_bare_gps_imu_pose():
 
 
 def test_correction_older_than_carry_over_loss_s_is_not_carried():
-    pub = EstimatePublisher(CorrectionFilterConfig(carry_over_loss_s=3.0), HealthConfig())
+    pub = EstimatePublisher(CorrectionFilterConfig(carry_over_loss_s=3.0), LOSE_AFTER_4S)
     for i in range(3):
         pub.on_keyframe(_kf(i, 100_000 * (i + 1), T_TEL), _inputs(100_000 * (i + 1)))
     t = _lose_and_reacquire(pub, 300_000, T_TEL, C_TRUE)  # lost 4 s after the last accepted keyframe
     assert pub.reinit_seed(t, T_TEL) is None
-    off = EstimatePublisher(CorrectionFilterConfig(carry_over_loss_s=0.0), HealthConfig())
+    off = EstimatePublisher(CorrectionFilterConfig(carry_over_loss_s=0.0), LOSE_AFTER_4S)
     for i in range(3):
         off.on_keyframe(_kf(i, 100_000 * (i + 1), T_TEL), _inputs(100_000 * (i + 1)))
     t = _lose_and_reacquire(off, 300_000, T_TEL, C_TRUE)
@@ -201,7 +204,7 @@ def test_persistent_error_is_added_to_the_published_covariance_and_the_carried_s
     )
     pubs = []
     for cfg in (NO_FLOOR, floors):
-        pub = EstimatePublisher(cfg, HealthConfig())
+        pub = EstimatePublisher(cfg, LOSE_AFTER_4S)
         for i in range(3):
             pub.on_keyframe(_kf(i, 100_000 * (i + 1), T_TEL), _inputs(100_000 * (i + 1)))
         pub.tick(_inputs(350_000))

@@ -176,3 +176,50 @@ def test_correction_measurement_maps_gtsam_covariance():
     assert np.allclose(np.sqrt(np.diag(emp)), sd, rtol=0.05)
     corr, corr_emp = cov / np.outer(sd, sd), emp / np.outer(sd, sd)
     assert np.abs(corr - corr_emp).max() < 0.05
+
+
+def test_wander_grows_bounded_and_a_wandering_offset_is_tracked():
+    """The offset's Gauss-Markov wander: its variance over a carry grows as sigma^2 (1 - exp(-2 dt / tau)),
+    bounded (a random walk's would not be), and a filter fed with a wandering offset follows it."""
+    cfg = CorrectionFilterConfig(
+        random_walk_translation_m_per_sqrt_s=0.01,
+        random_walk_rotation_deg_per_sqrt_s=0.01,
+        wander_sigma_position_m=1.0,
+        wander_sigma_roll_pitch_deg=0.1,
+        wander_sigma_yaw_deg=2.0,
+        wander_tau_s=60.0,
+    )
+    f = CorrectionFilter(cfg)
+    f.reset(TRUE_XI, COV)
+    sw = np.array([1.0] * 3 + list(np.radians([0.1, 0.1, 2.0])))
+    rw = np.array([0.01] * 3 + [np.radians(0.01)] * 3) ** 2
+    for dt in (0.5, 10.0, 600.0):
+        g = CorrectionFilter(cfg)
+        g.reset(TRUE_XI, COV)
+        for _ in range(10):
+            g.predict(dt / 10)
+        expected = np.diag(COV) + rw * dt + sw**2 * (1.0 - np.exp(-2.0 * dt / 60.0))
+        assert np.allclose(np.diag(g.covariance), expected, rtol=1e-9)
+    assert np.all(np.diag(g.covariance) < np.diag(COV) + rw * 600 + sw**2 * 1.0001)
+    # A first-order Gauss-Markov offset (tau 60 s, 1 m) measured every 0.3 s with 0.3 m noise: tracked to
+    # within its measurement noise, and the filter's covariance covers the error (NEES near 3).
+    rng = np.random.default_rng(4)
+    dt, tau = 0.3, 60.0
+    phi = np.exp(-dt / tau)
+    w = rng.normal(0.0, 1.0, 3)
+    b = np.array([2.0, -1.0, 0.5])
+    sig_m = np.array([0.3, 0.3, 0.3, 0.002, 0.002, 0.004])
+    f = CorrectionFilter(cfg)
+    nees, rejected = [], 0
+    for k in range(2000):
+        w = phi * w + rng.normal(0.0, np.sqrt(1.0 - phi**2), 3)
+        truth = np.concatenate([b + w, [0.0, 0.0, 0.01]])
+        if k:
+            f.predict(dt)
+        r = f.update(truth + rng.normal(0.0, sig_m), np.diag(sig_m**2))
+        rejected += not r.accepted
+        if k > 200:
+            e = f.xi[:3] - truth[:3]
+            nees.append(float(e @ np.linalg.solve(f.covariance[:3, :3], e)))
+    assert 2.0 < np.mean(nees) < 4.5
+    assert rejected < 0.03 * 2000  # the 99 % gate refuses about 1 % of consistent measurements

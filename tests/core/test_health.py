@@ -186,3 +186,46 @@ def test_event_text_fits_statustext_and_inputs_are_checked():
         c.m.update(HealthInputs(c.t + 1, math.nan, 0.01, 1.0))
     with pytest.raises(ValidationError):
         HealthConfig(degraded_after_s=5.0, lost_after_s=4.0)
+
+
+def _carrying_clock(sigma_m: list[float]) -> tuple[Clock, list[HealthStatus]]:
+    """Tracking, then ticks without good keyframes while the carried sigma follows ``sigma_m`` (one per tick)."""
+    c = _tracking()
+    out = []
+    for sig in sigma_m:
+        c.t += 100 * MS
+        out.append(
+            c.m.update(HealthInputs(c.t, 0.2, 0.02, 1.0, FEW, carried_sigma_position_m=sig, carried_sigma_yaw_deg=0.7))
+        )
+    return c, out
+
+
+def test_carried_correction_keeps_sending_while_its_sigma_is_trusted():
+    # 10 s of bad keyframes (the tower climb with every line covered): past lost_after_s, but the carried
+    # correction's sigma (0.6 m growing slowly) stays trusted: DEGRADED, still sending, no reinitialisation.
+    _, st = _carrying_clock([0.6 + 0.005 * k for k in range(100)])
+    assert all(s.send_allowed for s in st) and not any(s.reinitialise for s in st)
+    assert st[-1].state is HealthState.DEGRADED
+    assert [e.state for s in st for e in s.events] == [HealthState.DEGRADED]
+    assert 0 < st[-1].quality_percent <= 50
+
+
+def test_carried_correction_lost_when_its_sigma_or_age_exceeds_the_bounds():
+    cfg = HealthConfig()
+    _, st = _carrying_clock([0.6 + 0.05 * k for k in range(40)])  # passes 1.5 m at the 19th tick
+    k_lost = next(i for i, s in enumerate(st) if not s.send_allowed)
+    assert 0.6 + 0.05 * k_lost > cfg.max_carried_sigma_position_m >= 0.6 + 0.05 * (k_lost - 1)
+    assert st[k_lost].state is HealthState.LOST and "carried sigma" in st[k_lost].reason
+    # A steady small sigma is still not carried beyond max_carry_s.
+    _, st = _carrying_clock([0.6] * int(cfg.max_carry_s * 10 + 5))
+    k_lost = next(i for i, s in enumerate(st) if not s.send_allowed)
+    assert k_lost == pytest.approx(cfg.max_carry_s * 10, abs=1)
+    # The yaw bound likewise.
+    c = _tracking()
+    c.t += 100 * MS
+    s = c.m.update(HealthInputs(c.t, 0.2, 0.02, 1.0, FEW, carried_sigma_position_m=0.6, carried_sigma_yaw_deg=3.5))
+    assert s.state is HealthState.LOST and "yaw" in s.reason
+    with pytest.raises(ValidationError, match="carried_sigma_position_m"):
+        c.m.update(
+            HealthInputs(c.t + 1, 0.2, 0.02, 1.0, None, carried_sigma_position_m=math.nan, carried_sigma_yaw_deg=1.0)
+        )
