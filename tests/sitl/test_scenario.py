@@ -15,7 +15,7 @@ DEFAULT = (SCENARIO_DIR / "onshore_default.toml").read_text()
 
 
 def test_packaged_scenarios() -> None:
-    assert {"onshore_default", "offshore_large", "hard_drift"} <= set(scenario_names())
+    assert {"onshore_default", "offshore_large", "hard_drift", "onshore_4mw_partial"} <= set(scenario_names())
     on, off, hard = (load_scenario(n) for n in ("onshore_default", "offshore_large", "hard_drift"))
     assert on.turbine.tower_height_m + on.turbine.hub_height_above_top_m == pytest.approx(80.0)
     assert on.turbine.blade_length_m == 45.0
@@ -30,6 +30,22 @@ def test_packaged_scenarios() -> None:
     # a name, a relative path and an absolute path give the same scenario
     same = load_scenario(SCENARIO_DIR / "onshore_default.toml")
     assert same.turbine == on.turbine and same.errors == on.errors
+
+
+def test_4mw_partial_scenario_is_a_new_geometry_and_plan_that_sees_the_turbine() -> None:
+    sc = load_scenario("onshore_4mw_partial")
+    others = [load_scenario(n) for n in ("onshore_default", "offshore_large", "hard_drift")]
+    hub = sc.turbine.tower_height_m + sc.turbine.hub_height_above_top_m
+    assert 120.0 <= hub <= 130.0 and sc.turbine.blade_length_m == 72.0 and sc.plan_options.blades == (1, 2)
+    for o in others:  # a geometry, parking and plan no other scenario has
+        assert sc.turbine.blade_length_m != o.turbine.blade_length_m
+        assert sc.turbine.rotor_phase_deg != o.turbine.rotor_phase_deg
+        assert sc.plan_options.standoff_m != o.plan_options.standoff_m
+    traj, sk = sc.trajectory(), sc.turbine.skeleton()
+    ts = np.arange(0, traj.duration_usec, 500_000)
+    views = [project_skeleton(sc.camera.intrinsics, traj.camera_pose_at(int(t)), sk) for t in ts]
+    n = np.array([sum(x is not None for x in v.lines_uv_px) for v in views])
+    assert np.mean(n >= 2) >= 0.85 and np.mean(n >= 1) >= 0.98
 
 
 def test_hard_scenario_loses_the_turbine_in_its_gaps() -> None:
