@@ -89,6 +89,7 @@ from numpy.typing import ArrayLike
 
 from companion.errors import ConfigError, LinkError, ValidationError, require_finite
 from companion.io.clock import ClockMapper, monotonic_usec
+from companion.io.mavlink_gate import GateConfig, UdpGate, binds_all_interfaces, gate_applies
 from companion.io.telemetry import (
     AttitudeSample,
     ConnectionState,
@@ -213,7 +214,7 @@ class LinkConfig:
       ArduPilot autopilot. Telemetry from any other component is ignored (module docstring).
     """
 
-    url: str = "udpin://0.0.0.0:14540"
+    url: str = "udpin://127.0.0.1:14540"  # loopback: PX4 SITL's onboard link sends to localhost:14540
     connect_timeout_s: float = 10.0
     latency_usec: int = 2000
     rates: TelemetryRates = field(default_factory=TelemetryRates)
@@ -223,6 +224,8 @@ class LinkConfig:
     route_mavsdk_log: bool = True
     autopilot_system_id: int = 0
     autopilot_component_id: int = 1
+    #: udpin/udpout through the app's own socket: one peer, one system, optional signing (companion.io.mavlink_gate)
+    gate: GateConfig = field(default_factory=GateConfig)
 
     def __post_init__(self) -> None:
         validate_url(self.url)
@@ -354,6 +357,7 @@ class MavsdkLink:
         self._mocap: Any = None
         self._server_utility: Any = None
         self._direct: Any = None  # mavsdk.plugins.mavlink_direct.MavlinkDirect
+        self.gate: UdpGate | None = None
         self._watch_handles: list[Any] = []
         self._queues: set[asyncio.Queue[Any]] = set()
         self.dropped: dict[str, int] = {}
@@ -386,8 +390,17 @@ class MavsdkLink:
             route_mavsdk_log()
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         try:
+            if binds_all_interfaces(cfg.url):
+                logger.warning("%s listens on every network interface: anyone on those networks can talk to the "
+                               "link (use 127.0.0.1, the autopilot's interface address, udpout or serial)", cfg.url)
             try:
-                await self._mavsdk.add_any_connection(cfg.url)
+                if gate_applies(cfg.url, cfg.gate):  # MAVSDK's UDP sends to every peer: our socket, see the gate
+                    await self._mavsdk.add_any_connection("raw://")
+                    self.gate = UdpGate(cfg.url, cfg.gate, self._mavsdk._mavsdk, cfg.autopilot_system_id,
+                                        cfg.autopilot_component_id)
+                    self.gate.start()
+                else:
+                    await self._mavsdk.add_any_connection(cfg.url)
             except MavsdkConnectionError as exc:
                 raise LinkError(f"cannot open {cfg.url}: {exc}") from exc
             deadline = time.monotonic() + cfg.connect_timeout_s
@@ -430,6 +443,9 @@ class MavsdkLink:
         self._telemetry = self._mocap = self._server_utility = self._direct = None
         self._watch_handles = []
         self._system = None
+        if self.gate is not None:
+            gate, self.gate = self.gate, None
+            await asyncio.get_running_loop().run_in_executor(None, gate.close)
         if self._mavsdk is not None:
             mavsdk, self._mavsdk = self._mavsdk, None
             await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)

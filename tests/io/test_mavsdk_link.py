@@ -20,6 +20,7 @@ import pytest
 
 from companion.core.frames import GeodeticPoint, quat_angle_rad
 from companion.errors import ConfigError, LinkError, ValidationError
+from companion.io.mavlink_gate import GateConfig
 from companion.io.mavsdk_link import (
     LinkConfig,
     MavsdkLink,
@@ -387,7 +388,9 @@ class Rogue:
 def test_a_rogue_component_on_the_autopilot_system_is_ignored_counted_and_its_timesync_flagged(
         mock: MockAutopilot) -> None:
     async def main(rogue: Rogue) -> tuple[Any, ...]:
-        async with MavsdkLink(link_config(mock)) as link:
+        # gate off: the rogue sends from another address, which the gate keeps out entirely
+        # (tests/io/test_mavlink_gate.py); this tests MAVSDK-level binding, for a rogue behind the autopilot's address
+        async with MavsdkLink(link_config(mock, gate=GateConfig(enabled=False))) as link:
             att, pos = await asyncio.gather(take(link.attitude(), 60), take(link.position(), 40))
             # MAVSDK asks for TIMESYNC every 5 s; the rogue answers too
             assert await asyncio.to_thread(lambda: _wait(lambda: link.trust().timesync_suspect, 8.0))

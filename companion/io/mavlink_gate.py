@@ -1,0 +1,372 @@
+"""The app's own UDP socket to the autopilot, between MAVSDK and the network: estimates go to the autopilot only,
+nobody else is heard, and MAVLink 2 signing where MAVSDK has none.
+
+Why it exists (measured with MAVSDK 4.1 over loopback, ``tests/io/test_mavlink_gate.py``): MAVSDK's own
+``udpin://`` *and* ``udpout://`` connections add every address that sends them one datagram to their list of
+remotes and send everything to all of them (a stranger received 102 of 112 VISION_POSITION_ESTIMATEs in 4 s),
+and MAVSDK answers commands from any system id (AUTOPILOT_VERSION to a sysid-42 spoofer, also onto the autopilot
+link). MAVSDK offers a ``raw://`` connection (``Mavsdk.pass_received_raw_bytes`` /
+``subscribe_raw_bytes_to_be_sent``): the gate owns the socket, so
+
+- **one peer**: the socket is ``connect()``-ed to the autopilot's address, so the kernel delivers datagrams from
+  that address only and every byte MAVSDK sends goes there (``send`` on a connected socket), nowhere else;
+- **one system**: of what the autopilot's address sends, only messages from the autopilot's system id reach MAVSDK
+  (a GCS or a spoofer forwarded by a router gets no answer); the rest is counted in :attr:`GateStats`;
+- **signing** (optional): with a key, outgoing messages are signed (MAVLink 2 signing: SHA-256 over key, frame,
+  link id and a 48-bit 10-µs timestamp since 2015-01-01, truncated to 6 bytes) and incoming ones without a good
+  signature are dropped (pymavlink's implementation of the MAVLink signing spec).
+
+Which peer (the URL of ``[connection] url``):
+
+- ``udpout://HOST:PORT``: the autopilot is at HOST:PORT, fixed from the start. This is PX4's onboard instance
+  ``mavlink start -u <PORT> -o <remote port> -m onboard``: PX4 listens on ``-u`` and, on a datagram from
+  localhost (or after 3 s from anywhere), sends to its sender ("partner IP", ``mavlink_receiver.cpp``).
+- ``udpin://HOST:PORT``: we listen on HOST:PORT and lock onto the address of the first datagram holding a valid
+  HEARTBEAT of an autopilot (``MAV_AUTOPILOT`` other than INVALID, and ``[connection] autopilot_system_id`` if
+  set): what PX4's default ``-o`` instance (PX4 SITL's onboard link sends to ``localhost:14540``) and ArduPilot's
+  ``--serialN udpclient:`` do. Until then nothing is sent. If the peer is silent for ``peer_timeout_s`` the lock
+  is released and the next autopilot HEARTBEAT locks again (an autopilot that restarts on another port).
+
+Serial and TCP need no gate (a serial line has one peer; ``tcpout`` one connection): MAVSDK's own connection is used.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from companion.errors import ConfigError, LinkError
+
+logger = logging.getLogger(__name__)
+
+#: seconds from the UNIX epoch to the MAVLink signing epoch, 2015-01-01T00:00:00Z
+SIGNING_EPOCH_UNIX_S = 1420070400
+#: MAV_AUTOPILOT_INVALID: a HEARTBEAT from a component that is not an autopilot (GCS, companion, camera)
+_MAV_AUTOPILOT_INVALID = 8
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """``[connection.gate]``: the app's own UDP socket to the autopilot (see the module docstring).
+
+    - ``enabled``: route ``udpin``/``udpout`` URLs through the gate (``false`` gives MAVSDK the URL itself, which
+      sends to every peer that writes to it: only for a link that nothing else can reach).
+    - ``signing_key_file``: MAVLink 2 signing key, 32 bytes as 64 hex digits (what ``MAV_CMD`` SETUP_SIGNING
+      installs in PX4/ArduPilot); ``"none"`` signs nothing and accepts unsigned messages.
+    - ``signing_link_id``: the link id of our signatures (0..255).
+    - ``peer_timeout_s``: ``udpin`` only: release the locked peer after this long without a datagram from it.
+    """
+
+    enabled: bool = True
+    signing_key_file: Path | None = None
+    signing_link_id: int = 0
+    peer_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.signing_link_id <= 255:
+            raise ConfigError(f"gate.signing_link_id must be within 0..255, got {self.signing_link_id}")
+        if not (math.isfinite(self.peer_timeout_s) and 0.5 <= self.peer_timeout_s <= 600.0):
+            raise ConfigError(f"gate.peer_timeout_s must be within [0.5, 600] s, got {self.peer_timeout_s}")
+
+
+@dataclass
+class GateStats:
+    """What the gate let through and what it dropped (read any time; counters only grow)."""
+
+    datagrams_in: int = 0
+    messages_in: int = 0  # passed to MAVSDK
+    messages_out: int = 0  # sent to the autopilot
+    dropped_other_system: int = 0  # from the peer's address, but another system id
+    dropped_bad_signature: int = 0  # unsigned or badly signed while signing is on
+    dropped_unparsable: int = 0  # CRC errors, unknown messages, garbage
+    dropped_before_lock: int = 0  # udpin: datagrams before an autopilot HEARTBEAT / from other addresses
+    dropped_out_no_peer: int = 0  # MAVSDK wanted to send before a peer was known
+    locks: int = 0
+    peer: tuple[str, int] | None = None
+    autopilot_system_id: int | None = None
+
+
+def gate_applies(url: str, config: GateConfig) -> bool:
+    """Whether ``url`` is a UDP URL the gate handles (``udpin``, ``udpout`` and the deprecated ``udp``)."""
+    return config.enabled and url.partition("://")[0] in ("udpin", "udpout", "udp")
+
+
+def parse_udp_url(url: str) -> tuple[str, str, int]:
+    """``(scheme, host, port)`` of a UDP URL; ``udp://`` is MAVSDK's deprecated spelling of ``udpin://``."""
+    scheme, sep, rest = url.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not sep or scheme not in ("udpin", "udpout", "udp") or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"connection url {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
+    return ("udpin" if scheme == "udp" else scheme), host or "0.0.0.0", int(port)
+
+
+def binds_all_interfaces(url: str) -> bool:
+    """Whether a ``udpin``/``tcpin`` URL listens on every interface (``0.0.0.0``, ``::`` or no host)."""
+    scheme, _, rest = url.partition("://")
+    if scheme not in ("udpin", "udp", "tcpin"):
+        return False
+    host = rest.rpartition(":")[0]
+    return host in ("", "0.0.0.0", "::", "[::]")
+
+
+def read_signing_key(path: Path) -> bytes:
+    """A 32-byte MAVLink signing key from a file of 64 hex digits (whitespace ignored); ConfigError otherwise."""
+    try:
+        text = path.read_text(encoding="ascii").strip()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: signing key file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the signing key: {exc}") from None
+    text = "".join(text.split())
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise ConfigError(f"{path}: signing key must be 64 hex digits (32 bytes)") from None
+    if len(key) != 32:
+        raise ConfigError(f"{path}: signing key must be 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink signing time: units of 10 µs since 2015-01-01 (the spec's epoch)."""
+    return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+class UdpGate:
+    """Owns the UDP socket; MAVSDK is connected to it through ``raw://``. ``start()`` then ``close()``."""
+
+    def __init__(self, url: str, config: GateConfig, mavsdk: Any, autopilot_system_id: int = 0,
+                 autopilot_component_id: int = 1) -> None:
+        """``mavsdk``: the synchronous ``mavsdk.Mavsdk`` with a ``raw://`` connection added;
+        ``autopilot_system_id``: accept only this system id (``[connection] autopilot_system_id``; 0: the first
+        autopilot HEARTBEAT's, PX4 ``MAV_SYS_ID`` / ArduPilot ``SYSID_THISMAV``, both 1 by default);
+        ``autopilot_component_id``: the component whose HEARTBEAT may lock a ``udpin`` gate (1 =
+        MAV_COMP_ID_AUTOPILOT1; 0: any)."""
+        for name, v in (("autopilot_system_id", autopilot_system_id), ("autopilot_component_id",
+                                                                       autopilot_component_id)):
+            if not 0 <= v <= 255:
+                raise ConfigError(f"{name} must be within 0..255, got {v}")
+        self.url = url
+        self.config = config
+        self.autopilot_system_id = autopilot_system_id
+        self.autopilot_component_id = autopilot_component_id
+        self._mavsdk = mavsdk
+        self.scheme, self.host, self.port = parse_udp_url(url)
+        self.stats = GateStats(autopilot_system_id=autopilot_system_id or None)
+        self._key = read_signing_key(config.signing_key_file) if config.signing_key_file is not None else None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
+        self._last_rx = 0.0
+        self._raw_handle: Any = None
+        self._in = self._parser(verify=True)
+        self._out_parser = self._parser(verify=False)
+        self._signer = self._parser(verify=False)
+        if self._key is not None:
+            self._signer.signing.secret_key = self._key
+            self._signer.signing.sign_outgoing = True
+            self._signer.signing.link_id = config.signing_link_id
+            self._signer.signing.timestamp = signing_timestamp_now()
+
+    def _parser(self, verify: bool) -> Any:
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        mav = mav2.MAVLink(None)
+        mav.robust_parsing = True
+        if verify and self._key is not None:
+            mav.signing.secret_key = self._key
+            mav.signing.timestamp = signing_timestamp_now()
+            mav.signing.allow_unsigned_callback = None  # unsigned or wrongly signed: refused
+        return mav
+
+    # ---- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        self._sock = self._open_socket()
+        self._raw_handle = self._mavsdk.subscribe_raw_bytes_to_be_sent(self._send_from_mavsdk)
+        self._thread = threading.Thread(target=self._run, name=f"mavlink-gate:{self.port}", daemon=True)
+        self._thread.start()
+        where = f"{self.host}:{self.port}"
+        logger.info("MAVLink gate on %s (%s)%s", where,
+                    "autopilot fixed" if self.scheme == "udpout" else "locks onto the first autopilot heartbeat",
+                    ", signing on" if self._key is not None else "")
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._raw_handle is not None:
+            self._mavsdk.unsubscribe_raw_bytes_to_be_sent(self._raw_handle)
+            self._raw_handle = None
+        with self._lock:
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
+
+    def _open_socket(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if self.scheme == "udpout":
+                local = "127.0.0.1" if self.host.startswith("127.") or self.host == "localhost" else "0.0.0.0"
+                sock.bind((local, 0))
+                sock.connect((self.host, self.port))
+                self.stats.peer = (self.host, self.port)
+            else:
+                sock.bind((self.host, self.port))
+        except OSError as exc:
+            sock.close()
+            raise LinkError(f"cannot open {self.url}: {exc.strerror or exc}") from None
+        sock.settimeout(0.2)
+        return sock
+
+    # ---- receiving -------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            sock = self._sock
+            if sock is None:
+                return
+            try:
+                data, src = sock.recvfrom(65535)
+            except TimeoutError:
+                self._check_peer_timeout()
+                continue
+            except OSError:  # ICMP port unreachable on a connected socket, or closed
+                if self._stop.is_set():
+                    return
+                time.sleep(0.05)
+                continue
+            try:
+                self._handle(data, src)
+            except Exception:  # never let one datagram end the gate
+                logger.exception("MAVLink gate: datagram from %s not handled", src)
+
+    def _handle(self, data: bytes, src: tuple[str, int]) -> None:
+        st = self.stats
+        st.datagrams_in += 1
+        locked = st.peer is not None
+        if locked and src != st.peer:  # only before connect() on udpin; the kernel filters after
+            st.dropped_before_lock += 1
+            return
+        msgs = self._parse(data)
+        if not locked:
+            hb = next((m for m in msgs if m.get_type() == "HEARTBEAT" and m.autopilot != _MAV_AUTOPILOT_INVALID
+                       and (not self.autopilot_system_id or m.get_srcSystem() == self.autopilot_system_id)
+                       and (not self.autopilot_component_id
+                            or m.get_srcComponent() == self.autopilot_component_id)), None)
+            if hb is None:
+                st.dropped_before_lock += 1
+                return
+            self._lock_peer(src, hb.get_srcSystem())
+        self._last_rx = time.monotonic()
+        sysid = st.autopilot_system_id
+        out = bytearray()
+        for m in msgs:
+            if m.get_srcSystem() != sysid:
+                st.dropped_other_system += 1
+                continue
+            out += m.get_msgbuf()
+            st.messages_in += 1
+        if out:
+            self._mavsdk.pass_received_raw_bytes(bytes(out))
+
+    def _parse(self, data: bytes) -> list[Any]:
+        """Complete, CRC-checked (and, with a key, well-signed) messages of one datagram."""
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        mav = self._in
+        good: list[Any] = []
+        before = mav.signing.badsig_count + mav.signing.reject_count
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except mav2.MAVError:
+            msgs = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.stats.dropped_unparsable += 1
+            elif self._key is not None and not m.get_signed():
+                self.stats.dropped_bad_signature += 1
+            else:
+                good.append(m)
+        # a refused signature surfaces as BAD_DATA; count it where it belongs
+        refused = mav.signing.badsig_count + mav.signing.reject_count - before
+        if refused > 0:
+            self.stats.dropped_bad_signature += refused
+            self.stats.dropped_unparsable -= min(refused, self.stats.dropped_unparsable)
+        # one datagram is one set of whole messages: never carry a torn tail into the next
+        mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mav2.HEADER_LEN_V1 + 2
+        return good
+
+    def _lock_peer(self, src: tuple[str, int], sysid: int) -> None:
+        with self._lock:
+            sock = self._sock
+            if sock is None:
+                return
+            try:
+                sock.connect(src)  # from now on the kernel delivers this address's datagrams only
+            except OSError as exc:
+                logger.warning("MAVLink gate: cannot lock onto %s: %s", src, exc)
+                return
+            self.stats.peer = src
+            self.stats.autopilot_system_id = sysid
+            self.stats.locks += 1
+        logger.info("MAVLink gate: autopilot system %d at %s:%d; nothing else is heard or sent to", sysid, *src)
+
+    def _check_peer_timeout(self) -> None:
+        if self.scheme != "udpin" or self.stats.peer is None:
+            return
+        if time.monotonic() - self._last_rx < self.config.peer_timeout_s:
+            return
+        logger.warning("MAVLink gate: nothing from the autopilot at %s:%d for %.1f s; waiting for its heartbeat",
+                       *self.stats.peer, self.config.peer_timeout_s)
+        with self._lock:
+            old, self._sock = self._sock, None
+            if old is not None:
+                old.close()
+            self.stats.peer = None
+            if not self.autopilot_system_id:
+                self.stats.autopilot_system_id = None
+            try:
+                self._sock = self._open_socket()
+            except LinkError as exc:
+                logger.error("MAVLink gate: %s", exc)
+
+    # ---- sending ---------------------------------------------------------------------------------
+    def _send_from_mavsdk(self, data: bytes) -> None:  # MAVSDK's thread
+        if self._key is not None:
+            data = self._sign(data)
+            if not data:
+                return
+        with self._lock:
+            sock = self._sock
+            if sock is None or self.stats.peer is None:
+                self.stats.dropped_out_no_peer += 1
+                return
+            try:
+                sock.send(data)
+                self.stats.messages_out += 1
+            except OSError:
+                pass  # nobody listening yet (ICMP unreachable): PX4 and MAVSDK keep sending too
+
+    def _sign(self, data: bytes) -> bytes:
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        out = bytearray()
+        try:
+            msgs = self._out_parser.parse_buffer(data) or []
+        except mav2.MAVError:
+            msgs = []
+        signer = self._signer
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                continue
+            signer.srcSystem, signer.srcComponent, signer.seq = m.get_srcSystem(), m.get_srcComponent(), m.get_seq()
+            out += m.pack(signer)
+        return bytes(out)
+

@@ -1,0 +1,216 @@
+"""The MAVLink gate with real MAVSDK (``MavsdkLink``) over loopback UDP: estimates and STATUSTEXT reach the
+autopilot only, a stranger who writes to our port hears nothing, a command from system 42 gets no answer, and
+MAVLink 2 signing: the right key connects and signs every message, a wrong key connects to nothing."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.core.frames import GeodeticPoint
+from companion.errors import ConfigError, LinkError
+from companion.io.clock import monotonic_usec
+from companion.io.mavlink_gate import GateConfig, binds_all_interfaces, read_signing_key
+from companion.io.mavsdk_link import LinkConfig, MavsdkLink, StatusSeverity
+from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig, circle_state, free_udp_port
+
+STATE_FN = circle_state((5.0, -3.0, -30.0), radius_m=15.0, period_s=40.0, t0_usec=0)
+KEY = bytes(range(32))
+WRONG_KEY = bytes(range(1, 33))
+
+
+class Peer:
+    """A pymavlink endpoint on its own UDP socket: sends to ``dest`` every ``period_s`` what ``chatter`` builds,
+    and records every message it receives (verifying signatures when it has a key)."""
+
+    def __init__(self, dest: tuple[str, int], sysid: int, compid: int, key: bytes | None = None) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as m
+
+        self.m, self.dest = m, dest
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.02)
+        self.mav = m.MAVLink(self, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        if key is not None:
+            from companion.io.mavlink_gate import signing_timestamp_now
+
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = signing_timestamp_now()
+        self.rx: Counter[str] = Counter()
+        self.rx_bytes = 0
+        self.signed = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendto(buf, self.dest)
+
+    def chatter(self, k: int) -> None:
+        """What to send each tick; the default: a PX4 quadrotor's HEARTBEAT and an attitude."""
+        m = self.m
+        self.mav.send(self.mav.heartbeat_encode(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, m.MAV_STATE_STANDBY))
+        self.mav.send(self.mav.attitude_quaternion_encode(k * 100, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def _run(self) -> None:
+        k = 0
+        next_tx = 0.0
+        while not self.stop.is_set():
+            if time.monotonic() >= next_tx:
+                k += 1
+                self.chatter(k)
+                next_tx = time.monotonic() + 0.1
+            try:
+                data = self.sock.recv(65535)
+            except (TimeoutError, OSError):
+                continue
+            self.rx_bytes += len(data)
+            for msg in self.mav.parse_buffer(data) or []:
+                self.rx[msg.get_type()] += 1
+                self.signed += int(msg.get_type() != "BAD_DATA" and msg.get_signed())
+
+    def __enter__(self) -> Peer:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.sock.close()
+
+
+class Stranger(Peer):
+    """System 42 (a GCS): a HEARTBEAT and MAV_CMD_REQUEST_MESSAGE(AUTOPILOT_VERSION) to us and to everyone."""
+
+    def chatter(self, k: int) -> None:
+        m = self.m
+        self.mav.send(self.mav.heartbeat_encode(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        for target in ((1, 195), (0, 0)):
+            self.mav.send(self.mav.command_long_encode(*target, m.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                       m.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+
+
+async def _send_for(link: MavsdkLink, seconds: float) -> int:
+    n = 0
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        await link.send_vision_position_estimate(monotonic_usec(), [1.0, 2.0, -3.0], [0.0, 0.0, 0.1])
+        n += 1
+        if n % 30 == 1:
+            await link.send_status_text(StatusSeverity.NOTICE, "TL test")
+        await asyncio.sleep(1 / 30)
+    return n
+
+
+def _link(port: int, **kw: Any) -> LinkConfig:
+    return LinkConfig(url=f"udpin://127.0.0.1:{port}", connect_timeout_s=6.0, latency_usec=0,
+                      set_rates_on_connect=False, **kw)
+
+
+@pytest.fixture
+def mock() -> Iterator[MockAutopilot]:
+    ap = MockAutopilot(STATE_FN, MockAutopilotConfig(port=free_udp_port(), home=GeodeticPoint(54.1, 7.6, 12.5)))
+    with ap:
+        yield ap
+    assert ap.error is None
+
+
+def test_a_stranger_on_our_port_hears_nothing_and_gets_no_answer(mock: MockAutopilot) -> None:
+    port = mock.config.port
+
+    async def main() -> tuple[int, Any]:
+        async with MavsdkLink(_link(port)) as link:
+            with Stranger(("127.0.0.1", port), 42, 190) as stranger:
+                sent = await _send_for(link, 3.0)
+                assert link.gate is not None
+                return sent, (stranger, link.gate.stats)
+
+    sent, (stranger, stats) = asyncio.run(asyncio.wait_for(main(), 30.0))
+    assert sent >= 60
+    got = len(mock.estimates())
+    assert got >= 0.9 * sent and mock.status_texts()  # the autopilot gets everything
+    assert stranger.rx_bytes == 0 and not stranger.rx  # the stranger: not one byte (no VPE, no ACK, no version)
+    counts = mock.received_counts()
+    assert "AUTOPILOT_VERSION" not in counts and "COMMAND_ACK" not in counts  # nobody's command was answered
+    assert stats.peer == ("127.0.0.1", mock.local_port) and stats.autopilot_system_id == 1 and stats.locks == 1
+    print(f"\ngate: {got}/{sent} estimates to the autopilot, {stranger.rx_bytes} bytes to the stranger; {stats}")
+
+
+def test_messages_of_other_systems_from_the_autopilots_address_are_dropped() -> None:
+    """A system 42 behind the autopilot's address (a GCS forwarded by PX4 or a router): never answered."""
+    port = free_udp_port()
+
+    class ForwardingAutopilot(Peer):
+        def chatter(self, k: int) -> None:
+            super().chatter(k)
+            m, own = self.m, self.mav.srcSystem
+            self.mav.srcSystem = 42
+            self.mav.send(self.mav.command_long_encode(1, 195, m.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                       m.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+            self.mav.srcSystem = own
+
+    async def main() -> Any:
+        async with MavsdkLink(_link(port, timesync=False)) as link:
+            await _send_for(link, 1.5)
+            assert link.gate is not None
+            return link.gate.stats
+
+    with ForwardingAutopilot(("127.0.0.1", port), 1, 1) as ap:
+        stats = asyncio.run(asyncio.wait_for(main(), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 30
+    assert ap.rx["AUTOPILOT_VERSION"] == 0 and ap.rx["COMMAND_ACK"] == 0
+    assert stats.dropped_other_system >= 10
+
+
+def test_signing_right_key_connects_and_signs_wrong_key_hears_nothing(tmp_path: Path) -> None:
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(KEY.hex() + "\n")
+    gate = GateConfig(signing_key_file=key_file)
+
+    async def connect_and_send(port: int) -> Any:
+        async with MavsdkLink(_link(port, timesync=False, gate=gate)) as link:
+            await _send_for(link, 1.0)
+            assert link.gate is not None
+            return link.gate.stats
+
+    port = free_udp_port()
+    with Peer(("127.0.0.1", port), 1, 1, key=KEY) as ap:
+        stats = asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20 and ap.rx["BAD_DATA"] == 0
+    assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")  # every message signed with our key
+    assert stats.dropped_bad_signature == 0 and stats.messages_in > 0
+
+    # The autopilot signs with another key: nothing of it is believed, so no autopilot is found, and what the app
+    # sent (its HEARTBEATs) fails the autopilot's signature check.
+    port = free_udp_port()
+    with Peer(("127.0.0.1", port), 1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
+        asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
+    good = sum(n for t, n in ap.rx.items() if t != "BAD_DATA")
+    assert good == 0
+
+    # An unsigned autopilot is not believed either while signing is on.
+    port = free_udp_port()
+    with Peer(("127.0.0.1", port), 1, 1) as ap, pytest.raises(LinkError, match="no autopilot"):
+        asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
+
+
+def test_signing_key_file_and_all_interfaces_checks(tmp_path: Path) -> None:
+    bad = tmp_path / "k"
+    for text, match in (("abc", "64 hex digits"), ("00" * 16, "32 bytes")):
+        bad.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            read_signing_key(bad)
+    with pytest.raises(ConfigError, match="not found"):
+        read_signing_key(tmp_path / "missing")
+    assert binds_all_interfaces("udpin://0.0.0.0:14540") and binds_all_interfaces("tcpin://:5760")
+    assert not binds_all_interfaces("udpin://127.0.0.1:14540") and not binds_all_interfaces("udpout://10.0.0.2:14580")
+    assert LinkConfig().url == "udpin://127.0.0.1:14540"
