@@ -45,9 +45,22 @@ FloatArray: TypeAlias = NDArray[np.float64]
 
 #: Topics :func:`load_run` reads (everything but images, heatmaps and annotations).
 RUN_TOPICS: tuple[str, ...] = (
-    ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_POSE_PUBLISHED, ls.TOPIC_POSE_OPTIMISED,
+    ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_TELEMETRY_RAW, ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_POSE_PUBLISHED,
+    ls.TOPIC_POSE_OPTIMISED,
     ls.TOPIC_KEYFRAME, ls.TOPIC_HEALTH, ls.TOPIC_ESTIMATE_SENT, ls.TOPIC_SCENE_TURBINE,
 )
+
+#: What the baselines of ``summary.json`` (and ``sitl fly``'s report.json, same names) are.
+BASELINE_DEFINITIONS: Mapping[str, str] = {
+    "telemetry": "the autopilot's GPS/IMU pose as it sent it, unsmoothed, at each publish tick "
+    f"({ls.TOPIC_POSE_TELEMETRY_RAW}); sessions without that topic use {ls.TOPIC_POSE_TELEMETRY}",
+    "telemetry_smoothed": "what the companion alone makes of the autopilot's pose (position smoothed with "
+    f"velocity, no images), at each publish tick ({ls.TOPIC_POSE_TELEMETRY})",
+    "published": f"the estimates sent to the autopilot ({ls.TOPIC_POSE_PUBLISHED})",
+    "method": "RMSE of the error against the ground truth interpolated (lerp/slerp) to each pose's own time, "
+    "no alignment",
+}
+_ROW_NAMES = {"telemetry": "GPS/IMU telemetry (raw)", "telemetry_smoothed": "GPS/IMU telemetry smoothed by the app"}
 
 #: Ground truth is interpolated across gaps up to this long (longer gaps: no error for poses inside).
 GT_MAX_GAP_USEC = 500_000
@@ -88,6 +101,8 @@ class RunData:
 
     path: str
     metadata: Mapping[str, Mapping[str, str]]
+    #: The GPS/IMU baseline: the autopilot's pose as it sent it (``/pose/telemetry/raw``, SITL) or, in a session
+    #: without it, the app's smoothed telemetry (``/pose/telemetry``); :attr:`telemetry_source` says which.
     telemetry: Track
     groundtruth: Track
     published: Track
@@ -101,6 +116,9 @@ class RunData:
     skeleton_points_m: FloatArray | None
     skeleton_lines: tuple[tuple[int, int], ...]
     time_range_usec: tuple[int, int]
+    #: ``/pose/telemetry``: what the companion alone makes of the autopilot's pose (position smoothed, no images)
+    telemetry_smoothed: Track = field(default_factory=lambda: Track.of([], []))
+    telemetry_source: str = ls.TOPIC_POSE_TELEMETRY
 
     @property
     def t0_usec(self) -> int:
@@ -129,6 +147,7 @@ def load_run(path: str | os.PathLike[str]) -> RunData:
         t, poses = s.pose_track(topic)
         return Track.of(list(t), list(poses))
 
+    raw_topic = ls.TOPIC_POSE_TELEMETRY_RAW if s.poses.get(ls.TOPIC_POSE_TELEMETRY_RAW) else ls.TOPIC_POSE_TELEMETRY
     est = s.estimates_sent
     cov = np.array([[e.covariance[k] for k in _URT_DIAG] for e in est], dtype=np.float64).reshape(-1, 3)
     scene = s.scenes.get(ls.TOPIC_SCENE_TURBINE, ())
@@ -136,7 +155,9 @@ def load_run(path: str | os.PathLike[str]) -> RunData:
     return RunData(
         path=str(path),
         metadata=s.metadata,
-        telemetry=track(ls.TOPIC_POSE_TELEMETRY),
+        telemetry=track(raw_topic),
+        telemetry_smoothed=track(ls.TOPIC_POSE_TELEMETRY),
+        telemetry_source=raw_topic,
         groundtruth=track(ls.TOPIC_POSE_GROUNDTRUTH),
         published=track(ls.TOPIC_POSE_PUBLISHED),
         optimised=track(ls.TOPIC_POSE_OPTIMISED),
@@ -275,6 +296,7 @@ class RunMetrics:
     keyframe_error: Mapping[str, float | int | None]
     published_error: Mapping[str, float | int | None]
     telemetry_error: Mapping[str, float | int | None]
+    telemetry_smoothed_error: Mapping[str, float | int | None]
     correspondences_mean: float | None
     points_mean: float | None
     lines_mean: float | None
@@ -387,6 +409,7 @@ def run_metrics(run: RunData) -> RunMetrics:
         keyframe_error=error_series(run.groundtruth, run.optimised).stats(),
         published_error=error_series(run.groundtruth, run.published).stats(),
         telemetry_error=error_series(run.groundtruth, run.telemetry).stats(),
+        telemetry_smoothed_error=error_series(run.groundtruth, run.telemetry_smoothed).stats(),
         correspondences_mean=_mean([_n_corr(k) for k in kfs]),
         points_mean=_mean([k.counts.get("points", 0) for k in kfs]),
         lines_mean=_mean([k.counts.get("lines", 0) for k in kfs]),
@@ -609,8 +632,10 @@ def summarise(run: RunData) -> dict[str, Any]:
         "has_groundtruth": len(run.groundtruth) > 0,
         "error_vs_groundtruth": {
             "telemetry": m.telemetry_error,
+            "telemetry_smoothed": m.telemetry_smoothed_error,
             "published": m.published_error,
             "optimised_keyframes": m.keyframe_error,
+            "definitions": {**BASELINE_DEFINITIONS, "telemetry_source": run.telemetry_source},
         } if len(run.groundtruth) else None,
         "published_position_std_m": {
             "median": _percentile(np.linalg.norm(run.published_pos_std_m, axis=1), 50)
@@ -893,9 +918,12 @@ def _html(summary: Mapping[str, Any], figures: Mapping[str, Path], titles: Mappi
     ]
     err = s.get("error_vs_groundtruth")
     if err:
-        for name in ("telemetry", "published", "optimised_keyframes"):
+        for name in ("telemetry", "telemetry_smoothed", "published", "optimised_keyframes"):
             st = err.get(name) or {}
-            rows.append((f"Error vs ground truth, {name.replace('_', ' ')} (RMSE / max)",
+            if not st.get("n"):
+                continue
+            label = _ROW_NAMES.get(name, name.replace("_", " "))
+            rows.append((f"Error vs ground truth, {label} (RMSE / max)",
                          f"{_fmt(st.get('position_rmse_m'), '.3f')} / {_fmt(st.get('position_max_m'), '.3f')} m, "
                          f"{_fmt(st.get('rotation_rmse_deg'), '.2f')} deg RMSE"))
     else:

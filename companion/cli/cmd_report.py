@@ -22,8 +22,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"{r.html} ({len(r.figures)} figures), {r.summary_json}")
     err = s.get("error_vs_groundtruth")
     if err:
-        pub = err["published"]
-        if pub.get("position_rmse_m") is not None:
-            print(f"published error vs ground truth: RMSE {pub['position_rmse_m']:.3f} m over {pub['n']} estimates")
+        print(f"{'error vs ground truth, RMSE':42s}{'position [m]':>14s}{'rotation [deg]':>16s}{'poses':>8s}")
+        for name, label in (("telemetry", "GPS/IMU telemetry (raw)"),
+                            ("telemetry_smoothed", "GPS/IMU telemetry smoothed by the app"),
+                            ("published", "estimate (published)")):
+            st = err.get(name) or {}
+            if st.get("position_rmse_m") is not None:
+                print(f"{label:42s}{st['position_rmse_m']:14.3f}{st['rotation_rmse_deg']:16.3f}{st['n']:8d}")
+        print(f"(telemetry from {err['definitions']['telemetry_source']}; definitions in {r.summary_json.name})")
     print(f"{s['keyframes']} keyframes, {s['published_estimates']} estimates, duration {s['duration_s']:.1f} s")
     return 0

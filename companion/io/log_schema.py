@@ -7,20 +7,29 @@ estimates, keyframes) are JSON with a JSON schema.
 
 Conventions in the file:
 
-* MCAP ``log_time`` = ``publish_time`` = the record's ``time_usec * 1000`` (integer nanoseconds on
-  the autopilot's clock, the same clock as every other ``time_usec`` in the project).
-* 3D data is in the ``ned`` frame (autopilot local NED, metres). The writer also publishes a static
-  ``enu -> ned`` FrameTransform on ``/tf`` so Foxglove's 3D panel (z up) shows the turbine upright
-  with display frame ``enu``.
-* Image annotations are written in Foxglove's pixel convention (origin at the top-left *corner*) of
-  the logged (possibly down-scaled) image; the reader converts back to our ``uv_px`` (pixel centres
-  at integers, full-resolution camera pixels).
+* Two clocks (format version 2). Every record has a ``time_usec`` on the **session clock**: the clock the
+  companion stamps camera frames and publish ticks with (host-monotonic in ``companion run``, flight time in
+  ``sitl fly --offline``). MCAP ``publish_time`` = ``time_usec * 1000`` keeps it (and JSON records carry it as
+  ``time_usec``). MCAP ``log_time`` and the ``timestamp`` fields of Foxglove's messages are **wall-clock**
+  (Unix epoch, ns): ``time_usec + log_time_offset_usec``, one offset for the whole session, taken when the
+  recorder opened (``time.time() - session clock`` then) and written into the ``turbine_loc`` metadata record.
+  One offset, not a wall-clock read per message, so a clock step (NTP) never reorders a channel: log times are
+  monotonic per channel whenever the session clock is. Version-1 files had ``log_time`` = ``publish_time``.
+* 3D data is in the ``ned`` frame (autopilot local NED, metres). ``/tf`` carries ``enu -> ned`` (static, so
+  Foxglove's 3D panel (z up) shows the turbine upright with display frame ``enu``), ``ned -> base_link`` (the
+  body FRD pose at each camera frame) and ``base_link -> camera`` (the camera mount, OpenCV axes), re-sent with
+  every frame so that a seek finds them; ``/camera/calibration`` holds the camera's intrinsics.
+* Image annotations are written in Foxglove's pixel convention (origin at the top-left *corner*) of the image
+  they are drawn on: ``/search/annotations`` on ``/camera/image`` (the logged, possibly down-scaled camera
+  image), ``/cnn/annotations`` on the heatmaps (their own resolution). The reader converts back to our ``uv_px``
+  (pixel centres at integers) of the full-resolution camera image and of the heatmaps respectively.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Final
 
 import numpy as np
@@ -29,7 +38,12 @@ from numpy.typing import NDArray
 from companion.core.frames import FloatArray, Pose, rotation_from_euler_rpy
 
 #: Version of the layout below; written into the ``turbine_loc`` metadata record of every file.
-FORMAT_VERSION: Final = "1"
+FORMAT_VERSION: Final = "2"
+#: Versions the reader reads (1: log_time = publish_time = the session clock).
+READABLE_FORMAT_VERSIONS: Final = ("1", "2")
+#: The shipped Foxglove layout (Foxglove: Layouts -> Import from file): every topic it names is in the sessions of
+#: ``companion run`` and ``sitl fly`` (the error plots need a SITL session).
+FOXGLOVE_LAYOUT: Final = Path(__file__).resolve().parents[1] / "data" / "foxglove" / "turbine-loc.layout.json"
 #: Name of the MCAP metadata record that marks a file as one of ours.
 SESSION_METADATA_NAME: Final = "turbine_loc"
 #: Value of ``format`` in that metadata record.
@@ -37,10 +51,18 @@ SESSION_FORMAT: Final = "turbine-loc session"
 
 # ---- topics -------------------------------------------------------------------------------------
 TOPIC_CAMERA_IMAGE: Final = "/camera/image"  # foxglove.CompressedImage (JPEG) camera frames
+TOPIC_CAMERA_CALIBRATION: Final = "/camera/calibration"  # foxglove.CameraCalibration of /camera/image
 TOPIC_CNN_HEATMAPS: Final = "/cnn/heatmaps"  # foxglove.CompressedImage, colourised CNN output (7, H, W)
 TOPIC_CNN_PRIOR: Final = "/cnn/prior"  # foxglove.CompressedImage, colourised prior heatmaps
+TOPIC_CNN_CALIBRATION: Final = "/cnn/calibration"  # foxglove.CameraCalibration of the heatmaps' resolution
 TOPIC_SEARCH_ANNOTATIONS: Final = "/search/annotations"  # foxglove.ImageAnnotations on /camera/image
-TOPIC_POSE_TELEMETRY: Final = "/pose/telemetry"  # foxglove.PoseInFrame, autopilot GPS/IMU T_world_body
+TOPIC_HEATMAP_ANNOTATIONS: Final = "/cnn/annotations"  # foxglove.ImageAnnotations on /cnn/heatmaps, /cnn/prior
+#: foxglove.PoseInFrame: the GPS/IMU pose the app uses (position smoothed), at each publish tick
+TOPIC_POSE_TELEMETRY: Final = "/pose/telemetry"
+#: foxglove.PoseInFrame: the same, interpolated to each camera frame's time (what the pipeline took)
+TOPIC_POSE_TELEMETRY_FRAME: Final = "/pose/telemetry/frame"
+#: foxglove.PoseInFrame: the autopilot's pose as it sent it (unsmoothed), at each publish tick; SITL offline only
+TOPIC_POSE_TELEMETRY_RAW: Final = "/pose/telemetry/raw"
 TOPIC_POSE_OPTIMISED: Final = "/pose/optimised"  # foxglove.PoseInFrame, graph estimate at keyframes
 TOPIC_POSE_PUBLISHED: Final = "/pose/published"  # foxglove.PoseInFrame, what went to the autopilot
 TOPIC_POSE_GROUNDTRUTH: Final = "/pose/groundtruth"  # foxglove.PoseInFrame, SITL truth
@@ -51,13 +73,21 @@ TOPIC_HEALTH: Final = "/health"  # JSON turbine_loc.Health
 TOPIC_DIAGNOSTICS: Final = "/diagnostics"  # JSON turbine_loc.Diagnostics
 TOPIC_ESTIMATE_SENT: Final = "/mavlink/estimate_sent"  # JSON turbine_loc.EstimateSent
 TOPIC_KEYFRAME: Final = "/keyframe"  # JSON turbine_loc.Keyframe
+TOPIC_LOG: Final = "/log"  # foxglove.Log: the app's log records (warnings and above by default)
+TOPIC_ERROR_ESTIMATE: Final = "/error/estimate"  # JSON turbine_loc.PoseError, SITL only: each published estimate
+TOPIC_ERROR_TELEMETRY: Final = "/error/telemetry"  # JSON turbine_loc.PoseError, SITL only: raw telemetry per tick
 
 ALL_TOPICS: Final = (
     TOPIC_CAMERA_IMAGE,
+    TOPIC_CAMERA_CALIBRATION,
     TOPIC_CNN_HEATMAPS,
     TOPIC_CNN_PRIOR,
+    TOPIC_CNN_CALIBRATION,
     TOPIC_SEARCH_ANNOTATIONS,
+    TOPIC_HEATMAP_ANNOTATIONS,
     TOPIC_POSE_TELEMETRY,
+    TOPIC_POSE_TELEMETRY_FRAME,
+    TOPIC_POSE_TELEMETRY_RAW,
     TOPIC_POSE_OPTIMISED,
     TOPIC_POSE_PUBLISHED,
     TOPIC_POSE_GROUNDTRUTH,
@@ -68,12 +98,15 @@ ALL_TOPICS: Final = (
     TOPIC_DIAGNOSTICS,
     TOPIC_ESTIMATE_SENT,
     TOPIC_KEYFRAME,
+    TOPIC_LOG,
+    TOPIC_ERROR_ESTIMATE,
+    TOPIC_ERROR_TELEMETRY,
 )
 
 # ---- frames -------------------------------------------------------------------------------------
 FRAME_NED: Final = "ned"
 FRAME_ENU: Final = "enu"  # display frame for Foxglove (z up); parent of ``ned`` on /tf
-FRAME_BODY: Final = "body"
+FRAME_BODY: Final = "base_link"  # body FRD (ROS REP 105 name, what Foxglove users expect)
 FRAME_CAMERA: Final = "camera"
 
 #: R_enu_ned: maps NED vectors to ENU (x_e = y_n, y_e = x_n, z_e = -z_n); a proper rotation.
@@ -85,6 +118,9 @@ SCHEMA_IMAGE_ANNOTATIONS: Final = "foxglove.ImageAnnotations"
 SCHEMA_POSE_IN_FRAME: Final = "foxglove.PoseInFrame"
 SCHEMA_FRAME_TRANSFORM: Final = "foxglove.FrameTransform"
 SCHEMA_SCENE_UPDATE: Final = "foxglove.SceneUpdate"
+SCHEMA_CAMERA_CALIBRATION: Final = "foxglove.CameraCalibration"
+SCHEMA_LOG: Final = "foxglove.Log"
+SCHEMA_POSE_ERROR: Final = "turbine_loc.PoseError"
 SCHEMA_HEALTH: Final = "turbine_loc.Health"
 SCHEMA_DIAGNOSTICS: Final = "turbine_loc.Diagnostics"
 SCHEMA_ESTIMATE_SENT: Final = "turbine_loc.EstimateSent"
@@ -103,8 +139,31 @@ ENTITY_PATH: Final = "path"
 _NUM = {"type": ["number", "null"]}
 _VEC3 = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
 
+#: Metadata keys of the ``turbine_loc`` record for the time base (see the module docstring).
+META_LOG_TIME_OFFSET_USEC: Final = "log_time_offset_usec"
+META_SESSION_CLOCK: Final = "session_clock"
+#: Session-clock time (us) the TUM exports count from (``sitl fly``: the flight's start); absent: 0.
+META_TIME_ORIGIN_USEC: Final = "time_origin_usec"
+
 #: JSON schemas (draft 2020-12) of the JSON channels, keyed by schema name.
 JSON_SCHEMAS: Final[Mapping[str, Mapping[str, object]]] = {
+    SCHEMA_POSE_ERROR: {
+        "title": SCHEMA_POSE_ERROR,
+        "description": "Error of a pose against the simulator's ground truth at the same time (SITL only): "
+        "position error norm (m) and its NED components, rotation angle of R_gt^T R (deg), position NEES "
+        "e^T P^-1 e with the covariance sent (3 on average if honest; null without one) and the sent "
+        "position sigma sqrt(trace P / 3) (m).",
+        "type": "object",
+        "properties": {
+            "time_usec": {"type": "integer"},
+            "translation_m": _NUM,
+            "error_ned_m": _VEC3,
+            "rotation_deg": _NUM,
+            "position_nees": _NUM,
+            "position_sigma_m": _NUM,
+        },
+        "required": ["time_usec", "translation_m", "error_ned_m", "rotation_deg"],
+    },
     SCHEMA_HEALTH: {
         "title": SCHEMA_HEALTH,
         "type": "object",
@@ -292,6 +351,45 @@ class KeyframeRecord:
     topic: str = TOPIC_KEYFRAME
 
 
+@dataclass(frozen=True)
+class PoseErrorRecord:
+    """Error of a pose against ground truth (SITL): norm and NED components (m), rotation (deg), position NEES
+    and sigma with the covariance sent (NaN without one)."""
+
+    time_usec: int
+    translation_m: float
+    error_ned_m: FloatArray
+    rotation_deg: float
+    position_nees: float
+    position_sigma_m: float
+    topic: str = TOPIC_ERROR_ESTIMATE
+
+
+@dataclass(frozen=True)
+class LogLineRecord:
+    """One line of the app's log (foxglove.Log): level name (``WARNING`` ...), logger name, message."""
+
+    time_usec: int
+    level: str
+    name: str
+    message: str
+    topic: str = TOPIC_LOG
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """The logged images' camera intrinsics (foxglove.CameraCalibration): size, K (3, 3), distortion."""
+
+    time_usec: int
+    frame_id: str
+    width_px: int
+    height_px: int
+    K: FloatArray
+    dist: tuple[float, ...]
+    distortion_model: str
+    topic: str = TOPIC_CAMERA_CALIBRATION
+
+
 LogRecord = (
     ImageRecord
     | AnnotationRecord
@@ -302,6 +400,9 @@ LogRecord = (
     | DiagnosticsRecord
     | EstimateSentRecord
     | KeyframeRecord
+    | PoseErrorRecord
+    | LogLineRecord
+    | CalibrationRecord
 )
 
 

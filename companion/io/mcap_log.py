@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import json
 import logging
 import math
 import os
@@ -44,7 +43,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import Enum, StrEnum
+from enum import Enum
 from pathlib import Path
 from typing import IO, Any
 
@@ -57,37 +56,34 @@ from companion.core.heatmaps import N_CHANNELS
 from companion.core.skeleton import LINES
 from companion.errors import LogError, ValidationError
 from companion.io import log_schema as ls
-
-log = logging.getLogger(__name__)
-
-#: One colour (RGB 0..255) per heatmap channel, in CHANNEL_NAMES order: 3 lines then 4 points.
-HEATMAP_PALETTE: tuple[tuple[int, int, int], ...] = (
-    (255, 40, 40),  # line_tower: red
-    (255, 150, 0),  # line_tower_hub: orange
-    (255, 240, 0),  # line_blade: yellow
-    (0, 230, 255),  # point_base: cyan
-    (40, 255, 40),  # point_top: green
-    (60, 90, 255),  # point_hub: blue
-    (255, 0, 255),  # point_tip: magenta
+from companion.io.mcap_encode import (
+    _RGBA_MEASURED,
+    _RGBA_PATH,
+    _RGBA_POLYLINE,
+    _RGBA_PREDICTED,
+    _RGBA_RESIDUAL,
+    _RGBA_TURBINE,
+    HEATMAP_PALETTE,
+    Compression,
+    ImageFormat,
+    _encode_rgb,
+    _fg_color,
+    _fg_pose,
+    _json_bytes,
+    _kv,
+    _palette_legend,
+    _points_array,
+    _protobuf_classes,
+    _schema_record,
+    _sniff_format,
+    _timestamp,
+    colourise_heatmaps,
 )
 
-_RGBA_PREDICTED = (0.2, 0.6, 1.0, 1.0)
-_RGBA_MEASURED = (0.1, 1.0, 0.2, 1.0)
-_RGBA_RESIDUAL = (1.0, 0.9, 0.1, 1.0)
-_RGBA_POLYLINE = (1.0, 0.2, 1.0, 0.8)
-_RGBA_TURBINE = (0.92, 0.93, 0.94, 1.0)
-_RGBA_PATH = (0.1, 0.8, 1.0, 1.0)
+__all__ = ["HEATMAP_PALETTE", "Compression", "ImageFormat", "RecorderConfig", "RecorderStats", "SessionRecorder",
+           "colourise_heatmaps"]
 
-
-class ImageFormat(StrEnum):
-    JPEG = "jpeg"
-    PNG = "png"  # lossless: for bit-exact replay of synthetic frames (about 5-10x the size of JPEG)
-
-
-class Compression(StrEnum):
-    ZSTD = "zstd"
-    LZ4 = "lz4"
-    NONE = "none"
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -102,6 +98,12 @@ class RecorderConfig:
     image_scale: camera frames (``log_image``) are resized by this factor (0 < s <= 1); annotations
         follow so they stay aligned in Foxglove. Heatmaps are logged at their own resolution.
     image_decimation / heatmap_decimation: log every n-th call per topic (1 = all).
+    image_max_rate_hz / heatmap_max_rate_hz: log camera images / heatmaps at most this often per topic, by
+        their own time (0 = every one). Images are 99 % of a session (about 40 MB per minute at the defaults,
+        640x480 JPEG q85 at 15 fps plus the keyframes' heatmaps); for long real flights
+        ``image_max_rate_hz = 2`` and ``heatmap_max_rate_hz = 1`` keep every pose, estimate, keyframe record,
+        health event and log line and cut the file to a few MB per minute (measured in tests/io/test_mcap_log.py
+        and the notes). Replay (``companion replay``) needs every frame: leave them at 0 to replay a session.
     heatmap_format: encoding of the colourised heatmap images.
     display_frame: parent frame of ``ned`` published once on /tf (``enu``: z up for Foxglove); None = off.
     """
@@ -117,6 +119,8 @@ class RecorderConfig:
     image_scale: float = 1.0
     image_decimation: int = 1
     heatmap_decimation: int = 1
+    image_max_rate_hz: float = 0.0
+    heatmap_max_rate_hz: float = 0.0
     heatmap_format: ImageFormat = ImageFormat.JPEG
     display_frame: str | None = ls.FRAME_ENU
 
@@ -133,6 +137,10 @@ class RecorderConfig:
             raise ValidationError(f"image_scale must be in (0, 1], got {self.image_scale}")
         if self.image_decimation < 1 or self.heatmap_decimation < 1:
             raise ValidationError("image_decimation and heatmap_decimation must be >= 1")
+        for name in ("image_max_rate_hz", "heatmap_max_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1000.0):
+                raise ValidationError(f"{name} must be in [0, 1000] (0: no limit), got {v}")
         object.__setattr__(self, "compression", Compression(self.compression))
         object.__setattr__(self, "image_format", ImageFormat(self.image_format))
         object.__setattr__(self, "heatmap_format", ImageFormat(self.heatmap_format))
@@ -173,7 +181,8 @@ class _Job:
     kind: _Kind
     topic: str = ""
     schema: str = ""
-    log_time_ns: int = 0
+    log_time_ns: int = 0  # wall clock
+    publish_time_ns: int = 0  # session clock
     encode: Callable[[], bytes] | None = None
     nbytes: int = 0
     metadata: dict[str, str] = field(default_factory=dict)
@@ -212,133 +221,6 @@ class _JobQueue:
         return len(self._dq)
 
 
-# ---- schema registry ------------------------------------------------------------------------------
-def _protobuf_classes() -> dict[str, Any]:
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-    return {
-        ls.SCHEMA_COMPRESSED_IMAGE: CompressedImage,
-        ls.SCHEMA_IMAGE_ANNOTATIONS: ImageAnnotations,
-        ls.SCHEMA_POSE_IN_FRAME: PoseInFrame,
-        ls.SCHEMA_FRAME_TRANSFORM: FrameTransform,
-        ls.SCHEMA_SCENE_UPDATE: SceneUpdate,
-    }
-
-
-def _schema_record(name: str) -> tuple[str, bytes, str]:
-    """(schema encoding, schema data, message encoding) of one of our schema names."""
-    if name in ls.JSON_SCHEMAS:
-        return "jsonschema", json.dumps(ls.JSON_SCHEMAS[name]).encode(), "json"
-    from mcap_protobuf.schema import build_file_descriptor_set
-
-    cls = _protobuf_classes()[name]
-    return "protobuf", build_file_descriptor_set(cls).SerializeToString(), "protobuf"
-
-
-# ---- protobuf builders (run in the writer thread) -----------------------------------------------
-def _timestamp(time_usec: int) -> Any:
-    from google.protobuf.timestamp_pb2 import Timestamp
-
-    return Timestamp(seconds=time_usec // 1_000_000, nanos=(time_usec % 1_000_000) * 1000)
-
-
-def _fg_pose(T: Pose) -> Any:
-    from foxglove_schemas_protobuf.Pose_pb2 import Pose as FgPose
-    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
-    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-
-    w, x, y, z = (float(v) for v in T.q_wxyz)
-    tx, ty, tz = (float(v) for v in T.t)
-    return FgPose(position=Vector3(x=tx, y=ty, z=tz), orientation=Quaternion(x=x, y=y, z=z, w=w))
-
-
-def _fg_color(rgba: tuple[float, float, float, float]) -> Any:
-    from foxglove_schemas_protobuf.Color_pb2 import Color
-
-    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
-
-
-def _kv(pairs: Mapping[str, str]) -> list[Any]:
-    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
-
-    return [KeyValuePair(key=k, value=v) for k, v in pairs.items()]
-
-
-def _encode_rgb(rgb: NDArray[np.uint8], fmt: ImageFormat, jpeg_quality: int) -> bytes:
-    import cv2
-
-    bgr = rgb[:, :, ::-1] if rgb.ndim == 3 else rgb
-    if fmt is ImageFormat.JPEG:
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    else:
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise ValueError(f"OpenCV could not encode a {fmt.value} image of shape {rgb.shape}")
-    return bytes(buf)
-
-
-def _sniff_format(data: bytes) -> str:
-    if data[:3] == b"\xff\xd8\xff":
-        return "jpeg"
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return "png"
-    return ""
-
-
-def colourise_heatmaps(stack: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
-    """One RGB image (H, W, 3) uint8 from a heatmap stack (7, H, W) in 0..1: each channel painted in its
-    :data:`HEATMAP_PALETTE` colour, overlapping channels combined by maximum (no saturation)."""
-    if stack.ndim != 3 or stack.shape[0] != len(HEATMAP_PALETTE):
-        raise ValidationError(f"heatmap stack must be ({len(HEATMAP_PALETTE)}, H, W), got {stack.shape}")
-    s = np.clip(np.nan_to_num(stack.astype(np.float32, copy=False)), 0.0, 1.0)
-    palette = np.asarray(HEATMAP_PALETTE, dtype=np.float32)  # (7, 3)
-    out = np.empty((3, *s.shape[1:]), np.float32)  # colour-plane order: contiguous in-place maxima
-    tmp = np.empty(s.shape[1:], np.float32)
-    for k in range(3):
-        np.multiply(s[0], palette[0, k], out=out[k])
-        for c in range(1, s.shape[0]):
-            np.multiply(s[c], palette[c, k], out=tmp)
-            np.maximum(out[k], tmp, out=out[k])
-    return np.ascontiguousarray(np.rint(out).astype(np.uint8).transpose(1, 2, 0))
-
-
-def _json_clean(v: Any) -> Any:
-    """JSON-safe copy: numpy scalars/arrays to Python, NaN/inf to None (JSON has no NaN)."""
-    if isinstance(v, Mapping):
-        return {str(k): _json_clean(x) for k, x in v.items()}
-    if isinstance(v, np.ndarray):
-        return [_json_clean(x) for x in v.tolist()]
-    if isinstance(v, list | tuple):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, bool | np.bool_):
-        return bool(v)
-    if isinstance(v, int | np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, Enum):
-        return str(v.name)
-    return v if v is None or isinstance(v, str) else str(v)
-
-
-def _json_bytes(d: Mapping[str, Any]) -> bytes:
-    return json.dumps(_json_clean(d), allow_nan=False, separators=(",", ":")).encode()
-
-
-def _points_array(a: ArrayLike, cols: int, name: str) -> NDArray[np.float64]:
-    arr = np.array(a, dtype=np.float64)  # always a copy
-    if arr.size == 0:
-        return arr.reshape(0, cols)
-    if arr.ndim != 2 or arr.shape[1] != cols:
-        raise ValidationError(f"{name} must have shape (N, {cols}), got {arr.shape}")
-    return arr
-
-
 # ---- the recorder ---------------------------------------------------------------------------------
 class SessionRecorder:
     """Writes one session MCAP file; see the module docstring for threading and crash safety.
@@ -354,8 +236,14 @@ class SessionRecorder:
         config: RecorderConfig | None = None,
         *,
         session: Mapping[str, str] | None = None,
+        session_clock_now_usec: int | None = None,
+        session_clock: str = "host monotonic",
     ) -> None:
         self.config = config or RecorderConfig()
+        if session_clock_now_usec is None:
+            session_clock_now_usec = time.monotonic_ns() // 1000
+        #: wall clock (Unix us) minus session clock, fixed for the session: MCAP log_time = time_usec + this
+        self.log_time_offset_usec = time.time_ns() // 1000 - int(session_clock_now_usec)
         self._owns_stream = isinstance(path, str | os.PathLike)
         self.name = str(path) if self._owns_stream else getattr(path, "name", "<stream>")
         if isinstance(path, str | os.PathLike):
@@ -369,6 +257,7 @@ class SessionRecorder:
         self._queue = _JobQueue(self.config.queue_max_messages, self.config.queue_max_bytes)
         self._topic_schema: dict[str, str] = {}
         self._decimation_counter: Counter[str] = Counter()
+        self._last_kept_usec: dict[str, int] = {}
         self._lock = threading.Lock()
         self._written: Counter[str] = Counter()
         self._dropped: Counter[str] = Counter()
@@ -391,6 +280,8 @@ class SessionRecorder:
             "format_version": ls.FORMAT_VERSION,
             "recorder": f"turbine-loc {__version__}",
             "created_unix_s": f"{time.time():.3f}",
+            ls.META_LOG_TIME_OFFSET_USEC: str(self.log_time_offset_usec),
+            ls.META_SESSION_CLOCK: session_clock,
         }
         meta.update(session or {})
         self.add_metadata(ls.SESSION_METADATA_NAME, meta)
@@ -424,7 +315,7 @@ class SessionRecorder:
     ) -> bool:
         """A camera frame: JPEG/PNG bytes (passed through unless ``image_scale`` < 1) or an RGB uint8
         array (H, W, 3) / grey (H, W), encoded per ``image_format``."""
-        if not self._take(topic, self.config.image_decimation):
+        if not self._take(topic, self.config.image_decimation, time_usec, self.config.image_max_rate_hz):
             return False
         cfg = self.config
         if isinstance(image, bytes | bytearray | memoryview):
@@ -474,7 +365,7 @@ class SessionRecorder:
         arr = np.asarray(stack)
         if arr.ndim != 3 or arr.shape[0] != N_CHANNELS:
             raise ValidationError(f"{topic}: heatmap stack must be ({N_CHANNELS}, H, W), got {arr.shape}")
-        if not self._take(topic, self.config.heatmap_decimation):
+        if not self._take(topic, self.config.heatmap_decimation, time_usec, self.config.heatmap_max_rate_hz):
             return False
         s = arr.astype(np.float32, copy=True)
         cfg = self.config
@@ -493,16 +384,22 @@ class SessionRecorder:
         measured_uv_px: ArrayLike,
         polylines_uv_px: Sequence[ArrayLike] = (),
         text: str | None = None,
+        uv_scale: float | None = None,
     ) -> bool:
         """Correspondences over the camera image: predicted (N, 2) and measured (N, 2) ``uv_px`` paired
         by row (drawn as blue / green points joined by yellow residual lines), optional polylines
-        (each (K, 2), e.g. the projected prior skeleton, magenta) and a caption."""
+        (each (K, 2), e.g. the projected prior skeleton, magenta) and a caption.
+
+        ``uv_scale``: the factor from these ``uv_px`` to the pixels of the image they are drawn on; None: the
+        camera image's (``image_scale``). Overlays on the heatmaps pass 1.0 with heatmap ``uv_px``."""
         pred = _points_array(predicted_uv_px, 2, f"{topic}: predicted_uv_px")
         meas = _points_array(measured_uv_px, 2, f"{topic}: measured_uv_px")
         if pred.shape != meas.shape:
             raise ValidationError(f"{topic}: predicted {pred.shape} and measured {meas.shape} must pair up")
         polys = [_points_array(p, 2, f"{topic}: polyline") for p in polylines_uv_px]
-        scale = self.config.image_scale
+        scale = self.config.image_scale if uv_scale is None else float(uv_scale)
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise ValidationError(f"{topic}: uv_scale must be positive, got {uv_scale}")
         caption = text if text is not None else f"{len(pred)} correspondences"
 
         def encode() -> bytes:
@@ -511,7 +408,7 @@ class SessionRecorder:
             from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
             from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 
-            ts = _timestamp(time_usec)
+            ts = _timestamp(time_usec + self.log_time_offset_usec)
 
             def pts(a: NDArray[np.float64]) -> list[Any]:
                 fg = (a + 0.5) * scale  # uv_px (centres at integers) -> Foxglove (corner origin)
@@ -546,7 +443,8 @@ class SessionRecorder:
         def encode() -> bytes:
             from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
-            msg = PoseInFrame(timestamp=_timestamp(time_usec), frame_id=frame_id, pose=_fg_pose(T_world_body))
+            ts = _timestamp(time_usec + self.log_time_offset_usec)
+            msg = PoseInFrame(timestamp=ts, frame_id=frame_id, pose=_fg_pose(T_world_body))
             return bytes(msg.SerializeToString())
 
         return self._submit(topic, ls.SCHEMA_POSE_IN_FRAME, time_usec, encode, 128)
@@ -603,7 +501,7 @@ class SessionRecorder:
             from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
             from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
-            ts = _timestamp(time_usec)
+            ts = _timestamp(time_usec + self.log_time_offset_usec)
             ident = _fg_pose(Pose())
             entities = []
             if skel is not None:
@@ -676,6 +574,97 @@ class SessionRecorder:
         }
         return self._submit_json(ls.TOPIC_KEYFRAME, ls.SCHEMA_KEYFRAME, time_usec, d)
 
+    def log_camera_calibration(
+        self,
+        time_usec: int,
+        width_px: int,
+        height_px: int,
+        K: ArrayLike,
+        dist: Sequence[float] = (),
+        frame_id: str = ls.FRAME_CAMERA,
+        topic: str = ls.TOPIC_CAMERA_CALIBRATION,
+        scale: float | None = None,
+    ) -> bool:
+        """The camera's intrinsics (foxglove.CameraCalibration) at the resolution of the logged images: the
+        full-resolution ``K`` (3, 3) and size are scaled by ``image_scale``; ``dist`` OpenCV's coefficients
+        (``plumb_bob`` for 4-5 of them, ``rational_polynomial`` for 8). Foxglove's 3D panel draws the camera
+        frustum from it and its Image panel projects the 3D scene into the image. ``scale`` replaces
+        ``image_scale`` (the heatmaps' calibration: their size and K, ``scale=1``)."""
+        Km = np.array(K, dtype=np.float64)
+        if Km.shape != (3, 3) or not np.all(np.isfinite(Km)) or width_px <= 0 or height_px <= 0:
+            raise ValidationError(f"{topic}: K must be a finite (3, 3) and the size positive, got {Km.shape} "
+                                  f"{width_px}x{height_px}")
+        d = [float(v) for v in dist]
+        s = self.config.image_scale if scale is None else float(scale)
+        if not (math.isfinite(s) and 0.0 < s <= 1.0):
+            raise ValidationError(f"{topic}: scale must be in (0, 1], got {scale}")
+        w, h = max(1, round(width_px * s)), max(1, round(height_px * s))
+        Ks = Km.copy()
+        Ks[0, :] *= w / width_px
+        Ks[1, :] *= h / height_px
+        Ks[0, 2] = (Km[0, 2] + 0.5) * w / width_px - 0.5  # pixel centres at integers in both images
+        Ks[1, 2] = (Km[1, 2] + 0.5) * h / height_px - 0.5
+        model = "rational_polynomial" if len(d) >= 8 else "plumb_bob"
+        d = (d + [0.0] * 5)[:5] if model == "plumb_bob" else d[:8]
+
+        def encode() -> bytes:
+            from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+            P = np.zeros((3, 4))
+            P[:, :3] = Ks
+            msg = CameraCalibration(timestamp=_timestamp(time_usec + self.log_time_offset_usec), frame_id=frame_id,
+                                    width=int(w), height=int(h), distortion_model=model, D=d,
+                                    K=[float(v) for v in Ks.reshape(-1)], R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+                                    P=[float(v) for v in P.reshape(-1)])
+            return bytes(msg.SerializeToString())
+
+        return self._submit(topic, ls.SCHEMA_CAMERA_CALIBRATION, time_usec, encode, 256)
+
+    def log_text(self, time_usec: int, level: int, name: str, message: str, file: str = "", line: int = 0) -> bool:
+        """One log line (foxglove.Log, ``/log``): ``level`` a :mod:`logging` level, ``name`` the logger."""
+        lv = int(level)
+
+        def encode() -> bytes:
+            from foxglove_schemas_protobuf.Log_pb2 import Log
+
+            L = Log.Level
+            fg = (L.FATAL if lv >= logging.CRITICAL else L.ERROR if lv >= logging.ERROR else
+                  L.WARNING if lv >= logging.WARNING else L.INFO if lv >= logging.INFO else L.DEBUG)
+            msg = Log(timestamp=_timestamp(time_usec + self.log_time_offset_usec), level=fg, message=str(message),
+                      name=str(name), file=str(file), line=max(0, int(line)))
+            return bytes(msg.SerializeToString())
+
+        return self._submit(ls.TOPIC_LOG, ls.SCHEMA_LOG, time_usec, encode, 256 + len(message))
+
+    def log_pose_error(
+        self,
+        topic: str,
+        time_usec: int,
+        T_world_body_truth: Pose,
+        T_world_body: Pose,
+        covariance_6x6: ArrayLike | None = None,
+    ) -> bool:
+        """Error of a pose against ground truth at the same time (JSON turbine_loc.PoseError; SITL only):
+        position error norm and NED components (m), rotation angle of ``R_truth^T R`` (deg) and, with the 6x6
+        covariance sent (x, y, z m^2 first), the position NEES ``e^T P^-1 e`` and sigma ``sqrt(trace P / 3)``."""
+        if not isinstance(T_world_body_truth, Pose) or not isinstance(T_world_body, Pose):
+            raise ValidationError(f"{topic}: poses must be companion.core.frames.Pose")
+        e = np.asarray(T_world_body.t, dtype=float) - np.asarray(T_world_body_truth.t, dtype=float)
+        c = np.clip((np.trace(T_world_body_truth.R.T @ T_world_body.R) - 1.0) / 2.0, -1.0, 1.0)
+        nees: float | None = None
+        sigma: float | None = None
+        if covariance_6x6 is not None:
+            P = np.asarray(covariance_6x6, dtype=float).reshape(6, 6)[:3, :3]
+            if np.all(np.isfinite(P)):
+                sigma = float(np.sqrt(max(0.0, np.trace(P) / 3.0)))
+                try:
+                    nees = float(e @ np.linalg.solve(P, e))
+                except np.linalg.LinAlgError:
+                    nees = None
+        d = {"time_usec": int(time_usec), "translation_m": float(np.linalg.norm(e)), "error_ned_m": e,
+             "rotation_deg": float(np.degrees(np.arccos(c))), "position_nees": nees, "position_sigma_m": sigma}
+        return self._submit_json(topic, ls.SCHEMA_POSE_ERROR, time_usec, d)
+
     def stats(self) -> RecorderStats:
         with self._lock:
             return RecorderStats(
@@ -702,17 +691,24 @@ class SessionRecorder:
         return self.stats()
 
     # ---- caller-side helpers ---------------------------------------------------------------------
-    def _take(self, topic: str, every: int) -> bool:
-        """Decimation: True for the 1st, (n+1)th, ... call on ``topic``."""
-        if every <= 1:
-            return True
-        k = self._decimation_counter[topic]
-        self._decimation_counter[topic] = k + 1
-        if k % every == 0:
-            return True
-        with self._lock:
-            self._decimated[topic] += 1
-        return False
+    def _take(self, topic: str, every: int, time_usec: int = 0, max_rate_hz: float = 0.0) -> bool:
+        """Decimation: True for the 1st, (n+1)th, ... call on ``topic``, and (``max_rate_hz`` > 0) only when at
+        least ``1 / max_rate_hz`` has passed since the last message kept on ``topic``."""
+        keep = True
+        if every > 1:
+            k = self._decimation_counter[topic]
+            self._decimation_counter[topic] = k + 1
+            keep = k % every == 0
+        if keep and max_rate_hz > 0.0:
+            last = self._last_kept_usec.get(topic)
+            # 1 % slack: a 15 fps camera's frames (66,666 us apart) are all kept at 15 Hz
+            keep = last is None or time_usec - last >= 0.99e6 / max_rate_hz or time_usec < last
+            if keep:
+                self._last_kept_usec[topic] = int(time_usec)
+        if not keep:
+            with self._lock:
+                self._decimated[topic] += 1
+        return keep
 
     def _submit(self, topic: str, schema: str, time_usec: int, encode: Callable[[], bytes], nbytes: int) -> bool:
         t = int(time_usec)
@@ -721,7 +717,8 @@ class SessionRecorder:
         known = self._topic_schema.setdefault(topic, schema)
         if known != schema:
             raise ValidationError(f"{topic}: topic carries {known}, cannot log a {schema} on it")
-        if self._closed or not self._queue.put(_Job(_Kind.MESSAGE, topic, schema, t * 1000, encode, nbytes)):
+        job = _Job(_Kind.MESSAGE, topic, schema, (t + self.log_time_offset_usec) * 1000, t * 1000, encode, nbytes)
+        if self._closed or not self._queue.put(job):
             with self._lock:
                 self._dropped[topic] += 1
             return False
@@ -740,19 +737,19 @@ class SessionRecorder:
         size = (max(1, round(w * s)), max(1, round(h * s)))
         return np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
-    @staticmethod
-    def _image_message(time_usec: int, frame_id: str, data: bytes, fmt: str) -> bytes:
+    def _image_message(self, time_usec: int, frame_id: str, data: bytes, fmt: str) -> bytes:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-        msg = CompressedImage(timestamp=_timestamp(time_usec), frame_id=frame_id, data=data, format=fmt)
+        ts = _timestamp(time_usec + self.log_time_offset_usec)
+        msg = CompressedImage(timestamp=ts, frame_id=frame_id, data=data, format=fmt)
         return bytes(msg.SerializeToString())
 
-    @staticmethod
-    def _transform_message(time_usec: int, T: Pose, parent: str, child: str) -> bytes:
+    def _transform_message(self, time_usec: int, T: Pose, parent: str, child: str) -> bytes:
         from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
         p = _fg_pose(T)
-        msg = FrameTransform(timestamp=_timestamp(time_usec), parent_frame_id=parent, child_frame_id=child,
+        ts = _timestamp(time_usec + self.log_time_offset_usec)
+        msg = FrameTransform(timestamp=ts, parent_frame_id=parent, child_frame_id=child,
                              translation=p.position, rotation=p.orientation)
         return bytes(msg.SerializeToString())
 
@@ -811,10 +808,10 @@ class SessionRecorder:
                 channels[topic] = cid
             return cid
 
-        def add(topic: str, schema: str, log_time_ns: int, data: bytes) -> None:
+        def add(topic: str, schema: str, log_time_ns: int, publish_time_ns: int, data: bytes) -> None:
             nonlocal chunk_t0_ns, chunk_t1_ns, chunk_wall0
             cid = channel_for(topic, schema)
-            writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+            writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
                                sequence=sequence[cid])
             sequence[cid] += 1
             pending[topic] += 1
@@ -859,10 +856,10 @@ class SessionRecorder:
                     continue
                 if not static_tf_done:
                     static_tf_done = True
-                    tf = self._transform_message(job.log_time_ns // 1000, Pose(ls.R_ENU_NED, np.zeros(3)),
+                    tf = self._transform_message(job.publish_time_ns // 1000, Pose(ls.R_ENU_NED, np.zeros(3)),
                                                  str(cfg.display_frame), ls.FRAME_NED)
-                    add(ls.TOPIC_TF, ls.SCHEMA_FRAME_TRANSFORM, job.log_time_ns, tf)
-                add(job.topic, job.schema, job.log_time_ns, data)
+                    add(ls.TOPIC_TF, ls.SCHEMA_FRAME_TRANSFORM, job.log_time_ns, job.publish_time_ns, tf)
+                add(job.topic, job.schema, job.log_time_ns, job.publish_time_ns, data)
                 added = True
                 if (chunk_t1_ns - (chunk_t0_ns or chunk_t1_ns) >= interval_ns
                         or time.monotonic() - chunk_wall0 >= cfg.flush_interval_s):
@@ -905,7 +902,24 @@ def _tell(stream: IO[bytes], default: int) -> int:
         return default
 
 
-def _palette_legend() -> str:
-    from companion.core.heatmaps import CHANNEL_NAMES
+class RecorderLogHandler(logging.Handler):
+    """A :mod:`logging` handler that puts the app's log records on ``/log`` (foxglove.Log) of a session, so that
+    warnings such as "5 consecutive rejections" are in the session beside the data they are about.
 
-    return ",".join(f"{n}:#{r:02x}{g:02x}{b:02x}" for n, (r, g, b) in zip(CHANNEL_NAMES, HEATMAP_PALETTE, strict=True))
+    ``clock_usec`` returns the session clock's now (the time the record is logged at). Records of the recorder's
+    own module are left out (a failing disk must not feed itself). Never blocks: like every ``log_*`` call, a
+    record is dropped (and counted on ``/log``) when the queue is full."""
+
+    def __init__(self, recorder: SessionRecorder, clock_usec: Callable[[], int], level: int = logging.WARNING):
+        super().__init__(level)
+        self.recorder = recorder
+        self.clock_usec = clock_usec
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.name == __name__:
+            return
+        try:
+            self.recorder.log_text(max(0, int(self.clock_usec())), record.levelno, record.name, record.getMessage(),
+                                   record.pathname, record.lineno)
+        except Exception:  # noqa: BLE001 - logging must never raise into the app
+            self.handleError(record)

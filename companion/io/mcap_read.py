@@ -32,12 +32,15 @@ from companion.errors import LogError, TurbineLocError
 from companion.io import log_schema as ls
 from companion.io.log_schema import (
     AnnotationRecord,
+    CalibrationRecord,
     DiagnosticsRecord,
     EstimateSentRecord,
     HealthRecord,
     ImageRecord,
     KeyframeRecord,
+    LogLineRecord,
     LogRecord,
+    PoseErrorRecord,
     PoseRecord,
     SceneRecord,
     TransformRecord,
@@ -79,6 +82,9 @@ class Session:
     diagnostics: tuple[DiagnosticsRecord, ...] = ()
     estimates_sent: tuple[EstimateSentRecord, ...] = ()
     keyframes: tuple[KeyframeRecord, ...] = ()
+    pose_errors: Mapping[str, tuple[PoseErrorRecord, ...]] = field(default_factory=dict)
+    log_lines: tuple[LogLineRecord, ...] = ()
+    calibrations: tuple[CalibrationRecord, ...] = ()
     ignored_topics: tuple[str, ...] = ()
     message_counts: Mapping[str, int] = field(default_factory=dict)
 
@@ -94,7 +100,7 @@ class Session:
         return (min(ts), max(ts)) if ts else None
 
     def all_records(self) -> Iterator[LogRecord]:
-        for group in (self.images, self.annotations, self.poses, self.scenes):
+        for group in (self.images, self.annotations, self.poses, self.scenes, self.pose_errors):
             for recs in group.values():
                 yield from recs
         yield from self.transforms
@@ -102,6 +108,8 @@ class Session:
         yield from self.diagnostics
         yield from self.estimates_sent
         yield from self.keyframes
+        yield from self.log_lines
+        yield from self.calibrations
 
     def pose_track(self, topic: str) -> tuple[NDArray[np.int64], tuple[Pose, ...]]:
         """(time_usec (N,), poses) of a PoseInFrame topic; empty if absent."""
@@ -255,6 +263,29 @@ def _decode_keyframe(topic: str, t: int, data: bytes) -> KeyframeRecord:
     )
 
 
+def _decode_pose_error(topic: str, t: int, data: bytes) -> PoseErrorRecord:
+    d = json.loads(data)
+    return PoseErrorRecord(time_usec=t, translation_m=_f(d["translation_m"]), error_ned_m=_farr(d["error_ned_m"]),
+                           rotation_deg=_f(d["rotation_deg"]), position_nees=_f(d.get("position_nees")),
+                           position_sigma_m=_f(d.get("position_sigma_m")), topic=topic)
+
+
+def _decode_log(topic: str, t: int, data: bytes) -> LogLineRecord:
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+
+    m = Log.FromString(data)
+    return LogLineRecord(time_usec=t, level=Log.Level.Name(m.level), name=m.name, message=m.message, topic=topic)
+
+
+def _decode_calibration(topic: str, t: int, data: bytes) -> CalibrationRecord:
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+    m = CameraCalibration.FromString(data)
+    return CalibrationRecord(time_usec=t, frame_id=m.frame_id, width_px=int(m.width), height_px=int(m.height),
+                             K=np.array(list(m.K), dtype=np.float64).reshape(3, 3), dist=tuple(float(v) for v in m.D),
+                             distortion_model=m.distortion_model, topic=topic)
+
+
 #: schema name -> (message encoding, decoder(topic, time_usec, data) -> record)
 _DECODERS: dict[str, tuple[str, Any]] = {
     ls.SCHEMA_COMPRESSED_IMAGE: ("protobuf", _decode_image),
@@ -266,6 +297,9 @@ _DECODERS: dict[str, tuple[str, Any]] = {
     ls.SCHEMA_DIAGNOSTICS: ("json", _decode_diagnostics),
     ls.SCHEMA_ESTIMATE_SENT: ("json", _decode_estimate),
     ls.SCHEMA_KEYFRAME: ("json", _decode_keyframe),
+    ls.SCHEMA_POSE_ERROR: ("json", _decode_pose_error),
+    ls.SCHEMA_LOG: ("protobuf", _decode_log),
+    ls.SCHEMA_CAMERA_CALIBRATION: ("protobuf", _decode_calibration),
 }
 
 
@@ -300,9 +334,9 @@ def _check_ours(p: Path, metadata: Mapping[str, Mapping[str, str]]) -> None:
     if meta is None or meta.get("format") != ls.SESSION_FORMAT:
         raise LogError(f"{p}: not a turbine-loc session (no '{ls.SESSION_METADATA_NAME}' metadata)")
     version = meta.get("format_version", "")
-    if version.split(".")[0] != ls.FORMAT_VERSION.split(".")[0]:
+    if version.split(".")[0] not in ls.READABLE_FORMAT_VERSIONS:
         raise LogError(f"{p}: session format version {version!r} not supported (this build reads "
-                       f"{ls.FORMAT_VERSION})")
+                       f"{', '.join(ls.READABLE_FORMAT_VERSIONS)})")
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
@@ -352,7 +386,7 @@ def iter_messages(
                     if ignored is not None:
                         ignored.add(channel.topic)
                     continue
-                t = _usec(message.log_time)
+                t = _usec(message.publish_time)  # the session clock (== log_time in format version 1)
                 try:
                     rec = dec[1](channel.topic, t, message.data)
                 except errors as exc:
@@ -370,9 +404,9 @@ def read_session(path: str | os.PathLike[str], topics: Iterable[str] | None = No
     metadata = read_metadata(p)
     ignored: set[str] = set()
     groups: dict[str, defaultdict[str, list[Any]]] = {k: defaultdict(list) for k in
-                                                      ("images", "annotations", "poses", "scenes")}
+                                                      ("images", "annotations", "poses", "scenes", "errors")}
     flat: dict[str, list[Any]] = {k: [] for k in ("transforms", "health", "diagnostics", "estimates_sent",
-                                                  "keyframes")}
+                                                  "keyframes", "log_lines", "calibrations")}
     counts: Counter[str] = Counter()
     for rec in iter_messages(p, topics, ignored=ignored):
         counts[rec.topic] += 1
@@ -394,6 +428,12 @@ def read_session(path: str | os.PathLike[str], topics: Iterable[str] | None = No
             flat["estimates_sent"].append(rec)
         elif isinstance(rec, KeyframeRecord):
             flat["keyframes"].append(rec)
+        elif isinstance(rec, PoseErrorRecord):
+            groups["errors"][rec.topic].append(rec)
+        elif isinstance(rec, LogLineRecord):
+            flat["log_lines"].append(rec)
+        elif isinstance(rec, CalibrationRecord):
+            flat["calibrations"].append(rec)
     return Session(
         path=str(p),
         metadata=metadata,
@@ -406,6 +446,9 @@ def read_session(path: str | os.PathLike[str], topics: Iterable[str] | None = No
         diagnostics=tuple(flat["diagnostics"]),
         estimates_sent=tuple(flat["estimates_sent"]),
         keyframes=tuple(flat["keyframes"]),
+        pose_errors={k: tuple(v) for k, v in groups["errors"].items()},
+        log_lines=tuple(flat["log_lines"]),
+        calibrations=tuple(flat["calibrations"]),
         ignored_topics=tuple(sorted(ignored)),
         message_counts=dict(counts),
     )
@@ -504,8 +547,8 @@ def recover(path_in: str | os.PathLike[str], path_out: str | os.PathLike[str]) -
                     return
                 writer.add_message(cid, rec.log_time, rec.data, rec.publish_time, rec.sequence)
                 per_topic[topics[rec.channel_id]] += 1
-                t_min = rec.log_time if t_min is None else min(t_min, rec.log_time)
-                t_max = max(t_max, rec.log_time)
+                t_min = rec.publish_time if t_min is None else min(t_min, rec.publish_time)
+                t_max = max(t_max, rec.publish_time)
 
         records = reader.records
         try:

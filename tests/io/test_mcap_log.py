@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 import json
+import logging
+import math
 import os
 import signal
 import subprocess
@@ -18,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.core.frames import Pose, rotation_from_euler_rpy, so3_exp
+from companion.core.frames import Pose, rotation_angle_rad, rotation_from_euler_rpy, so3_exp
 from companion.core.heatmaps import N_CHANNELS
 from companion.core.skeleton import LINES
 from companion.errors import LogError, ValidationError
@@ -33,6 +35,8 @@ from companion.io.mcap_log import (
 from companion.io.mcap_read import list_channels, read_session, recover
 
 T0 = 1_700_000_000_000_000  # a realistic epoch in microseconds
+POSE_TOPICS = (ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_TELEMETRY_FRAME, ls.TOPIC_POSE_TELEMETRY_RAW,
+               ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_PUBLISHED)
 
 
 def _pose(k: int) -> Pose:
@@ -70,15 +74,22 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
     cov = np.arange(21, dtype=float) * 0.01
     cov[3] = np.nan  # MAVLink allows NaN ("unknown"); JSON has none: must come back as NaN
     cfg = RecorderConfig(heatmap_format=ImageFormat.PNG)
+    K = np.array([[457.0, 0.0, 319.5], [0.0, 457.0, 239.5], [0.0, 0.0, 1.0]])
     with SessionRecorder(path, cfg) as rec:
         for k in range(3):
             t = T0 + k * 500_000
             assert rec.log_image(ls.TOPIC_CAMERA_IMAGE, t, img if k != 1 else jpeg_bytes)
             assert rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, hm)
             assert rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, hm * 0.5)
+            assert rec.log_camera_calibration(t, 640, 480, K, (0.1, -0.05, 0.0, 0.0, 0.01))
             assert rec.log_annotations(ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, [poly])
-            for topic in (ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_PUBLISHED):
+            assert rec.log_annotations(ls.TOPIC_HEATMAP_ANNOTATIONS, t, pred / 2, meas / 2, uv_scale=1.0)
+            for topic in POSE_TOPICS:
                 assert rec.log_pose(topic, t, _pose(k))
+            assert rec.log_text(t, logging.WARNING, "companion.test", f"warning {k}")
+            cov6 = np.diag([0.25] * 3 + [1e-4] * 3)
+            assert rec.log_pose_error(ls.TOPIC_ERROR_ESTIMATE, t, _pose(k), _pose(k + 1), cov6)
+            assert rec.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, t, _pose(k), _pose(k))
             assert rec.log_groundtruth(t, _pose(k + 10))
             assert rec.log_transform(t, _pose(k), ls.FRAME_NED, ls.FRAME_BODY)
             assert rec.log_scene(ls.TOPIC_SCENE_TURBINE, t, skeleton_points_m=skel)
@@ -104,13 +115,30 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
     np.testing.assert_array_equal(heat.decode_rgb(), colourise_heatmaps(hm))
     np.testing.assert_array_equal(s.images[ls.TOPIC_CNN_PRIOR][2].decode_rgb(), colourise_heatmaps(hm * 0.5))
 
+    cal = s.calibrations[0]
+    assert (cal.width_px, cal.height_px, cal.distortion_model, cal.frame_id) == (640, 480, "plumb_bob", ls.FRAME_CAMERA)
+    np.testing.assert_allclose(cal.K, K)
+    assert cal.dist == (0.1, -0.05, 0.0, 0.0, 0.01)
+    lines = s.log_lines
+    assert [(x.level, x.name, x.message) for x in lines] == [("WARNING", "companion.test", f"warning {k}")
+                                                             for k in range(3)]
+    err = s.pose_errors[ls.TOPIC_ERROR_ESTIMATE][1]
+    d_t = float(np.linalg.norm(_pose(2).t - _pose(1).t))
+    assert err.translation_m == pytest.approx(d_t) and err.position_sigma_m == pytest.approx(0.5)
+    assert err.position_nees == pytest.approx(d_t**2 / 0.25)
+    assert err.rotation_deg == pytest.approx(np.degrees(rotation_angle_rad(_pose(1).R, _pose(2).R)))
+    tel_err = s.pose_errors[ls.TOPIC_ERROR_TELEMETRY][0]
+    assert tel_err.translation_m == 0.0 and math.isnan(tel_err.position_nees)
+    hm_ann = s.annotations[ls.TOPIC_HEATMAP_ANNOTATIONS][0]  # heatmap overlays in heatmap pixels, unscaled
+    np.testing.assert_allclose(hm_ann.predicted_uv_px, pred / 2, atol=1e-9)
+
     ann = s.annotations[ls.TOPIC_SEARCH_ANNOTATIONS][2]
     np.testing.assert_allclose(ann.predicted_uv_px, pred, atol=1e-9)
     np.testing.assert_allclose(ann.measured_uv_px, meas, atol=1e-9)
     assert len(ann.polylines_uv_px) == 1
     np.testing.assert_allclose(ann.polylines_uv_px[0], poly, atol=1e-9)
 
-    for topic in (ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_PUBLISHED):
+    for topic in POSE_TOPICS:
         times, poses = s.pose_track(topic)
         assert list(times) == [T0, T0 + 500_000, T0 + 1_000_000]
         assert all(p.is_close(_pose(k), 1e-9, 1e-9) for k, p in enumerate(poses))

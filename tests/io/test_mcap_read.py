@@ -131,8 +131,8 @@ def test_foreign_files_are_refused_in_one_line(tmp_path: Path) -> None:
         read_session(other)
     _assert_one_line_log_error(exc, other)
     future = tmp_path / "future.mcap"
-    _write_foreign(future, with_our_metadata=True, version="2")
-    with pytest.raises(LogError, match="format version '2' not supported"):
+    _write_foreign(future, with_our_metadata=True, version="3")
+    with pytest.raises(LogError, match="format version '3' not supported"):
         read_session(future)
     with pytest.raises(LogError, match="file not found"):
         read_session(tmp_path / "missing.mcap")
@@ -148,7 +148,7 @@ def test_truncated_files_are_refused_and_recovered_as_a_prefix(session_file: tup
     summary_start = int.from_bytes(data[-37 + 9 : -37 + 17], "little")
     data_end = summary_start - 13  # the DataEnd record (1 + 8 + 4 bytes) precedes the summary
     salvaged = []
-    for frac in (0.02, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 0.97, 0.999):
+    for frac in (0.03, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 0.97, 0.999):
         cut = tmp_path / f"cut_{frac}.mcap"
         cut.write_bytes(data[: int(len(data) * frac)])
         with pytest.raises(LogError, match="truncated") as exc:
@@ -200,7 +200,7 @@ def test_corrupt_chunk_is_refused_and_skipped_by_recovery(session_file: tuple[Pa
         fh.seek(ci.chunk_start_offset + 9)
         inner = breakup_chunk(Chunk.read(ReadDataStream(fh)))
     pose_channel = next(c.id for c in summary.channels.values() if c.topic == ls.TOPIC_POSE_TELEMETRY)
-    lost = {m.log_time // 1000 for m in inner if isinstance(m, Message) and m.channel_id == pose_channel}
+    lost = {m.publish_time // 1000 for m in inner if isinstance(m, Message) and m.channel_id == pose_channel}
     ref, _ = read_session(path).pose_track(ls.TOPIC_POSE_TELEMETRY)
     assert lost and sorted(set(ref.tolist()) - lost) == times.tolist()
 

@@ -55,8 +55,16 @@ def test_export_writes_evo_readable_trajectories(tmp_path: Path) -> None:
     log = tmp_path / "s.mcap"
     _write(log)
     res = export_tum(log, tmp_path / "tum")
-    assert list(res.files) == ["groundtruth", "telemetry", "estimate", "optimised"]
-    assert res.counts == {"groundtruth": 60, "telemetry": 60, "estimate": 60, "optimised": 6}
+    assert list(res.files) == ["groundtruth", "telemetry", "estimate", "optimised", "groundtruth_at_telemetry",
+                               "groundtruth_at_estimate"]
+    assert res.counts == {"groundtruth": 60, "telemetry": 60, "estimate": 60, "optimised": 6,
+                          "groundtruth_at_telemetry": 60, "groundtruth_at_estimate": 59}  # the last is past the truth
+    # the ground truth at each estimate's time (20 ms after a truth sample: lerp at 0.2)
+    gt_at = read_tum_trajectory_file(str(res.files["groundtruth_at_estimate"]))
+    np.testing.assert_allclose(gt_at.timestamps, (T0 + np.arange(59) * 100_000 + 20_000) / 1e6, rtol=0, atol=1e-7)
+    want = np.array([0.8 * _truth(k).t + 0.2 * _truth(k + 1).t for k in range(59)])
+    np.testing.assert_allclose(gt_at.positions_xyz, want, atol=1e-6)
+    assert set(res.evo_commands) == {"telemetry", "estimate"} and res.time_origin_usec == 0
     t = T0 + np.arange(60) * 100_000
     _check_poses(res.files["groundtruth"], t, [_truth(k) for k in range(60)])
     _check_poses(res.files["telemetry"], t, [_offset(_truth(k), 2.0) for k in range(60)])
@@ -94,7 +102,10 @@ def test_export_command_and_empty_log(tmp_path: Path, capsys: pytest.CaptureFixt
     _write(log, n=5)
     assert companion_main(["export", str(log), "--tum", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
-    assert "groundtruth.tum: 5 poses" in out and "evo_ape tum" in out
+    assert "groundtruth.tum: 5 poses" in out
+    assert f"evo_ape tum {tmp_path / 'out' / 'groundtruth_at_estimate.tum'}" in out
+    assert companion_main(["export", str(log), "--tum", str(tmp_path / "o2"), "--time-origin-usec", str(T0)]) == 0
+    assert read_tum_trajectory_file(str(tmp_path / "o2" / "groundtruth.tum")).timestamps[1] == pytest.approx(0.1)
     assert read_tum_trajectory_file(str(tmp_path / "out" / "estimate.tum")).num_poses == 5
     empty = tmp_path / "empty.mcap"
     with SessionRecorder(empty) as rec:

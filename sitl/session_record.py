@@ -1,0 +1,97 @@
+"""The session MCAP of an offline flight (``sitl fly --offline``): the same channels as ``companion run`` records,
+plus what only the simulator knows.
+
+The companion's channels come from the same helpers as the live app (:mod:`companion.app.session_log`), so a
+session opens against the shipped Foxglove layout whichever way it was flown. The session clock is the flight
+time (microseconds since the flight's start, the time base of ``report.json`` and the TUM files), and
+``time_origin_usec`` is 0: ``companion export`` of this session writes exactly the trajectories the run scored.
+
+SITL only (truth never reaches the companion's estimator; it is only logged):
+
+* ``/pose/groundtruth`` and ``/pose/telemetry/raw`` (the autopilot's pose before the companion smooths it) at
+  every publish tick, the same grid the report scores;
+* ``/error/estimate`` (each estimate sent: position error, rotation error, position NEES with the covariance
+  sent) and ``/error/telemetry`` (the raw telemetry's error), so Foxglove's Plot panel shows what ``flight.png``
+  shows.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.app.pipeline import KeyframeOutput, LocalisationPipeline
+from companion.app.publisher import Estimate
+from companion.app.runner import config_metadata
+from companion.app.session_log import attach_log_handler, detach_log_handler, log_frame, log_keyframe
+from companion.core.frames import Pose
+from companion.core.health import HealthStatus
+from companion.io import log_schema as ls
+from companion.io.config import AppConfig
+from companion.io.mcap_log import RecorderStats, SessionRecorder
+
+log = logging.getLogger(__name__)
+
+
+class OfflineSession:
+    """Records one offline flight; call :meth:`frame`, :meth:`keyframe`, :meth:`health` and :meth:`tick` in flight
+    order, then :meth:`close`. The recorder's queue is unbounded in practice (an offline flight runs faster than
+    real time and must lose nothing; the memory held is at most a few seconds of frames)."""
+
+    def __init__(self, path: Path, config: AppConfig, pipeline: LocalisationPipeline, scenario: str) -> None:
+        rc = replace(config.log.recorder, fsync=False, queue_max_messages=100_000, queue_max_bytes=1 << 30)
+        self.rec = SessionRecorder(
+            path,
+            rc,
+            session={"app": "sitl fly --offline", "scenario": scenario, ls.META_TIME_ORIGIN_USEC: "0"},
+            session_clock_now_usec=0,
+            session_clock="flight time (sitl fly --offline)",
+        )
+        self.rec.add_metadata("config", config_metadata(config))
+        self.rec.add_metadata("model", {"path": str(config.perception.model), "mode": config.perception.mode.value})
+        self.pipeline = pipeline
+        self.now_usec = 0
+        self._path: list[NDArray[np.float64]] = []
+        self._camera_size = (config.camera.width_px, config.camera.height_px)
+        self.rec.log_scene(ls.TOPIC_SCENE_TURBINE, 0, pipeline.skeleton.points_ned_m)
+        self._handler = attach_log_handler(self.rec, lambda: self.now_usec)
+
+    def frame(self, time_usec: int, rgb: NDArray[np.uint8], T_world_body_telemetry: Pose) -> None:
+        self.now_usec = time_usec
+        p = self.pipeline
+        log_frame(self.rec, time_usec, rgb, T_world_body_telemetry, p.T_body_cam, p.cam)
+
+    def keyframe(self, out: KeyframeOutput, gate_outcome: str, latency_ms: float) -> None:
+        log_keyframe(self.rec, out, self._camera_size, latency_ms, gate_outcome, self._path, self.pipeline.cam_hm)
+
+    def health(self, status: HealthStatus) -> None:
+        for ev in status.events:
+            self.rec.log_health(ev.time_usec, ev.state, status.quality_percent, ev.reason)
+
+    def tick(
+        self, time_usec: int, T_raw: Pose, T_telemetry: Pose, T_truth: Pose, est: Estimate | None
+    ) -> None:
+        """One publish tick: truth, raw and smoothed telemetry, the estimate sent (if any) and the errors."""
+        self.now_usec = time_usec
+        rec = self.rec
+        rec.log_groundtruth(time_usec, T_truth)
+        rec.log_pose(ls.TOPIC_POSE_TELEMETRY_RAW, time_usec, T_raw)
+        rec.log_pose(ls.TOPIC_POSE_TELEMETRY, time_usec, T_telemetry)
+        rec.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, time_usec, T_truth, T_raw)
+        if est is None:
+            return
+        rec.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
+        rec.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, est.covariance_urt21(),
+                              est.reset_counter)
+        rec.log_pose_error(ls.TOPIC_ERROR_ESTIMATE, est.time_usec, T_truth, est.T_world_body, est.covariance_6x6)
+
+    def close(self) -> RecorderStats:
+        detach_log_handler(self._handler)
+        st = self.rec.close(timeout_s=120.0)
+        if st.total_dropped or st.error:
+            log.warning("%s: %d messages dropped (%s)", self.rec.name, st.total_dropped, st.error or "queue full")
+        return st
