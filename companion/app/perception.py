@@ -8,9 +8,6 @@ error-free heatmaps from the ground-truth camera pose that the SITL frame stream
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-from enum import Enum
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -21,35 +18,13 @@ from companion.core.heatmaps import LABEL_SIGMA_PX, project_skeleton, render_hea
 from companion.core.skeleton import Skeleton
 from companion.errors import ConfigError, LinkError
 from companion.io.frame_source import Frame
-from companion.perception import SHIPPED_MODEL
+from companion.perception.config import DEFAULT_MODEL, Backend, PerceptionConfig, PerceptionMode
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MODEL = SHIPPED_MODEL
-
-
-class PerceptionMode(Enum):
-    CNN = "cnn"
-    ORACLE = "oracle"
-
-
-class Backend(Enum):
-    TORCH = "torch"
-    ONNX = "onnx"
-
-
-@dataclass(frozen=True)
-class PerceptionConfig:
-    """``mode`` cnn (default) or oracle (SITL only); ``model`` the checkpoint (``.pt``) or ONNX file;
-    ``threads`` intra-op threads for inference; ``heatmap_width_px``/``heatmap_height_px`` the
-    resolution of the oracle's heatmaps (the CNN uses its own input size)."""
-
-    mode: PerceptionMode = PerceptionMode.CNN
-    model: Path = DEFAULT_MODEL
-    backend: Backend = Backend.ONNX
-    threads: int = 2
-    heatmap_width_px: int = 320
-    heatmap_height_px: int = 240
+#: the config types live in companion.perception.config (below io and app) and are re-exported here
+__all__ = ["DEFAULT_MODEL", "Backend", "PerceptionConfig", "PerceptionMode"]
+__all__ += ["Perception", "CnnPerception", "OraclePerception", "make_perception"]
 
 
 class Perception(Protocol):
