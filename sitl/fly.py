@@ -34,10 +34,11 @@ from companion.errors import LinkError, TurbineLocError
 from companion.io.frame_source import monotonic_usec
 from companion.io.tum import make_trajectory, write_tum
 from companion.perception import SHIPPED_MODEL
+from companion.reporting import BASELINE_DEFINITIONS
 from sitl.companion_config import write_companion_config
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
-from sitl.scoring import check_goals, covariance_consistency, plot_flight, score
+from sitl.scoring import ape_series, check_goals, covariance_consistency, plot_flight, score
 
 log = logging.getLogger(__name__)
 
@@ -122,10 +123,15 @@ def write_outputs(
         traj("estimate", rec.estimates),
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    for t in (gt, tel, est):
-        write_tum(out_dir / f"{t.name}.tum", t)
     flight = scenario.trajectory()
+    # the ground truth at each estimate's own time too: evo_ape pairs by nearest stamp, scoring by the same time
+    gt_est = make_trajectory("groundtruth_at_estimate", est.times_usec,
+                             [flight.pose_at(int(t)) for t in est.times_usec])
+    smoothed = traj("telemetry_smoothed", rec.telemetry_smoothed)
+    for t in (gt, tel, est, gt_est, *((smoothed,) if smoothed.poses else ())):
+        write_tum(out_dir / f"{t.name}.tum", t)
     sc = score(flight, tel, est)
+    sm_t, sm_r = ape_series(flight, smoothed).rmse()
     rate = publish_rate_hz([s.t_usec for s in rec.estimates])
     lat = _percentiles(rec.keyframe_latency_ms)
     goals = check_goals(scenario.goals, sc, rate, configured_rate_hz, lat["p99"])
@@ -141,6 +147,11 @@ def write_outputs(
         "scenario": scenario.name,
         "seed": scenario.seed,
         **sc.to_report(),
+        "telemetry_smoothed": {"ape_translation_rmse_m": sm_t, "ape_rotation_rmse_deg": sm_r,
+                               "poses": len(smoothed.poses)},
+        "baseline_definitions": dict(BASELINE_DEFINITIONS),
+        "evo_ape": {"telemetry": f"evo_ape tum {out_dir / 'groundtruth.tum'} {out_dir / 'telemetry.tum'}",
+                    "estimate": f"evo_ape tum {out_dir / 'groundtruth_at_estimate.tum'} {out_dir / 'estimate.tum'}"},
         "vision_messages_received": len(rec.estimates),
         "publish_rate_hz": rate,
         "sending_fraction": sending_fraction([s.t_usec for s in rec.estimates], *_span(rec.telemetry)),
@@ -170,6 +181,9 @@ def format_table(report: dict[str, Any]) -> str:
         f"{'':28s}{'telemetry':>12s}{'estimate':>12s}",
         f"{'APE translation RMSE [m]':28s}{f(t['telemetry']):>12s}{f(t['estimate']):>12s}",
         f"{'APE rotation RMSE [deg]':28s}{f(r['telemetry']):>12s}{f(r['estimate']):>12s}",
+        *([f"telemetry smoothed by the companion (no images): {f(ts['ape_translation_rmse_m'])} m, "
+           f"{f(ts['ape_rotation_rmse_deg'])} deg"] if (ts := report.get("telemetry_smoothed") or {}).get("poses")
+          else []),
         f"vision messages received {report['vision_messages_received']}, publish rate "
         f"{f(report['publish_rate_hz'], '.1f')} Hz (configured {report['configured_rate_hz']:.0f}), "
         f"keyframes {report['keyframes']}, keyframe latency p50/p99 "
@@ -205,9 +219,11 @@ def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         log_path=None,
     )
     config = load_config(cfg_path)
-    rec, _ = run_offline(scenario, config, opts.duration_s)
+    session = opts.out_dir / "session.mcap" if opts.record else None
+    rec, _ = run_offline(scenario, config, opts.duration_s, session_path=session)
     return write_outputs(
-        scenario, rec, opts.out_dir, config.output.rate_hz, {"mode": "offline", "perception": opts.perception}
+        scenario, rec, opts.out_dir, config.output.rate_hz,
+        {"mode": "offline", "perception": opts.perception, "session_log": None if session is None else str(session)},
     )
 
 
@@ -319,6 +335,18 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     for t in range(0, duration_usec + 1, tick):
         rec.groundtruth.append(PosedSample(t, traj.pose_at(t)))
         rec.telemetry.append(PosedSample(t, errors.corrupt(traj.state_at(t)).T_world_body))
+    if opts.record and session.is_file():  # the companion's smoothed telemetry, from its session (same host clock)
+        from companion.io import log_schema as ls
+        from companion.io.mcap_read import read_session
+
+        try:
+            smoothed = read_session(session, topics=[ls.TOPIC_POSE_TELEMETRY]).poses.get(ls.TOPIC_POSE_TELEMETRY, ())
+        except TurbineLocError as exc:  # a session the companion could not close: scored without this baseline
+            log.warning("smoothed telemetry baseline left out: %s", exc)
+            smoothed = ()
+        for p in smoothed:
+            if 0 <= p.time_usec - start <= duration_usec:
+                rec.telemetry_smoothed.append(PosedSample(p.time_usec - start, p.pose))
     stats: dict[str, Any] = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
     rec.keyframes = int(stats.get("keyframes", 0))
     rec.frames = int(stats.get("frames", 0))
@@ -334,6 +362,9 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         "render_ms_p50": float(np.median(server.render_ms)) if server.render_ms else None,
         "camera_prerendered_frames": len(server.frames),
         "session_log": str(session) if opts.record else None,
+        # the flight's start on the session's clock: `companion export --time-origin-usec` of it writes TUM files
+        # in this report's time base
+        "session_time_origin_usec": start,
         "companion_exit_code": proc.returncode,
         "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),
         # arrival - the estimate's own time mapped onto the autopilot's clock (TIMESYNC): how old the autopilot

@@ -46,6 +46,8 @@ class FlightRecord:
 
     groundtruth: list[PosedSample] = field(default_factory=list)
     telemetry: list[PosedSample] = field(default_factory=list)
+    #: what the companion alone makes of the telemetry (position smoothed, no images), at the publish ticks
+    telemetry_smoothed: list[PosedSample] = field(default_factory=list)
     estimates: list[PosedSample] = field(default_factory=list)
     reset_counters: list[int] = field(default_factory=list)
     keyframe_latency_ms: list[float] = field(default_factory=list)
@@ -182,6 +184,7 @@ def run_offline(
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
             rec.telemetry.append(PosedSample(next_pub, raw_p))
+            rec.telemetry_smoothed.append(PosedSample(next_pub, tel_p))
             if est is not None:
                 rec.estimates.append(PosedSample(next_pub, est.T_world_body, est.covariance_6x6))
                 rec.reset_counters.append(est.reset_counter)

@@ -47,7 +47,7 @@ import numpy as np
 from companion.app.perception import PerceptionMode, make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
-from companion.app.session_log import log_keyframe, log_reinit
+from companion.app.session_log import log_frame, log_keyframe, log_reinit
 from companion.core.frames import Pose, rotation_angle_rad
 from companion.core.health import HealthInputs, HealthStatus
 from companion.errors import ConfigError, LogError
@@ -246,6 +246,7 @@ class _Inputs:
 def _read_inputs(p: Path) -> _Inputs:
     topics = [
         ls.TOPIC_POSE_TELEMETRY,
+        ls.TOPIC_POSE_TELEMETRY_FRAME,
         ls.TOPIC_POSE_GROUNDTRUTH,
         ls.TOPIC_KEYFRAME,
         ls.TOPIC_POSE_PUBLISHED,
@@ -259,8 +260,11 @@ def _read_inputs(p: Path) -> _Inputs:
     fset = set(frame_times)
     frame_tel: dict[int, Pose] = {}
     ticks: list[tuple[int, Pose]] = []
+    split = ls.TOPIC_POSE_TELEMETRY_FRAME in s.poses  # format 2: frame-time telemetry on its own channel
+    for r in s.poses.get(ls.TOPIC_POSE_TELEMETRY_FRAME, ()):
+        frame_tel.setdefault(r.time_usec, r.pose)
     for r in s.poses.get(ls.TOPIC_POSE_TELEMETRY, ()):
-        if r.time_usec in fset and r.time_usec not in frame_tel:
+        if not split and r.time_usec in fset and r.time_usec not in frame_tel:
             frame_tel[r.time_usec] = r.pose
         else:
             ticks.append((r.time_usec, r.pose))
@@ -404,11 +408,9 @@ class _Replayer:
             log_reinit(self.rec, frame.time_usec, seed)
         out = self.pipeline.process(frame, T_tel)
         rec = self.rec
-        rec.log_image(ls.TOPIC_CAMERA_IMAGE, frame.time_usec, frame.jpeg if frame.jpeg else frame.rgb)
-        rec.log_pose(ls.TOPIC_POSE_TELEMETRY, frame.time_usec, T_tel)
+        img = frame.jpeg if frame.jpeg else frame.rgb
         gt = self.inputs.groundtruth.get(frame.time_usec)
-        if gt is not None:
-            rec.log_groundtruth(frame.time_usec, gt)
+        log_frame(rec, frame.time_usec, img, T_tel, self.pipeline.T_body_cam, self.pipeline.cam, gt)
         if isinstance(out, FrameSkipped):
             self.visible = out.prior_visible_fraction
             return start_usec
@@ -420,7 +422,8 @@ class _Replayer:
         verdict = self.publisher.on_keyframe(out, self._inputs(done))
         self._after_health(verdict.health)
         size = (self.config.camera.width_px, self.config.camera.height_px)
-        log_keyframe(rec, out, size, (done - frame.time_usec) / 1e3, verdict.gate.outcome.value, self.path)
+        log_keyframe(rec, out, size, (done - frame.time_usec) / 1e3, verdict.gate.outcome.value, self.path,
+                     self.pipeline.cam_hm)
         self.keyframes.append(KeyframeEstimate(out.time_usec, out.index, out.T_world_body, out.n_points, out.n_lines))
         return done
 

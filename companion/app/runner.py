@@ -32,7 +32,7 @@ import numpy as np
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
-from companion.app.session_log import log_keyframe, log_reinit
+from companion.app.session_log import attach_log_handler, detach_log_handler, log_frame, log_keyframe, log_reinit
 from companion.core.frames import Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
@@ -149,6 +149,7 @@ class CompanionApp:
             "model", {"path": str(self.config.perception.model), "mode": self.config.perception.mode.value}
         )
         log.info("recording session to %s", path)
+        self._log_handler = attach_log_handler(rec, monotonic_usec)  # warnings onto the session's /log
         return rec
 
     def stop(self) -> None:
@@ -200,6 +201,7 @@ class CompanionApp:
                 opencv_source.stop()
             await self.link.close()
             if self.recorder is not None:
+                detach_log_handler(self._log_handler)
                 self.recorder.close()
                 st_rec = self.recorder.stats()
                 log.info("log closed: %s", st_rec)
@@ -279,12 +281,11 @@ class CompanionApp:
                 continue
             rec = self.recorder
             if rec is not None:
-                rec.log_image(ls.TOPIC_CAMERA_IMAGE, frame.time_usec, frame.jpeg if frame.jpeg else frame.rgb)
-                rec.log_pose(ls.TOPIC_POSE_TELEMETRY, frame.time_usec, T_tel)
                 gt = frame.meta.get("T_world_cam")  # SITL only: the simulator's truth rides on its frames
-                if gt is not None:
-                    T_gt = Pose.from_matrix(np.asarray(gt, dtype=np.float64)) @ self.pipeline.T_body_cam.inverse()
-                    rec.log_groundtruth(frame.time_usec, T_gt)
+                T_bc = self.pipeline.T_body_cam
+                T_gt = None if gt is None else Pose.from_matrix(np.asarray(gt, dtype=np.float64)) @ T_bc.inverse()
+                img = frame.jpeg if frame.jpeg else frame.rgb
+                log_frame(rec, frame.time_usec, img, T_tel, T_bc, self.pipeline.cam, T_gt)
             if isinstance(out, FrameSkipped):
                 self._visible = out.prior_visible_fraction
                 continue
@@ -296,7 +297,8 @@ class CompanionApp:
             verdict = self.publisher.on_keyframe(out, self._health_inputs(now))
             await self._after_health(verdict.health)
             if rec is not None:
-                log_keyframe(rec, out, self._camera_size, latency_ms, verdict.gate.outcome.value, self._path)
+                gate = verdict.gate.outcome.value
+                log_keyframe(rec, out, self._camera_size, latency_ms, gate, self._path, self.pipeline.cam_hm)
 
     # ---- health & publishing --------------------------------------------------------------------
     def _health_inputs(self, now: int) -> HealthInputs:
