@@ -26,6 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, help="replace the scenario's seed (another GPS/IMU error realisation and scenery)"
     )
+    parser.add_argument(
+        "--errors",
+        choices=["benign", "realistic", "rtk", "harsh"],
+        help="replace the scenario's GPS/IMU error profile ([errors] profile; sitl/scenarios/README.md)",
+    )
     parser.add_argument("--no-record", action="store_true", help="do not write the session MCAP log")
     parser.add_argument(
         "--fusion",
@@ -63,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
             fusion=args.fusion,
             prerender_camera=not args.render_live,
             seed=args.seed,
+            errors=args.errors,
             clock_rate=args.clock_rate,
         )
     )

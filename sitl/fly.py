@@ -64,6 +64,8 @@ class FlyOptions:
     prerender_max_s: float = 300.0
     #: replace the scenario's seed (GPS/IMU error realisation, scenery); None: the scenario's own
     seed: int | None = None
+    #: replace the scenario's ``[errors] profile`` (sitl.gps_imu_error.PROFILES); None: the scenario's own
+    errors: str | None = None
     #: live only: the mock autopilot's clock runs at this rate x the wall clock (a lockstep simulator's
     #: real-time factor; see ``MockAutopilotConfig.clock_rate``)
     clock_rate: float = 1.0
@@ -123,7 +125,7 @@ def write_outputs(
         traj("estimate", rec.estimates),
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    flight = scenario.trajectory()
+    flight = scenario.scoring_trajectory()  # the truth relative to the surveyed turbine (sitl.scenario)
     # the ground truth at each estimate's own time too: evo_ape pairs by nearest stamp, scoring by the same time
     gt_est = make_trajectory("groundtruth_at_estimate", est.times_usec,
                              [flight.pose_at(int(t)) for t in est.times_usec])
@@ -380,7 +382,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
 
 def fly(opts: FlyOptions) -> dict[str, Any]:
     """Fly ``opts.scenario``; returns the report (also written to ``opts.out_dir/report.json``)."""
-    scenario = load_scenario(opts.scenario)
+    scenario = load_scenario(opts.scenario, errors=opts.errors)
     if opts.seed is not None:
         if not 0 <= opts.seed < 2**32:
             raise TurbineLocError(f"--seed must be within [0, 2^32), got {opts.seed}")

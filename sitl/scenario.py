@@ -8,13 +8,17 @@ packaged scenario (``onshore_default``, ``offshore_large``, ``hard_drift``); eve
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, replace
 from enum import Enum
 from functools import cached_property
 from pathlib import Path
 
+import numpy as np
+from numpy.typing import NDArray
+
 from companion.core.camera import CameraIntrinsics
-from companion.core.frames import CameraMount
+from companion.core.frames import CameraMount, FloatArray
 from companion.core.skeleton import TurbineModel
 from companion.errors import ConfigError, ValidationError
 from companion.io.calibration import parse_camera_table
@@ -22,7 +26,7 @@ from companion.io.dataclass_table import parse_dataclass
 from companion.io.tomlfile import Table, read_toml
 from companion.io.turbine_file import EXAMPLES as TURBINE_EXAMPLES
 from companion.io.turbine_file import load_turbine, parse_turbine
-from sitl.flight import FlightOptions, Trajectory, ViewGap, build_trajectory
+from sitl.flight import FlightOptions, Trajectory, TrajectorySamples, ViewGap, build_trajectory
 from sitl.gps_imu_error import PROFILES, ErrorConfig, ErrorModel, profile_config
 from sitl.inspection_plan import InspectionPlan, PlanOptions, plan_inspection
 
@@ -35,6 +39,42 @@ DEFAULT_SCENARIO = "onshore_default"
 #: body's +-10 deg aim pitch, still sees the hub from beside the blades (see sitl/inspection_plan.py).
 DEFAULT_MOUNT = CameraMount(offset_frd_m=(0.1, 0.0, 0.05), pitch_deg=15.0)
 DEFAULT_INTRINSICS = CameraIntrinsics.from_fov(640, 480, 90.0)
+
+
+class TurbineFrameTrajectory(Trajectory):
+    """The ground truth as seen from the surveyed turbine: the true flight moved by the rigid map that takes
+    the true turbine onto the surveyed one (a yaw of ``yaw_rad`` about the true tower axis, then the base's
+    shift). What the drone's pose relative to the turbine means in the frame the companion is given; with no
+    survey error it is the true flight. Scoring uses it (:meth:`Scenario.scoring_trajectory`)."""
+
+    def __init__(self, base: Trajectory, tower_base_ned_m: FloatArray, shift_ned_m: FloatArray, yaw_rad: float):
+        self.__dict__.update(base.__dict__)
+        self._c = np.asarray(tower_base_ned_m, dtype=np.float64)
+        self._shift = np.asarray(shift_ned_m, dtype=np.float64)
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        self._Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        self._qz = np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)])
+
+    def sample(self, time_usec: NDArray[np.int64] | list[int]) -> TrajectorySamples:
+        s = super().sample(time_usec)
+        pos = (s.pos_ned_m - self._c) @ self._Rz.T + self._c + self._shift
+        w, x, y, z = self._qz
+        q = s.q_wxyz
+        # qz * q (a yaw about the world's down axis)
+        qn = np.stack(
+            [
+                w * q[:, 0] - z * q[:, 3],
+                w * q[:, 1] - z * q[:, 2],
+                w * q[:, 2] + z * q[:, 1],
+                w * q[:, 3] + z * q[:, 0],
+            ],
+            axis=1,
+        )
+        qn *= np.where(qn[:, :1] < 0, -1.0, 1.0)
+        # body rates and specific force are in the body frame: a yaw of the world leaves them as they are
+        return TrajectorySamples(
+            s.time_usec, pos, s.vel_ned_m_s @ self._Rz.T, qn, s.ang_vel_frd_rad_s, s.accel_frd_m_s2, s.armed, s.in_air
+        )
 
 
 class GapMode(Enum):
@@ -139,6 +179,21 @@ class Scenario:
         t = self.turbine
         base = tuple(float(a + b) for a, b in zip(t.base_ned_m, e.base_ned_m, strict=True))
         return replace(t, base_ned_m=base, nacelle_yaw_deg=t.nacelle_yaw_deg + e.nacelle_yaw_deg)  # type: ignore[arg-type]
+
+    def scoring_trajectory(self) -> Trajectory:
+        """The ground truth to score the telemetry and the estimates against: the true flight in the frame of
+        the surveyed turbine the companion is given (:class:`TurbineFrameTrajectory`), since what the drone
+        needs, and what the images can tell, is its pose relative to the turbine. Without a survey error (the
+        ``benign`` profile) it is :meth:`trajectory` itself."""
+        e = self.error_model().survey()
+        if e.base_ned_m == (0.0, 0.0, 0.0) and e.nacelle_yaw_deg == 0.0:
+            return self.trajectory()
+        return TurbineFrameTrajectory(
+            self.trajectory(),
+            np.asarray(self.turbine.base_ned_m),
+            np.asarray(e.base_ned_m),
+            math.radians(e.nacelle_yaw_deg),
+        )
 
     @property
     def duration_usec(self) -> int:

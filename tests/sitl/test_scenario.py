@@ -160,3 +160,18 @@ def test_missing_files_and_names() -> None:
         load_scenario("no_such_scenario")
     with pytest.raises(ConfigError, match="not found"):
         load_scenario("/nonexistent/x.toml")
+
+
+def test_scoring_truth_is_the_flight_seen_from_the_surveyed_turbine() -> None:
+    benign = load_scenario("onshore_default")
+    assert benign.scoring_trajectory() is benign.trajectory()  # no survey error: the true flight itself
+    sc = load_scenario("onshore_default", errors="harsh")
+    true_sk, surveyed_sk = sc.turbine.skeleton(), sc.surveyed_turbine().skeleton()
+    assert np.abs(surveyed_sk.points_ned_m - true_sk.points_ned_m).max() > 0.5
+    mapped = sc.scoring_trajectory()
+    for t in (20_000_000, 45_000_000, 70_000_000):
+        T_true, T_map = sc.trajectory().pose_at(t), mapped.pose_at(t)
+        # every skeleton point is where it was, seen from the body: the relative geometry is kept
+        rel_true = (true_sk.points_ned_m - T_true.t) @ T_true.R
+        rel_map = (surveyed_sk.points_ned_m - T_map.t) @ T_map.R
+        np.testing.assert_allclose(rel_map, rel_true, atol=1e-6)
