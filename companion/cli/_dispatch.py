@@ -18,6 +18,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from companion.cli._help import DefaultsHelpFormatter
 from companion.errors import TurbineLocError
 
 
@@ -60,7 +61,8 @@ def dispatch(prog: str, description: str, commands: dict[str, str], argv: Sequen
         top.print_help()
         return 2
     module = importlib.import_module(commands[ns.command])
-    parser = argparse.ArgumentParser(prog=f"{prog} {ns.command}", description=module.__doc__)
+    fmt = DefaultsHelpFormatter  # every option's default in --help
+    parser = argparse.ArgumentParser(prog=f"{prog} {ns.command}", description=module.__doc__, formatter_class=fmt)
     module.add_arguments(parser)
     args = parser.parse_args(rest)
     configure_logging(ns.verbose)

@@ -13,9 +13,9 @@ HELP = __doc__.splitlines()[0] if __doc__ else ""
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="checkpoint (default: the shipped model)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--iterations", type=int, default=100)
-    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2, help="intra-op threads of both backends")
+    parser.add_argument("--iterations", type=int, default=100, help="timed inferences per backend")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed inferences first")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--batch-tail", type=int, default=2, help="longer flights: time batch GN on their last N keyframes"
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic flights and their GPS/IMU error")
     parser.add_argument(
         "--gps-error",
         choices=("autopilot", "chain"),

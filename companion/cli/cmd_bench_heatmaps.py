@@ -8,9 +8,9 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--iterations", type=int, default=300)
-    parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--height", type=int, default=240)
+    parser.add_argument("--iterations", type=int, default=300, help="timed renders per heatmap kind")
+    parser.add_argument("--width", type=int, default=320, help="heatmap width, px")
+    parser.add_argument("--height", type=int, default=240, help="heatmap height, px")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
 
 

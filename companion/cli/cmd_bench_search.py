@@ -22,9 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="write the results as JSON to this file")
     parser.add_argument("--iterations", type=int, default=500, help="timed searches (default 500)")
     parser.add_argument("--warmup", type=int, default=50, help="untimed searches first (default 50)")
-    parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--height", type=int, default=240)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--width", type=int, default=320, help="heatmap width, px")
+    parser.add_argument("--height", type=int, default=240, help="heatmap height, px")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbed prior poses")
 
 
 def bench_search(

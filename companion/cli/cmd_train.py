@@ -22,14 +22,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--images", type=Path, help="folder the --coco file_name entries are relative to")
     parser.add_argument("--split", type=Path, help='split file {"train": [...], "val": [...]} for --coco')
     parser.add_argument("--real-repeat", type=int, default=20, help="how often each labelled photo appears per epoch")
-    parser.add_argument("--epochs", type=int, default=40)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--epochs", type=int, default=40, help="epochs at most (early stopping may end sooner)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (Adam)")
+    parser.add_argument("--batch-size", type=int, default=8, help="images per training batch")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the split, the initial weights, the shuffling and the augmentation"
+    )
     parser.add_argument("--no-prior", action="store_true", help="train the RGB-only ablation network")
     parser.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
     parser.add_argument("--patience", type=int, default=5, help="early stopping: epochs without improvement")
-    parser.add_argument("--val-fraction", type=float, default=0.1)
+    parser.add_argument(
+        "--val-fraction", type=float, default=0.1, help="share of the --data images held out for validation"
+    )
     parser.add_argument(
         "--crop",
         type=int,
@@ -77,7 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="plateau",
         help="plateau: halve after 2 flat epochs; cosine: anneal to 2 %% of --lr over --epochs",
     )
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (none either when stderr is not a terminal)"
+    )
     parser.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tuning)")
     parser.add_argument("--keep-epochs", action="store_true", help="also keep CKPT_DIR/epoch_NNN.pt for every epoch")
 
