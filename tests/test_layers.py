@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: layer of each part of the package; a module may import its own layer and the ones with a lower number
 LAYERS = {
     "errors": 0,  # the root exception, below everything
+    "progress": 0,  # the progress-bar helper (tqdm), below everything
     "core": 1,
     "io": 2,
     "perception": 2,
@@ -27,10 +28,7 @@ LAYERS = {
 ROOT_LAYER = 0
 
 #: upward imports known today, each with the issue that removes it; nothing may be added here without one
-KNOWN_UPWARD = {
-    # issue 24: the config types belong below both io and app
-    ("companion.io.config", "companion.app.perception"),
-}
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 #: libraries that do I/O (network, autopilot, logs, the network's runtime, processes): none in companion/core
 IO_LIBRARIES = {"asyncio", "socket", "mavsdk", "pymavlink", "mcap", "mcap_protobuf", "torch", "onnxruntime"}
