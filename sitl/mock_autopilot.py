@@ -4,7 +4,8 @@ What it does, the way PX4's ``mavlink`` module on an onboard link (``MAV_x_MODE 
 
 - **Streams** HEARTBEAT (``MAV_AUTOPILOT_PX4``, ``MAV_TYPE_QUADROTOR``, PX4 custom mode encoding),
   ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, HIGHRES_IMU,
-  HOME_POSITION, EXTENDED_SYS_STATE, SYS_STATUS, SYSTEM_TIME, and TIMESYNC requests, each at its own
+  HOME_POSITION, EXTENDED_SYS_STATE, SYS_STATUS, SYSTEM_TIME, ODOMETRY (with the EKF's ``reset_counter``)
+  and TIMESYNC requests, each at its own
   rate (:class:`StreamRates`; ``SET_MESSAGE_INTERVAL`` changes them at run time, as on PX4).
 - **Answers** what MAVSDK sends on connect and later: ``MAV_CMD_REQUEST_MESSAGE`` (AUTOPILOT_VERSION,
   HOME_POSITION, GPS_GLOBAL_ORIGIN and any streamed message), ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``,
@@ -16,7 +17,9 @@ What it does, the way PX4's ``mavlink`` module on an onboard link (``MAV_x_MODE 
   the arrival time and the estimate's time mapped onto this autopilot's clock through TIMESYNC, as
   PX4's ``MavlinkTimesync::sync_stamp`` does) and every STATUSTEXT (chunks reassembled).
 - Optionally **fuses** the received estimates (:mod:`sitl.ekf_fusion`) so that the telemetry it sends
-  is the corrected estimate, like EKF2 output, for closed-loop tests.
+  is the corrected estimate, like EKF2 output, for closed-loop tests. GPS_RAW_INT stays the receiver's fix
+  (the state before fusion), as on PX4; :meth:`MockAutopilot.inject_reset` steps the EKF's output and its
+  ``reset_counter`` as an EKF reset does.
 
 The vehicle state comes from ``state_fn(time_usec) -> VehicleState``, called with this mock's clock
 (``clock()``, by default the host's monotonic clock in µs, the same clock the companion stamps with
@@ -179,6 +182,7 @@ class StreamRates:
     sys_status_hz: float = 1.0
     system_time_hz: float = 1.0
     timesync_hz: float = 10.0
+    odometry_hz: float = 30.0
 
     def __post_init__(self) -> None:
         for k, v in self.__dict__.items():
@@ -410,6 +414,8 @@ class MockAutopilot:
         self._nav_t: deque[int] = deque()
         self._nav_s: deque[VehicleState] = deque()
         self._last_state: VehicleState | None = None
+        self._last_nav: VehicleState | None = None  # before fusion: what the GNSS receiver reports
+        self._published: list[tuple[int, VehicleState]] = []  # with fusion: every state sent (mock clock)
         self._ping_seq = 0
         self.error: BaseException | None = None
         self._streams = self._make_streams()
@@ -468,6 +474,11 @@ class MockAutopilot:
         with self._lock:
             return list(self._estimates)
 
+    def published_states(self) -> list[tuple[int, VehicleState]]:
+        """With fusion: every (fused) state the streams sent, with its time on this mock's clock."""
+        with self._lock:
+            return list(self._published)
+
     def status_texts(self) -> list[ReceivedStatusText]:
         with self._lock:
             return list(self._status_texts)
@@ -513,6 +524,13 @@ class MockAutopilot:
                 return predicate(self)
             with self._cond:
                 self._cond.wait(timeout=min(remaining, 0.1))
+
+    def inject_reset(self, d_pos_ned_m: ArrayLike, d_yaw_rad: float = 0.0) -> None:
+        """An EKF reset of the autopilot's own: a step in what it publishes and a new ODOMETRY ``reset_counter``
+        (needs the emulated fusion, which holds the EKF's output correction)."""
+        if self.fusion is None:
+            raise ValidationError("inject_reset needs a MockAutopilot with fusion")
+        self.fusion.inject_reset(np.asarray(d_pos_ned_m, dtype=np.float64), d_yaw_rad)
 
     def nav_state_at(self, time_usec: int) -> VehicleState | None:
         """The (uncorrected) state the mock sampled from ``state_fn`` nearest to ``time_usec``, if that
@@ -578,6 +596,10 @@ class MockAutopilot:
             fusion = self.fusion
         out = fusion.correct(now, nav) if fusion is not None else nav
         self._last_state = out
+        self._last_nav = nav
+        if fusion is not None:
+            with self._lock:
+                self._published.append((now, out))
         return out
 
     def _drain(self) -> None:
@@ -628,6 +650,7 @@ class MockAutopilot:
             ("SYS_STATUS", m.MAVLINK_MSG_ID_SYS_STATUS, r.sys_status_hz, self._send_sys_status),
             ("SYSTEM_TIME", m.MAVLINK_MSG_ID_SYSTEM_TIME, r.system_time_hz, self._send_system_time),
             ("TIMESYNC", m.MAVLINK_MSG_ID_TIMESYNC, r.timesync_hz, self._send_timesync_request),
+            ("ODOMETRY", m.MAVLINK_MSG_ID_ODOMETRY, r.odometry_hz, self._send_odometry),
         ]
         return {mid: _Stream(name, mid, hz, fn, hz) for name, mid, hz, fn in specs}
 
@@ -670,6 +693,9 @@ class MockAutopilot:
             int(round(v[0])), int(round(v[1])), int(round(v[2])), hdg))
 
     def _send_gps_raw(self, now: int, s: VehicleState) -> None:
+        # GPS_RAW_INT is the receiver's own fix (PX4 streams sensor_gps), not the EKF's output: the navigation
+        # state before vision fusion (the mock's GPS/IMU solution stands for the GNSS fix).
+        s = self._last_nav or s
         gps = self.config.gps
         g = ned_to_geodetic(s.pos_ned_m, self.config.home)
         speed = float(np.linalg.norm(s.vel_ned_m_s[:2]))
@@ -682,6 +708,22 @@ class MockAutopilot:
             200, 0, 0))
         if self.fusion is not None:
             self.fusion.on_gps(now)
+
+    def _send_odometry(self, now: int, s: VehicleState) -> None:
+        """PX4's ODOMETRY stream (``vehicle_odometry``, the EKF's output): local NED pose, body-FRD velocity and
+        rates, and ``reset_counter``, which changes at every EKF position or yaw reset (LOCAL_POSITION_NED has
+        none). Covariances unknown (NaN), as PX4 sends its variances only on the diagonal."""
+        m = mavlink2
+        R = rotation_from_quat_wxyz(s.q_wxyz)
+        v_body = R.T @ s.vel_ned_m_s
+        w = s.ang_vel_frd_rad_s
+        p = s.pos_ned_m
+        nan21 = [math.nan] * 21
+        reset = self.fusion.reset_counter if self.fusion is not None else 0
+        self._send(self._mav.odometry_encode(
+            self._boot_us(now), m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
+            [float(x) for x in s.q_wxyz], v_body[0], v_body[1], v_body[2], w[0], w[1], w[2], nan21, nan21,
+            reset, m.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100))
 
     def _send_imu(self, now: int, s: VehicleState) -> None:
         a, w = s.accel_frd_m_s2, s.ang_vel_frd_rad_s

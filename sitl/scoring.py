@@ -198,6 +198,8 @@ def score(gt: Flight | Stamped, telemetry: Stamped, estimate: Stamped) -> Score:
 
 #: chi-square 95 % quantiles for 3 (position) and 1 (yaw) degrees of freedom.
 _CHI2_95 = {3: 7.8147, 1: 3.8415}
+#: ... and the 3-sigma ones (probability 0.9973)
+_CHI2_3SIGMA = {3: 14.156, 1: 9.0}
 
 
 def covariance_consistency(
@@ -229,7 +231,7 @@ def covariance_consistency(
         sig.append(math.sqrt(float(np.trace(C[:3, :3])) / 3.0))
     if not nees_p:
         return {"n": 0, "position_nees_mean": None, "position_beyond_95": None, "yaw_nees_mean": None,
-                "yaw_beyond_95": None, "position_sigma_median_m": None}
+                "yaw_beyond_95": None, "position_sigma_median_m": None, "beyond_3sigma": None}
     p, y = np.array(nees_p), np.array(nees_y)
     return {
         "n": len(p),
@@ -238,7 +240,25 @@ def covariance_consistency(
         "yaw_nees_mean": float(y.mean()),
         "yaw_beyond_95": float(np.mean(y > _CHI2_95[1])),
         "position_sigma_median_m": float(np.median(sig)),
+        # estimates whose position or yaw error lies beyond 3 sigma of the covariance sent (consistent: 0.27 %)
+        "beyond_3sigma": int(np.sum((p > _CHI2_3SIGMA[3]) | (y > _CHI2_3SIGMA[1]))),
     }
+
+
+def autopilot_accuracy(gt: Flight | Stamped, autopilot: Stamped) -> dict[str, float | None]:
+    """Closed loop: how far the autopilot's own (fused) pose is from the truth: APE RMSE (translation m, rotation
+    deg), the largest horizontal error (m) and that largest error after the first 10 s (the start of fusion)."""
+    a = ape_series(gt, autopilot)
+    tr, rr = a.rmse()
+    if len(a.time_usec) == 0:
+        return {"ape_translation_rmse_m": None, "ape_rotation_rmse_deg": None, "horizontal_max_m": None,
+                "horizontal_max_after_10s_m": None}
+    _, p, _ = _arrays(autopilot)
+    valid, pg, _ = groundtruth_at(gt, _arrays(autopilot)[0])
+    h = np.linalg.norm(p[valid][:, :2] - pg[valid][:, :2], axis=1)
+    late = a.time_usec >= a.time_usec[0] + 10_000_000
+    return {"ape_translation_rmse_m": tr, "ape_rotation_rmse_deg": rr, "horizontal_max_m": float(h.max()),
+            "horizontal_max_after_10s_m": float(h[late].max()) if late.any() else None}
 
 
 def check_goals(

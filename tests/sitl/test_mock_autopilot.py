@@ -29,7 +29,6 @@ from sitl.mock_autopilot import (
     MockAutopilot,
     MockAutopilotConfig,
     Px4FlightMode,
-    ReceivedEstimate,
     StateFn,
     VehicleState,
     circle_state,
@@ -310,65 +309,19 @@ def test_vehicle_state_validates() -> None:
 
 
 # ---- emulated fusion -----------------------------------------------------------------------------
-def estimate(t: int, pos: Any, yaw: float, sigma_m: float = 0.05, sigma_yaw: float = 0.01, reset: int = 0,
-             frame: str = "MAV_FRAME_LOCAL_NED") -> ReceivedEstimate:
-    cov = np.diag([sigma_m**2] * 3 + [1e-4, 1e-4, sigma_yaw**2])[np.triu_indices(6)]
-    q = quat_wxyz_from_rotation(rotation_from_euler_rpy(0.0, 0.0, yaw))
-    return ReceivedEstimate(t, EstimateMessage.VISION_POSITION_ESTIMATE, t, t, frame, tuple(pos), (0.0, 0.0, yaw),
-                            tuple(q), tuple(cov), reset, 1, 195)  # type: ignore[arg-type]
-
-
-def yaw_of(s: VehicleState) -> float:
-    return float(euler_rpy_from_rotation(rotation_from_quat_wxyz(s.q_wxyz))[2])
-
-
-def test_fusion_pulls_the_drifted_state_onto_vision_and_gates_outliers() -> None:
-    rng = np.random.default_rng(0)
-    truth_pos, truth_yaw = np.array([30.0, -10.0, -50.0]), math.radians(40.0)
-    nav = VehicleState.hover(truth_pos + [3.0, -2.0, 1.0], truth_yaw + math.radians(2.0))  # GPS/IMU drift
-    fusion = VisionFusion()
-    t = 1_000_000
-    for k in range(90):  # 3 s of 30 Hz vision, GNSS at 5 Hz
-        t += 33_333
-        if k % 6 == 0:
-            fusion.on_gps(t)
-        fusion.on_estimate(estimate(t, truth_pos + rng.normal(0, 0.05, 3), truth_yaw + rng.normal(0, 0.01)), nav)
-    fused = fusion.correct(t, nav)
-    assert np.linalg.norm(fused.pos_ned_m - truth_pos) < 0.1
-    assert abs(math.degrees(yaw_of(fused) - truth_yaw)) < 0.3
-    st = fusion.stats
-    assert st.position_accepted == 90 and st.position_rejected == 0
-
-    before = fusion.correction_ned_m
-    fusion.on_estimate(estimate(t + 33_333, truth_pos + [4.0, 0.0, 0.0], truth_yaw), nav)  # one bad keyframe
-    assert fusion.stats.position_rejected == 1
-    assert np.allclose(fusion.correction_ned_m, before)
-    # the estimator re-initialised (reset_counter + 1): the jump is accepted
-    fusion.on_estimate(estimate(t + 66_666, truth_pos + [4.0, 0.0, 0.0], truth_yaw, reset=1), nav)
-    assert fusion.stats.resets == 1
-    assert fusion.correct(t + 66_666, nav).pos_ned_m[0] == pytest.approx(truth_pos[0] + 4.0, abs=0.2)
-
-
-def test_fusion_config_from_px4_params_and_frames() -> None:
-    cfg = FusionConfig.from_px4_params({"EKF2_EV_CTRL": 9, "EKF2_EV_NOISE_MD": 1, "EKF2_EVP_GATE": 3.0})
-    assert (cfg.fuse_horizontal, cfg.fuse_vertical, cfg.fuse_yaw) == (True, False, True)
-    assert not cfg.use_message_covariance and cfg.ev_pos_gate_sigma == 3.0
-    fusion = VisionFusion(cfg)
-    nav = VehicleState.hover((0.0, 0.0, -10.0))
-    fusion.on_estimate(estimate(1000, (1.0, 1.0, -20.0), 0.0), nav)
-    assert fusion.correction_ned_m[2] == 0.0 and fusion.correction_ned_m[0] > 0.9  # vertical not fused
-    fusion.on_estimate(estimate(2000, (5.0, 5.0, -10.0), 0.0, frame="MAV_FRAME_MOCAP_NED"), nav)
-    assert fusion.stats.unsupported_frame == 1  # PX4 drops MOCAP_NED odometry too
-
-
+# (the fusion itself: tests/sitl/test_ekf_fusion.py; here what the mock sends with it)
 def test_closed_loop_telemetry_converges_to_vision(companion: Companion, link_port: int) -> None:
+    """Profile C: the mock's LOCAL_POSITION_NED follows vision, GPS_RAW_INT stays the receiver's fix, and
+    ODOMETRY's reset_counter counts the start of fusion and an injected EKF reset."""
     truth = hover((5.0, 5.0, -20.0), 10.0)
     drifted = replace(truth, pos_ned_m=truth.pos_ned_m + [2.0, 1.0, 0.0])
-    fusion = VisionFusion()
+    fusion = VisionFusion(FusionConfig.from_px4_params({"EKF2_EV_CTRL": 11, "EKF2_GPS_CTRL": 6}))
     with start_mock(link_port, constant_state(drifted), fusion=fusion) as ap:
         companion.pump(lambda m: m.get_type() == "HEARTBEAT")
         first = companion.pump(lambda m: m.get_type() == "LOCAL_POSITION_NED")
         assert first is not None and first.x == pytest.approx(7.0, abs=1e-3)
+        odo0 = companion.pump(lambda m: m.get_type() == "ODOMETRY")
+        assert odo0 is not None and odo0.reset_counter == 0 and odo0.frame_id == mavlink2.MAV_FRAME_LOCAL_NED
         cov = list(np.diag([0.05**2] * 3 + [0.01**2] * 3)[np.triu_indices(6)])
         mav = companion.mav
         for _ in range(45):  # 1.5 s at 30 Hz
@@ -377,5 +330,21 @@ def test_closed_loop_telemetry_converges_to_vision(companion: Companion, link_po
             companion.pump(timeout_s=1 / 30)
         companion.log.clear()
         last = companion.pump(lambda m: m.get_type() == "LOCAL_POSITION_NED")
+        gps = companion.pump(lambda m: m.get_type() == "GPS_RAW_INT")
+        odo = companion.pump(lambda m: m.get_type() == "ODOMETRY")
+        ap.inject_reset((0.0, 3.0, 0.0))
+        companion.log.clear()
+        odo2 = companion.pump(lambda m: m.get_type() == "ODOMETRY")
     assert ap.error is None and fusion.stats.position_accepted >= 40
     assert last is not None and math.hypot(last.x - 5.0, last.y - 5.0) < 0.15  # telemetry now follows vision
+    assert gps is not None and ned_to_geodetic(drifted.pos_ned_m, HOME).lat_deg == pytest.approx(gps.lat * 1e-7,
+                                                                                                  abs=2e-7)
+    assert odo is not None and odo.reset_counter == 2  # PX4 reset its position and yaw onto the first estimate
+    assert odo2 is not None and odo2.reset_counter == 3 and odo2.y == pytest.approx(last.y + 3.0, abs=0.1)
+    assert len(ap.published_states()) > 50
+
+
+def test_inject_reset_needs_fusion(link_port: int) -> None:
+    ap = MockAutopilot(constant_state(hover()), MockAutopilotConfig(port=link_port))
+    with pytest.raises(ValidationError, match="fusion"):
+        ap.inject_reset((1.0, 0.0, 0.0))

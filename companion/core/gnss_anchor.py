@@ -1,0 +1,258 @@
+"""The vehicle's pose without what the autopilot fused from the app: position on raw GNSS, heading on the gyro.
+
+When the autopilot fuses the app's estimates (PX4 ``EKF2_EV_CTRL`` != 0: profiles B and C of deploy/PX4.md),
+the pose it reports already holds the app's earlier corrections. The app models its output as a correction
+``C`` of the telemetry pose (:mod:`companion.app.publisher`) and takes its per-keyframe priors and relative
+motion from the same telemetry, so fed back, every correction would be counted again (the loop of issue 25:
+heading estimates 17-20 deg off, the filter's gate refusing, re-initialising, LOST). This module gives the app
+a pose that does not contain what it sent:
+
+- **Position**: at every GNSS fix (GPS_RAW_INT, the receiver's own solution; PX4 streams it whatever
+  ``EKF2_GPS_CTRL`` fuses), the autopilot's offset from it, ``o_pos = p_autopilot(t_fix) - p_gnss(t_fix)``.
+  Its mean over the fixes of the last ``reference_s`` before the app first sent anything is the reference
+  ``o_ref`` (whatever differs between the two before any fusion: the EKF origin against the home position, the
+  antenna's lever arm, the EKF's smoothing). Each telemetry position is then ``p - (o_pos - o_ref)``: what the
+  autopilot has moved away from GNSS since the app began sending is taken out, with the autopilot's own
+  short-term motion between fixes. The app's position smoother (``[smoother]``) filters the receiver's noise.
+- **Heading**: the autopilot's heading less its change that the gyro (HIGHRES_IMU body rates, turned into a
+  heading rate with the autopilot's roll and pitch, which EV yaw fusion leaves alone) does not show:
+  ``o_yaw += dyaw_autopilot - dyaw_gyro`` per attitude sample from the first estimate sent on. What remains
+  is the heading the autopilot had before it fused anything, carried on by the gyro. While PX4 fuses EV yaw it
+  stops magnetometer fusion (``mag_control.cpp``), so the images are then the only absolute heading: this
+  heading's error is the one at the start plus the gyro's residual bias integrated (PX4 calibrates the
+  gyro's offsets; a MEMS gyro's in-run bias of ~0.003 deg/s, ICM-42688-P class, is ~1 deg in 5 minutes). The
+  graph's heading prior must allow for that (``[graph] telemetry_sigma_*``), and the images correct it.
+- **Resets**: an EKF reset (position or yaw, e.g. a lane switch or the reset onto the estimate at the start
+  of EV fusion without GNSS lon/lat) is a step in the autopilot's pose with a new ODOMETRY ``reset_counter``
+  (LOCAL_POSITION_NED has none). The heading step needs nothing (the gyro does not see it); the position
+  step, between the last sample before the counter changed and the first after it less the velocity's
+  motion, is added to ``o_pos`` at once, so that it is never taken for motion (the next GNSS fix measures
+  ``o_pos`` afresh anyway).
+
+Without GNSS fixes the position offset stays where it was (dead reckoning on the autopilot's motion); without
+gyro samples the heading offset does. Pure: time comes in with every call (``time_usec``, the app's clock).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.frames import (
+    FloatArray,
+    euler_rpy_from_rotation,
+    quat_wxyz_from_rotation,
+    rotation_from_euler_rpy,
+    rotation_from_quat_wxyz,
+)
+from companion.errors import ValidationError
+
+log = logging.getLogger(__name__)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """``[anchor]``: where the app's navigation pose comes from.
+
+    ``position``: ``"gnss"`` (default) anchors it on GPS_RAW_INT; ``"autopilot"`` takes the autopilot's
+    position as it is (only right while the autopilot fuses none of the app's positions, profile A).
+    ``heading``: ``"gyro"`` (default) removes the heading changes the gyro does not show; ``"autopilot"``
+    takes the autopilot's heading as it is (only right while it does not fuse the app's yaw).
+    ``max_fix_gap_s``: a telemetry position this much later than the last GNSS fix keeps the offset of
+    that fix (logged once per gap). The defaults are right whatever the autopilot fuses.
+    """
+
+    position: str = "gnss"
+    heading: str = "gyro"
+    max_fix_gap_s: float = 2.0
+    reference_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.position not in ("gnss", "autopilot"):
+            raise ValidationError(f'anchor.position must be "gnss" or "autopilot", got {self.position!r}')
+        if self.heading not in ("gyro", "autopilot"):
+            raise ValidationError(f'anchor.heading must be "gyro" or "autopilot", got {self.heading!r}')
+        for k in ("max_fix_gap_s", "reference_s"):
+            v = getattr(self, k)
+            if not (isinstance(v, float | int) and math.isfinite(v) and v > 0):
+                raise ValidationError(f"anchor.{k} must be > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class AnchorState:
+    """What the anchor removes now: the autopilot's position offset from GNSS (m, NED) and heading offset
+    (rad), and how many GNSS fixes, gyro samples and resets it has taken."""
+
+    offset_ned_m: tuple[float, float, float]
+    heading_offset_rad: float
+    fixes: int
+    gyro_samples: int
+    resets: int
+
+
+class GnssAnchor:
+    """Removes the autopilot's fused corrections from its telemetry (module docstring)."""
+
+    def __init__(self, config: AnchorConfig | None = None, history_s: float = 2.0) -> None:
+        self.config = config or AnchorConfig()
+        self._pos_hist: deque[tuple[int, FloatArray, FloatArray]] = deque()  # raw autopilot (t, p, v)
+        self._history_usec = int(history_s * 1e6)
+        self._offset = np.zeros(3)
+        self._ref: FloatArray | None = None  # o_ref, set when the app starts sending
+        self._pre: deque[tuple[int, FloatArray]] = deque()  # (t, o_pos) of the fixes before that
+        self._last_fix_usec: int | None = None
+        self._gap_logged = False
+        self._heading_offset = 0.0
+        self._att_prev: tuple[int, float] | None = None  # (t, autopilot yaw)
+        self._rp = (0.0, 0.0)  # the autopilot's latest roll, pitch
+        self._gyro_prev: tuple[int, float] | None = None  # (t, heading rate)
+        self._gyro_int = 0.0  # heading rate integrated up to _gyro_prev's time
+        self._gyro_int_at_att: float | None = None
+        self._counter: int | None = None
+        self._reset_pending = False
+        self.fixes = 0
+        self.gyro_samples = 0
+        self.resets = 0
+
+    @property
+    def started(self) -> bool:
+        return self._ref is not None
+
+    def start(self, time_usec: int) -> None:
+        """The app sends its first estimate now: fix the reference offset, start carrying the heading (idempotent)."""
+        if self._ref is not None:
+            return
+        offs = [o for t, o in self._pre if t >= time_usec - int(self.config.reference_s * 1e6)]
+        self._ref = np.mean(offs, axis=0) if offs else self._offset.copy()
+        self._pre.clear()
+        log.info("anchor started: reference offset from GNSS (%.2f, %.2f, %.2f) m over %d fixes", *self._ref, len(offs))
+
+    @property
+    def state(self) -> AnchorState:
+        o = self._offset - (self._ref if self._ref is not None else self._offset)
+        return AnchorState((float(o[0]), float(o[1]), float(o[2])), self._heading_offset, self.fixes,
+                           self.gyro_samples, self.resets)
+
+    # ---- inputs -----------------------------------------------------------------------------------
+    def position(self, time_usec: int, pos_ned_m: FloatArray, vel_ned_m_s: FloatArray) -> FloatArray:
+        """One autopilot position (LOCAL_POSITION_NED): the position without the autopilot's fused offset."""
+        p = np.asarray(pos_ned_m, dtype=np.float64)
+        v = np.asarray(vel_ned_m_s, dtype=np.float64)
+        if self._reset_pending and self._pos_hist:
+            t0, p0, v0 = self._pos_hist[-1]
+            step = p - (p0 + 0.5 * (v0 + v) * max(0.0, (time_usec - t0) * 1e-6))
+            if self.config.position == "gnss":
+                self._offset = self._offset + step
+                self._pre.clear()
+            log.info("autopilot reset: position step (%.2f, %.2f, %.2f) m not taken as motion", *step)
+        self._reset_pending = False
+        self._pos_hist.append((time_usec, p, v))
+        while self._pos_hist and self._pos_hist[0][0] < time_usec - self._history_usec:
+            self._pos_hist.popleft()
+        if self.config.position != "gnss" or self._ref is None:
+            return p
+        last = self._last_fix_usec
+        if last is not None and not self._gap_logged and time_usec - last > self.config.max_fix_gap_s * 1e6:
+            log.warning("no GNSS fix for %.1f s: position offset held", (time_usec - last) / 1e6)
+            self._gap_logged = True
+        return p - (self._offset - self._ref)
+
+    def without_offset(self, pos_ned_m: FloatArray) -> FloatArray:
+        """``pos_ned_m`` less the current position offset (the latest :meth:`position`, after a fix)."""
+        p = np.asarray(pos_ned_m, dtype=np.float64)
+        return p - (self._offset - self._ref) if self.config.position == "gnss" and self._ref is not None else p
+
+    def gnss(self, time_usec: int, pos_ned_m: FloatArray) -> None:
+        """One GNSS fix (GPS_RAW_INT with a 3D fix, converted to local NED about the autopilot's origin)."""
+        g = np.asarray(pos_ned_m, dtype=np.float64)
+        if not np.all(np.isfinite(g)):
+            return
+        p = self._autopilot_position_at(time_usec)
+        if p is None:
+            return
+        self._offset = p - g
+        if self._ref is None:
+            self._pre.append((time_usec, self._offset.copy()))
+            while self._pre and self._pre[0][0] < time_usec - int(self.config.reference_s * 1e6):
+                self._pre.popleft()
+        self._last_fix_usec = time_usec
+        self._gap_logged = False
+        self.fixes += 1
+
+    def gyro(self, time_usec: int, gyro_frd_rad_s: FloatArray) -> None:
+        """One gyro sample (HIGHRES_IMU body rates)."""
+        w = np.asarray(gyro_frd_rad_s, dtype=np.float64)
+        if not np.all(np.isfinite(w)):
+            return
+        roll, pitch = self._rp
+        c = math.cos(pitch)
+        rate = (w[1] * math.sin(roll) + w[2] * math.cos(roll)) / c if abs(c) > 1e-3 else 0.0
+        if self._gyro_prev is not None and time_usec > self._gyro_prev[0]:
+            t0, r0 = self._gyro_prev
+            self._gyro_int += 0.5 * (r0 + rate) * (time_usec - t0) * 1e-6
+        if self._gyro_prev is None or time_usec > self._gyro_prev[0]:
+            self._gyro_prev = (time_usec, rate)
+        self.gyro_samples += 1
+
+    def attitude(self, time_usec: int, q_wxyz: FloatArray) -> FloatArray:
+        """One autopilot attitude (ATTITUDE_QUATERNION): the attitude without the autopilot's fused heading."""
+        R = rotation_from_quat_wxyz(np.asarray(q_wxyz, dtype=np.float64))
+        roll, pitch, yaw = (float(a) for a in euler_rpy_from_rotation(R))
+        self._rp = (roll, pitch)
+        if self.config.heading != "gyro" or self._ref is None:
+            self._att_prev = None
+            return np.asarray(q_wxyz, dtype=np.float64)
+        g = self._gyro_integral_at(time_usec)
+        if self._att_prev is not None and g is not None and self._gyro_int_at_att is not None:
+            t0, yaw0 = self._att_prev
+            if time_usec > t0:
+                self._heading_offset = _wrap(self._heading_offset + _wrap(yaw - yaw0) - (g - self._gyro_int_at_att))
+        if self._att_prev is None or time_usec > self._att_prev[0]:
+            self._att_prev = (time_usec, yaw)
+            self._gyro_int_at_att = g
+        if not self._heading_offset:
+            return np.asarray(q_wxyz, dtype=np.float64)
+        return quat_wxyz_from_rotation(rotation_from_euler_rpy(0.0, 0.0, -self._heading_offset) @ R)
+
+    def reset_counter(self, time_usec: int, counter: int) -> None:
+        """The autopilot's ODOMETRY ``reset_counter``: a change means its next position may step."""
+        if self._counter is not None and counter != self._counter:
+            self._reset_pending = True
+            self.resets += 1
+            log.info("autopilot EKF reset (reset_counter %d -> %d) at %d us", self._counter, counter, time_usec)
+        self._counter = counter
+
+    # ---- internals --------------------------------------------------------------------------------
+    def _autopilot_position_at(self, t: int) -> FloatArray | None:
+        h = self._pos_hist
+        if not h:
+            return None
+        if t >= h[-1][0]:  # the fix is newer than the last position: carry it with its velocity (< 1 period)
+            t1, p1, v1 = h[-1]
+            return p1 + v1 * (t - t1) * 1e-6 if t - t1 <= 200_000 else None
+        if t < h[0][0]:
+            return None
+        for i in range(len(h) - 1, 0, -1):
+            t0, p0, _ = h[i - 1]
+            t1, p1, _ = h[i]
+            if t0 <= t <= t1:
+                a = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+                return p0 + a * (p1 - p0)
+        return None
+
+    def _gyro_integral_at(self, t: int) -> float | None:
+        g = self._gyro_prev
+        if g is None:
+            return None
+        dt = (t - g[0]) * 1e-6
+        if abs(dt) > 0.2:  # no gyro sample near this attitude: hold the heading offset
+            return None
+        return self._gyro_int + g[1] * dt

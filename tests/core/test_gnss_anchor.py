@@ -1,0 +1,104 @@
+"""The fusion-independent anchor: the autopilot's fused offset and heading are taken out of its telemetry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.core.frames import euler_rpy_from_rotation, quat_wxyz_from_rotation, rotation_from_euler_rpy
+from companion.core.frames import rotation_from_quat_wxyz as rot
+from companion.core.gnss_anchor import AnchorConfig, GnssAnchor
+from companion.errors import ValidationError
+
+
+def yaw(q: np.ndarray) -> float:
+    return float(euler_rpy_from_rotation(rot(q))[2])
+
+
+def q_of(yaw_rad: float, roll_rad: float = 0.05) -> np.ndarray:
+    return quat_wxyz_from_rotation(rotation_from_euler_rpy(roll_rad, 0.02, yaw_rad))
+
+
+def nav_pos(t: float) -> np.ndarray:
+    """The vehicle flies north-east at 2 m/s (this is also what GNSS reports, noise aside)."""
+    return np.array([2.0 * t, 1.0 * t, -30.0])
+
+
+def test_position_offset_fused_after_the_start_is_removed_and_the_one_before_kept() -> None:
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    origin_offset = np.array([1.0, -0.5, 0.2])  # EKF origin vs home, lever arm: there before any fusion
+    fused = np.zeros(3)
+    out = []
+    for k in range(300):  # 10 s at 30 Hz, GNSS at 5 Hz
+        t = k / 30.0
+        t_usec = int(t * 1e6)
+        if k == 90:
+            a.start(t_usec)  # the first estimate goes out at 3 s
+        if k > 90:
+            fused = np.minimum(fused + 0.02, 1.5)  # the autopilot then moves onto the app's correction
+        p_ap = nav_pos(t) + origin_offset + fused
+        out.append(a.position(t_usec, p_ap, vel) - (nav_pos(t) + origin_offset))
+        if k % 6 == 0:
+            a.gnss(t_usec, nav_pos(t))
+    out_a = np.array(out)
+    assert np.allclose(out_a[:90], 0.0)  # before the start: the autopilot's position as it is
+    # after: what it fused is gone, except for what it fused since the last fix (6 ticks x 0.035 m)
+    assert np.max(np.linalg.norm(out_a[91:], axis=1)) < 0.21
+    assert a.state.fixes == 50 and a.started
+    assert np.allclose(a.state.offset_ned_m, fused, atol=0.13)
+
+
+def test_heading_the_autopilot_fused_is_removed_with_the_gyro() -> None:
+    a = GnssAnchor()
+    rate = math.radians(6.0)  # a steady turn
+    out = []
+    for k in range(500):  # 10 s at 50 Hz
+        t = k / 50.0
+        t_usec = int(t * 1e6)
+        if k == 50:
+            a.start(t_usec)
+        fused = 0.0 if k <= 50 else math.radians(min(3.0, 0.05 * (k - 50)))  # the autopilot takes the app's yaw
+        true_yaw = 0.3 + rate * t
+        roll = 0.05
+        # FRD body rates of a level-ish turn: the heading rate seen through the roll
+        a.gyro(t_usec, np.array([0.0, rate * math.sin(roll), rate * math.cos(roll)]))
+        q = a.attitude(t_usec, q_of(true_yaw + fused, roll))
+        out.append(math.degrees(yaw(q) - true_yaw))
+        # roll and pitch are the autopilot's
+        assert float(euler_rpy_from_rotation(rot(q))[0]) == pytest.approx(roll, abs=1e-6)
+    assert max(abs(e) for e in out) < 0.05
+    assert math.degrees(a.state.heading_offset_rad) == pytest.approx(3.0, abs=0.05)
+
+
+def test_an_ekf_reset_is_not_taken_for_motion() -> None:
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    a.position(0, nav_pos(0.0), vel)
+    a.gnss(0, nav_pos(0.0))
+    a.start(0)
+    a.reset_counter(0, 7)
+    step = np.array([0.0, 2.5, 0.0])
+    out = []
+    for k in range(1, 6):  # no GNSS fix in between: the counter tells
+        t = k / 30.0
+        if k == 3:
+            a.reset_counter(int(t * 1e6) - 1000, 8)
+        p_ap = nav_pos(t) + (step if k >= 3 else 0.0)
+        out.append(a.position(int(t * 1e6), p_ap, vel) - nav_pos(t))
+    assert np.max(np.abs(np.array(out))) < 1e-4 and a.state.resets == 1
+
+
+def test_switched_off_it_passes_the_telemetry_through() -> None:
+    a = GnssAnchor(AnchorConfig(position="autopilot", heading="autopilot"))
+    a.position(0, np.zeros(3), np.zeros(3))
+    a.gnss(0, np.array([5.0, 0.0, 0.0]))
+    a.start(0)
+    assert np.allclose(a.position(10_000, np.ones(3), np.zeros(3)), 1.0)
+    assert np.allclose(a.attitude(10_000, q_of(0.4)), q_of(0.4))
+    with pytest.raises(ValidationError, match="anchor.position"):
+        AnchorConfig(position="raw")
+    with pytest.raises(ValidationError, match="reference_s"):
+        AnchorConfig(reference_s=0.0)
