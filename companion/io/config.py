@@ -18,6 +18,7 @@ and the key. Paths are relative to the config file. Sections::
     [filter]          companion.core.correction_filter.CorrectionFilterConfig
     [health]          companion.core.health.HealthConfig
     [smoother]        companion.core.telemetry_filter.SmootherConfig (GPS position + velocity)
+    [telemetry]       companion.core.telemetry_gate.TelemetryGateConfig (airframe limits for telemetry plausibility)
     [anchor]          companion.core.gnss_anchor.AnchorConfig (telemetry without what the autopilot fused from us)
     [log]             session recording (MCAP): enabled, dir, + companion.io.mcap_log.RecorderConfig keys
 
@@ -30,7 +31,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
-from companion.app.perception import PerceptionConfig
 from companion.core.camera import CameraIntrinsics
 from companion.core.correction_filter import CorrectionFilterConfig
 from companion.core.edges import EdgeConfig
@@ -42,14 +42,17 @@ from companion.core.keyframes import KeyframePolicy
 from companion.core.search import SearchConfig
 from companion.core.skeleton import TurbineModel
 from companion.core.telemetry_filter import SmootherConfig
+from companion.core.telemetry_gate import TelemetryGateConfig
 from companion.errors import ConfigError
 from companion.io.calibration import parse_camera_table
 from companion.io.dataclass_table import parse_dataclass
 from companion.io.frame_source import SourceKind
+from companion.io.mavlink_gate import gate_applies
 from companion.io.mavsdk_link import LinkConfig
 from companion.io.mcap_log import RecorderConfig
 from companion.io.tomlfile import Table, read_toml
 from companion.io.turbine_file import load_turbine, parse_turbine
+from companion.perception.config import PerceptionConfig
 
 
 @dataclass(frozen=True)
@@ -67,7 +70,13 @@ class OutputMode(Enum):
 
 
 class OdometryFrame(Enum):
-    MOCAP_NED = "mocap_ned"
+    """ODOMETRY's ``frame_id``. The app's poses are local NED, so ``local_ned`` (MAV_FRAME_LOCAL_NED) labels them as
+    what they are, and it is what PX4 >= 1.14 fuses as NED (``mavlink_receiver.cpp`` handle_message_odometry:
+    LOCAL_NED -> POSE_FRAME_NED). ``local_frd`` (MAV_FRAME_LOCAL_FRD): PX4 fuses it as a frame of unknown heading
+    (EKF2 estimates the rotation); ArduPilot accepts ODOMETRY only in this frame (AP_VisualOdom). The deprecated
+    MAV_FRAME_MOCAP_NED (14), whose position PX4 >= 1.14 drops, is refused."""
+
+    LOCAL_NED = "local_ned"
     LOCAL_FRD = "local_frd"
 
 
@@ -77,7 +86,7 @@ class OutputConfig:
 
     mode: OutputMode = OutputMode.VISION_POSITION_ESTIMATE
     rate_hz: float = 30.0
-    odometry_frame: OdometryFrame = OdometryFrame.MOCAP_NED
+    odometry_frame: OdometryFrame = OdometryFrame.LOCAL_NED
     #: Do not publish a pose whose telemetry is older than this (s).
     max_telemetry_age_s: float = 0.3
     #: STATUSTEXT on health changes.
@@ -118,10 +127,11 @@ class AppConfig:
     home: GeodeticPoint | None = None
     edges: EdgeConfig = EdgeConfig()
     anchor: AnchorConfig = AnchorConfig()
+    telemetry: TelemetryGateConfig = TelemetryGateConfig()
 
 
 _SECTIONS = {"connection", "camera", "turbine", "keyframes", "search", "graph", "perception", "output", "filter"}
-_SECTIONS |= {"health", "log", "home", "smoother", "edges", "anchor"}
+_SECTIONS |= {"health", "log", "home", "smoother", "edges", "anchor", "telemetry"}
 
 
 def load_config(path: str | Path) -> AppConfig:
@@ -174,7 +184,14 @@ def load_config(path: str | Path) -> AppConfig:
         smoother=parse_dataclass(SmootherConfig, root.sub("smoother"), base),
         edges=parse_dataclass(EdgeConfig, root.sub("edges"), base),
         anchor=parse_dataclass(AnchorConfig, root.sub("anchor"), base),
+        telemetry=parse_dataclass(TelemetryGateConfig, root.sub("telemetry"), base),
     )
+    out = cfg.output
+    if (out.mode is OutputMode.ODOMETRY and out.odometry_frame is OdometryFrame.LOCAL_NED
+            and not gate_applies(cfg.connection.url, cfg.connection.gate)):
+        raise ConfigError(f"{p}: output.odometry_frame: \"local_ned\" needs a udpin/udpout connection.url with "
+                          "[connection.gate] enabled (MAVSDK alone cannot label ODOMETRY LOCAL_NED); use "
+                          "mode = \"vision_position_estimate\" or odometry_frame = \"local_frd\"")
     unknown = sorted(set(root.keys()) - _SECTIONS)
     if unknown:
         raise ConfigError(f"{p}: {unknown[0]}: unknown section")

@@ -12,6 +12,9 @@ link). MAVSDK offers a ``raw://`` connection (``Mavsdk.pass_received_raw_bytes``
   that address only and every byte MAVSDK sends goes there (``send`` on a connected socket), nowhere else;
 - **one system**: of what the autopilot's address sends, only messages from the autopilot's system id reach MAVSDK
   (a GCS or a spoofer forwarded by a router gets no answer); the rest is counted in :attr:`GateStats`;
+- **ODOMETRY labelled as what it is**: MAVSDK's mocap plugin offers only MAV_FRAME_MOCAP_NED (deprecated; PX4
+  >= 1.14 drops its position) and LOCAL_FRD for ODOMETRY; the gate relabels MOCAP_NED as MAV_FRAME_LOCAL_NED, the
+  frame the app's poses are in (see :meth:`UdpGate._repack`), so ``[output] odometry_frame = "local_ned"``;
 - **signing** (optional): with a key, outgoing messages are signed (MAVLink 2 signing: SHA-256 over key, frame,
   link id and a 48-bit 10-µs timestamp since 2015-01-01, truncated to 6 bytes) and incoming ones without a good
   signature are dropped (pymavlink's implementation of the MAVLink signing spec).
@@ -37,6 +40,7 @@ import math
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +53,19 @@ logger = logging.getLogger(__name__)
 SIGNING_EPOCH_UNIX_S = 1420070400
 #: MAV_AUTOPILOT_INVALID: a HEARTBEAT from a component that is not an autopilot (GCS, companion, camera)
 _MAV_AUTOPILOT_INVALID = 8
+_MAVLINK_MSG_ID_ODOMETRY = 331
+_MAV_FRAME_LOCAL_NED = 1
+_MAV_FRAME_MOCAP_NED = 14  # deprecated (RESERVED_14 in today's common.xml)
+
+
+def _holds_odometry(data: bytes) -> bool:
+    """Whether a MAVLink 2 frame in ``data`` (MAVSDK's output: whole frames) is an ODOMETRY."""
+    i = 0
+    while i + 10 <= len(data) and data[i] == 0xFD:
+        if int.from_bytes(data[i + 7:i + 10], "little") == _MAVLINK_MSG_ID_ODOMETRY:
+            return True
+        i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+    return False
 
 
 @dataclass(frozen=True)
@@ -87,6 +104,7 @@ class GateStats:
     dropped_unparsable: int = 0  # CRC errors, unknown messages, garbage
     dropped_before_lock: int = 0  # udpin: datagrams before an autopilot HEARTBEAT / from other addresses
     dropped_out_no_peer: int = 0  # MAVSDK wanted to send before a peer was known
+    odometry_relabelled: int = 0  # ODOMETRY sent as MAV_FRAME_LOCAL_NED (MAVSDK wrote MOCAP_NED)
     locks: int = 0
     peer: tuple[str, int] | None = None
     autopilot_system_id: int | None = None
@@ -166,6 +184,8 @@ class UdpGate:
         self._sock: socket.socket | None = None
         self._last_rx = 0.0
         self._raw_handle: Any = None
+        self._relabel: deque[bool] = deque(maxlen=64)
+        self._relabel_lock = threading.Lock()
         self._in = self._parser(verify=True)
         self._out_parser = self._parser(verify=False)
         self._signer = self._parser(verify=False)
@@ -339,8 +359,8 @@ class UdpGate:
 
     # ---- sending ---------------------------------------------------------------------------------
     def _send_from_mavsdk(self, data: bytes) -> None:  # MAVSDK's thread
-        if self._key is not None:
-            data = self._sign(data)
+        if self._key is not None or _holds_odometry(data):
+            data = self._repack(data)
             if not data:
                 return
         with self._lock:
@@ -354,7 +374,21 @@ class UdpGate:
             except OSError:
                 pass  # nobody listening yet (ICMP unreachable): PX4 and MAVSDK keep sending too
 
-    def _sign(self, data: bytes) -> bytes:
+    def expect_odometry(self, local_ned: bool) -> None:
+        """Call before each ODOMETRY handed to MAVSDK's mocap plugin: whether its MOCAP_NED is to go out as
+        MAV_FRAME_LOCAL_NED (a FIFO: MAVSDK sends them in order)."""
+        with self._relabel_lock:
+            self._relabel.append(local_ned)
+
+    def _take_relabel(self) -> bool:
+        with self._relabel_lock:
+            return self._relabel.popleft() if self._relabel else False
+
+    def _repack(self, data: bytes) -> bytes:
+        """Re-encode MAVSDK's messages: signed (with a key), and ODOMETRY's deprecated MAV_FRAME_MOCAP_NED (14),
+        the only NED frame MAVSDK's mocap plugin offers, relabelled MAV_FRAME_LOCAL_NED (1): the frame the pose is
+        in, and the one PX4 >= 1.14 fuses as NED (``mavlink_receiver.cpp`` handle_message_odometry: LOCAL_NED ->
+        ``POSE_FRAME_NED``, LOCAL_FRD -> ``POSE_FRAME_FRD``, any other frame: position dropped)."""
         from pymavlink.dialects.v20 import ardupilotmega as mav2
 
         out = bytearray()
@@ -366,6 +400,9 @@ class UdpGate:
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 continue
+            if m.get_type() == "ODOMETRY" and m.frame_id == _MAV_FRAME_MOCAP_NED and self._take_relabel():
+                m.frame_id = _MAV_FRAME_LOCAL_NED
+                self.stats.odometry_relabelled += 1
             signer.srcSystem, signer.srcComponent, signer.seq = m.get_srcSystem(), m.get_srcComponent(), m.get_seq()
             out += m.pack(signer)
         return bytes(out)

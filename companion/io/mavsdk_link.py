@@ -37,8 +37,8 @@ subscription alive until the generator is garbage-collected and the loop finalis
 Frames: VISION_POSITION_ESTIMATE is read by PX4 as local NED (the default, and what this app sends).
 MAVSDK's ``Odometry.MavFrame`` offers only MOCAP_NED (MAVLink frame 14, deprecated) and LOCAL_FRD (20);
 PX4's ODOMETRY handler (v1.14+) accepts LOCAL_NED/ENU/FRD/FLU and silently ignores the position in
-frame 14, so use ``OdometryFrame.LOCAL_FRD`` for ODOMETRY to PX4 (EKF2 then treats it as an FRD frame
-of arbitrary heading and aligns it itself).
+frame 14, so ODOMETRY goes out as ``OdometryFrame.LOCAL_NED`` (written MOCAP_NED by MAVSDK, relabelled by
+the gate) or LOCAL_FRD (EKF2 then treats it as an FRD frame of arbitrary heading and aligns it itself).
 
 Whom the telemetry comes from (issue 20): MAVSDK's Telemetry plugin merges every component of the
 autopilot's system id, so any component claiming system 1 (a rogue 1/99) fed its attitude and position
@@ -241,8 +241,11 @@ class LinkConfig:
 
 
 class OdometryFrame(enum.Enum):
-    """The pose frames MAVSDK's ``Odometry.MavFrame`` offers (MAV_FRAME_MOCAP_NED / MAV_FRAME_LOCAL_FRD)."""
+    """ODOMETRY pose frames: MAV_FRAME_LOCAL_NED (1; MAVSDK's mocap plugin cannot write it, so it writes
+    MOCAP_NED and the gate relabels it, :mod:`companion.io.mavlink_gate`), MAV_FRAME_LOCAL_FRD (20) and the
+    deprecated MAV_FRAME_MOCAP_NED (14), whose position PX4 >= 1.14 drops."""
 
+    LOCAL_NED = "LOCAL_NED"
     MOCAP_NED = "MOCAP_NED"
     LOCAL_FRD = "LOCAL_FRD"
 
@@ -820,7 +823,7 @@ class MavsdkLink:
         pos_m: ArrayLike,
         q_wxyz: ArrayLike,
         *,
-        frame: OdometryFrame = OdometryFrame.MOCAP_NED,
+        frame: OdometryFrame = OdometryFrame.LOCAL_NED,
         vel_body_m_s: ArrayLike | None = None,
         ang_vel_body_rad_s: ArrayLike | None = None,
         pose_covariance: ArrayLike | None = None,
@@ -862,8 +865,14 @@ class MavsdkLink:
             raise ValidationError(f"odometry quality_percent must be within -1..100, got {quality_percent}")
         if self._mocap is None:
             raise LinkError("autopilot link is not connected")
+        if frame is OdometryFrame.LOCAL_NED and self.gate is None:
+            raise LinkError(f"ODOMETRY in MAV_FRAME_LOCAL_NED needs the MAVLink gate (a udpin/udpout url), not "
+                            f"{self.config.url}: send VISION_POSITION_ESTIMATE or odometry_frame = local_frd")
+        if self.gate is not None and frame is not OdometryFrame.LOCAL_FRD:
+            self.gate.expect_odometry(frame is OdometryFrame.LOCAL_NED)
         msg = Odometry(
-            time_usec=self._mavsdk_time_usec(t), frame_id=Odometry.MavFrame[frame.value],
+            time_usec=self._mavsdk_time_usec(t),
+            frame_id=Odometry.MavFrame["MOCAP_NED" if frame is OdometryFrame.LOCAL_NED else frame.value],
             position_body=PositionBody(*p), q=Quaternion(*(float(x) for x in q)), speed_body=SpeedBody(*v),
             angular_velocity_body=AngularVelocityBody(*w), pose_covariance=Covariance(pc),
             velocity_covariance=Covariance(vc), reset_counter=int(reset_counter) % 256,

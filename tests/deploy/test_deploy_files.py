@@ -32,6 +32,7 @@ from companion.io.config import (
     load_config,
 )
 from companion.io.frame_source import SourceKind
+from companion.io.mavlink_gate import GateConfig
 from companion.io.mavsdk_link import LinkConfig, TelemetryRates
 from companion.io.mcap_log import RecorderConfig
 from companion.io.turbine_file import load_turbine
@@ -60,6 +61,8 @@ MAVLINK_NAMES = [
     r"LOCAL_POSITION_NED", r"ESTIMATOR_STATUS", r"GPS_GLOBAL_ORIGIN", r"(MAV_CMD_)?SET_MESSAGE_INTERVAL",
     r"GPS_RAW_INT", r"HIGHRES_IMU", r"HOME_POSITION", r"EXTENDED_SYS_STATE",
     r"MAV_FRAME_(LOCAL_FRD|BODY_FRD|MOCAP_NED|LOCAL_NED)",
+    r"(LOCAL|MOCAP)_(NED|ENU|FRD|FLU)", r"POSE_FRAME_(NED|FRD)", r"AUTOPILOT_VERSION", r"MAV_CMD_REQUEST_MESSAGE",
+    r"SETUP_SIGNING",
 ]
 OTHER_NAMES = [  # code identifiers quoted in the docs, not parameters
     r"EV_MAX_INTERVAL", r"CAP_V4L2", r"CAP_PROP_FPS", r"IMREAD_GRAYSCALE", r"TERM_CRITERIA_(EPS|MAX_ITER)",
@@ -99,6 +102,7 @@ def _sections(cfg: AppConfig) -> dict[str, tuple[object, object]]:
     return {
         "connection": (cfg.connection, LinkConfig()),
         "connection.rates": (cfg.connection.rates, TelemetryRates()),
+        "connection.gate": (cfg.connection.gate, GateConfig()),
         "camera.stream": (cfg.stream, StreamConfig()),
         "camera.mount": (cfg.mount, CameraMount()),
         "keyframes": (cfg.keyframes, KeyframePolicy()),

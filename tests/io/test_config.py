@@ -105,3 +105,19 @@ def test_shipped_sitl_example_loads():
     cfg = load_config(Path(__file__).resolve().parents[2] / "deploy" / "companion.sitl.toml")
     assert cfg.stream.source is SourceKind.SITL and cfg.perception.mode is PerceptionMode.CNN
     assert cfg.perception.model.name == "skeleton_cnn_v4.pt"
+
+
+def test_odometry_local_ned_needs_the_gate(tmp_path: Path):
+    base = (Path(__file__).resolve().parents[2] / "deploy" / "companion.sitl.toml").read_text()
+    odo = base.replace('mode = "cnn"', 'mode = "cnn"\n[output]\nmode = "odometry"')
+    assert load_config(_write(tmp_path, odo)).output.odometry_frame.value == "local_ned"  # udpin: fine
+    serial = odo.replace('url = "udpin://127.0.0.1:14540"', 'url = "serial:///dev/ttyUSB0:921600"')
+    with pytest.raises(ConfigError, match="odometry_frame: \"local_ned\" needs a udpin/udpout"):
+        load_config(_write(tmp_path, serial))
+    frd = serial.replace('mode = "odometry"', 'mode = "odometry"\nodometry_frame = "local_frd"')
+    assert load_config(_write(tmp_path, frd)).output.odometry_frame.value == "local_frd"
+    with pytest.raises(ConfigError, match="mocap_ned"):  # PX4 >= 1.14 drops its position: no longer offered
+        load_config(_write(tmp_path, odo.replace('mode = "odometry"',
+                                                 'mode = "odometry"\nodometry_frame = "mocap_ned"')))
+    gated = base.replace("latency_usec = 0\n", "latency_usec = 0\n[connection.gate]\nsigning_key_file = \"k.hex\"\n", 1)
+    assert load_config(_write(tmp_path, gated)).connection.gate.signing_key_file == tmp_path / "k.hex"

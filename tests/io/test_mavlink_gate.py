@@ -214,3 +214,36 @@ def test_signing_key_file_and_all_interfaces_checks(tmp_path: Path) -> None:
     assert binds_all_interfaces("udpin://0.0.0.0:14540") and binds_all_interfaces("tcpin://:5760")
     assert not binds_all_interfaces("udpin://127.0.0.1:14540") and not binds_all_interfaces("udpout://10.0.0.2:14580")
     assert LinkConfig().url == "udpin://127.0.0.1:14540"
+
+
+def test_odometry_goes_out_labelled_local_ned(mock: MockAutopilot) -> None:
+    """MAVSDK's mocap plugin can only write MOCAP_NED (PX4 >= 1.14 drops its position) or LOCAL_FRD; the default
+    frame reaches the autopilot as MAV_FRAME_LOCAL_NED with the pose, time stamp and covariance MAVSDK wrote."""
+    from companion.io.mavsdk_link import OdometryFrame
+    from companion.io.mavsdk_link import pose_covariance_from_sigmas as cov
+
+    async def main() -> Any:
+        async with MavsdkLink(_link(mock.config.port)) as link:
+            for k in range(5):
+                await link.send_odometry(monotonic_usec(), [1.0 + k, 2.0, -3.0], [0.9238795, 0.0, 0.0, 0.3826834],
+                                         pose_covariance=cov([0.2] * 3, [0.01] * 3), reset_counter=3)
+            await link.send_odometry(monotonic_usec(), [9.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0],
+                                     frame=OdometryFrame.LOCAL_FRD)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= 6, 5.0)
+            assert link.gate is not None
+            return link.gate.stats
+
+    stats = asyncio.run(asyncio.wait_for(main(), 30.0))
+    est = mock.estimates()
+    assert [e.frame for e in est] == ["MAV_FRAME_LOCAL_NED"] * 5 + ["MAV_FRAME_LOCAL_FRD"]
+    assert [e.pos_m[0] for e in est] == pytest.approx([1.0, 2.0, 3.0, 4.0, 5.0, 9.0])
+    assert est[0].child_frame == "MAV_FRAME_BODY_FRD" and est[0].reset_counter == 3
+    assert est[0].covariance_21[0] == pytest.approx(0.04) and est[0].q_wxyz[0] == pytest.approx(0.9238795, abs=1e-6)
+    assert stats.odometry_relabelled == 5
+
+    async def without_gate() -> None:
+        async with MavsdkLink(_link(mock.config.port, gate=GateConfig(enabled=False))) as link:
+            with pytest.raises(LinkError, match="LOCAL_NED needs the MAVLink gate"):
+                await link.send_odometry(monotonic_usec(), [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0])
+
+    asyncio.run(asyncio.wait_for(without_gate(), 30.0))
