@@ -58,8 +58,8 @@ def log_frame(
     -> ned``, ``ned -> base_link`` = the telemetry pose the pipeline took for this frame, ``base_link -> camera``
     = the mount), all at the frame's time; ``/pose/groundtruth`` when the simulator's truth is given. The static
     transforms are re-sent with every frame so that Foxglove finds them after any seek."""
-    rec.log_image(ls.TOPIC_CAMERA_IMAGE, time_usec, image)
-    rec.log_camera_calibration(time_usec, cam.width_px, cam.height_px, cam.K, cam.dist)
+    if rec.log_image(ls.TOPIC_CAMERA_IMAGE, time_usec, image):  # with each image kept (not with decimated ones)
+        rec.log_camera_calibration(time_usec, cam.width_px, cam.height_px, cam.K, cam.dist)
     rec.log_pose(ls.TOPIC_POSE_TELEMETRY_FRAME, time_usec, T_world_body_telemetry)
     if rec.config.display_frame is not None:
         rec.log_transform(time_usec, Pose(ls.R_ENU_NED, np.zeros(3)), rec.config.display_frame, ls.FRAME_NED)

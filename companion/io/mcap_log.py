@@ -99,11 +99,11 @@ class RecorderConfig:
         follow so they stay aligned in Foxglove. Heatmaps are logged at their own resolution.
     image_decimation / heatmap_decimation: log every n-th call per topic (1 = all).
     image_max_rate_hz / heatmap_max_rate_hz: log camera images / heatmaps at most this often per topic, by
-        their own time (0 = every one). Images are 99 % of a session (about 40 MB per minute at the defaults,
-        640x480 JPEG q85 at 15 fps plus the keyframes' heatmaps); for long real flights
-        ``image_max_rate_hz = 2`` and ``heatmap_max_rate_hz = 1`` keep every pose, estimate, keyframe record,
-        health event and log line and cut the file to a few MB per minute (measured in tests/io/test_mcap_log.py
-        and the notes). Replay (``companion replay``) needs every frame: leave them at 0 to replay a session.
+        their own time (0 = every one). Images are most of a session: measured on 30 s of the default scenario
+        offline, 35.7 MB per minute at the defaults (camera images 85 %, 640x480 JPEG q85 at 15 fps, heatmaps
+        and prior 4 %); with ``image_max_rate_hz = 2`` and ``heatmap_max_rate_hz = 1`` (for long real flights)
+        6.9 MB per minute, every pose, estimate, keyframe record, transform, health event and log line kept.
+        Replay (``companion replay``) needs every frame: leave them at 0 to replay a session.
     heatmap_format: encoding of the colourised heatmap images.
     display_frame: parent frame of ``ned`` published once on /tf (``enu``: z up for Foxglove); None = off.
     """

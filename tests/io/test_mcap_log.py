@@ -451,3 +451,47 @@ def test_heatmap_colours_one_per_channel() -> None:
         assert tuple(rgb[0, c]) == HEATMAP_PALETTE[c]
     assert tuple(rgb[1, 1]) == tuple(np.maximum(HEATMAP_PALETTE[1], np.round(np.array(HEATMAP_PALETTE[0]) * 0.5)))
     assert len(set(HEATMAP_PALETTE)) == N_CHANNELS
+
+
+def test_max_rate_keeps_images_at_most_that_often_by_their_own_time(tmp_path: Path) -> None:
+    path = tmp_path / "s.mcap"
+    img = _test_image()
+    cfg = RecorderConfig(image_max_rate_hz=2.0, heatmap_max_rate_hz=1.0)
+    with SessionRecorder(path, cfg) as rec:
+        kept = [rec.log_image(ls.TOPIC_CAMERA_IMAGE, T0 + k * 66_667, img) for k in range(30)]  # 15 fps, 2 s
+        hm = [rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, T0 + k * 66_667, _heatmaps()) for k in range(30)]
+        for k in range(30):
+            assert rec.log_pose(ls.TOPIC_POSE_TELEMETRY, T0 + k * 66_667, _pose(k))  # never rate-limited
+    assert [k for k, ok in enumerate(kept) if ok] == [0, 8, 16, 24]  # >= 0.5 s apart (8 x 66.7 ms)
+    assert [k for k, ok in enumerate(hm) if ok] == [0, 15]
+    st = rec.stats()
+    assert st.decimated[ls.TOPIC_CAMERA_IMAGE] == 26 and st.decimated[ls.TOPIC_CNN_HEATMAPS] == 28
+    s = read_session(path)
+    assert s.message_counts[ls.TOPIC_CAMERA_IMAGE] == 4 and s.message_counts[ls.TOPIC_POSE_TELEMETRY] == 30
+    with pytest.raises(ValidationError, match="image_max_rate_hz"):
+        RecorderConfig(image_max_rate_hz=-1.0)
+
+
+def test_log_handler_puts_app_warnings_on_the_log_channel(tmp_path: Path) -> None:
+    from companion.io.mcap_log import RecorderLogHandler
+
+    path = tmp_path / "s.mcap"
+    logger = logging.getLogger("companion.test_recorder_handler")
+    logger.setLevel(logging.INFO)
+    now = [T0]
+    with SessionRecorder(path, session_clock_now_usec=T0) as rec:
+        h = RecorderLogHandler(rec, lambda: now[0], logging.WARNING)
+        logger.addHandler(h)
+        try:
+            logger.info("not at the handler's level")
+            logger.warning("5 consecutive rejections")
+            now[0] += 1_000_000
+            logger.error("frame rejected: %s", "bad size")
+        finally:
+            logger.removeHandler(h)
+        offset = rec.log_time_offset_usec
+    s = read_session(path)
+    assert [(x.time_usec, x.level, x.message) for x in s.log_lines] == [
+        (T0, "WARNING", "5 consecutive rejections"), (T0 + 1_000_000, "ERROR", "frame rejected: bad size")]
+    assert s.log_lines[0].name == "companion.test_recorder_handler"
+    assert abs(offset + T0 - time.time() * 1e6) < 60e6  # wall clock = session clock + the session's offset
