@@ -39,6 +39,7 @@ from sitl.companion_config import write_companion_config
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
 from sitl.scoring import ape_series, check_goals, covariance_consistency, plot_flight, score
+from sitl.session_record import write_truth_session
 
 log = logging.getLogger(__name__)
 
@@ -354,6 +355,9 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     rec.frames = int(stats.get("frames", 0))
     rec.keyframe_latency_ms = [float(x) for x in stats.get("keyframe_latency_ms", [])]
     rec.health_events = [f"{s.text}" for s in autopilot.status_texts()]
+    truth = out / "truth.mcap" if opts.record and session.is_file() else None  # SITL channels beside the session
+    if truth is not None and write_truth_session(truth, session, start, rec, traj) is None:
+        truth = None
     extra = {
         "mode": "live",
         "fusion": opts.fusion,
@@ -367,6 +371,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         # the flight's start on the session's clock: `companion export --time-origin-usec` of it writes TUM files
         # in this report's time base
         "session_time_origin_usec": start,
+        "truth_log": None if truth is None else str(truth),
         "companion_exit_code": proc.returncode,
         "estimates_rejected_frame": sum(1 for e in autopilot.estimates() if e.frame != "MAV_FRAME_LOCAL_NED"),
         # arrival - the estimate's own time mapped onto the autopilot's clock (TIMESYNC): how old the autopilot

@@ -13,6 +13,9 @@ SITL only (truth never reaches the companion's estimator; it is only logged):
 * ``/error/estimate`` (each estimate sent: position error, rotation error, position NEES with the covariance
   sent) and ``/error/telemetry`` (the raw telemetry's error), so Foxglove's Plot panel shows what ``flight.png``
   shows.
+
+A live ``sitl fly`` gets the same SITL channels in a file beside the companion's session
+(:func:`write_truth_session`, ``truth.mcap``): the companion never sees the truth.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +36,11 @@ from companion.core.frames import Pose
 from companion.core.health import HealthStatus
 from companion.io import log_schema as ls
 from companion.io.config import AppConfig
-from companion.io.mcap_log import RecorderStats, SessionRecorder
+from companion.io.mcap_log import RecorderConfig, RecorderStats, SessionRecorder
+from sitl.flight import Trajectory as Flight
+
+if TYPE_CHECKING:
+    from sitl.offline import FlightRecord
 
 log = logging.getLogger(__name__)
 
@@ -95,3 +103,40 @@ class OfflineSession:
         if st.total_dropped or st.error:
             log.warning("%s: %d messages dropped (%s)", self.rec.name, st.total_dropped, st.error or "queue full")
         return st
+
+
+def write_truth_session(
+    path: Path, session_path: Path, start_usec: int, rec: FlightRecord, flight: Flight
+) -> RecorderStats | None:
+    """A live flight's ground-truth companion file (``truth.mcap``), to open in Foxglove together with the
+    companion's ``session.mcap`` (open both files at once): ``/error/estimate`` for each estimate as the autopilot
+    received it (its arrival time, the pose and covariance it got), ``/error/telemetry`` and
+    ``/pose/telemetry/raw`` at 30 Hz, on the session's clock (``start_usec`` + flight time) and with the session's
+    wall-clock offset, so both files share one time axis. None (and a warning) when the session is unreadable."""
+    from companion.errors import TurbineLocError
+    from companion.io.mcap_read import read_metadata
+
+    try:
+        meta = read_metadata(session_path).get(ls.SESSION_METADATA_NAME, {})
+        offset = int(meta[ls.META_LOG_TIME_OFFSET_USEC])
+    except (TurbineLocError, KeyError, ValueError) as exc:
+        log.warning("%s: no ground-truth file beside it: %s", session_path, exc)
+        return None
+    with SessionRecorder(
+        path,
+        RecorderConfig(fsync=False, queue_max_messages=1_000_000, queue_max_bytes=1 << 30),
+        session={"app": "sitl fly (ground truth beside the companion's session)", "session": session_path.name,
+                 ls.META_TIME_ORIGIN_USEC: str(start_usec)},
+        session_clock="host monotonic (the companion session's)",
+        log_time_offset_usec=offset,
+    ) as out:
+        gt = {s.t_usec: s.T_world_body for s in rec.groundtruth}
+        for s in rec.telemetry:
+            t = start_usec + s.t_usec
+            out.log_pose(ls.TOPIC_POSE_TELEMETRY_RAW, t, s.T_world_body)
+            if s.t_usec in gt:
+                out.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, t, gt[s.t_usec], s.T_world_body)
+        for s in sorted(rec.estimates, key=lambda e: e.t_usec):
+            out.log_pose_error(ls.TOPIC_ERROR_ESTIMATE, start_usec + s.t_usec, flight.pose_at(s.t_usec),
+                               s.T_world_body, s.covariance_6x6)
+    return out.stats()

@@ -238,12 +238,18 @@ class SessionRecorder:
         session: Mapping[str, str] | None = None,
         session_clock_now_usec: int | None = None,
         session_clock: str = "host monotonic",
+        log_time_offset_usec: int | None = None,
     ) -> None:
+        """``session_clock_now_usec``: the session clock's now (default host-monotonic) and ``session_clock`` its
+        name, for the wall-clock offset; ``log_time_offset_usec`` sets the offset instead (a file meant to be opened
+        beside another session, on its time axis)."""
         self.config = config or RecorderConfig()
         if session_clock_now_usec is None:
             session_clock_now_usec = time.monotonic_ns() // 1000
         #: wall clock (Unix us) minus session clock, fixed for the session: MCAP log_time = time_usec + this
-        self.log_time_offset_usec = time.time_ns() // 1000 - int(session_clock_now_usec)
+        if log_time_offset_usec is None:
+            log_time_offset_usec = time.time_ns() // 1000 - int(session_clock_now_usec)
+        self.log_time_offset_usec = int(log_time_offset_usec)
         self._owns_stream = isinstance(path, str | os.PathLike)
         self.name = str(path) if self._owns_stream else getattr(path, "name", "<stream>")
         if isinstance(path, str | os.PathLike):

@@ -180,3 +180,36 @@ def test_companion_report_agrees_with_report_json(flight: tuple[Path, dict[str, 
         assert err[name]["position_rmse_m"] == pytest.approx(t, rel=1e-4), name
         assert err[name]["rotation_rmse_deg"] == pytest.approx(r, rel=1e-4), name
     assert err["published"]["n"] == report["estimate_poses"] and not math.isnan(err["published"]["position_max_m"])
+
+
+def test_live_truth_file_shares_the_sessions_time_axis(tmp_path: Path):
+    from companion.core.frames import Pose
+    from companion.io.mcap_log import SessionRecorder
+    from sitl.offline import FlightRecord, PosedSample
+    from sitl.scenario import load_scenario
+    from sitl.session_record import write_truth_session
+
+    flight = load_scenario(SCENARIO).trajectory()
+    start = 5_000_000_000  # the flight's start on the companion's host-monotonic clock
+    session = tmp_path / "session.mcap"
+    with SessionRecorder(session, session_clock_now_usec=start) as rec:
+        rec.log_pose(ls.TOPIC_POSE_TELEMETRY, start, Pose())
+    rec_f = FlightRecord()
+    for k in range(60):
+        t = k * 33_333
+        T = flight.pose_at(t)
+        rec_f.groundtruth.append(PosedSample(t, T))
+        rec_f.telemetry.append(PosedSample(t, Pose(T.R, T.t + [1.0, 0.0, 0.0])))
+        rec_f.estimates.append(PosedSample(t + 2_000, Pose(T.R, T.t), np.diag([0.04] * 3 + [1e-4] * 3)))
+    assert write_truth_session(tmp_path / "truth.mcap", session, start, rec_f, flight) is not None
+    a, b = read_session(session), read_session(tmp_path / "truth.mcap")
+    off = {int(s.metadata[ls.SESSION_METADATA_NAME][ls.META_LOG_TIME_OFFSET_USEC]) for s in (a, b)}
+    assert len(off) == 1  # one wall-clock axis for both files
+    tel = b.pose_errors[ls.TOPIC_ERROR_TELEMETRY]
+    assert len(tel) == 60 and tel[0].time_usec == start and all(e.translation_m == pytest.approx(1.0) for e in tel)
+    est = b.pose_errors[ls.TOPIC_ERROR_ESTIMATE]
+    assert est[1].time_usec == start + 35_333
+    # the estimate is the truth 2 ms earlier: its error is the 2 ms of motion, and its NEES uses the 0.2 m sigma
+    assert all(e.translation_m < 0.05 and e.position_sigma_m == pytest.approx(0.2) for e in est)
+    assert est[5].position_nees == pytest.approx(est[5].translation_m**2 / 0.04)
+    assert write_truth_session(tmp_path / "t2.mcap", tmp_path / "missing.mcap", start, rec_f, flight) is None
