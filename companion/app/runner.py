@@ -2,7 +2,8 @@
 
 One supervised task per stream under a :class:`asyncio.TaskGroup`::
 
-    MAVSDK attitude / position / connection / home / flight state --> TelemetryBuffer (position smoothed)
+    MAVSDK attitude / position (autopilot component only) --> gate --> TelemetryBuffer (position smoothed)
+    MAVSDK connection / home / flight state                 --> log
     frame source (SITL stream or OpenCV thread)                   --> LatestFrame (newest only)
     keyframe loop: newest frame + telemetry at its capture time --> pipeline (worker thread: prior, CNN,
                    search, iSAM2) --> publisher.on_keyframe (gate, health)
@@ -10,6 +11,10 @@ One supervised task per stream under a :class:`asyncio.TaskGroup`::
     health events --> STATUSTEXT;  everything --> SessionRecorder (MCAP, its own writer thread)
 
 A stream task that fails is logged in one line and restarted; it never takes the flight loop down.
+The link counts as alive while any message of the bound autopilot arrives (``LinkTrust.last_heard_usec``),
+not only while MAVSDK's heartbeat timer says so. What may be sent is guarded by
+:class:`~companion.app.telemetry_intake.TelemetryIntake` (implausible telemetry, stale telemetry, a stranger's
+TIMESYNC: see there).
 SIGINT/SIGTERM stop sending, cancel the tasks, flush the log and return.
 """
 
@@ -23,7 +28,7 @@ import math
 import signal
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +38,9 @@ from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
 from companion.app.session_log import attach_log_handler, detach_log_handler, log_frame, log_keyframe, log_reinit
-from companion.core.frames import Pose
+from companion.app.telemetry_intake import TelemetryIntake
+from companion.core.frames import GeodeticPoint, Pose, geodetic_to_ned
+from companion.core.gnss_anchor import GnssAnchor
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.errors import TurbineLocError, ValidationError
@@ -46,7 +53,7 @@ from companion.io.frame_source import (
     TcpFrameSource,
     monotonic_usec,
 )
-from companion.io.telemetry import PositionSample, TelemetryBuffer
+from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +67,9 @@ class RunStats:
     keyframes: int = 0
     estimates_sent: int = 0
     estimates_suppressed: int = 0
+    #: estimates not sent because the telemetry was doubted or too old (TelemetryIntake.guard), by reason
+    estimates_guarded: dict[str, int] = field(default_factory=dict)
+    estimates_inflated: int = 0
     send_errors: int = 0
     task_restarts: dict[str, int] = field(default_factory=dict)
     keyframe_latency_ms: list[float] = field(default_factory=list)
@@ -116,6 +126,11 @@ class CompanionApp:
         self.link = MavsdkLink(config.connection)
         self.buffer = TelemetryBuffer()
         self.smoother = PositionSmoother(config.smoother)
+        self.anchor = GnssAnchor(config.anchor)  # telemetry without what the autopilot fused from us
+        # the gate sees the telemetry as the autopilot sent it; the anchor only what the gate accepted
+        self.intake = TelemetryIntake(self.buffer, self.smoother, config.telemetry, config.output.max_telemetry_age_s,
+                                      attitude_transform=self._anchored_attitude,
+                                      position_transform=self._anchored_position)
         self.slot = LatestFrame()
         perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
         self.pipeline = LocalisationPipeline.from_config(config, perception)
@@ -176,6 +191,8 @@ class CompanionApp:
                 tg.create_task(supervise("connection", lambda: self._pump(self.link.connection(), self._on_link), s))
                 tg.create_task(supervise("home", lambda: self._pump(self.link.home(), self._on_home), s))
                 tg.create_task(supervise("gps", lambda: self._pump(self.link.gps(), self._on_gps), s))
+                tg.create_task(supervise("imu", lambda: self._pump(self.link.imu(), self._on_imu), s))
+                tg.create_task(supervise("resets", lambda: self._pump(self.link.reset_counter(), self._on_reset), s))
                 tg.create_task(supervise("flight", lambda: self._pump(self.link.flight_state(), self._on_flight), s))
                 st = self.config.stream
                 if st.source is SourceKind.SITL:
@@ -213,12 +230,19 @@ class CompanionApp:
                 handle(item)
 
     # ---- telemetry ------------------------------------------------------------------------------
-    def _on_attitude(self, s: Any) -> None:
-        self.buffer.add_attitude(s)
+    def _on_attitude(self, s: AttitudeSample) -> None:
+        self.intake.on_attitude(s)  # gated, then anchored: an implausible sample never reaches the buffer
 
     def _on_position(self, s: PositionSample) -> None:
-        p = self.smoother.update(s.time_usec, s.pos_ned_m, s.vel_ned_m_s)
-        self.buffer.add_position(PositionSample(s.time_usec, (float(p[0]), float(p[1]), float(p[2])), s.vel_ned_m_s))
+        self.intake.on_position(s)  # gated, then anchored, then smoothed
+
+    def _anchored_attitude(self, s: AttitudeSample) -> AttitudeSample:
+        q = self.anchor.attitude(s.time_usec, np.asarray(s.q_wxyz))  # less the heading the autopilot fused
+        return replace(s, q_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+    def _anchored_position(self, s: PositionSample) -> PositionSample:
+        p = self.anchor.position(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+        return replace(s, pos_ned_m=(float(p[0]), float(p[1]), float(p[2])))  # less the offset it fused
 
     def _on_link(self, c: Any) -> None:
         self._connected = bool(c.connected)
@@ -233,8 +257,25 @@ class CompanionApp:
                 h.time_usec or monotonic_usec(), "home", {"lat_deg": h.lat_deg, "lon_deg": h.lon_deg, "alt_m": h.alt_m}
             )
 
+    def _on_imu(self, m: Any) -> None:
+        self.anchor.gyro(m.time_usec, np.asarray(m.gyro_frd_rad_s))
+
+    def _on_reset(self, r: tuple[int, int]) -> None:
+        resets = self.anchor.resets
+        self.anchor.reset_counter(*r)
+        if self.anchor.resets != resets:  # the autopilot's estimate steps now: not a fault for the telemetry gate
+            self.intake.expect_step()
+
     def _on_gps(self, g: Any) -> None:
         self._gps_count += 1
+        # the anchor's GNSS fixes: within EKF2_REQ_EPH (3 m), the accuracy PX4 itself asks of a fix it uses
+        if self._home is not None and math.isfinite(g.h_acc_m) and g.h_acc_m <= 3.0 and (g.lat_deg or g.lon_deg):
+            try:
+                fix = geodetic_to_ned(GeodeticPoint(g.lat_deg, g.lon_deg, g.alt_amsl_m), GeodeticPoint(*self._home))
+            except TurbineLocError:
+                fix = None
+            if fix is not None:
+                self.anchor.gnss(g.time_usec, fix)
         if self._gps_count % 25 == 1:  # ~5 s at 5 Hz: GNSS quality for the log, not for the estimator
             self._diagnostics(g.time_usec, "gps", {"h_acc_m": g.h_acc_m, "v_acc_m": g.v_acc_m, "hdop": g.hdop})
 
@@ -302,11 +343,11 @@ class CompanionApp:
 
     # ---- health & publishing --------------------------------------------------------------------
     def _health_inputs(self, now: int) -> HealthInputs:
-        hb_age = (
-            0.0
-            if self._connected
-            else (math.inf if self._disconnected_at is None else 3.0 + (now - self._disconnected_at) / 1e6)
-        )
+        # The link is judged by what arrives from the autopilot (any message of its component), not by MAVSDK's
+        # heartbeat timer alone: random datagrams once made MAVSDK miss 3 s of heartbeats while 50 Hz telemetry
+        # kept coming, and the app dropped its correction for nothing.
+        heard = self.link.trust().last_heard_usec
+        hb_age = math.inf if heard is None else max(0.0, (now - heard) / 1e6)
         latest = self.buffer.latest_time_usec()
         tel_age = math.inf if latest is None else max(0.0, (now - latest) / 1e6)
         return HealthInputs(now, hb_age, tel_age, self._visible)
@@ -339,6 +380,8 @@ class CompanionApp:
             now = monotonic_usec()
             status = self.publisher.tick(self._health_inputs(now))
             await self._after_health(status)
+            decision = self.intake.guard(now, self.link.trust())
+            await self._status_texts(decision.texts)
             lookup = self.buffer.pose_at(now)
             if lookup.T_world_body is None:
                 continue
@@ -348,7 +391,25 @@ class CompanionApp:
             if est is None:
                 self.stats.estimates_suppressed += 1
                 continue
+            if not decision.send:
+                key = decision.reason.split(" ")[0]
+                self.stats.estimates_guarded[key] = self.stats.estimates_guarded.get(key, 0) + 1
+                continue
+            if decision.inflation_6x6 is not None:  # doubtful inputs: the covariance grows (TelemetryIntake)
+                est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
+                self.stats.estimates_inflated += 1
             await self._send(est)
+
+    async def _status_texts(self, texts: tuple[tuple[int, str], ...]) -> None:
+        if not texts or not self.config.output.status_text:
+            return
+        from companion.io.mavsdk_link import StatusSeverity
+
+        for severity, text in texts:
+            try:
+                await self.link.send_status_text(StatusSeverity(severity), text)
+            except TurbineLocError as exc:
+                log.warning("status text not sent: %s", exc)
 
     async def _send(self, est: Estimate) -> None:
         out = self.config.output
@@ -375,6 +436,7 @@ class CompanionApp:
             log.warning("estimate not sent: %s", exc)
             return
         self.stats.estimates_sent += 1
+        self.anchor.start(est.time_usec)
         if self.recorder is not None:
             self.recorder.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
             self.recorder.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, cov21, est.reset_counter)

@@ -48,6 +48,12 @@ class PositionSmoother:
             self.resets += 1
         self._t = self._p = self._v = None
 
+    def expected_position(self, time_usec: int) -> FloatArray | None:
+        """The state carried to ``time_usec`` with its last velocity (None before the first sample)."""
+        if self._t is None or self._p is None or self._v is None:
+            return None
+        return self._p + self._v * max(0.0, (time_usec - self._t) * 1e-6)
+
     @property
     def position_ned_m(self) -> FloatArray | None:
         return None if self._p is None else self._p.copy()

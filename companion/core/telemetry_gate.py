@@ -139,6 +139,13 @@ class TelemetryGate:
         self.rejected: dict[str, int] = {}
         self.reanchored = 0
 
+    def expect_step(self) -> None:
+        """The autopilot announced a step of its own estimate (ODOMETRY ``reset_counter`` changed): the next
+        position and attitude samples start new references (after the per-sample checks) instead of being
+        rejected for the jump."""
+        self._pos = self._att = None
+        self._pos_cand = self._att_cand = None
+
     # ---- position ---------------------------------------------------------------------------------
     def check_position(self, time_usec: int, pos_ned_m: object, vel_ned_m_s: object) -> GateVerdict:
         """Gate one LOCAL_POSITION_NED sample (position m, velocity m/s, NED)."""

@@ -186,6 +186,7 @@ class TelemetryRates:
     position_velocity_ned_hz: float = 30.0  # LOCAL_POSITION_NED
     imu_hz: float = 50.0  # HIGHRES_IMU
     raw_gps_hz: float = 5.0  # GPS_RAW_INT
+    odometry_hz: float = 30.0  # ODOMETRY (its reset_counter: EKF resets, companion.core.gnss_anchor)
     home_hz: float = 1.0  # HOME_POSITION
     in_air_hz: float = 5.0  # EXTENDED_SYS_STATE
 
@@ -706,6 +707,17 @@ class MavsdkLink:
                              (_f(f, "xmag"), _f(f, "ymag"), _f(f, "zmag")), _f(f, "temperature"), ts or None)
 
         return self._stream("imu", sub, unsub, convert)
+
+    def reset_counter(self) -> AsyncGenerator[tuple[int, int], None]:
+        """ODOMETRY's ``reset_counter`` from the bound autopilot as (arrival time µs less latency, counter): PX4
+        changes it at every EKF position or yaw reset (LOCAL_POSITION_NED carries none)."""
+        sub, unsub = self._direct_source("ODOMETRY")
+        lat = self.config.latency_usec
+
+        def convert(f: dict[str, Any], arrival: int) -> tuple[int, int]:
+            return arrival - lat, int(f.get("reset_counter") or 0)
+
+        return self._stream("reset_counter", sub, unsub, convert)
 
     def home(self) -> AsyncGenerator[HomeSample, None]:
         """HOME_POSITION from the bound autopilot as :class:`HomeSample` (lat/lon degrees, AMSL altitude)."""

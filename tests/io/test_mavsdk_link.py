@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 import threading
 import time
 from collections.abc import AsyncGenerator, Callable, Coroutine, Iterator
@@ -335,45 +334,36 @@ def test_config_and_covariance_validation() -> None:
 
 
 class Rogue:
-    """A pymavlink sender on the autopilot's system id (1) with another component id, on its own UDP socket: it
-    streams a wild LOCAL_POSITION_NED (x 955 m, vx -1403 m/s, issue 20), a flipped ATTITUDE_QUATERNION and a
-    HEARTBEAT claiming to be a PX4 quadrotor, and answers MAVSDK's TIMESYNC requests (which MAVSDK sends it, as
-    to any peer) with a clock 1000 s ahead."""
+    """A pymavlink sender on the autopilot's system id (1) with another component id, sending from the autopilot's
+    own UDP address (as a MAVLink router or a relay on the autopilot's link forwards it; the app's gate,
+    companion.io.mavlink_gate, already drops other addresses): it streams a wild LOCAL_POSITION_NED (x 955 m,
+    vx -1403 m/s, issue 20), a flipped ATTITUDE_QUATERNION, a HEARTBEAT claiming to be a PX4 quadrotor and
+    TIMESYNC answers with a clock 1000 s ahead, at 50 Hz."""
 
-    def __init__(self, port: int, component_id: int = 99, timesync_shift_s: float = 1000.0) -> None:
+    def __init__(self, mock: MockAutopilot, component_id: int = 99) -> None:
         from pymavlink.dialects.v20 import common as mavlink2
 
         self.m = mavlink2
-        self.port = port
-        self.shift_ns = int(timesync_shift_s * 1e9)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.02)
+        self.sock = mock._sock  # the autopilot's socket: same source address (sendto is thread-safe)
+        self.dest = (mock.config.host, mock.config.port)
         self.mav = mavlink2.MAVLink(self, srcSystem=1, srcComponent=component_id)
-        self.mav.robust_parsing = True
         self.stop = threading.Event()
-        self.answered = 0
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def write(self, buf: bytes) -> None:
-        self.sock.sendto(buf, ("127.0.0.1", self.port))
+        with contextlib.suppress(OSError):
+            self.sock.sendto(buf, self.dest)
 
     def _run(self) -> None:
         m, k = self.m, 0
         while not self.stop.is_set():
             k += 1
-            self.mav.send(self.mav.local_position_ned_encode(k * 50, 955.0, 0.0, -30.0, -1403.0, 0.0, 0.0))
-            self.mav.send(self.mav.attitude_quaternion_encode(k * 50, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            self.mav.send(self.mav.local_position_ned_encode(k * 20, 955.0, 0.0, -30.0, -1403.0, 0.0, 0.0))
+            self.mav.send(self.mav.attitude_quaternion_encode(k * 20, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
             if k % 10 == 1:
                 self.mav.send(self.mav.heartbeat_encode(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, 4, 3))
-            with contextlib.suppress(TimeoutError, OSError):
-                data = self.sock.recv(65535)
-                for msg in self.mav.parse_buffer(data) or []:
-                    if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:  # MAVSDK's request: answer it, shifted,
-                        for _ in range(2):  # at once and again 4 ms later (after the autopilot's own answer)
-                            self.mav.send(self.mav.timesync_encode(msg.ts1 + self.shift_ns, msg.ts1))
-                            time.sleep(0.004)
-                        self.answered += 1
+                self.mav.send(self.mav.timesync_encode(time.monotonic_ns() + 1000 * 10**9, 12345))
+            time.sleep(0.02)
 
     def __enter__(self) -> Rogue:
         self.thread.start()
@@ -382,29 +372,25 @@ class Rogue:
     def __exit__(self, *exc: object) -> None:
         self.stop.set()
         self.thread.join(2.0)
-        self.sock.close()
 
 
 def test_a_rogue_component_on_the_autopilot_system_is_ignored_counted_and_its_timesync_flagged(
         mock: MockAutopilot) -> None:
     async def main(rogue: Rogue) -> tuple[Any, ...]:
-        # gate off: the rogue sends from another address, which the gate keeps out entirely
-        # (tests/io/test_mavlink_gate.py); this tests MAVSDK-level binding, for a rogue behind the autopilot's address
-        async with MavsdkLink(link_config(mock, gate=GateConfig(enabled=False))) as link:
+        async with MavsdkLink(link_config(mock)) as link:
+            rogue.__enter__()
             att, pos = await asyncio.gather(take(link.attitude(), 60), take(link.position(), 40))
-            # MAVSDK asks for TIMESYNC every 5 s; the rogue answers too
-            assert await asyncio.to_thread(lambda: _wait(lambda: link.trust().timesync_suspect, 8.0))
+            assert await asyncio.to_thread(lambda: _wait(lambda: link.trust().timesync_suspect, 3.0))
             suspect = link.trust()
-            # what that answer does: MAVSDK now stamps outgoing estimates 1000 s ahead
-            t = monotonic_usec()
-            await link.send_vision_position_estimate(t, [1.0, 2.0, -3.0], [0.0, 0.0, 0.0])
-            assert await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= 1, 3.0)
-            rogue.stop.set()  # the stranger goes; the autopilot's next answer clears the suspicion
+            rogue.__exit__()  # the stranger goes; the autopilot's next TIMESYNC answer (MAVSDK asks every 5 s)
             assert await asyncio.to_thread(lambda: _wait(lambda: not link.trust().timesync_suspect, 8.0))
-            return att, pos, suspect, link.trust(), t
+            return att, pos, suspect, link.trust()
 
-    with Rogue(mock.config.port) as rogue:
-        att, pos, suspect, after, t = run(main(rogue), 40.0)
+    rogue = Rogue(mock)
+    try:
+        att, pos, suspect, after = run(main(rogue), 40.0)
+    finally:
+        rogue.stop.set()
     for p in pos:  # nothing of the rogue's: every sample is the autopilot's circle
         assert np.linalg.norm(np.subtract(p.pos_ned_m, STATE_FN(p.time_usec).pos_ned_m)) < 0.1
     for a in att:
@@ -412,11 +398,8 @@ def test_a_rogue_component_on_the_autopilot_system_is_ignored_counted_and_its_ti
     assert suspect.autopilot == (1, 1)
     assert suspect.foreign["1/99 LOCAL_POSITION_NED"] > 10 and suspect.foreign["1/99 ATTITUDE_QUATERNION"] > 10
     assert suspect.rogue_autopilots == ((1, 99),)
-    assert suspect.stranger_timesync_from == (1, 99) and rogue.answered >= 1
+    assert suspect.stranger_timesync_from == (1, 99)
     assert suspect.last_heard_usec is not None and suspect.last_heartbeat_usec is not None
-    (vpe,) = mock.estimates()
-    if abs(vpe.synced_time_usec - t) > 500_000_000:  # MAVSDK took the stranger's clock (its RTT check passed)
-        assert vpe.synced_time_usec - t == pytest.approx(1000e6, rel=0.01)
     assert not after.timesync_suspect and after.timesync_usec is not None
 
 
