@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compare", action="store_true", help="skip the other-line-residual sweep")
     parser.add_argument("--batch-keyframes", type=int, help="length of the iSAM2-vs-batch flight (0: skip)")
     parser.add_argument("--jobs", type=int, default=1, help="flights run in this many processes (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (none either off a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,7 +58,10 @@ def run(args: argparse.Namespace) -> int:
     if args.line_residual:
         changes["graph"] = replace(cfg.graph, line_residual=LineResidual(args.line_residual))
     cfg = replace(cfg, **changes)  # type: ignore[arg-type]
-    res = run_paper_eval(cfg, args.out, progress=lambda line: print(line, flush=True), jobs=max(1, args.jobs))
+    from companion.progress import write
+
+    jobs = max(1, args.jobs)
+    res = run_paper_eval(cfg, args.out, progress=write, jobs=jobs, show_progress=not args.no_progress)
     print(f"\n{res.n_keyframes} keyframes ({res.path_length_m:.0f} m) per flight, {res.wall_s:.0f} s")
     for sw in res.sweeps:
         print(f"\n{sw.name} ({sw.line_residual}): mean error per cell, input -> online / final")

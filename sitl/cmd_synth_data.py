@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="share of views taken from along random inspection flights instead of free views (default 0)",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         workers=args.workers,
         inspection_fraction=args.inspection_fraction,
+        show_progress=not args.no_progress,
     )
     dt = time.perf_counter() - t0
     print(f"{args.n} images in {dt:.1f} s ({args.n / max(dt, 1e-9):.1f} images/s) -> {path}")

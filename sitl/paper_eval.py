@@ -60,6 +60,7 @@ from companion.core.heatmaps import LABEL_SIGMA_PX, ProjectedSkeleton, project_s
 from companion.core.search import Correspondences, SearchConfig, find_correspondences
 from companion.core.skeleton import TurbineModel
 from companion.errors import ConfigError
+from companion.progress import progress as progress_bar
 from sitl.inspection_plan import PlanOptions, SegmentKind, plan_inspection, sample_keyframe_poses
 
 log = logging.getLogger(__name__)
@@ -547,10 +548,12 @@ def run_sweep(
     progress: Callable[[str], None] | None = None,
     cells: Sequence[tuple[float, float]] | None = None,
     jobs: int = 1,
+    show_progress: bool = False,
 ) -> tuple[SweepResult, FlightTrajectories | None]:
     """Cells (default: the whole grid) x seeds; optionally keep one cell's first-seed trajectories (Fig. 8).
 
     ``jobs`` > 1 runs flights in that many worker processes (results are identical: every flight is seeded).
+    ``show_progress``: a bar of the sweep's flights on a terminal (:func:`companion.progress.progress`).
     """
     t0 = time.perf_counter()
     grid = (
@@ -585,10 +588,10 @@ def run_sweep(
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            for m, traj in pool.map(_flight_task, tasks):
+            for m, traj in progress_bar(pool.map(_flight_task, tasks), len(tasks), name, show_progress):
                 record(m, traj)
     else:
-        for task in tasks:
+        for task in progress_bar(tasks, len(tasks), name, show_progress):
             record(*_flight_task(task))
     summary = tuple(_summarise(flights, t, r) for t, r in grid)
     lr = line_residual or config.graph.line_residual
@@ -713,8 +716,11 @@ def run_paper_eval(
     out_dir: Path | None = None,
     progress: Callable[[str], None] | None = None,
     jobs: int = 1,
+    show_progress: bool = False,
 ) -> PaperEvalResult:
     """Run the sweeps (error-free, realistic, optionally the other line residual) and the solver comparison.
+
+    ``progress`` gets a line per flight; ``show_progress`` draws a bar of each sweep's flights on a terminal.
 
     Writes ``paper_eval.json``, ``fig7_<sweep>.png`` and ``fig8_paths.png`` into ``out_dir`` when given.
     """
@@ -728,10 +734,13 @@ def run_paper_eval(
     )
     sweeps: list[SweepResult] = []
     base_lr = config.graph.line_residual
-    s, example = run_sweep(config, gt, "error_free", MeasurementNoise(), None, mid, progress, jobs=jobs)
+    bar = show_progress
+    s, example = run_sweep(
+        config, gt, "error_free", MeasurementNoise(), None, mid, progress, jobs=jobs, show_progress=bar
+    )
     sweeps.append(s)
     s_real, example_real = run_sweep(
-        config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs
+        config, gt, "realistic", config.realistic, None, mid, progress, jobs=jobs, show_progress=bar
     )
     sweeps.append(s_real)
     if config.compare_line_residuals:
@@ -744,7 +753,7 @@ def run_paper_eval(
         diag = [(ts[i], rs[i]) for i in range(min(len(ts), len(rs)))]  # the grid's diagonal
         sweeps.append(
             run_sweep(
-                config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs
+                config, gt, f"error_free_{other.value}", MeasurementNoise(), other, None, progress, diag, jobs, bar
             )[0]
         )
     agreement = compare_solvers(config, gt, *mid) if config.batch_keyframes > 0 else None

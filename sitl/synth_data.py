@@ -40,6 +40,7 @@ from companion.core.frames import CameraMount, FloatArray, Pose, look_at, so3_ex
 from companion.core.heatmaps import ProjectedSkeleton, project_skeleton
 from companion.core.skeleton import LINES, POINT_NAMES, TurbineAppearance, TurbineModel
 from companion.errors import DataError, ValidationError
+from companion.progress import progress
 from sitl.appearance import SceneAppearance, SurfaceKind, sample_appearance
 from sitl.inspection_plan import PlanOptions, sample_keyframe_poses
 from sitl.render import Part, RenderResult, render
@@ -472,11 +473,13 @@ def write_synthetic_dataset(
     height: int = 240,
     workers: int = 1,
     inspection_fraction: float = 0.0,
+    show_progress: bool = False,
 ) -> Path:
     """Render ``n`` synthetic images into ``out_dir/images`` and write ``out_dir/annotations.json``.
 
     Returns the path of ``annotations.json``. ``workers`` > 1 renders in that many processes (the
-    result does not depend on it). ``inspection_fraction``: see :func:`sample_scene`.
+    result does not depend on it). ``inspection_fraction``: see :func:`sample_scene`. ``show_progress``: a bar
+    of the images rendered, on a terminal.
     """
     if n < 0:
         raise ValidationError(f"n must be >= 0, got {n}")
@@ -496,7 +499,7 @@ def write_synthetic_dataset(
     t0 = time.perf_counter()
     if workers == 1 or n < 2:
         _worker_init()
-        results = [_make_one(t) for t in tasks]
+        results = [_make_one(t) for t in progress(tasks, n, "synth-data", show_progress)]
     else:
         import multiprocessing as mp
         import os
@@ -507,7 +510,8 @@ def write_synthetic_dataset(
         try:
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=_worker_init) as pool:
-                results = list(pool.imap(_make_one, tasks, chunksize=max(1, min(16, n // (4 * workers)))))
+                it = pool.imap(_make_one, tasks, chunksize=max(1, min(16, n // (4 * workers))))
+                results = list(progress(it, n, "synth-data", show_progress))
         finally:
             for k, v in saved.items():
                 if v is None:

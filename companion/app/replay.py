@@ -55,6 +55,7 @@ from companion.io import log_schema as ls
 from companion.io.config import AppConfig, load_config
 from companion.io.frame_source import Frame
 from companion.io.mcap_read import iter_messages, read_metadata, read_session
+from companion.progress import progress
 
 log = logging.getLogger(__name__)
 
@@ -484,12 +485,14 @@ def replay_session(
     config: AppConfig | str | os.PathLike[str] | None = None,
     *,
     model: str | os.PathLike[str] | None = None,
+    show_progress: bool = False,
 ) -> ReplayResult:
     """Re-run keyframe selection, perception, search, the graph and the publisher on a recorded session and
     write a new session MCAP to ``out_path``.
 
     ``config``: an AppConfig, a config file, or None for the recorded run's config file (metadata
     ``config["source"]``, or a file of that name next to the log). ``model`` replaces the perception model.
+    ``show_progress``: a bar of the frames replayed, on a terminal (:func:`companion.progress.progress`).
     Raises LogError for an unreadable log, ConfigError for a missing/invalid config.
     """
     t_wall = time.perf_counter()
@@ -515,7 +518,8 @@ def replay_session(
         t_scene = inputs.scene_turbine_usec if inputs.scene_turbine_usec is not None else inputs.frame_times[0]
         r.rec.log_scene(ls.TOPIC_SCENE_TURBINE, t_scene, r.pipeline.skeleton.points_ned_m)
         busy_until = 0
-        for t, frame in _frames(p, inputs, r.pipeline.T_body_cam):
+        frames = _frames(p, inputs, r.pipeline.T_body_cam)
+        for t, frame in progress(frames, len(inputs.frame_times), "replay", show_progress):
             if frame is None:
                 n_no_tel += 1
                 continue

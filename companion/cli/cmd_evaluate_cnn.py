@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", type=Path, help="evaluate only the 'val' photos of this split file")
     parser.add_argument("--out", type=Path, required=True, help="output folder (metrics.json, figures)")
     parser.add_argument("--seed", type=int, help="seed of the prior perturbations")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,7 +32,15 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = EvalConfig() if args.seed is None else EvalConfig(seed=args.seed)
     res = evaluate_to_dir(
-        args.model, args.out, args.no_prior_model, tuple(args.data), args.coco, args.images, args.split, cfg
+        args.model,
+        args.out,
+        args.no_prior_model,
+        tuple(args.data),
+        args.coco,
+        args.images,
+        args.split,
+        cfg,
+        show_progress=not args.no_progress,
     )
     for name, s in res["sets"].items():
         print(f"{name}:")

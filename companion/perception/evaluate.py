@@ -36,6 +36,7 @@ from companion.errors import DataError, ValidationError
 from companion.perception.checkpoint import Checkpoint, load_checkpoint
 from companion.perception.coco import LabelledImage
 from companion.perception.dataset import SampleSpec, SkeletonDataset
+from companion.progress import progress
 
 log = logging.getLogger(__name__)
 
@@ -190,8 +191,11 @@ def evaluate(
     cfg: EvalConfig | None = None,
     figure_path: Path | None = None,
     title: str = "",
+    show_progress: bool = False,
 ) -> dict[str, Any]:
-    """Metrics of one or two models on a set of labelled images (see module docstring); optional figure."""
+    """Metrics of one or two models on a set of labelled images (see module docstring); optional figure.
+
+    ``show_progress``: a bar of the batches evaluated, on a terminal (:func:`companion.progress.progress`)."""
     cfg = cfg or EvalConfig()
     if not items:
         raise DataError("evaluation set is empty")
@@ -211,7 +215,8 @@ def evaluate(
         models["no_prior"] = (no_prior_model, _Acc())
     fig_rows: list[dict[str, NDArray[np.float32]]] = []
     pick = set(np.linspace(0, len(ds) - 1, min(cfg.figure_samples, len(ds))).round().astype(int).tolist())
-    for start in range(0, len(ds), cfg.batch_size):
+    starts = range(0, len(ds), cfg.batch_size)
+    for start in progress(starts, len(starts), f"evaluate {title}".strip(), show_progress):
         idx = list(range(start, min(len(ds), start + cfg.batch_size)))
         arrs = [ds.sample_arrays(i) for i in idx]
         x = torch.from_numpy(np.stack([np.concatenate([a[0].transpose(2, 0, 1), a[1]]) for a in arrs]))
@@ -304,8 +309,11 @@ def evaluate_to_dir(
     images: Path | None = None,
     split: Path | None = None,
     cfg: EvalConfig | None = None,
+    show_progress: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate on synthetic dataset folders and/or a COCO photo set; writes ``metrics.json`` + figures."""
+    """Evaluate on synthetic dataset folders and/or a COCO photo set; writes ``metrics.json`` + figures.
+
+    ``show_progress``: a bar per set, on a terminal."""
     from companion.perception.coco import load_coco
     from companion.perception.train import RealPhotos, load_real
 
@@ -321,7 +329,8 @@ def evaluate_to_dir(
     for d in data_dirs:
         ds = load_coco(d)
         name = f"synthetic:{Path(d).name}"
-        result["sets"][name] = evaluate(list(ds.items), model, npm, cfg, out_dir / f"fig_{Path(d).name}.png", name)
+        fig = out_dir / f"fig_{Path(d).name}.png"
+        result["sets"][name] = evaluate(list(ds.items), model, npm, cfg, fig, name, show_progress)
         result["sets"][name]["annotation_file"] = str(ds.annotation_file)
     if coco is not None:
         if images is None:
@@ -332,7 +341,7 @@ def evaluate_to_dir(
         else:
             items = list(load_coco(coco, images).items)
             name = "photos:all"
-        result["sets"][name] = evaluate(items, model, npm, cfg, out_dir / "fig_photos.png", name)
+        result["sets"][name] = evaluate(items, model, npm, cfg, out_dir / "fig_photos.png", name, show_progress)
         result["sets"][name]["annotation_file"] = str(coco)
     if not result["sets"]:
         raise ValidationError("nothing to evaluate: give --data and/or --coco/--images")

@@ -34,6 +34,7 @@ from companion.perception.checkpoint import load_checkpoint, save_checkpoint
 from companion.perception.coco import LabelledImage, load_coco
 from companion.perception.dataset import AugmentConfig, SampleSpec, SkeletonDataset
 from companion.perception.model import SkeletonCNN, SkeletonCNNConfig
+from companion.progress import bars_shown
 
 log = logging.getLogger(__name__)
 
@@ -344,7 +345,8 @@ def train(cfg: TrainConfig) -> TrainResult:
         ddp_model.train()
         run_loss, nb = 0.0, 0
         it: Any = loader
-        if is_main and cfg.progress:
+        bar = is_main and bars_shown(cfg.progress)  # not into a log file or a pipe
+        if bar:
             from tqdm import tqdm
 
             it = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, dynamic_ncols=True)
@@ -356,7 +358,7 @@ def train(cfg: TrainConfig) -> TrainResult:
             opt.step()
             run_loss += float(loss.detach())
             nb += 1
-            if is_main and cfg.progress:
+            if bar:
                 it.set_postfix(loss=f"{run_loss / nb:.5f}")
         stop = torch.zeros(1, device=device)
         if is_main:
