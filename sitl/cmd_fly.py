@@ -50,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="live only: the mock autopilot's clock runs at RATE x the wall clock, as a lockstep simulator's "
         "does (default %(default)s)",
     )
+    parser.add_argument(
+        "--faults",
+        type=Path,
+        help="live only: inject the faults of FILE.toml (sitl/faults/all.toml has one of each) through a MAVLink "
+        "relay and the camera stream, and print what was sent during each",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
 
 
@@ -70,8 +76,14 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             errors=args.errors,
             clock_rate=args.clock_rate,
+            faults=args.faults,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))
+    if report.get("faults") and not args.json:
+        from sitl.fault_report import format_fault_table
+
+        print(format_fault_table(report["faults"]["table"]))
+        print(f"fault table: {args.out / 'faults.json'}")
     print(f"report: {args.out / 'report.json'}")
     return 0

@@ -70,6 +70,9 @@ class FlyOptions:
     #: live only: the mock autopilot's clock runs at this rate x the wall clock (a lockstep simulator's
     #: real-time factor; see ``MockAutopilotConfig.clock_rate``)
     clock_rate: float = 1.0
+    #: live only: a fault file (sitl.faults): a fault-injecting MAVLink relay and camera filter, and the table
+    #: of what was sent during each fault (``report["faults"]``, ``OUT/faults.json``)
+    faults: Path | None = None
 
 
 def _free_port(kind: int) -> int:
@@ -257,6 +260,14 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         return MockState(s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.ang_vel_frd_rad_s, s.accel_frd_m_s2, True, True)
 
     mav_port = _free_port(socket.SOCK_DGRAM)
+    relay = None
+    ap_port = mav_port  # where the mock autopilot sends: the companion, or the fault relay in front of it
+    if opts.faults is not None:
+        from sitl.faults import FaultRelay, load_faults
+
+        relay = FaultRelay(load_faults(opts.faults), mav_port,
+                           lambda: None if t0[0] is None else (monotonic_usec() - t0[0]) / 1e6, seed=scenario.seed)
+        ap_port = relay.autopilot_port
     cam_port = _free_port(socket.SOCK_STREAM)
     session = out / "session.mcap"
     stats_path = out / "companion_stats.json"
@@ -271,16 +282,20 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     )
     camera = SimCamera(scenario)
     server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
+    if relay is not None:
+        server.frame_filter = relay.plan.camera_filter()
     fusion = None
     if opts.fusion:
         from sitl.ekf_fusion import FusionConfig, VisionFusion
 
-        cfg = MockAutopilotConfig(port=mav_port, clock_rate=opts.clock_rate)
+        cfg = MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate)
         fusion = VisionFusion(FusionConfig.from_px4_params(cfg.params))
-    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=mav_port, clock_rate=opts.clock_rate), fusion=fusion)
+    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate), fusion=fusion)
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()
+    if relay is not None:
+        relay.start()
     autopilot.start()
     proc = subprocess.Popen(
         cmd, stdout=companion_log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -325,6 +340,8 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
                 proc.wait()
         await server.stop()
         autopilot.stop()
+        if relay is not None:
+            relay.stop()
         companion_log.close()
     assert t0[0] is not None
     start = t0[0]
@@ -382,6 +399,10 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
             for k, q in (("p1", 1), ("p50", 50), ("p99", 99))
         },
     }
+    if relay is not None:
+        from sitl.fault_report import fault_summary
+
+        extra["faults"] = fault_summary(relay, autopilot, start, traj.pose_at, duration_usec, out)
     return write_outputs(scenario, rec, out, 30.0, extra)
 
 
@@ -392,6 +413,8 @@ def fly(opts: FlyOptions) -> dict[str, Any]:
         if not 0 <= opts.seed < 2**32:
             raise TurbineLocError(f"--seed must be within [0, 2^32), got {opts.seed}")
         scenario = replace(scenario, seed=opts.seed)
+    if opts.offline and opts.faults is not None:
+        raise TurbineLocError("--faults needs a live flight (the relay sits in the MAVLink path): drop --offline")
     if opts.perception == "cnn" and not opts.model.is_file():
         raise TurbineLocError(f"{opts.model}: shipped model not found (train one with `companion train`)")
     return fly_offline(scenario, opts) if opts.offline else fly_live(scenario, opts)

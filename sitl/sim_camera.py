@@ -147,6 +147,8 @@ class CameraServer:
         self.sent = 0
         self.skipped = 0
         self.render_ms: list[float] = []
+        #: ``(flight_usec, jpeg) -> jpeg | None``: camera faults (sitl.faults); None drops the frame
+        self.frame_filter: Callable[[int, bytes], bytes | None] | None = None
         self._server: asyncio.AbstractServer | None = None
         self._latest: bytes | None = None
         self._cond = threading.Condition()
@@ -174,8 +176,12 @@ class CameraServer:
             else:
                 f = render_frame(self.camera, due)
             self.render_ms.append(f.render_ms)
+            jpeg = f.jpeg if self.frame_filter is None else self.frame_filter(due, f.jpeg)
+            if jpeg is None:  # a dropped frame
+                k += 1
+                continue
             msg = encode_frame_message(
-                self.t0 + due, k, f.jpeg, self.camera.cam.width_px, self.camera.cam.height_px, f.meta
+                self.t0 + due, k, jpeg, self.camera.cam.width_px, self.camera.cam.height_px, f.meta
             )
             with self._cond:
                 self._latest = msg
