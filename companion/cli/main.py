@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "export": "companion.cli.cmd_export",
     "report": "companion.cli.cmd_report",
     "log-recover": "companion.cli.cmd_log_recover",
+    "calibrate": "companion.cli.cmd_calibrate",
 }
 
 
