@@ -25,6 +25,7 @@ import numpy as np
 
 from companion.core.frames import Pose
 from companion.io.frame_source import encode_frame_message
+from companion.progress import progress
 from sitl.appearance import SurfaceKind, sample_appearance
 from sitl.render import render
 from sitl.scenario import Scenario
@@ -109,15 +110,21 @@ def frame_times_usec(fps: float, duration_usec: int) -> list[int]:
     return [int(k * period) for k in range(int(duration_usec // period) + 1)]
 
 
-def prerender(scenario: Scenario, duration_usec: int, workers: int = 2) -> list[RenderedFrame]:
-    """Every frame of the first ``duration_usec`` of the flight, rendered by ``workers`` processes."""
+def prerender(
+    scenario: Scenario, duration_usec: int, workers: int = 2, show_progress: bool = True
+) -> list[RenderedFrame]:
+    """Every frame of the first ``duration_usec`` of the flight, rendered by ``workers`` processes.
+
+    ``show_progress``: a bar of the frames rendered when stderr is a terminal (never into a log or a pipe)."""
     times = frame_times_usec(scenario.camera.fps, duration_usec)
+    desc = "camera pre-render"
     if workers <= 1:
         camera = SimCamera(scenario)
-        return [render_frame(camera, t) for t in times]
+        return [render_frame(camera, t) for t in progress(times, len(times), desc, show_progress)]
     ctx = mp.get_context("spawn")  # no fork of a process with an event loop and threads
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_prerender_init, initargs=(scenario,)) as pool:
-        return list(pool.map(_prerender_one, times, chunksize=16))
+        frames = pool.map(_prerender_one, times, chunksize=16)
+        return list(progress(frames, len(times), desc, show_progress))
 
 
 class CameraServer:
