@@ -175,6 +175,19 @@ def run_job(job: FlightJob) -> dict[str, Any]:
     return row
 
 
+def _worker_init(parent_pid: int) -> None:
+    """In each worker: end the process when the matrix's own process is gone (killed), so that no orphaned
+    flight keeps a core busy."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="matrix-parent-watch", daemon=True).start()
+
+
 def _limit_threads(n: int) -> None:
     try:
         import torch
@@ -231,7 +244,9 @@ def run_matrix(opts: MatrixOptions) -> MatrixResult:
             log.info("done %s", j.label)
     else:
         # spawn, not fork: each worker starts clean (no copied torch/GTSAM threads or locks)
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),)
+        ) as pool:
             futures = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
             for fut in as_completed(futures):
                 rows[futures[fut]] = fut.result()
