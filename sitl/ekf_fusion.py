@@ -69,8 +69,9 @@ logger = logging.getLogger(__name__)
 _FUSED_FRAMES = {"MAV_FRAME_LOCAL_NED", "MAV_FRAME_LOCAL_FRD"}
 #: indices of the diagonal (x, y, z, roll, pitch, yaw) in a row-major 6x6 upper triangle
 _DIAG21 = (0, 6, 11, 15, 18, 20)
-#: deploy/PX4.md's profiles: B GNSS-anchored, C turbine-anchored (no GNSS lon/lat)
+#: deploy/PX4.md's profiles: A monitor (nothing fused), B GNSS-anchored, C turbine-anchored (no GNSS lon/lat)
 PX4_PROFILES: dict[str, dict[str, tuple[float, bool]]] = {
+    "A": {"EKF2_EV_CTRL": (0, True), "EKF2_GPS_CTRL": (7, True), "EKF2_HGT_REF": (1, True)},
     "B": {"EKF2_EV_CTRL": (11, True), "EKF2_GPS_CTRL": (7, True), "EKF2_HGT_REF": (1, True)},
     "C": {"EKF2_EV_CTRL": (11, True), "EKF2_GPS_CTRL": (6, True), "EKF2_HGT_REF": (1, True)},
 }

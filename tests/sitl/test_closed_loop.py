@@ -8,6 +8,7 @@ else is the real publisher, correction filter, health machine, anchor and emulat
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,8 +27,13 @@ from companion.core.gnss_anchor import AnchorConfig
 from companion.core.health import HealthConfig, HealthInputs
 from companion.core.search import Correspondences
 from companion.core.telemetry_filter import SmootherConfig
-from sitl.closed_loop import AppTelemetry, fusion_for_profile, received
+from companion.io.config import load_config
+from companion.io.tum import make_trajectory
+from sitl.closed_loop import AppTelemetry, fusion_for_profile, received, run_closed_loop
+from sitl.companion_config import write_companion_config
 from sitl.mock_autopilot import VehicleState
+from sitl.scenario import load_scenario
+from sitl.scoring import ape_series, autopilot_accuracy
 
 KEYFRAME_USEC = 200_000
 COV_POS_M, COV_YAW_DEG = 0.3, 0.5
@@ -164,3 +170,23 @@ def test_fused_corrections_are_not_counted_twice(profile: str) -> None:
     assert fixed["pos_rmse_m"] < 0.3 and fixed["yaw_rmse_deg"] < 0.5 and fixed["sent"] > 0.95
     assert fixed["beyond_3sigma"] == 0
     assert today["yaw_rmse_deg"] > 2 * fixed["yaw_rmse_deg"] or today["pos_rmse_m"] > 2 * fixed["pos_rmse_m"]
+
+
+SCENARIO_CI = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
+
+
+def test_a_short_offline_flight_in_profile_c_keeps_the_autopilot_on_the_truth(tmp_path: Path) -> None:
+    """The real pipeline (oracle heatmaps), publisher and anchor on simulated time, the emulated EKF2 fusing
+    every estimate with GNSS lon/lat off: the autopilot's horizontal position then comes from the app alone."""
+    sc = load_scenario(SCENARIO_CI)
+    cfg = load_config(write_companion_config(tmp_path / "c.toml", sc, mavlink_url="udpin://127.0.0.1:14540",
+                                             camera_url="tcp://127.0.0.1:5600", perception_mode="oracle"))
+    rec, loop = run_closed_loop(sc, cfg, "C", 12.0)
+    ap = autopilot_accuracy(sc.trajectory(), make_trajectory(
+        "autopilot", [s.t_usec for s in loop.autopilot], [s.T_world_body for s in loop.autopilot]))
+    est = make_trajectory("estimate", [s.t_usec for s in rec.estimates], [s.T_world_body for s in rec.estimates])
+    t_rmse, r_rmse = ape_series(sc.trajectory(), est).rmse()
+    print("estimate", t_rmse, r_rmse, "autopilot", ap, "sent", len(rec.estimates) / rec.publish_ticks)
+    assert loop.position_resets >= 1 and loop.fusion_stats["position_accepted"] > 100
+    assert t_rmse is not None and t_rmse < 0.3 and r_rmse is not None and r_rmse < 0.5
+    assert ap["horizontal_max_after_10s_m"] is not None and ap["horizontal_max_after_10s_m"] < 0.5

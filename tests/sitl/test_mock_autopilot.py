@@ -348,3 +348,32 @@ def test_inject_reset_needs_fusion(link_port: int) -> None:
     ap = MockAutopilot(constant_state(hover()), MockAutopilotConfig(port=link_port))
     with pytest.raises(ValidationError, match="fusion"):
         ap.inject_reset((1.0, 0.0, 0.0))
+
+
+def test_the_apps_link_reads_the_ekf_reset_counter_through_mavsdk() -> None:
+    """Real MAVSDK (the app's MavsdkLink): ODOMETRY's reset_counter changes when the mock's EKF resets."""
+    import asyncio
+    import contextlib
+
+    from companion.io.mavsdk_link import LinkConfig, MavsdkLink
+
+    fusion = VisionFusion(FusionConfig.from_px4_params({"EKF2_EV_CTRL": 11, "EKF2_GPS_CTRL": 7}))
+    ap = MockAutopilot(constant_state(hover()), MockAutopilotConfig(port=free_udp_port(), home=HOME), fusion=fusion)
+
+    async def main() -> list[int]:
+        seen: list[int] = []
+        async with MavsdkLink(LinkConfig(url=f"udpin://127.0.0.1:{ap.config.port}", connect_timeout_s=8.0)) as link:
+            gen = link.reset_counter()
+            async with contextlib.aclosing(gen):
+                async for _t, counter in gen:
+                    seen.append(counter)
+                    if len(seen) == 5:
+                        ap.inject_reset((0.0, 2.0, 0.0), math.radians(1.0))
+                    if counter != seen[0] or len(seen) > 200:
+                        break
+        return seen
+
+    with ap:
+        seen = asyncio.run(asyncio.wait_for(main(), 20.0))
+    assert ap.error is None
+    assert seen[0] == 0 and seen[-1] == 2  # a position and a yaw reset
