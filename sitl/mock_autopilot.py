@@ -409,6 +409,7 @@ class MockAutopilot:
         self._chunks: dict[tuple[int, int, int], list[str]] = {}
         self._received: dict[str, int] = {}
         self._companions: set[tuple[int, int]] = set()
+        self._companion_status: dict[tuple[int, int], int] = {}  # the latest HEARTBEAT system_status of each
         self._timesync = _TimesyncEstimator()
         self._params = dict(self.config.params)
         self._nav_t: deque[int] = deque()
@@ -501,6 +502,11 @@ class MockAutopilot:
         """(system id, component id) of every peer that sent us a HEARTBEAT."""
         with self._lock:
             return set(self._companions)
+
+    def companion_status(self) -> dict[tuple[int, int], int]:
+        """(system id, component id) -> MAV_STATE of that peer's latest HEARTBEAT."""
+        with self._lock:
+            return dict(self._companion_status)
 
     def param(self, name: str) -> float:
         with self._lock:
@@ -788,6 +794,7 @@ class MockAutopilot:
             self._received[mtype] = self._received.get(mtype, 0) + 1
             if mtype == "HEARTBEAT":
                 self._companions.add(src)
+                self._companion_status[src] = int(msg.system_status)
         handler = getattr(self, f"_on_{mtype.lower()}", None)
         if handler is not None:
             handler(msg, arrival)

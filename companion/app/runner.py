@@ -146,6 +146,7 @@ class CompanionApp:
         self._home: tuple[float, float, float] | None = None
         self._flight: tuple[bool, bool, str] | None = None
         self._gps_count = 0
+        self._active: bool | None = None  # what our HEARTBEAT's system_status says (None: MAVSDK's UNINIT)
 
     # ---- set-up ---------------------------------------------------------------------------------
     def _open_recorder(self):  # type: ignore[no-untyped-def]
@@ -382,6 +383,10 @@ class CompanionApp:
             await self._after_health(status)
             decision = self.intake.guard(now, self.link.trust())
             await self._status_texts(decision.texts)
+            active = status.send_allowed and decision.send
+            if active != self._active:  # our HEARTBEAT: MAV_STATE_ACTIVE while estimates go out, else STANDBY
+                self._active = active
+                self.link.set_system_status(4 if active else 3)
             lookup = self.buffer.pose_at(now)
             if lookup.T_world_body is None:
                 continue

@@ -30,11 +30,14 @@ Which peer (the URL of ``[connection] url``):
   ``--serialN udpclient:`` do. Until then nothing is sent. If the peer is silent for ``peer_timeout_s`` the lock
   is released and the next autopilot HEARTBEAT locks again (an autopilot that restarts on another port).
 
-Serial and TCP need no gate (a serial line has one peer; ``tcpout`` one connection): MAVSDK's own connection is used.
+A serial line (``serial://``) has one peer by nature: MAVSDK's own serial connection is used, unless signing is on
+(PX4 signs every link once it holds a key, TELEM2 included); then the gate owns the line (termios, raw mode, the
+URL's baud rate; ``serial_flowcontrol`` sets RTS/CTS). TCP (``tcpout``: one connection) goes to MAVSDK as it is.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import socket
@@ -54,15 +57,16 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 #: MAV_AUTOPILOT_INVALID: a HEARTBEAT from a component that is not an autopilot (GCS, companion, camera)
 _MAV_AUTOPILOT_INVALID = 8
 _MAVLINK_MSG_ID_ODOMETRY = 331
+_MAVLINK_MSG_ID_HEARTBEAT = 0
 _MAV_FRAME_LOCAL_NED = 1
 _MAV_FRAME_MOCAP_NED = 14  # deprecated (RESERVED_14 in today's common.xml)
 
 
-def _holds_odometry(data: bytes) -> bool:
-    """Whether a MAVLink 2 frame in ``data`` (MAVSDK's output: whole frames) is an ODOMETRY."""
+def _holds_odometry(data: bytes, msgid: int = _MAVLINK_MSG_ID_ODOMETRY) -> bool:
+    """Whether a MAVLink 2 frame in ``data`` (MAVSDK's output: whole frames) is an ODOMETRY (or ``msgid``)."""
     i = 0
     while i + 10 <= len(data) and data[i] == 0xFD:
-        if int.from_bytes(data[i + 7:i + 10], "little") == _MAVLINK_MSG_ID_ODOMETRY:
+        if int.from_bytes(data[i + 7:i + 10], "little") == msgid:
             return True
         i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
     return False
@@ -111,8 +115,12 @@ class GateStats:
 
 
 def gate_applies(url: str, config: GateConfig) -> bool:
-    """Whether ``url`` is a UDP URL the gate handles (``udpin``, ``udpout`` and the deprecated ``udp``)."""
-    return config.enabled and url.partition("://")[0] in ("udpin", "udpout", "udp")
+    """Whether the gate handles ``url``: UDP (``udpin``, ``udpout`` and the deprecated ``udp``) always; a serial
+    line only with signing (one peer by nature; MAVSDK's own serial connection is used otherwise)."""
+    scheme = url.partition("://")[0]
+    if not config.enabled:
+        return False
+    return scheme in ("udpin", "udpout", "udp") or (scheme.startswith("serial") and config.signing_key_file is not None)
 
 
 def parse_udp_url(url: str) -> tuple[str, str, int]:
@@ -175,17 +183,25 @@ class UdpGate:
         self.autopilot_system_id = autopilot_system_id
         self.autopilot_component_id = autopilot_component_id
         self._mavsdk = mavsdk
-        self.scheme, self.host, self.port = parse_udp_url(url)
+        if url.startswith("serial"):
+            self.scheme, _, rest = url.partition("://")
+            self.host, _, baud = rest.rpartition(":")
+            self.port = int(baud) if baud.isdigit() else 0
+        else:
+            self.scheme, self.host, self.port = parse_udp_url(url)
+        self._is_stream = self.scheme.startswith("serial")
         self.stats = GateStats(autopilot_system_id=autopilot_system_id or None)
         self._key = read_signing_key(config.signing_key_file) if config.signing_key_file is not None else None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._sock: socket.socket | None = None
+        self._sock: Any = None  # socket.socket, or _SerialPort
         self._last_rx = 0.0
         self._raw_handle: Any = None
         self._relabel: deque[bool] = deque(maxlen=64)
         self._relabel_lock = threading.Lock()
+        #: MAV_STATE written into our HEARTBEAT (MAVSDK always sends 0, UNINIT); None leaves it (MavsdkLink sets it)
+        self.system_status: int | None = None
         self._in = self._parser(verify=True)
         self._out_parser = self._parser(verify=False)
         self._signer = self._parser(verify=False)
@@ -230,7 +246,11 @@ class UdpGate:
                 self._sock.close()
                 self._sock = None
 
-    def _open_socket(self) -> socket.socket:
+    def _open_socket(self) -> Any:
+        if self._is_stream:
+            port = _SerialPort(self.host, self.port, self.scheme == "serial_flowcontrol", self.url)
+            self.stats.peer = ("serial", 0)
+            return port
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if self.scheme == "udpout":
@@ -275,7 +295,7 @@ class UdpGate:
             st.dropped_before_lock += 1
             return
         msgs = self._parse(data)
-        if not locked:
+        if not locked or st.autopilot_system_id is None:  # udpin: no peer yet; udpout/serial: system id not yet known
             hb = next((m for m in msgs if m.get_type() == "HEARTBEAT" and m.autopilot != _MAV_AUTOPILOT_INVALID
                        and (not self.autopilot_system_id or m.get_srcSystem() == self.autopilot_system_id)
                        and (not self.autopilot_component_id
@@ -283,7 +303,12 @@ class UdpGate:
             if hb is None:
                 st.dropped_before_lock += 1
                 return
-            self._lock_peer(src, hb.get_srcSystem())
+            if locked:
+                st.autopilot_system_id = hb.get_srcSystem()
+                st.locks += 1
+                logger.info("MAVLink gate: autopilot system %d on %s", st.autopilot_system_id, self.url)
+            else:
+                self._lock_peer(src, hb.get_srcSystem())
         self._last_rx = time.monotonic()
         sysid = st.autopilot_system_id
         out = bytearray()
@@ -319,8 +344,8 @@ class UdpGate:
         if refused > 0:
             self.stats.dropped_bad_signature += refused
             self.stats.dropped_unparsable -= min(refused, self.stats.dropped_unparsable)
-        # one datagram is one set of whole messages: never carry a torn tail into the next
-        mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mav2.HEADER_LEN_V1 + 2
+        if not self._is_stream:  # one datagram is one set of whole messages: never carry a torn tail into the next
+            mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mav2.HEADER_LEN_V1 + 2
         return good
 
     def _lock_peer(self, src: tuple[str, int], sysid: int) -> None:
@@ -339,9 +364,13 @@ class UdpGate:
         logger.info("MAVLink gate: autopilot system %d at %s:%d; nothing else is heard or sent to", sysid, *src)
 
     def _check_peer_timeout(self) -> None:
-        if self.scheme != "udpin" or self.stats.peer is None:
+        if self.stats.peer is None or time.monotonic() - self._last_rx < self.config.peer_timeout_s:
             return
-        if time.monotonic() - self._last_rx < self.config.peer_timeout_s:
+        if self.scheme != "udpin":  # a fixed peer: only the system id is learnt again
+            if not self.autopilot_system_id and self.stats.autopilot_system_id is not None and self._last_rx:
+                logger.warning("MAVLink gate: nothing from the autopilot on %s for %.1f s; waiting for its heartbeat",
+                               self.url, self.config.peer_timeout_s)
+                self.stats.autopilot_system_id = None
             return
         logger.warning("MAVLink gate: nothing from the autopilot at %s:%d for %.1f s; waiting for its heartbeat",
                        *self.stats.peer, self.config.peer_timeout_s)
@@ -359,7 +388,8 @@ class UdpGate:
 
     # ---- sending ---------------------------------------------------------------------------------
     def _send_from_mavsdk(self, data: bytes) -> None:  # MAVSDK's thread
-        if self._key is not None or _holds_odometry(data):
+        if self._key is not None or _holds_odometry(data) or (self.system_status is not None
+                                                               and _holds_odometry(data, _MAVLINK_MSG_ID_HEARTBEAT)):
             data = self._repack(data)
             if not data:
                 return
@@ -403,7 +433,77 @@ class UdpGate:
             if m.get_type() == "ODOMETRY" and m.frame_id == _MAV_FRAME_MOCAP_NED and self._take_relabel():
                 m.frame_id = _MAV_FRAME_LOCAL_NED
                 self.stats.odometry_relabelled += 1
+            if m.get_type() == "HEARTBEAT" and self.system_status is not None:
+                m.system_status = self.system_status
             signer.srcSystem, signer.srcComponent, signer.seq = m.get_srcSystem(), m.get_srcComponent(), m.get_seq()
             out += m.pack(signer)
         return bytes(out)
 
+
+
+class _SerialPort:
+    """A raw serial line (termios, no pyserial) with the part of a socket's API the gate uses."""
+
+    def __init__(self, device: str, baud: int, flow_control: bool, url: str) -> None:
+        import os
+        import termios
+        import tty
+
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is None:
+            raise LinkError(f"cannot open {url}: baud rate {baud} not supported by termios")
+        try:
+            self.fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
+        try:
+            tty.setraw(self.fd)
+            attrs = termios.tcgetattr(self.fd)
+            attrs[4] = attrs[5] = speed  # ispeed, ospeed
+            crtscts = getattr(termios, "CRTSCTS", 0)
+            attrs[2] = (attrs[2] | crtscts) if flow_control else (attrs[2] & ~crtscts)
+            attrs[2] |= termios.CLOCAL | termios.CREAD
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        except (OSError, termios.error) as exc:
+            os.close(self.fd)
+            raise LinkError(f"cannot open {url}: not a serial port ({exc})") from None
+        self.timeout_s = 0.2
+
+    def settimeout(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+
+    def recvfrom(self, n: int) -> tuple[bytes, tuple[str, int]]:
+        import os
+        import select
+
+        ready, _, _ = select.select([self.fd], [], [], self.timeout_s)
+        if not ready:
+            raise TimeoutError
+        data = os.read(self.fd, n)
+        if not data:
+            raise OSError("serial port closed")
+        return data, ("serial", 0)
+
+    def send(self, data: bytes) -> int:
+        import os
+        import select
+
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.fd, view)
+            except BlockingIOError:
+                n = 0
+            view = view[n:]
+            if view:
+                select.select([], [self.fd], [], 0.05)
+        return len(data)
+
+    def connect(self, _addr: object) -> None:
+        pass
+
+    def close(self) -> None:
+        import os
+
+        with contextlib.suppress(OSError):
+            os.close(self.fd)

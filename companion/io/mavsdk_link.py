@@ -536,6 +536,20 @@ class MavsdkLink:
                 logger.warning("TIMESYNC answer from %d/%d, not the autopilot: outgoing time stamps are suspect "
                                "until the autopilot's next answer", *self._stranger_ts_from)
 
+    def set_system_status(self, mav_state: int) -> bool:
+        """The ``system_status`` (MAV_STATE: 3 STANDBY, 4 ACTIVE, ...) our HEARTBEAT reports from now on.
+
+        MAVSDK's own HEARTBEAT always says 0 (MAV_STATE_UNINIT) and its API cannot change it; the app's gate
+        (:mod:`companion.io.mavlink_gate`, udpin/udpout URLs), which carries every byte MAVSDK sends, rewrites
+        the field. Without the gate (serial, tcp) MAVSDK's 0 goes out: returns False then.
+        """
+        if not 0 <= int(mav_state) <= 8:
+            raise ValidationError(f"MAV_STATE must be within 0..8, got {mav_state}")
+        if self.gate is None:
+            return False
+        self.gate.system_status = int(mav_state)
+        return True
+
     def trust(self) -> LinkTrust:
         """Who the link hears now (see :class:`LinkTrust`)."""
         with self._trust_lock:

@@ -410,3 +410,22 @@ def _wait(pred: Callable[[], bool], timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def test_our_heartbeat_reports_active_or_standby(mock: MockAutopilot) -> None:
+    """MAVSDK's own HEARTBEAT says MAV_STATE_UNINIT (0); through the gate the app reports its state."""
+
+    async def main() -> list[int]:
+        async with MavsdkLink(link_config(mock)) as link:
+            ours = (1, 195)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: ours in m.companion_status(), 3.0)
+            seen = [mock.companion_status()[ours]]
+            for state in (4, 3):  # ACTIVE, STANDBY
+                assert link.set_system_status(state)
+                assert await asyncio.to_thread(mock.wait_for, lambda m, s=state: m.companion_status()[ours] == s, 3.0)
+                seen.append(mock.companion_status()[ours])
+            with pytest.raises(ValidationError, match="MAV_STATE"):
+                link.set_system_status(9)
+            return seen
+
+    assert run(main()) == [0, 4, 3]
