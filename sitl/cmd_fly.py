@@ -34,8 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="do not write the session MCAP log")
     parser.add_argument(
         "--fusion",
-        action="store_true",
-        help="live only: the mock autopilot fuses the estimates it receives (closed loop, simplified EKF2)",
+        nargs="?",
+        const="B",
+        choices=["A", "B", "C"],
+        help="closed loop: the autopilot fuses the estimates it receives (emulated EKF2, sitl/ekf_fusion.py) with "
+        "deploy/PX4.md's profile B (GNSS-anchored, the default of a bare --fusion) or C (no GNSS lon/lat), A: "
+        "nothing fused (monitor); live "
+        "the mock autopilot, --offline in-process",
     )
     parser.add_argument(
         "--render-live",

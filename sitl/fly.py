@@ -56,8 +56,11 @@ class FlyOptions:
     duration_s: float | None = None
     record: bool = True
     startup_timeout_s: float = 90.0
-    #: live only: the mock autopilot fuses the received estimates (sitl.ekf_fusion), closing the loop
-    fusion: bool = False
+    #: the autopilot fuses the received estimates (sitl.ekf_fusion), closing the loop: deploy/PX4.md's profile
+    #: "B" (GNSS-anchored) or "C" (no GNSS lon/lat), or "A" (monitor: the loop's machinery, nothing fused); True
+    #: means "B"; None/False: open loop. Live: the mock does;
+    #: offline: :mod:`sitl.closed_loop`
+    fusion: str | bool | None = None
     #: live only: render the camera's frames before the flight (see :mod:`sitl.sim_camera`), at most the first
     #: ``prerender_max_s`` seconds of them (~55 kB a frame at 640x480: 250 MB at 15 fps); later frames, or all
     #: with False, are rendered during the flight
@@ -206,6 +209,15 @@ def format_table(report: dict[str, Any]) -> str:
             f"{f(cc['position_nees_mean'], '.1f')} (3 if honest), {f(cc['position_beyond_95'], '.0%')} beyond "
             f"its 95 % bound; yaw NEES {f(cc['yaw_nees_mean'], '.1f')} (1 if honest)"
         )
+    ap = report.get("autopilot_fused")
+    if ap:
+        lines.append(
+            f"closed loop (profile {report.get('fusion')}): the autopilot's fused pose "
+            f"{f(ap['ape_translation_rmse_m'])} m / {f(ap['ape_rotation_rmse_deg'])} deg (GPS/IMU without fusion: "
+            f"{f(t['telemetry'])} m / {f(r['telemetry'])} deg), horizontal error at most "
+            f"{f(ap['horizontal_max_after_10s_m'], '.2f')} m after 10 s; estimates beyond 3 sigma: "
+            f"{cc.get('beyond_3sigma')}"
+        )
     for g in report["goals"]:
         lines.append(f"  goal {g['name']:30s} {f(g['value'])} vs {g['limit']}: {'ok' if g['ok'] else 'MISSED'}")
     return "\n".join(lines)
@@ -226,11 +238,46 @@ def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     )
     config = load_config(cfg_path)
     session = opts.out_dir / "session.mcap" if opts.record else None
-    rec, _ = run_offline(scenario, config, opts.duration_s, session_path=session)
+    profile = fusion_profile(opts.fusion)
+    closed: dict[str, Any] = {}
+    if profile is not None:
+        from sitl.closed_loop import run_closed_loop
+
+        rec, loop = run_closed_loop(scenario, config, profile, opts.duration_s)
+        session = None
+        closed = closed_loop_report(scenario, profile, loop.autopilot, loop.fusion_stats,
+                                    loop.position_resets, loop.yaw_resets)
+    else:
+        rec, _ = run_offline(scenario, config, opts.duration_s, session_path=session)
     return write_outputs(
-        scenario, rec, opts.out_dir, config.output.rate_hz,
-        {"mode": "offline", "perception": opts.perception, "session_log": None if session is None else str(session)},
+        scenario,
+        rec,
+        opts.out_dir,
+        config.output.rate_hz,
+        {"mode": "offline", "perception": opts.perception, **rec.refused_good_corrections(),
+         "session_log": None if session is None else str(session), **closed},
     )
+
+
+def fusion_profile(fusion: str | bool | None) -> str | None:
+    """``FlyOptions.fusion`` as a profile name (``"B"``, ``"C"``) or None (open loop)."""
+    if fusion is None or fusion is False:
+        return None
+    p = "B" if fusion is True else str(fusion).upper()
+    if p not in ("A", "B", "C"):
+        raise TurbineLocError(f"--fusion must be A, B or C (deploy/PX4.md's profiles), got {fusion!r}")
+    return p
+
+
+def closed_loop_report(scenario: Scenario, profile: str, autopilot: list[PosedSample], fusion_stats: dict[str, Any],
+                       position_resets: int, yaw_resets: int) -> dict[str, Any]:
+    """The autopilot's side of a closed-loop flight for ``report.json``: its fused pose against the truth."""
+    from sitl.scoring import autopilot_accuracy
+
+    traj = make_trajectory("autopilot", [s.t_usec for s in autopilot], [s.T_world_body for s in autopilot])
+    return {"fusion": profile, "autopilot_fused": {**autopilot_accuracy(scenario.trajectory(), traj),
+                                                   "position_resets": position_resets, "yaw_resets": yaw_resets,
+                                                   "fusion_stats": fusion_stats}}
 
 
 # ---- live -----------------------------------------------------------------------------------------
@@ -285,12 +332,15 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     if relay is not None:
         server.frame_filter = relay.plan.camera_filter()
     fusion = None
-    if opts.fusion:
-        from sitl.ekf_fusion import FusionConfig, VisionFusion
+    profile = fusion_profile(opts.fusion)
+    ap_cfg = MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate)
+    if profile is not None:
+        from sitl.closed_loop import fusion_for_profile
+        from sitl.ekf_fusion import PX4_PROFILES
 
-        cfg = MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate)
-        fusion = VisionFusion(FusionConfig.from_px4_params(cfg.params))
-    autopilot = MockAutopilot(state_fn, MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate), fusion=fusion)
+        ap_cfg = replace(ap_cfg, params={**ap_cfg.params, **PX4_PROFILES[profile]})
+        fusion = fusion_for_profile(profile)
+    autopilot = MockAutopilot(state_fn, ap_cfg, fusion=fusion)
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()
@@ -375,9 +425,16 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     truth = out / "truth.mcap" if opts.record and session.is_file() else None  # SITL channels beside the session
     if truth is not None and write_truth_session(truth, session, start, rec, traj) is None:
         truth = None
+    closed: dict[str, Any] = {}
+    if fusion is not None and profile is not None:
+        published = [PosedSample(t - start, Pose.from_quat_wxyz(st.q_wxyz, st.pos_ned_m))
+                     for t, st in autopilot.published_states() if 0 <= t - start <= duration_usec]
+        closed = closed_loop_report(scenario, profile, published, dict(fusion.stats.__dict__),
+                                    fusion.position_reset_count, fusion.yaw_reset_count)
     extra = {
         "mode": "live",
-        "fusion": opts.fusion,
+        "fusion": profile,
+        **closed,
         "clock_rate": opts.clock_rate,
         "perception": opts.perception,
         "camera_frames_sent": server.sent,
