@@ -5,6 +5,7 @@ MAVLink 2 signing: the right key connects and signs every message, a wrong key c
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import threading
 import time
@@ -31,12 +32,15 @@ class Peer:
     """A pymavlink endpoint on its own UDP socket: sends to ``dest`` every ``period_s`` what ``chatter`` builds,
     and records every message it receives (verifying signatures when it has a key)."""
 
-    def __init__(self, dest: tuple[str, int], sysid: int, compid: int, key: bytes | None = None) -> None:
+    def __init__(self, dest: tuple[str, int] | None, sysid: int, compid: int, key: bytes | None = None,
+                 bind_port: int = 0) -> None:
+        """``dest`` None: answer whoever wrote last (PX4's "partner IP" on ``mavlink start -u``)."""
         from pymavlink.dialects.v20 import ardupilotmega as m
 
         self.m, self.dest = m, dest
+        self.learn = dest is None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind(("127.0.0.1", bind_port))
         self.sock.settimeout(0.02)
         self.mav = m.MAVLink(self, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -53,7 +57,14 @@ class Peer:
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def write(self, buf: bytes) -> None:
-        self.sock.sendto(buf, self.dest)
+        if self.dest is not None:
+            self.sock.sendto(buf, self.dest)
+
+    def recv(self) -> bytes:
+        data, src = self.sock.recvfrom(65535)
+        if self.learn:
+            self.dest = src
+        return data
 
     def chatter(self, k: int) -> None:
         """What to send each tick; the default: a PX4 quadrotor's HEARTBEAT and an attitude."""
@@ -70,7 +81,7 @@ class Peer:
                 self.chatter(k)
                 next_tx = time.monotonic() + 0.1
             try:
-                data = self.sock.recv(65535)
+                data = self.recv()
             except (TimeoutError, OSError):
                 continue
             self.rx_bytes += len(data)
@@ -247,3 +258,78 @@ def test_odometry_goes_out_labelled_local_ned(mock: MockAutopilot) -> None:
                 await link.send_odometry(monotonic_usec(), [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0])
 
     asyncio.run(asyncio.wait_for(without_gate(), 30.0))
+
+
+def test_udpout_fixes_the_autopilot_and_learns_its_system_id() -> None:
+    """PX4's ``mavlink start -u PORT``: it listens on PORT and answers the address our datagrams come from."""
+    port = free_udp_port()
+
+    async def main() -> Any:
+        async with MavsdkLink(LinkConfig(url=f"udpout://127.0.0.1:{port}", connect_timeout_s=6.0, latency_usec=0,
+                                         set_rates_on_connect=False, timesync=False)) as link:
+            await _send_for(link, 1.0)
+            assert link.gate is not None
+            return link.gate.stats
+
+    with Peer(None, 1, 1, bind_port=port) as ap:
+        stats = asyncio.run(asyncio.wait_for(main(), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20
+    assert stats.peer == ("127.0.0.1", port) and stats.autopilot_system_id == 1 and stats.messages_in > 0
+
+
+class PtyPeer(Peer):
+    """The same autopilot on the master side of a pseudo-terminal: the app opens the slave as its serial port."""
+
+    def __init__(self, sysid: int, compid: int, key: bytes | None = None) -> None:
+        import os
+        import tty
+
+        super().__init__(("127.0.0.1", 9), sysid, compid, key)
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.slave_path = os.ttyname(slave)
+        self._slave = slave  # kept open so the pty stays up
+
+    def write(self, buf: bytes) -> None:
+        import os
+
+        with contextlib.suppress(OSError):
+            os.write(self.master, buf)
+
+    def recv(self) -> bytes:
+        import os
+        import select
+
+        if not select.select([self.master], [], [], 0.02)[0]:
+            raise TimeoutError
+        return os.read(self.master, 4096)
+
+    def __exit__(self, *exc: object) -> None:
+        import os
+
+        super().__exit__(*exc)
+        for fd in (self.master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def test_signing_over_a_serial_line(tmp_path: Path) -> None:
+    """PX4 signs every link once it has a key, TELEM2 included: with a key the serial line goes through the gate."""
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(KEY.hex())
+
+    async def main(path: str) -> Any:
+        cfg = LinkConfig(url=f"serial://{path}:921600", connect_timeout_s=6.0, latency_usec=0,
+                         set_rates_on_connect=False, timesync=False, gate=GateConfig(signing_key_file=key_file))
+        async with MavsdkLink(cfg) as link:
+            await _send_for(link, 1.0)
+            assert link.gate is not None
+            return link.gate.stats
+
+    with PtyPeer(1, 1, key=KEY) as ap:
+        stats = asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20 and ap.rx["BAD_DATA"] == 0
+    assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")
+    assert stats.autopilot_system_id == 1 and stats.dropped_bad_signature == 0
+    with PtyPeer(1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
+        asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
