@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--perception", choices=["cnn", "oracle"], default="cnn", help="as for `sitl fly`")
     parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="CNN checkpoint (default: shipped)")
+    parser.add_argument(
+        "--fusion", type=_names, default=("none",),
+        help="comma-separated PX4 profiles the autopilot fuses with (A, B, C, none = open loop), each flight once "
+        "per profile (sitl fly --fusion; default none)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             perception=args.perception,
             model=args.model,
+            fusions=tuple(None if f.lower() == "none" else f.upper() for f in args.fusion),
         )
     )
     print(format_matrix(res.flights, res.summary))

@@ -44,10 +44,11 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("yaw_nees", "NEES y", ".2f"),
     ("position_beyond_95", ">95%", ".2f"),
     ("refused_max_s", "refused s", ".1f"),
+    ("autopilot_h_max_m", "AP h max", ".2f"),  # closed loop: the autopilot's largest horizontal error after 10 s
 )
 
 ARITHMETIC = frozenset({"sent_fraction", "position_beyond_95"})
-WORST = frozenset({"refused_max_s"})
+WORST = frozenset({"refused_max_s", "autopilot_h_max_m"})
 
 
 @dataclass(frozen=True)
@@ -63,8 +64,14 @@ class MatrixOptions:
     workers: int | None = None
     perception: str = "cnn"
     model: Path = SHIPPED_MODEL
+    #: closed loop: each flight also with the autopilot fusing the estimates (``sitl fly --fusion``: "A", "B",
+    #: "C"; None: open loop); the row's profile is then ``<error profile>+<fusion>``
+    fusions: tuple[str | None, ...] = (None,)
 
     def __post_init__(self) -> None:
+        for f in self.fusions:
+            if f not in (None, "A", "B", "C"):
+                raise TurbineLocError(f"--fusion: unknown PX4 profile {f!r} (A, B, C or none)")
         for p in self.profiles or ():
             if p not in PROFILES:
                 raise TurbineLocError(f"--profiles: unknown error profile {p!r} (one of {', '.join(PROFILES)})")
@@ -87,10 +94,15 @@ class FlightJob:
     perception: str
     model: Path
     threads: int
+    fusion: str | None = None
+
+    @property
+    def row_profile(self) -> str:
+        return self.profile if self.fusion is None else f"{self.profile}+{self.fusion}"
 
     @property
     def label(self) -> str:
-        return f"{self.scenario}/{self.profile}/seed{'-' if self.seed is None else self.seed}"
+        return f"{self.scenario}/{self.row_profile}/seed{'-' if self.seed is None else self.seed}"
 
 
 @dataclass
@@ -116,10 +128,12 @@ def plan_jobs(opts: MatrixOptions) -> list[FlightJob]:
     jobs = []
     for s in scenarios:
         for p in profiles:
-            for seed in opts.seeds or (None,):
-                tag = Path(s).stem
-                sub = opts.out_dir / tag / p / f"seed{'-' if seed is None else seed}"
-                jobs.append(FlightJob(s, p, seed, sub, opts.duration_s, opts.perception, opts.model, threads))
+            for fu in opts.fusions:
+                for seed in opts.seeds or (None,):
+                    tag = Path(s).stem
+                    leaf = f"seed{'-' if seed is None else seed}"
+                    sub = opts.out_dir / tag / (p if fu is None else f"{p}+{fu}") / leaf
+                    jobs.append(FlightJob(s, p, seed, sub, opts.duration_s, opts.perception, opts.model, threads, fu))
     return jobs
 
 
@@ -138,13 +152,16 @@ def summarise_report(report: dict[str, Any]) -> dict[str, Any]:
         "yaw_nees": cc.get("yaw_nees_mean"),
         "position_beyond_95": cc.get("position_beyond_95"),
         "refused_max_s": report.get("refused_good_corrections_max_s"),
+        "autopilot_h_max_m": (report.get("autopilot_fused") or {}).get("horizontal_max_after_10s_m"),
+        "autopilot_m": (report.get("autopilot_fused") or {}).get("ape_translation_rmse_m"),
+        "beyond_3sigma": cc.get("beyond_3sigma"),
         "goals_met": report.get("goals_met"),
     }
 
 
 def run_job(job: FlightJob) -> dict[str, Any]:
     """Fly one job (in a worker process); never raises: a failed flight is a row with its error."""
-    row: dict[str, Any] = {"scenario": Path(job.scenario).stem, "profile": job.profile, "seed": job.seed}
+    row: dict[str, Any] = {"scenario": Path(job.scenario).stem, "profile": job.row_profile, "seed": job.seed}
     t0 = time.perf_counter()
     try:
         _limit_threads(job.threads)
@@ -162,6 +179,7 @@ def run_job(job: FlightJob) -> dict[str, Any]:
             model=job.model,
             duration_s=job.duration_s,
             record=False,
+            fusion=job.fusion,
         )
         report = fly_offline(sc, opts)
         row.update(summarise_report(report))

@@ -190,3 +190,19 @@ def test_a_short_offline_flight_in_profile_c_keeps_the_autopilot_on_the_truth(tm
     assert loop.position_resets >= 1 and loop.fusion_stats["position_accepted"] > 100
     assert t_rmse is not None and t_rmse < 0.3 and r_rmse is not None and r_rmse < 0.5
     assert ap["horizontal_max_after_10s_m"] is not None and ap["horizontal_max_after_10s_m"] < 0.5
+
+
+def test_the_matrix_flies_each_flight_open_and_closed_loop() -> None:
+    from companion.errors import TurbineLocError
+    from sitl.matrix import MatrixOptions, plan_jobs, summarise_report
+
+    jobs = plan_jobs(MatrixOptions(scenarios=("onshore_default",), profiles=("benign",), fusions=(None, "B", "C")))
+    assert [j.row_profile for j in jobs] == ["benign", "benign+B", "benign+C"]
+    assert jobs[2].out_dir.parts[-2] == "benign+C"
+    row = summarise_report({"ape_translation_rmse_m": {"telemetry": 1.0, "estimate": 0.2},
+                            "ape_rotation_rmse_deg": {"telemetry": 1.0, "estimate": 0.2},
+                            "covariance_consistency": {"beyond_3sigma": 0},
+                            "autopilot_fused": {"horizontal_max_after_10s_m": 0.3, "ape_translation_rmse_m": 0.25}})
+    assert (row["autopilot_h_max_m"], row["autopilot_m"], row["beyond_3sigma"]) == (0.3, 0.25, 0)
+    with pytest.raises(TurbineLocError, match="--fusion"):
+        MatrixOptions(fusions=("D",))
