@@ -45,6 +45,31 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+class _PathLog:
+    """``/scene/paths``: the ground truth, raw telemetry and published paths at 5 Hz, the whole of each re-sent
+    every second (Foxglove keeps the latest message per entity), so the 3D panel draws them as the flight goes."""
+
+    SAMPLE_USEC = 200_000
+    SEND_USEC = 1_000_000
+
+    def __init__(self) -> None:
+        self.paths: dict[str, list[NDArray[np.float64]]] = {"groundtruth": [], "telemetry": [], "published": []}
+        self.last_sample: int | None = None
+        self.last_send: int | None = None
+
+    def add(self, rec: SessionRecorder, t: int, truth: Pose, raw: Pose, published: Pose | None) -> None:
+        if self.last_sample is None or t - self.last_sample >= 0.99 * self.SAMPLE_USEC:  # 6 ticks of 33.3 ms
+            self.last_sample = t
+            self.paths["groundtruth"].append(truth.t)
+            self.paths["telemetry"].append(raw.t)
+            if published is not None:
+                self.paths["published"].append(published.t)
+        if self.last_send is None or t - self.last_send >= 0.99 * self.SEND_USEC:
+            self.last_send = t
+            rec.log_scene(ls.TOPIC_SCENE_PATHS, t, paths_m={k: np.array(v).reshape(-1, 3)
+                                                             for k, v in self.paths.items() if v})
+
+
 class OfflineSession:
     """Records one offline flight; call :meth:`frame`, :meth:`keyframe`, :meth:`health` and :meth:`tick` in flight
     order, then :meth:`close`. The recorder's queue is unbounded in practice (an offline flight runs faster than
@@ -64,6 +89,7 @@ class OfflineSession:
         self.pipeline = pipeline
         self.now_usec = 0
         self._path: list[NDArray[np.float64]] = []
+        self._paths = _PathLog()
         self._camera_size = (config.camera.width_px, config.camera.height_px)
         self.rec.log_scene(ls.TOPIC_SCENE_TURBINE, 0, pipeline.skeleton.points_ned_m)
         self._handler = attach_log_handler(self.rec, lambda: self.now_usec)
@@ -90,6 +116,7 @@ class OfflineSession:
         rec.log_pose(ls.TOPIC_POSE_TELEMETRY_RAW, time_usec, T_raw)
         rec.log_pose(ls.TOPIC_POSE_TELEMETRY, time_usec, T_telemetry)
         rec.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, time_usec, T_truth, T_raw)
+        self._paths.add(rec, time_usec, T_truth, T_raw, None if est is None else est.T_world_body)
         if est is None:
             return
         rec.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
@@ -131,11 +158,18 @@ def write_truth_session(
         log_time_offset_usec=offset,
     ) as out:
         gt = {s.t_usec: s.T_world_body for s in rec.groundtruth}
+        paths = _PathLog()
+        ests = sorted(rec.estimates, key=lambda e: e.t_usec)
+        k = 0
         for s in rec.telemetry:
             t = start_usec + s.t_usec
             out.log_pose(ls.TOPIC_POSE_TELEMETRY_RAW, t, s.T_world_body)
+            while k + 1 < len(ests) and ests[k + 1].t_usec <= s.t_usec:
+                k += 1
+            pub = ests[k].T_world_body if ests and abs(ests[k].t_usec - s.t_usec) < 100_000 else None
             if s.t_usec in gt:
                 out.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, t, gt[s.t_usec], s.T_world_body)
+                paths.add(out, t, gt[s.t_usec], s.T_world_body, pub)
         for s in sorted(rec.estimates, key=lambda e: e.t_usec):
             out.log_pose_error(ls.TOPIC_ERROR_ESTIMATE, start_usec + s.t_usec, flight.pose_at(s.t_usec),
                                s.T_world_body, s.covariance_6x6)

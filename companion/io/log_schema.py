@@ -69,6 +69,8 @@ TOPIC_POSE_GROUNDTRUTH: Final = "/pose/groundtruth"  # foxglove.PoseInFrame, SIT
 TOPIC_TF: Final = "/tf"  # foxglove.FrameTransform
 TOPIC_SCENE_TURBINE: Final = "/scene/turbine"  # foxglove.SceneUpdate, turbine skeleton
 TOPIC_SCENE_PATH: Final = "/scene/path"  # foxglove.SceneUpdate, keyframe path
+#: foxglove.SceneUpdate, SITL: ground truth, raw telemetry and published paths (entities path_<name>), every second
+TOPIC_SCENE_PATHS: Final = "/scene/paths"
 TOPIC_HEALTH: Final = "/health"  # JSON turbine_loc.Health
 TOPIC_DIAGNOSTICS: Final = "/diagnostics"  # JSON turbine_loc.Diagnostics
 TOPIC_ESTIMATE_SENT: Final = "/mavlink/estimate_sent"  # JSON turbine_loc.EstimateSent
@@ -94,6 +96,7 @@ ALL_TOPICS: Final = (
     TOPIC_TF,
     TOPIC_SCENE_TURBINE,
     TOPIC_SCENE_PATH,
+    TOPIC_SCENE_PATHS,
     TOPIC_HEALTH,
     TOPIC_DIAGNOSTICS,
     TOPIC_ESTIMATE_SENT,
@@ -292,6 +295,8 @@ class SceneRecord:
     skeleton_points_m: FloatArray | None = None
     skeleton_lines: tuple[tuple[int, int], ...] = ()
     path_m: FloatArray | None = None
+    #: named paths (entity ``path_<name>``), e.g. ``{"groundtruth": (M, 3)}``
+    named_paths_m: Mapping[str, FloatArray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

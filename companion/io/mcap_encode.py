@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from enum import Enum, StrEnum
 from typing import Any
 
@@ -185,3 +185,121 @@ def _palette_legend() -> str:
     from companion.core.heatmaps import CHANNEL_NAMES
 
     return ",".join(f"{n}:#{r:02x}{g:02x}{b:02x}" for n, (r, g, b) in zip(CHANNEL_NAMES, HEATMAP_PALETTE, strict=True))
+
+
+# ---- message builders (pure: arrays in, serialised protobuf out; ``wall_usec`` is the message's timestamp) ------
+#: Colours of the named paths of ``/scene/paths`` (RGBA 0..1).
+PATH_COLOURS: Mapping[str, tuple[float, float, float, float]] = {
+    "groundtruth": (1.0, 1.0, 1.0, 0.9),
+    "telemetry": (1.0, 0.6, 0.0, 0.9),
+    "published": (0.24, 0.86, 0.52, 1.0),
+}
+
+
+def annotations_message(
+    wall_usec: int,
+    pred: NDArray[np.float64],
+    meas: NDArray[np.float64],
+    polys: Sequence[NDArray[np.float64]],
+    scale: float,
+    caption: str,
+) -> bytes:
+    """foxglove.ImageAnnotations: predicted / measured points (``uv_px``, paired by row) joined by residual
+    lines, polylines and a caption, in the pixels of an image ``scale`` times the ``uv_px`` image."""
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from foxglove_schemas_protobuf.Point2_pb2 import Point2
+    from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+    from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+
+    ts = _timestamp(wall_usec)
+
+    def pts(a: NDArray[np.float64]) -> list[Any]:
+        fg = (a + 0.5) * scale  # uv_px (centres at integers) -> Foxglove (corner origin)
+        return [Point2(x=float(x), y=float(y)) for x, y in fg]
+
+    def ann(kind: Any, p: NDArray[np.float64], rgba: Any, role: str, thick: float) -> Any:
+        meta = {ls.ROLE_KEY: role, ls.UV_SCALE_KEY: repr(scale)}
+        return PointsAnnotation(timestamp=ts, type=kind, points=pts(p), outline_color=_fg_color(rgba),
+                                fill_color=_fg_color(rgba), thickness=thick, metadata=_kv(meta))
+
+    P = PointsAnnotation.Type
+    items = [
+        ann(P.POINTS, pred, _RGBA_PREDICTED, ls.ROLE_PREDICTED, 5.0),
+        ann(P.POINTS, meas, _RGBA_MEASURED, ls.ROLE_MEASURED, 5.0),
+        ann(P.LINE_LIST, np.stack([pred, meas], axis=1).reshape(-1, 2), _RGBA_RESIDUAL, ls.ROLE_RESIDUAL, 1.5),
+    ]
+    items += [ann(P.LINE_STRIP, p, _RGBA_POLYLINE, ls.ROLE_POLYLINE, 1.5) for p in polys]
+    texts = [TextAnnotation(timestamp=ts, position=Point2(x=4.0, y=14.0), text=caption, font_size=12.0,
+                            text_color=_fg_color((1, 1, 1, 1)), background_color=_fg_color((0, 0, 0, 0.5)))]
+    return bytes(ImageAnnotations(points=items, texts=texts).SerializeToString())
+
+
+def scene_message(
+    wall_usec: int,
+    frame_id: str,
+    skel: NDArray[np.float64] | None,
+    lines: Sequence[tuple[int, int]],
+    path: NDArray[np.float64] | None,
+    line_thickness_m: float,
+    named_paths: Mapping[str, NDArray[np.float64]],
+) -> bytes:
+    """foxglove.SceneUpdate: the turbine skeleton (thick lines, spheres at the landmarks), the keyframe path
+    and named paths (entity ``path_<name>``), each a line strip."""
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+    ts = _timestamp(wall_usec)
+    ident = _fg_pose(Pose())
+    entities = []
+    if skel is not None:
+        p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in skel]
+        line = LinePrimitive(type=LinePrimitive.Type.LINE_LIST, pose=ident, thickness=line_thickness_m,
+                             scale_invariant=False, points=p3, color=_fg_color(_RGBA_TURBINE),
+                             indices=[k for ij in lines for k in ij])
+        d = 2.0 * line_thickness_m
+        spheres = [SpherePrimitive(pose=_fg_pose(Pose(np.eye(3), p)), size=Vector3(x=d, y=d, z=d),
+                                   color=_fg_color((1.0, 0.5, 0.0, 1.0))) for p in skel]
+        entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=ls.ENTITY_TURBINE, lines=[line],
+                                    spheres=spheres, metadata=_kv({ls.ROLE_KEY: ls.ENTITY_TURBINE})))
+    strips = ([(ls.ENTITY_PATH, path, _RGBA_PATH)] if path is not None else []) + [
+        (f"{ls.ENTITY_PATH}_{k}", v, PATH_COLOURS.get(k, _RGBA_PATH)) for k, v in named_paths.items()]
+    for eid, pts, rgba in strips:
+        p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in pts]
+        line = LinePrimitive(type=LinePrimitive.Type.LINE_STRIP, pose=ident, thickness=3.0,
+                             scale_invariant=True, points=p3, color=_fg_color(rgba))
+        entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=eid, lines=[line],
+                                    metadata=_kv({ls.ROLE_KEY: eid})))
+    return bytes(SceneUpdate(entities=entities).SerializeToString())
+
+
+def calibration_message(
+    wall_usec: int, frame_id: str, width: int, height: int, K: NDArray[np.float64], model: str, D: Sequence[float]
+) -> bytes:
+    """foxglove.CameraCalibration of a pinhole camera ``K`` (3, 3) with distortion ``D`` (``model``)."""
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    msg = CameraCalibration(timestamp=_timestamp(wall_usec), frame_id=frame_id, width=int(width), height=int(height),
+                            distortion_model=model, D=[float(v) for v in D], K=[float(v) for v in K.reshape(-1)],
+                            R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=[float(v) for v in P.reshape(-1)])
+    return bytes(msg.SerializeToString())
+
+
+def log_message(wall_usec: int, level: int, name: str, message: str, file: str, line: int) -> bytes:
+    """foxglove.Log of one :mod:`logging` record (``level`` a logging level)."""
+    import logging
+
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+
+    L = Log.Level
+    lv = int(level)
+    fg = (L.FATAL if lv >= logging.CRITICAL else L.ERROR if lv >= logging.ERROR else
+          L.WARNING if lv >= logging.WARNING else L.INFO if lv >= logging.INFO else L.DEBUG)
+    msg = Log(timestamp=_timestamp(wall_usec), level=fg, message=str(message), name=str(name), file=str(file),
+              line=max(0, int(line)))
+    return bytes(msg.SerializeToString())

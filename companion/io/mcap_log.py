@@ -57,116 +57,31 @@ from companion.core.skeleton import LINES
 from companion.errors import LogError, ValidationError
 from companion.io import log_schema as ls
 from companion.io.mcap_encode import (
-    _RGBA_MEASURED,
-    _RGBA_PATH,
-    _RGBA_POLYLINE,
-    _RGBA_PREDICTED,
-    _RGBA_RESIDUAL,
-    _RGBA_TURBINE,
     HEATMAP_PALETTE,
+    PATH_COLOURS,
     Compression,
     ImageFormat,
     _encode_rgb,
-    _fg_color,
     _fg_pose,
     _json_bytes,
-    _kv,
     _palette_legend,
     _points_array,
     _protobuf_classes,
     _schema_record,
     _sniff_format,
     _timestamp,
+    annotations_message,
+    calibration_message,
     colourise_heatmaps,
+    log_message,
+    scene_message,
 )
+from companion.io.recorder_config import RecorderConfig, RecorderStats
 
-__all__ = ["HEATMAP_PALETTE", "Compression", "ImageFormat", "RecorderConfig", "RecorderStats", "SessionRecorder",
-           "colourise_heatmaps"]
+__all__ = ["HEATMAP_PALETTE", "PATH_COLOURS", "Compression", "ImageFormat", "RecorderConfig", "RecorderStats",
+           "SessionRecorder", "colourise_heatmaps"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """Recorder settings (defaults are the flight defaults).
-
-    chunk_size_bytes: a chunk is finished when its uncompressed size passes this.
-    flush_interval_s: ... or when it holds this much data (log time or wall time): the crash-loss bound.
-    fsync: fsync the file after each finished chunk (survives power loss, not only process death).
-    queue_max_messages / queue_max_bytes: queue bounds; beyond them new messages are dropped.
-    image_format / jpeg_quality: encoding of raw camera frames (JPEG input is passed through).
-    image_scale: camera frames (``log_image``) are resized by this factor (0 < s <= 1); annotations
-        follow so they stay aligned in Foxglove. Heatmaps are logged at their own resolution.
-    image_decimation / heatmap_decimation: log every n-th call per topic (1 = all).
-    image_max_rate_hz / heatmap_max_rate_hz: log camera images / heatmaps at most this often per topic, by
-        their own time (0 = every one). Images are most of a session: measured on 30 s of the default scenario
-        offline, 35.7 MB per minute at the defaults (camera images 85 %, 640x480 JPEG q85 at 15 fps, heatmaps
-        and prior 4 %); with ``image_max_rate_hz = 2`` and ``heatmap_max_rate_hz = 1`` (for long real flights)
-        6.9 MB per minute, every pose, estimate, keyframe record, transform, health event and log line kept.
-        Replay (``companion replay``) needs every frame: leave them at 0 to replay a session.
-    heatmap_format: encoding of the colourised heatmap images.
-    display_frame: parent frame of ``ned`` published once on /tf (``enu``: z up for Foxglove); None = off.
-    """
-
-    chunk_size_bytes: int = 512 * 1024
-    flush_interval_s: float = 0.5
-    compression: Compression = Compression.ZSTD
-    fsync: bool = True
-    queue_max_messages: int = 2000
-    queue_max_bytes: int = 64 * 1024 * 1024
-    image_format: ImageFormat = ImageFormat.JPEG
-    jpeg_quality: int = 85
-    image_scale: float = 1.0
-    image_decimation: int = 1
-    heatmap_decimation: int = 1
-    image_max_rate_hz: float = 0.0
-    heatmap_max_rate_hz: float = 0.0
-    heatmap_format: ImageFormat = ImageFormat.JPEG
-    display_frame: str | None = ls.FRAME_ENU
-
-    def __post_init__(self) -> None:
-        if self.chunk_size_bytes < 1024:
-            raise ValidationError(f"chunk_size_bytes must be >= 1024, got {self.chunk_size_bytes}")
-        if not (0.0 < self.flush_interval_s <= 60.0):
-            raise ValidationError(f"flush_interval_s must be in (0, 60], got {self.flush_interval_s}")
-        if self.queue_max_messages < 1 or self.queue_max_bytes < 1024:
-            raise ValidationError("queue_max_messages must be >= 1 and queue_max_bytes >= 1024")
-        if not (1 <= self.jpeg_quality <= 100):
-            raise ValidationError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
-        if not (0.0 < self.image_scale <= 1.0):
-            raise ValidationError(f"image_scale must be in (0, 1], got {self.image_scale}")
-        if self.image_decimation < 1 or self.heatmap_decimation < 1:
-            raise ValidationError("image_decimation and heatmap_decimation must be >= 1")
-        for name in ("image_max_rate_hz", "heatmap_max_rate_hz"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0.0 <= v <= 1000.0):
-                raise ValidationError(f"{name} must be in [0, 1000] (0: no limit), got {v}")
-        object.__setattr__(self, "compression", Compression(self.compression))
-        object.__setattr__(self, "image_format", ImageFormat(self.image_format))
-        object.__setattr__(self, "heatmap_format", ImageFormat(self.heatmap_format))
-
-
-@dataclass(frozen=True)
-class RecorderStats:
-    """Counts per topic: ``written`` (in a chunk handed to the file), ``dropped`` (queue full, encode
-    failure, disk error, or logged after close), ``decimated`` (skipped on purpose by config).
-    Messages in the chunk in progress are in neither ``written`` nor ``dropped`` yet."""
-
-    written: Mapping[str, int]
-    dropped: Mapping[str, int]
-    decimated: Mapping[str, int]
-    bytes_written: int
-    chunks_flushed: int
-    queue_depth: int
-    error: str | None = None
-
-    @property
-    def total_written(self) -> int:
-        return sum(self.written.values())
-
-    @property
-    def total_dropped(self) -> int:
-        return sum(self.dropped.values())
 
 
 # ---- jobs and the bounded queue ------------------------------------------------------------------
@@ -409,34 +324,7 @@ class SessionRecorder:
         caption = text if text is not None else f"{len(pred)} correspondences"
 
         def encode() -> bytes:
-            from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-            from foxglove_schemas_protobuf.Point2_pb2 import Point2
-            from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
-            from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
-
-            ts = _timestamp(time_usec + self.log_time_offset_usec)
-
-            def pts(a: NDArray[np.float64]) -> list[Any]:
-                fg = (a + 0.5) * scale  # uv_px (centres at integers) -> Foxglove (corner origin)
-                return [Point2(x=float(x), y=float(y)) for x, y in fg]
-
-            def ann(kind: Any, p: NDArray[np.float64], rgba: Any, role: str, thick: float) -> Any:
-                meta = {ls.ROLE_KEY: role, ls.UV_SCALE_KEY: repr(scale)}
-                return PointsAnnotation(timestamp=ts, type=kind, points=pts(p), outline_color=_fg_color(rgba),
-                                        fill_color=_fg_color(rgba), thickness=thick, metadata=_kv(meta))
-
-            P = PointsAnnotation.Type
-            items = [
-                ann(P.POINTS, pred, _RGBA_PREDICTED, ls.ROLE_PREDICTED, 5.0),
-                ann(P.POINTS, meas, _RGBA_MEASURED, ls.ROLE_MEASURED, 5.0),
-                ann(P.LINE_LIST, np.stack([pred, meas], axis=1).reshape(-1, 2), _RGBA_RESIDUAL,
-                    ls.ROLE_RESIDUAL, 1.5),
-            ]
-            items += [ann(P.LINE_STRIP, p, _RGBA_POLYLINE, ls.ROLE_POLYLINE, 1.5) for p in polys]
-            texts = [TextAnnotation(timestamp=ts, position=Point2(x=4.0, y=14.0), text=caption, font_size=12.0,
-                                    text_color=_fg_color((1, 1, 1, 1)), background_color=_fg_color((0, 0, 0, 0.5)))]
-            msg = ImageAnnotations(points=items, texts=texts)
-            return bytes(msg.SerializeToString())
+            return annotations_message(time_usec + self.log_time_offset_usec, pred, meas, polys, scale, caption)
 
         n = 16 * (2 * len(pred) + sum(len(p) for p in polys)) + 256
         return self._submit(topic, ls.SCHEMA_IMAGE_ANNOTATIONS, time_usec, encode, n)
@@ -485,50 +373,30 @@ class SessionRecorder:
         path_m: ArrayLike | None = None,
         frame_id: str = ls.FRAME_NED,
         line_thickness_m: float = 1.5,
+        paths_m: Mapping[str, ArrayLike] | None = None,
     ) -> bool:
         """A 3D scene update (foxglove.SceneUpdate): the turbine skeleton (K, 3) drawn as thick lines
-        with spheres at the landmarks, and/or the keyframe path (M, 3) as a line strip.
+        with spheres at the landmarks, and/or the keyframe path (M, 3) as a line strip, and/or named paths
+        ``paths_m`` (each (M, 3); entity ``path_<name>``, coloured by :data:`PATH_COLOURS` for
+        ``groundtruth`` / ``telemetry`` / ``published``).
 
         Entities persist in Foxglove until replaced, so log the skeleton once (or when it changes) and
         the path every few keyframes: each message carries the whole path."""
         skel = None if skeleton_points_m is None else _points_array(skeleton_points_m, 3, f"{topic}: skeleton")
         path = None if path_m is None else _points_array(path_m, 3, f"{topic}: path")
-        if skel is None and path is None:
-            raise ValidationError(f"{topic}: log_scene needs skeleton_points_m and/or path_m")
+        named = {str(k): _points_array(v, 3, f"{topic}: path {k}") for k, v in (paths_m or {}).items()}
+        if skel is None and path is None and not named:
+            raise ValidationError(f"{topic}: log_scene needs skeleton_points_m, path_m and/or paths_m")
         lines = tuple((int(i), int(j)) for i, j in skeleton_lines)
         if skel is not None and any(not (0 <= k < len(skel)) for ij in lines for k in ij):
             raise ValidationError(f"{topic}: skeleton_lines index out of range for {len(skel)} points")
 
         def encode() -> bytes:
-            from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-            from foxglove_schemas_protobuf.Point3_pb2 import Point3
-            from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-            from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-            from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
-            from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+            return scene_message(time_usec + self.log_time_offset_usec, frame_id, skel, lines, path, line_thickness_m,
+                                 named)
 
-            ts = _timestamp(time_usec + self.log_time_offset_usec)
-            ident = _fg_pose(Pose())
-            entities = []
-            if skel is not None:
-                p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in skel]
-                line = LinePrimitive(type=LinePrimitive.Type.LINE_LIST, pose=ident, thickness=line_thickness_m,
-                                     scale_invariant=False, points=p3, color=_fg_color(_RGBA_TURBINE),
-                                     indices=[k for ij in lines for k in ij])
-                d = 2.0 * line_thickness_m
-                spheres = [SpherePrimitive(pose=_fg_pose(Pose(np.eye(3), p)), size=Vector3(x=d, y=d, z=d),
-                                           color=_fg_color((1.0, 0.5, 0.0, 1.0))) for p in skel]
-                entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=ls.ENTITY_TURBINE, lines=[line],
-                                            spheres=spheres, metadata=_kv({ls.ROLE_KEY: ls.ENTITY_TURBINE})))
-            if path is not None:
-                p3 = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in path]
-                line = LinePrimitive(type=LinePrimitive.Type.LINE_STRIP, pose=ident, thickness=3.0,
-                                     scale_invariant=True, points=p3, color=_fg_color(_RGBA_PATH))
-                entities.append(SceneEntity(timestamp=ts, frame_id=frame_id, id=ls.ENTITY_PATH, lines=[line],
-                                            metadata=_kv({ls.ROLE_KEY: ls.ENTITY_PATH})))
-            return bytes(SceneUpdate(entities=entities).SerializeToString())
-
-        n = 40 * ((0 if skel is None else len(skel)) + (0 if path is None else len(path))) + 256
+        n = 40 * ((0 if skel is None else len(skel)) + (0 if path is None else len(path))
+                  + sum(len(v) for v in named.values())) + 256
         return self._submit(topic, ls.SCHEMA_SCENE_UPDATE, time_usec, encode, n)
 
     def log_health(self, time_usec: int, state: str | Enum, quality_percent: float, reason: str = "") -> bool:
@@ -614,15 +482,7 @@ class SessionRecorder:
         d = (d + [0.0] * 5)[:5] if model == "plumb_bob" else d[:8]
 
         def encode() -> bytes:
-            from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-
-            P = np.zeros((3, 4))
-            P[:, :3] = Ks
-            msg = CameraCalibration(timestamp=_timestamp(time_usec + self.log_time_offset_usec), frame_id=frame_id,
-                                    width=int(w), height=int(h), distortion_model=model, D=d,
-                                    K=[float(v) for v in Ks.reshape(-1)], R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
-                                    P=[float(v) for v in P.reshape(-1)])
-            return bytes(msg.SerializeToString())
+            return calibration_message(time_usec + self.log_time_offset_usec, frame_id, w, h, Ks, model, d)
 
         return self._submit(topic, ls.SCHEMA_CAMERA_CALIBRATION, time_usec, encode, 256)
 
@@ -631,14 +491,7 @@ class SessionRecorder:
         lv = int(level)
 
         def encode() -> bytes:
-            from foxglove_schemas_protobuf.Log_pb2 import Log
-
-            L = Log.Level
-            fg = (L.FATAL if lv >= logging.CRITICAL else L.ERROR if lv >= logging.ERROR else
-                  L.WARNING if lv >= logging.WARNING else L.INFO if lv >= logging.INFO else L.DEBUG)
-            msg = Log(timestamp=_timestamp(time_usec + self.log_time_offset_usec), level=fg, message=str(message),
-                      name=str(name), file=str(file), line=max(0, int(line)))
-            return bytes(msg.SerializeToString())
+            return log_message(time_usec + self.log_time_offset_usec, lv, name, message, file, line)
 
         return self._submit(ls.TOPIC_LOG, ls.SCHEMA_LOG, time_usec, encode, 256 + len(message))
 

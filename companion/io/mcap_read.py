@@ -205,6 +205,7 @@ def _decode_scene(topic: str, t: int, data: bytes) -> SceneRecord:
     skel: NDArray[np.float64] | None = None
     lines: tuple[tuple[int, int], ...] = ()
     path: NDArray[np.float64] | None = None
+    named: dict[str, NDArray[np.float64]] = {}
     frame_id = ""
     for e in m.entities:
         if not e.lines:
@@ -219,8 +220,11 @@ def _decode_scene(topic: str, t: int, data: bytes) -> SceneRecord:
         elif e.id == ls.ENTITY_PATH:
             path = pts
             frame_id = e.frame_id
+        elif e.id.startswith(ls.ENTITY_PATH + "_"):
+            named[e.id[len(ls.ENTITY_PATH) + 1:]] = pts
+            frame_id = e.frame_id
     return SceneRecord(topic=topic, time_usec=t, frame_id=frame_id, skeleton_points_m=skel, skeleton_lines=lines,
-                       path_m=path)
+                       path_m=path, named_paths_m=named)
 
 
 def _f(v: Any) -> float:

@@ -82,6 +82,7 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
             assert rec.log_heatmaps(ls.TOPIC_CNN_HEATMAPS, t, hm)
             assert rec.log_heatmaps(ls.TOPIC_CNN_PRIOR, t, hm * 0.5)
             assert rec.log_camera_calibration(t, 640, 480, K, (0.1, -0.05, 0.0, 0.0, 0.01))
+            assert rec.log_camera_calibration(t, 320, 240, K / 2, topic=ls.TOPIC_CNN_CALIBRATION, scale=1.0)
             assert rec.log_annotations(ls.TOPIC_SEARCH_ANNOTATIONS, t, pred, meas, [poly])
             assert rec.log_annotations(ls.TOPIC_HEATMAP_ANNOTATIONS, t, pred / 2, meas / 2, uv_scale=1.0)
             for topic in POSE_TOPICS:
@@ -94,6 +95,7 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
             assert rec.log_transform(t, _pose(k), ls.FRAME_NED, ls.FRAME_BODY)
             assert rec.log_scene(ls.TOPIC_SCENE_TURBINE, t, skeleton_points_m=skel)
             assert rec.log_scene(ls.TOPIC_SCENE_PATH, t, path_m=path_m[: k + 1])
+            assert rec.log_scene(ls.TOPIC_SCENE_PATHS, t, paths_m={"groundtruth": path_m, "published": path_m[:2]})
             assert rec.log_health(t, "TRACKING", 87.5, "3 points, 12 lines")
             assert rec.log_diagnostics(t, "timing", {"cnn_ms": 40.5, "queue": 2, "ok": True, "bad": float("inf")})
             assert rec.log_estimate_sent(t, [1.0, 2.0, -30.0], [0.01, -0.02, 1.5], cov, reset_counter=k)
@@ -116,6 +118,8 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
     np.testing.assert_array_equal(s.images[ls.TOPIC_CNN_PRIOR][2].decode_rgb(), colourise_heatmaps(hm * 0.5))
 
     cal = s.calibrations[0]
+    hcal = [c for c in s.calibrations if c.topic == ls.TOPIC_CNN_CALIBRATION][0]
+    assert (hcal.width_px, hcal.height_px) == (320, 240) and hcal.K[0, 0] == pytest.approx(457.0 / 2)
     assert (cal.width_px, cal.height_px, cal.distortion_model, cal.frame_id) == (640, 480, "plumb_bob", ls.FRAME_CAMERA)
     np.testing.assert_allclose(cal.K, K)
     assert cal.dist == (0.1, -0.05, 0.0, 0.0, 0.01)
@@ -155,6 +159,9 @@ def test_round_trip_every_channel(tmp_path: Path) -> None:
     assert turb.skeleton_lines == LINES and turb.path_m is None and turb.frame_id == ls.FRAME_NED
     np.testing.assert_allclose(s.scenes[ls.TOPIC_SCENE_PATH][2].path_m, path_m)
     assert s.scenes[ls.TOPIC_SCENE_PATH][2].skeleton_points_m is None
+    named = s.scenes[ls.TOPIC_SCENE_PATHS][0].named_paths_m
+    assert set(named) == {"groundtruth", "published"}
+    np.testing.assert_allclose(named["published"], path_m[:2])
 
     h = s.health[1]
     assert (h.time_usec, h.state, h.quality_percent, h.reason) == (T0 + 500_000, "TRACKING", 87.5, "3 points, 12 lines")

@@ -87,6 +87,9 @@ def test_every_topic_and_field_of_the_shipped_layout_is_in_the_session(flight: t
     assert s.ignored_topics == ()
     assert s.log_lines[0].message.startswith("session log started")
     assert {h.state for h in s.health} >= {"TRACKING"}
+    last = s.scenes[ls.TOPIC_SCENE_PATHS][-1].named_paths_m
+    assert set(last) == {"groundtruth", "telemetry", "published"}
+    assert len(last["groundtruth"]) == 31  # 0 to 6 s at 5 Hz, the last sent at 6 s
 
 
 def test_transform_tree_resolves_camera_to_ned_at_every_image_time(flight: tuple[Path, dict[str, Any]]):
