@@ -97,7 +97,10 @@ class LatestFrame:
 
 def decode_jpeg(data: bytes, what: str) -> np.ndarray:
     """RGB uint8 (H, W, 3) of JPEG bytes; LinkError naming ``what`` if undecodable."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    try:  # OpenCV asserts on an empty buffer (a frame of size 0) instead of returning None
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    except cv2.error:
+        img = None
     if img is None:
         raise LinkError(f"{what}: frame is not a decodable JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
