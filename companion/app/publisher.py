@@ -200,7 +200,8 @@ class EstimatePublisher:
             sp, sy = self.filter.carried_sigmas()
             inputs = replace(inputs, carried_sigma_position_m=sp, carried_sigma_yaw_deg=sy)
         status = self.health.update(inputs)
-        if any(ev.state is HealthState.LOST for ev in status.events):
+        if any(ev.state is HealthState.LOST or (ev.state is HealthState.WAITING_FOR_AUTOPILOT and ev.previous in (
+                HealthState.TRACKING, HealthState.DEGRADED)) for ev in status.events):
             self._accepted_before_loss_usec = self._last_accepted_usec
         if status.reinitialise:
             self.reset_counter += 1
@@ -208,7 +209,9 @@ class EstimatePublisher:
         self._status = status
         return status
 
-    def reinit_seed(self, time_usec: int, T_world_body_telemetry: Pose) -> GraphSeed | None:
+    def reinit_seed(
+        self, time_usec: int, T_world_body_telemetry: Pose, frame_continuous: bool = False
+    ) -> GraphSeed | None:
         """Where the graph restarted now (after health asked for it) should begin; None: the bare GPS/IMU pose.
 
         After a tracking loss the filter's correction still describes the GPS/IMU error, which changes slowly:
@@ -217,9 +220,13 @@ class EstimatePublisher:
         accepted them) with its covariance predicted to ``time_usec`` and propagated to the body pose at
         ``T_world_body_telemetry`` (isotropic: the largest position and attitude sigmas). The filter then keeps
         its state. After a link loss (the autopilot may have reset its local frame) or a longer gap: None, and
-        the filter restarts.
+        the filter restarts; unless the caller knows the autopilot's frame stayed put over the link loss
+        (``frame_continuous``: no EKF reset announced, the telemetry continued the motion it had before), which
+        then counts as a tracking loss.
         """
         cause, self._reinit_cause = self._reinit_cause, None
+        if cause is ReinitCause.LINK_LOST and frame_continuous:
+            cause = ReinitCause.TRACKING_LOST
         self._keep_filter = False
         limit_s = self.filter.config.carry_over_loss_s
         before = self._accepted_before_loss_usec

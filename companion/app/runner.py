@@ -41,7 +41,7 @@ from companion.app.session_log import attach_log_handler, detach_log_handler, lo
 from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import GeodeticPoint, Pose, geodetic_to_ned
 from companion.core.gnss_anchor import GnssAnchor
-from companion.core.health import HealthInputs, HealthStatus
+from companion.core.health import HealthInputs, HealthState, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.errors import TurbineLocError, ValidationError
 from companion.io import log_schema as ls
@@ -141,6 +141,9 @@ class CompanionApp:
         self._disconnected_at: int | None = monotonic_usec()
         self._visible = 0.0
         self._reinit_requested = False
+        # (EKF resets, gate re-anchors) when the link last dropped while tracking: unchanged at the reinit means
+        # the autopilot's frame stayed put, so the correction is carried over the blip (publisher.reinit_seed)
+        self._blip: tuple[int, int] | None = None
         self._path: list[np.ndarray] = []
         self._camera_size = (config.camera.width_px, config.camera.height_px)
         self._home: tuple[float, float, float] | None = None
@@ -310,7 +313,9 @@ class CompanionApp:
             T_tel = lookup.T_world_body
             if self._reinit_requested:
                 self._reinit_requested = False
-                seed = self.publisher.reinit_seed(frame.time_usec, T_tel)
+                continuous = self._blip == (self.anchor.resets, self.intake.gate.reanchored)
+                self._blip = None
+                seed = self.publisher.reinit_seed(frame.time_usec, T_tel, frame_continuous=continuous)
                 self.pipeline.reinitialise(seed)
                 if self.recorder is not None:
                     log_reinit(self.recorder, frame.time_usec, seed)
@@ -356,6 +361,9 @@ class CompanionApp:
     async def _after_health(self, status: HealthStatus) -> None:
         for ev in status.events:
             log.warning("health: %s -> %s (%s)", ev.previous.name, ev.state.name, ev.reason)
+            if ev.state is HealthState.WAITING_FOR_AUTOPILOT and ev.previous in (HealthState.TRACKING,
+                                                                                 HealthState.DEGRADED):
+                self._blip = (self.anchor.resets, self.intake.gate.reanchored)
             if self.recorder is not None:
                 self.recorder.log_health(ev.time_usec, ev.state, status.quality_percent, ev.reason)
             if self.config.output.status_text:

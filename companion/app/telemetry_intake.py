@@ -165,6 +165,9 @@ class TelemetryIntake:
             stop = f"TIMESYNC from {src[0]}/{src[1]}"
         elif d.level is DoubtLevel.STOPPED:
             stop = f"bad {d.field}"
+        prev = self._stopped_for
+        if stop is not None and prev is not None and stop.startswith("bad") == prev.startswith("bad"):
+            stop = prev  # the same episode: said once, with what started it
         if stop != self._stopped_for:
             if stop is not None:
                 texts.append((_CRITICAL, f"TL STOP: {stop}"[:50]))

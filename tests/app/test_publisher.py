@@ -185,6 +185,27 @@ def test_link_loss_restarts_from_the_bare_gps_imu_pose():
     assert pub.on_keyframe(first, _inputs(t + 100_000)).gate.accepted
 
 
+def test_a_short_link_blip_over_a_continuous_frame_carries_the_correction():
+    pub = _tracking_publisher()
+    t = 300_000
+    pub.tick(HealthInputs(t, 1.0, 1.0, 1.0))  # a 1 s blip: telemetry stale
+    assert pub.health.state is HealthState.WAITING_FOR_AUTOPILOT
+    for i in range(5):
+        t += 100_000
+        status = pub.on_keyframe(_kf(10 + i, t, T_TEL), _inputs(t)).health
+        if status.reinitialise:
+            break
+    assert status.reinit_cause is not None and status.reinit_cause.value == "link_lost"
+    # the caller saw no EKF reset and no jump of the telemetry over the blip: the correction is carried
+    seed = pub.reinit_seed(t, T_TEL, frame_continuous=True)
+    assert seed is not None and seed.correction.is_close(C_TRUE, 1e-3, 1e-4)
+    other = Pose(C_TRUE.R, C_TRUE.t + [0.0, 2.0, 0.0])  # and the filter kept it: 2 m off is an outlier
+    first = KeyframeOutput(
+        **{**_kf(20, t + 100_000, T_TEL, reinit=True).__dict__, "T_world_body": apply_correction(other, T_TEL)}
+    )
+    assert not pub.on_keyframe(first, _inputs(t + 100_000)).gate.accepted
+
+
 def test_correction_older_than_carry_over_loss_s_is_not_carried():
     pub = EstimatePublisher(CorrectionFilterConfig(carry_over_loss_s=3.0), LOSE_AFTER_4S)
     for i in range(3):

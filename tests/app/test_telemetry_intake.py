@@ -197,6 +197,9 @@ def test_a_burst_stops_with_statustext_naming_the_field_and_resumes() -> None:
     d = it.guard(clock.t + 2000)
     assert not d.send and d.texts == ((2, "TL STOP: bad LOCAL_POSITION_NED.x/y/z"),)
     assert not it.guard(clock.t + 3000).texts  # said once
+    clock.t += 10_000
+    it.on_attitude(AttitudeSample(clock.t, (math.nan, 0.0, 0.0, 1.0)))  # another field, the same episode
+    assert not it.guard(clock.t).texts
     for _ in range(40):  # 1.3 s of good telemetry
         clock.t += 33_000
         it.on_position(PositionSample(clock.t, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0)))
