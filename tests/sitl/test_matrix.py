@@ -11,6 +11,7 @@ import pytest
 from companion.errors import ConfigError, TurbineLocError
 from sitl.cli import main as sitl_main
 from sitl.matrix import MatrixOptions, geometric_mean, load_matrix, plan_jobs, summarise
+from sitl.scenario import scenario_names
 
 
 def test_tiny_matrix_flies_in_parallel_and_reads_back(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -56,7 +57,7 @@ def test_tiny_matrix_flies_in_parallel_and_reads_back(tmp_path: Path, capsys: py
 
 def test_plan_and_summaries() -> None:
     jobs = plan_jobs(MatrixOptions(profiles=("benign", "rtk"), seeds=(1, 2), workers=2))
-    assert len(jobs) == 3 * 2 * 2 and len({j.out_dir for j in jobs}) == len(jobs)
+    assert len(jobs) == len(scenario_names()) * 2 * 2 and len({j.out_dir for j in jobs}) == len(jobs)
     assert geometric_mean([1.0, 4.0, None, 0.0]) == pytest.approx(2.0) and geometric_mean([None]) is None
     rows = [
         {"profile": "a", "estimate_m": 0.1, "sent_fraction": 0.0, "refused_max_s": 1.0},
