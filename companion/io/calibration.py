@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics
-from companion.errors import CalibrationError, ValidationError
+from companion.errors import CalibrationError, ConfigError, ValidationError
 from companion.io.tomlfile import Table
 
 _K_KEYS = ("camera_matrix", "K", "cameraMatrix", "intrinsic_matrix")
@@ -189,10 +189,26 @@ def _intrinsics(p: Path, w: int, h: int, K: np.ndarray, kname: str, dist: Sequen
         raise CalibrationError(f"{p}: {kname}: not an upper-triangular camera matrix with K[2,2] = 1")
     if K[0, 1] != 0.0:
         raise CalibrationError(f"{p}: {kname}: skew is not supported (K[0,1] = {K[0, 1]})")
+    _plausible(f"{p}: {kname}", w, h, K[0, 2], K[1, 2], dist)
     try:
         return CameraIntrinsics(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(float(x) for x in dist))
     except ValidationError as exc:
         raise CalibrationError(f"{p}: {exc}") from None
+
+
+#: largest |coefficient| accepted: real radial-tangential fits stay within tens (k3 of wide lenses, the rational
+#: model's k4-k6); far beyond that the file is corrupt and the projection would overflow
+MAX_ABS_DISTORTION = 1000.0
+
+
+def _plausible(where: str, w: int, h: int, cx: float, cy: float, dist: Sequence[float]) -> None:
+    """The principal point lies in the image and the distortion is finite and bounded (a calibration, not junk)."""
+    if not (0.0 <= cx <= w and 0.0 <= cy <= h):
+        raise CalibrationError(f"{where}: principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} image")
+    bad = [d for d in dist if not abs(d) <= MAX_ABS_DISTORTION]
+    if bad:
+        raise CalibrationError(f"{where}: distortion coefficient {bad[0]:g} is implausible (|d| > "
+                               f"{MAX_ABS_DISTORTION:g})")
 
 
 def _opencv_or_ros(p: Path, root: cv2.FileNode) -> CameraIntrinsics:
@@ -317,7 +333,13 @@ def parse_camera_table(t: Table, base_dir: Path) -> CameraIntrinsics:
     dist = t.get("dist", list, [0.0] * 5)
     if len(dist) not in (4, 5, 8, 12, 14):
         raise t.error("dist", f"expected 4, 5, 8, 12 or 14 coefficients, got {len(dist)}")
+    cx, cy = t.number("cx_px"), t.number("cy_px")
     try:
-        return CameraIntrinsics(w, h, fx, fy, t.number("cx_px"), t.number("cy_px"), tuple(float(x) for x in dist))
+        cam = CameraIntrinsics(w, h, fx, fy, cx, cy, tuple(float(x) for x in dist))
     except (ValidationError, TypeError, ValueError) as exc:
         raise t.error("dist", str(exc)) from None
+    try:
+        _plausible(f"{t.source}: {t.section}", w, h, cx, cy, cam.dist)
+    except CalibrationError as exc:
+        raise ConfigError(str(exc)) from None
+    return cam

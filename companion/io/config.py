@@ -47,7 +47,7 @@ from companion.errors import ConfigError
 from companion.io.calibration import parse_camera_table
 from companion.io.dataclass_table import parse_dataclass
 from companion.io.frame_source import SourceKind
-from companion.io.mavlink_gate import gate_applies
+from companion.io.mavlink_gate import gate_applies, read_signing_key
 from companion.io.mavsdk_link import LinkConfig
 from companion.io.mcap_log import RecorderConfig
 from companion.io.tomlfile import Table, read_toml
@@ -62,6 +62,10 @@ class StreamConfig:
     source: SourceKind = SourceKind.V4L2
     device: str = "/dev/video0"
     latency_usec: int = 30000
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.latency_usec <= 1_000_000:
+            raise ValueError(f"latency_usec must be within [0, 1000000] µs, got {self.latency_usec}")
 
 
 class OutputMode(Enum):
@@ -95,6 +99,8 @@ class OutputConfig:
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 200.0:
             raise ValueError(f"rate_hz must be within [1, 200], got {self.rate_hz}")
+        if not 0.0 < self.max_telemetry_age_s <= 10.0:
+            raise ValueError(f"max_telemetry_age_s must be within (0, 10] s, got {self.max_telemetry_age_s}")
 
 
 @dataclass(frozen=True)
@@ -186,6 +192,8 @@ def load_config(path: str | Path) -> AppConfig:
         anchor=parse_dataclass(AnchorConfig, root.sub("anchor"), base),
         telemetry=parse_dataclass(TelemetryGateConfig, root.sub("telemetry"), base),
     )
+    if cfg.connection.gate.signing_key_file is not None:  # a missing or malformed key: found now, not in flight
+        read_signing_key(cfg.connection.gate.signing_key_file)
     out = cfg.output
     if (out.mode is OutputMode.ODOMETRY and out.odometry_frame is OdometryFrame.LOCAL_NED
             and not gate_applies(cfg.connection.url, cfg.connection.gate)):

@@ -33,6 +33,10 @@ def parse_dataclass(cls: type[T], table: Table, base_dir: Path | None = None) ->
     table.check_unknown()
     try:
         return cls(**kwargs)
+    except ConfigError as exc:  # a dataclass's own check: name the file unless it already does
+        if str(exc).startswith(table.source):
+            raise
+        raise ConfigError(f"{table.source}: [{table.section or 'root'}] {exc}") from None
     except (ValidationError, ValueError, TypeError) as exc:
         raise ConfigError(f"{table.source}: [{table.section or 'root'}] {exc}") from None
 

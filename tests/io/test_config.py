@@ -13,7 +13,7 @@ from companion.io.frame_source import SourceKind
 
 GOOD = """
 [connection]
-url = "udpin://0.0.0.0:14540"
+url = "udpin://127.0.0.1:14540"
 [camera]
 width_px = 640
 height_px = 480
@@ -86,7 +86,18 @@ def test_optional_settings_are_switched_off_with_none(tmp_path: Path):
         (("point_radius_px = 15.0", "point_radius_px = 15.0\nocclusion = 'yes'"), "search.occlusion: must be one of"),
         (("[output]", "[filter]\ncarry_over_loss_s = -5.0\n\n[output]"), "carry_over_loss_s must be >= 0"),
         (("[output]", "[filter]\npersistent_sigma_yaw_deg = nan\n\n[output]"), "filter.persistent_sigma_yaw_deg: must"),
-        (('url = "udpin://0.0.0.0:14540"', 'url = "bluetooth://x"'), "url"),
+        (('url = "udpin://127.0.0.1:14540"', 'url = "bluetooth://x"'), r"companion.toml: \[connection\] .*url"),
+        (('url = "udpin://127.0.0.1:14540"', 'url = "udpin://127.0.0.1:14540"\n[connection.gate]\n'
+          'signing_key_file = "nope.key"'), "nope.key: signing key file not found"),
+        (('url = "udpin://127.0.0.1:14540"', 'url = "udpin://127.0.0.1:14540"\n[connection.gate]\n'
+          'peer_timeout_s = 0.0'), r"\[connection.gate\] gate.peer_timeout_s"),
+        (('device = "tcp://127.0.0.1:5600"', 'device = "tcp://127.0.0.1:5600"\nlatency_usec = -5'),
+         r"\[camera.stream\] latency_usec must be within"),
+        (("rate_hz = 40.0", "rate_hz = 40.0\nmax_telemetry_age_s = -1.0"), "max_telemetry_age_s must be within"),
+        (("hfov_deg = 90.0", "fx_px = 320.0\nfy_px = 320.0\ncx_px = -1e9\ncy_px = 240.0"),
+         "principal point .* lies outside the 640x480 image"),
+        (("hfov_deg = 90.0", "fx_px = 320.0\nfy_px = 320.0\ncx_px = 320.0\ncy_px = 240.0\n"
+          "dist = [1e300, 0.0, 0.0, 0.0, 0.0]"), "distortion coefficient 1e\\+300 is implausible"),
     ],
 )
 def test_bad_values_name_file_and_key(tmp_path: Path, change: tuple[str, str], match: str):
@@ -119,5 +130,6 @@ def test_odometry_local_ned_needs_the_gate(tmp_path: Path):
     with pytest.raises(ConfigError, match="mocap_ned"):  # PX4 >= 1.14 drops its position: no longer offered
         load_config(_write(tmp_path, odo.replace('mode = "odometry"',
                                                  'mode = "odometry"\nodometry_frame = "mocap_ned"')))
+    (tmp_path / "k.hex").write_text("ab" * 32)  # relative to the config file
     gated = base.replace("latency_usec = 0\n", "latency_usec = 0\n[connection.gate]\nsigning_key_file = \"k.hex\"\n", 1)
     assert load_config(_write(tmp_path, gated)).connection.gate.signing_key_file == tmp_path / "k.hex"
