@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "fly": "sitl.cmd_fly",
     "matrix": "sitl.cmd_matrix",
     "autopilot": "sitl.cmd_autopilot",
+    "soak": "sitl.cmd_soak",
 }
 
 

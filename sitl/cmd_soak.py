@@ -1,0 +1,30 @@
+"""A long offline flight in one process: resident memory and keyframe latency over time (a benchmark).
+
+Example: ``sitl soak --duration 3600 --out runs/soak`` (1 h simulated; ``--perception oracle`` spares the CNN).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="onshore_default", help="scenario name or TOML (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=3600.0,
+                        help="simulated seconds; the inspection is flown over them (default %(default)s)")
+    parser.add_argument("--perception", choices=["cnn", "oracle"], default="cnn", help="default %(default)s")
+    parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, wall s (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("runs/soak"), help="output folder (default %(default)s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.errors import TurbineLocError
+    from sitl.soak import format_soak, run_soak
+
+    if not (args.duration > 0 and args.sample > 0):
+        raise TurbineLocError("--duration and --sample must be > 0")
+    report = run_soak(args.scenario, args.duration, args.perception, args.out, args.sample)
+    print(format_soak(report))
+    print(f"report: {args.out / 'soak.json'}")
+    return 0
