@@ -94,6 +94,10 @@ def test_optional_settings_are_switched_off_with_none(tmp_path: Path):
         (('device = "tcp://127.0.0.1:5600"', 'device = "tcp://127.0.0.1:5600"\nlatency_usec = -5'),
          r"\[camera.stream\] latency_usec must be within"),
         (("rate_hz = 40.0", "rate_hz = 40.0\nmax_telemetry_age_s = -1.0"), "max_telemetry_age_s must be within"),
+        (("[output]", "[telemetry]\nmax_speed_m_s = 0.0\n\n[output]"), r"\[telemetry\] telemetry max_speed_m_s must"),
+        (("[output]", "[telemetry]\nmax_sped_m_s = 5.0\n\n[output]"), "max_sped_m_s"),
+        (('url = "udpin://127.0.0.1:14540"', 'url = "udpin://127.0.0.1:14540"\nautopilot_component_id = 300'),
+         "autopilot_component_id must be within 0..255"),
         (("hfov_deg = 90.0", "fx_px = 320.0\nfy_px = 320.0\ncx_px = -1e9\ncy_px = 240.0"),
          "principal point .* lies outside the 640x480 image"),
         (("hfov_deg = 90.0", "fx_px = 320.0\nfy_px = 320.0\ncx_px = 320.0\ncy_px = 240.0\n"
