@@ -7,8 +7,8 @@ follow from the last accepted sample by a motion the airframe can make in the ti
 
 - position: ``|p1 - p0 - (v0 + v1)/2 dt| <= max_position_step_m + max_accel dt^2 / 2``;
 - velocity: ``|v1 - v0| <= max_velocity_step_m_s + max_accel dt``, and ``|v1| <= max_speed``;
-- attitude: the body-frame rotation from the last accepted attitude, per axis,
-  ``<= max_attitude_step_deg + max_rate dt`` (roll/pitch and yaw rates separately).
+- attitude: the body-frame rotation from the last accepted attitude, per axis (roll, pitch, yaw),
+  ``<= max_attitude_step_deg + max_rate dt``.
 
 The limits are a multirotor inspection drone's, from PX4's multicopter defaults (cite your own airframe's
 values if they differ): ``MPC_XY_VEL_MAX`` may be set up to 20 m/s (its documented maximum), so no
@@ -244,7 +244,7 @@ class TelemetryGate:
         step = c.max_attitude_step_deg
         rp_max = step + c.max_roll_pitch_rate_deg_s * dt
         yaw_max = step + c.max_yaw_rate_deg_s * dt
-        rp = float(np.hypot(w[0], w[1]))
+        rp = float(max(abs(w[0]), abs(w[1])))  # per axis, as PX4 limits them
         if rp > rp_max:
             return "q", f"roll/pitch turned {rp:.1f} deg in {dt * 1e3:.0f} ms (limit {rp_max:.1f})"
         if abs(float(w[2])) > yaw_max:

@@ -139,6 +139,10 @@ def test_a_flip_is_refused_and_config_is_validated() -> None:
     assert not v.accepted and "roll/pitch" in v.reason
     v = gate.check_attitude(40_000, q_rpy(0.0, 0.0, math.radians(30.0)))  # 30 deg of yaw in 40 ms
     assert not v.accepted and "yaw" in v.reason
+    fresh = TelemetryGate()  # rolling and pitching at 200 deg/s together (each axis within MC_*RATE_MAX) passes
+    for k in range(10):
+        a = math.radians(200.0) * k / 50.0
+        assert fresh.check_attitude(k * 20_000, q_rpy(a, a, 0.0)).accepted, k
     with pytest.raises(ValidationError, match="max_speed_m_s"):
         TelemetryGateConfig(max_speed_m_s=0.0)
     with pytest.raises(ValidationError, match="resume_after_s"):
