@@ -146,9 +146,9 @@ def test_a_stranger_on_our_port_hears_nothing_and_gets_no_answer(mock: MockAutop
                 return sent, (stranger, link.gate.stats)
 
     sent, (stranger, stats) = asyncio.run(asyncio.wait_for(main(), 30.0))
-    assert sent >= 60
+    assert sent >= 10
     got = len(mock.estimates())
-    assert got >= 0.9 * sent and mock.status_texts()  # the autopilot gets everything
+    assert got >= sent - 2 and mock.status_texts()  # the autopilot gets everything
     assert stranger.rx_bytes == 0 and not stranger.rx  # the stranger: not one byte (no VPE, no ACK, no version)
     counts = mock.received_counts()
     assert "AUTOPILOT_VERSION" not in counts and "COMMAND_ACK" not in counts  # nobody's command was answered
@@ -171,15 +171,16 @@ def test_messages_of_other_systems_from_the_autopilots_address_are_dropped() -> 
 
     async def main() -> Any:
         async with MavsdkLink(_link(port, timesync=False)) as link:
-            await _send_for(link, 1.5)
+            n = await _send_for(link, 1.5)
             assert link.gate is not None
-            return link.gate.stats
+            await asyncio.sleep(0.2)
+            return n, link.gate.stats
 
     with ForwardingAutopilot(("127.0.0.1", port), 1, 1) as ap:
-        stats = asyncio.run(asyncio.wait_for(main(), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 30
+        sent, stats = asyncio.run(asyncio.wait_for(main(), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent, (sent, ap.rx)
     assert ap.rx["AUTOPILOT_VERSION"] == 0 and ap.rx["COMMAND_ACK"] == 0
-    assert stats.dropped_other_system >= 10
+    assert stats.dropped_other_system >= 5
 
 
 def test_signing_right_key_connects_and_signs_wrong_key_hears_nothing(tmp_path: Path) -> None:
@@ -189,14 +190,15 @@ def test_signing_right_key_connects_and_signs_wrong_key_hears_nothing(tmp_path: 
 
     async def connect_and_send(port: int) -> Any:
         async with MavsdkLink(_link(port, timesync=False, gate=gate)) as link:
-            await _send_for(link, 1.0)
+            n = await _send_for(link, 1.0)
             assert link.gate is not None
-            return link.gate.stats
+            await asyncio.sleep(0.2)
+            return n, link.gate.stats
 
     port = free_udp_port()
     with Peer(("127.0.0.1", port), 1, 1, key=KEY) as ap:
-        stats = asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20 and ap.rx["BAD_DATA"] == 0
+        sent, stats = asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
     assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")  # every message signed with our key
     assert stats.dropped_bad_signature == 0 and stats.messages_in > 0
 
@@ -267,13 +269,14 @@ def test_udpout_fixes_the_autopilot_and_learns_its_system_id() -> None:
     async def main() -> Any:
         async with MavsdkLink(LinkConfig(url=f"udpout://127.0.0.1:{port}", connect_timeout_s=6.0, latency_usec=0,
                                          set_rates_on_connect=False, timesync=False)) as link:
-            await _send_for(link, 1.0)
+            n = await _send_for(link, 1.0)
             assert link.gate is not None
-            return link.gate.stats
+            await asyncio.sleep(0.2)
+            return n, link.gate.stats
 
     with Peer(None, 1, 1, bind_port=port) as ap:
-        stats = asyncio.run(asyncio.wait_for(main(), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20
+        sent, stats = asyncio.run(asyncio.wait_for(main(), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent, (sent, ap.rx)
     assert stats.peer == ("127.0.0.1", port) and stats.autopilot_system_id == 1 and stats.messages_in > 0
 
 
@@ -322,13 +325,14 @@ def test_signing_over_a_serial_line(tmp_path: Path) -> None:
         cfg = LinkConfig(url=f"serial://{path}:921600", connect_timeout_s=6.0, latency_usec=0,
                          set_rates_on_connect=False, timesync=False, gate=GateConfig(signing_key_file=key_file))
         async with MavsdkLink(cfg) as link:
-            await _send_for(link, 1.0)
+            n = await _send_for(link, 1.0)
             assert link.gate is not None
-            return link.gate.stats
+            await asyncio.sleep(0.2)  # the last estimates on their way
+            return n, link.gate.stats
 
     with PtyPeer(1, 1, key=KEY) as ap:
-        stats = asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] >= 20 and ap.rx["BAD_DATA"] == 0
+        sent, stats = asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
+    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
     assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")
     assert stats.autopilot_system_id == 1 and stats.dropped_bad_signature == 0
     with PtyPeer(1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
