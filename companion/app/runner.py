@@ -149,6 +149,7 @@ class CompanionApp:
         self._home: tuple[float, float, float] | None = None
         self._flight: tuple[bool, bool, str] | None = None
         self._gps_count = 0
+        self._last_sent_usec: int | None = None  # time stamps sent increase strictly
         self._active: bool | None = None  # what our HEARTBEAT's system_status says (None: MAVSDK's UNINIT)
 
     # ---- set-up ---------------------------------------------------------------------------------
@@ -395,12 +396,12 @@ class CompanionApp:
             if active != self._active:  # our HEARTBEAT: MAV_STATE_ACTIVE while estimates go out, else STANDBY
                 self._active = active
                 self.link.set_system_status(4 if active else 3)
-            lookup = self.buffer.pose_at(now)
-            if lookup.T_world_body is None:
+            lookup = self.intake.pose_to_publish(now, self._last_sent_usec)  # at most max_telemetry_age_s old
+            if lookup is None or lookup.T_world_body is None:
                 continue
             if self.recorder is not None:
-                self.recorder.log_pose(ls.TOPIC_POSE_TELEMETRY, now, lookup.T_world_body)
-            est = self.publisher.estimate(now, lookup.T_world_body)
+                self.recorder.log_pose(ls.TOPIC_POSE_TELEMETRY, lookup.time_usec, lookup.T_world_body)
+            est = self.publisher.estimate(lookup.time_usec, lookup.T_world_body)
             if est is None:
                 self.stats.estimates_suppressed += 1
                 continue
@@ -449,6 +450,7 @@ class CompanionApp:
             log.warning("estimate not sent: %s", exc)
             return
         self.stats.estimates_sent += 1
+        self._last_sent_usec = est.time_usec
         self.anchor.start(est.time_usec)
         if self.recorder is not None:
             self.recorder.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)

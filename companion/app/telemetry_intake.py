@@ -43,7 +43,7 @@ from companion.core.telemetry_gate import (
 from companion.errors import TurbineLocError
 from companion.io.clock import monotonic_usec
 from companion.io.mavsdk_link import LinkTrust
-from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
+from companion.io.telemetry import AttitudeSample, PoseLookup, PositionSample, TelemetryBuffer
 
 log = logging.getLogger(__name__)
 
@@ -149,6 +149,26 @@ class TelemetryIntake:
         """Age of the newest pose the buffer can give (the older of attitude and position), s; inf if none."""
         latest = self.buffer.latest_time_usec()
         return math.inf if latest is None else max(0.0, (now_usec - latest) * 1e-6)
+
+    def pose_to_publish(self, now_usec: int, after_usec: int | None = None) -> PoseLookup | None:
+        """The telemetry pose an estimate is built on at ``now_usec``: the pose at ``now_usec`` (interpolated, or
+        extrapolated within the buffer's ``max_extrapolation_usec``); if the newest telemetry is older than that
+        margin (a busy event loop handed it over late, a message or two lost), the pose *at* the newest telemetry,
+        stamped with its own time, as long as it is at most ``max_telemetry_age_s`` old: the autopilot places a
+        vision estimate by its time stamp (PX4 maps it through TIMESYNC), so a late pose is still exact, where
+        skipping the tick would leave a gap. None when there is none, or no newer one than ``after_usec`` (time
+        stamps sent must increase)."""
+        look = self.buffer.pose_at(now_usec)
+        if not look.ok:
+            latest = self.buffer.latest_time_usec()
+            if latest is None or (now_usec - latest) * 1e-6 > self.max_telemetry_age_s:
+                return None
+            look = self.buffer.pose_at(latest)
+            if not look.ok:
+                return None
+        if after_usec is not None and look.time_usec <= after_usec:
+            return None
+        return look
 
     def guard(self, now_usec: int, trust: LinkTrust | None = None) -> SendDecision:
         """May an estimate be sent at ``now_usec``, and with how much more covariance (module docstring)."""

@@ -186,6 +186,18 @@ def test_max_telemetry_age_stops_the_sending() -> None:
         intake(max_telemetry_age_s=0.0)
 
 
+def test_the_pose_to_publish_is_the_newest_telemetry_when_now_is_out_of_reach() -> None:
+    clock = FakeClock()
+    it = filled_intake(clock, clock.t, max_telemetry_age_s=0.3)
+    t = clock.t
+    look = it.pose_to_publish(t + 30_000)  # within the buffer's 50 ms of extrapolation: the pose now
+    assert look is not None and look.time_usec == t + 30_000 and look.extrapolated_usec == 30_000
+    look = it.pose_to_publish(t + 120_000, after_usec=t - 20_000)  # telemetry 120 ms late: the pose at its time
+    assert look is not None and look.time_usec == t and look.extrapolated_usec == 0
+    assert it.pose_to_publish(t + 120_000, after_usec=t) is None  # already sent: time stamps must increase
+    assert it.pose_to_publish(t + 310_000) is None  # older than max_telemetry_age_s: nothing
+
+
 def test_a_burst_stops_with_statustext_naming_the_field_and_resumes() -> None:
     clock = FakeClock()
     it = filled_intake(clock, clock.t)
