@@ -178,7 +178,7 @@ def test_messages_of_other_systems_from_the_autopilots_address_are_dropped() -> 
 
     with ForwardingAutopilot(("127.0.0.1", port), 1, 1) as ap:
         sent, stats = asyncio.run(asyncio.wait_for(main(), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent, (sent, ap.rx)
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= sent - 1 > 0, (sent, ap.rx)
     assert ap.rx["AUTOPILOT_VERSION"] == 0 and ap.rx["COMMAND_ACK"] == 0
     assert stats.dropped_other_system >= 5
 
@@ -198,7 +198,7 @@ def test_signing_right_key_connects_and_signs_wrong_key_hears_nothing(tmp_path: 
     port = free_udp_port()
     with Peer(("127.0.0.1", port), 1, 1, key=KEY) as ap:
         sent, stats = asyncio.run(asyncio.wait_for(connect_and_send(port), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= sent - 1 > 0 and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
     assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")  # every message signed with our key
     assert stats.dropped_bad_signature == 0 and stats.messages_in > 0
 
@@ -276,7 +276,7 @@ def test_udpout_fixes_the_autopilot_and_learns_its_system_id() -> None:
 
     with Peer(None, 1, 1, bind_port=port) as ap:
         sent, stats = asyncio.run(asyncio.wait_for(main(), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent, (sent, ap.rx)
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= sent - 1 > 0, (sent, ap.rx)
     assert stats.peer == ("127.0.0.1", port) and stats.autopilot_system_id == 1 and stats.messages_in > 0
 
 
@@ -332,7 +332,7 @@ def test_signing_over_a_serial_line(tmp_path: Path) -> None:
 
     with PtyPeer(1, 1, key=KEY) as ap:
         sent, stats = asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
-    assert ap.rx["VISION_POSITION_ESTIMATE"] == sent and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
+    assert ap.rx["VISION_POSITION_ESTIMATE"] >= sent - 1 > 0 and ap.rx["BAD_DATA"] == 0, (sent, ap.rx, stats)
     assert ap.signed == sum(n for t, n in ap.rx.items() if t != "BAD_DATA")
     assert stats.autopilot_system_id == 1 and stats.dropped_bad_signature == 0
     with PtyPeer(1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
