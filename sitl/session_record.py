@@ -151,7 +151,7 @@ def write_truth_session(
         return None
     with SessionRecorder(
         path,
-        RecorderConfig(fsync=False, queue_max_messages=1_000_000, queue_max_bytes=1 << 30),
+        RecorderConfig(fsync=False, queue_max_messages=1_000_000, queue_max_bytes=1 << 30, display_frame=None),
         session={"app": "sitl fly (ground truth beside the companion's session)", "session": session_path.name,
                  ls.META_TIME_ORIGIN_USEC: str(start_usec)},
         session_clock="host monotonic (the companion session's)",

@@ -145,6 +145,7 @@ class CompanionApp:
         # the autopilot's frame stayed put, so the correction is carried over the blip (publisher.reinit_seed)
         self._blip: tuple[int, int] | None = None
         self._path: list[np.ndarray] = []
+        self._telemetry_logged_usec = -1  # /pose/telemetry: one time series, its stamps increasing
         self._camera_size = (config.camera.width_px, config.camera.height_px)
         self._home: tuple[float, float, float] | None = None
         self._flight: tuple[bool, bool, str] | None = None
@@ -399,7 +400,10 @@ class CompanionApp:
             lookup = self.intake.pose_to_publish(now, self._last_sent_usec)  # at most max_telemetry_age_s old
             if lookup is None or lookup.T_world_body is None:
                 continue
-            if self.recorder is not None:
+            if self.recorder is not None and lookup.time_usec > self._telemetry_logged_usec:
+                # a tick that falls back to an older sample's own time (pose_to_publish) re-logs nothing: the
+                # channel's log times stay monotonic (issue 22)
+                self._telemetry_logged_usec = lookup.time_usec
                 self.recorder.log_pose(ls.TOPIC_POSE_TELEMETRY, lookup.time_usec, lookup.T_world_body)
             est = self.publisher.estimate(lookup.time_usec, lookup.T_world_body)
             if est is None:
