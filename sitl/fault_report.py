@@ -7,7 +7,9 @@ carries a fault's effect past its end):
 
 - ``sent_during`` / ``sent_after``: estimates received;
 - ``bad_during`` / ``bad_after``: estimates more than 3 m from the truth, or more than 3 sigma along the
-  direction of their own error (``|e| / sqrt(e^T C e / |e|^2)``, C the position covariance sent);
+  direction of their own error (``|e| / sqrt(e^T C e / |e|^2)``, C the position covariance sent), or whose
+  attitude is more than 3 sigma off (the rotation angle over the largest sigma of the attitude covariance sent:
+  a lenient test);
 - ``max_error_m`` / ``max_rotation_error_deg`` over both;
 - ``longest_gap_s``: the longest time without an estimate within the window and the ``after_s``;
 - ``recovery_s``: from the window's end to the first estimate that starts a ``steady_s`` (1 s) stretch with
@@ -44,11 +46,13 @@ class ScoredEstimate:
     error_m: float
     rotation_error_deg: float
     sigmas: float  # position error over the sent sigma along the error's direction (NaN: no covariance)
+    rotation_sigmas: float = math.nan  # rotation angle over the largest attitude sigma sent (NaN: no covariance)
 
     @property
     def bad(self) -> bool:
-        return self.error_m > BAD_ERROR_M or (math.isfinite(self.sigmas) and self.sigmas > BAD_SIGMAS) or (
-            not math.isfinite(self.error_m))
+        return (self.error_m > BAD_ERROR_M or not math.isfinite(self.error_m)
+                or (math.isfinite(self.sigmas) and self.sigmas > BAD_SIGMAS)
+                or (math.isfinite(self.rotation_sigmas) and self.rotation_sigmas > BAD_SIGMAS))
 
 
 def score_estimate(t_s: float, T_est: Pose, cov_6x6: np.ndarray | None, T_true: Pose) -> ScoredEstimate:
@@ -59,12 +63,15 @@ def score_estimate(t_s: float, T_est: Pose, cov_6x6: np.ndarray | None, T_true: 
         rot_deg = math.degrees(rot)
     except Exception:  # a non-finite pose
         rot_deg = math.nan
-    sig = math.nan
+    sig = rsig = math.nan
     if cov_6x6 is not None and err > 0 and np.all(np.isfinite(cov_6x6[:3, :3])):
         u = e / err
         var = float(u @ cov_6x6[:3, :3] @ u)
         sig = err / math.sqrt(var) if var > 0 else math.inf
-    return ScoredEstimate(t_s, err, rot_deg, sig)
+    if cov_6x6 is not None and math.isfinite(rot_deg) and np.all(np.isfinite(cov_6x6[3:, 3:])):
+        lam = float(np.max(np.linalg.eigvalsh(0.5 * (cov_6x6[3:, 3:] + cov_6x6[3:, 3:].T))))
+        rsig = math.radians(rot_deg) / math.sqrt(lam) if lam > 0 else math.inf
+    return ScoredEstimate(t_s, err, rot_deg, sig, rsig)
 
 
 @dataclass(frozen=True)
@@ -189,6 +196,10 @@ def format_fault_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _num(x: float, digits: int) -> float | None:
+    return round(x, digits) if math.isfinite(x) else None
+
+
 def fault_summary(relay: Any, autopilot: Any, start_usec: int, pose_at: Callable[[int], Pose],
                   duration_usec: int, out_dir: Any) -> dict[str, Any]:
     """Score a live fault flight (the :class:`~sitl.faults.FaultRelay` and the mock autopilot after it), write
@@ -210,6 +221,10 @@ def fault_summary(relay: Any, autopilot: Any, start_usec: int, pose_at: Callable
         "bad_total": sum(e.bad for e in scored),
         "bad_outside_faults": sum(e.bad for e in clean),
         "companion_traceback": "Traceback (most recent call last)" in log_text,
+        #: every received estimate: flight time s, position error m, rotation error deg, and both in sigmas
+        #: (None where not finite or unknown)
+        "scored": [[_num(e.t_s, 4), _num(e.error_m, 4), _num(e.rotation_error_deg, 3), _num(e.sigmas, 2),
+                    _num(e.rotation_sigmas, 2)] for e in scored],
         "relay": asdict(stats),
     }
     (Path(out_dir) / "faults.json").write_text(json.dumps(summary, indent=2))
