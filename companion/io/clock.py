@@ -103,9 +103,12 @@ class ClockMapper:
     beyond ``MAX_DEVIATION_SAMPLE`` = 100 ms):
 
     - the autopilot clock jumping back by more than a second (a reboot);
-    - ``step_samples`` consecutive samples more than ``step_usec`` off the line (a clock step, or a
-      sustained stall of the link): the new clock is learnt afresh. A single sample off by more than that
-      is kept out of the fit (and mapped to its arrival).
+    - ``step_samples`` consecutive samples arriving more than ``step_usec`` *before* the line allows (the
+      autopilot's clock stepped forward): the new clock is learnt afresh. A single such sample is kept out of
+      the fit (and mapped to its arrival). Samples arriving late are only delayed, never a reason to reset: a
+      stalled callback thread on a loaded computer delivers bursts hundreds of ms late, and their times are
+      still mapped by the line (a backward step of the clock shows the same way and is handled by the
+      window: the old points leave it).
 
     ``rate`` and ``offset_usec`` report the estimate; it is logged when first fitted and when the rate moves by
     more than 0.1 %. Not thread-safe: use one instance per stream, fed from one thread.
@@ -197,7 +200,7 @@ class ClockMapper:
         fit = self._fit
         if fit is not None:
             dev = offset - fit.offset_at(remote)
-            if abs(dev) > self.step_usec:
+            if dev < -self.step_usec:  # arrived before the mapping allows: not a delay
                 self._deviant += 1
                 if self._deviant >= self.step_samples:
                     logger.warning("%s clock: %d samples in a row %.0f ms off the mapping: clock step? "

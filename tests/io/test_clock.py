@@ -103,6 +103,27 @@ def test_a_clock_step_is_learnt_after_five_samples() -> None:
     assert out[-1] == 1_000_000 + 20_000 * 219
 
 
+def test_late_bursts_are_only_delays() -> None:
+    """A loaded computer: the callback thread stalls and delivers 25 samples 100-400 ms late, several times. The
+    mapping must neither reset nor follow them, and stay monotonic (a task downstream needs increasing times)."""
+    rng = np.random.default_rng(2)
+    m = ClockMapper()
+    last = None
+    worst = 0
+    for k in range(3000):  # 60 s at 50 Hz
+        t_true = 10**9 + 20_000 * k
+        delay = 500 + int(rng.exponential(2000))
+        if k % 500 >= 300 and k % 500 < 325:
+            delay += int(rng.uniform(100_000, 400_000))
+        mapped = m.map(20_000 * k, t_true + delay)
+        assert last is None or mapped > last
+        last = mapped
+        if k > 100:
+            worst = max(worst, abs(mapped - t_true))
+    assert m.resets == 0
+    assert worst < 1_500
+
+
 def test_lower_envelope_fit_ignores_delays_above_it() -> None:
     rng = np.random.default_rng(0)
     xs = list(range(0, 10_000_000, 100_000))
