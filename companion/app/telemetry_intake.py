@@ -87,6 +87,9 @@ class TelemetryIntake:
         self._att_transform = attitude_transform
         self._pos_transform = position_transform
         self.rejected = 0
+        #: samples older than their stream's newest, dropped (by stream)
+        self.out_of_order: dict[str, int] = {}
+        self._newest: dict[str, int] = {}
         self._stopped_for: str | None = None  # what the last STOP text named
         self._rogues_told: set[tuple[int, int]] = set()
 
@@ -99,6 +102,8 @@ class TelemetryIntake:
     def on_attitude(self, s: AttitudeSample) -> bool:
         """Gate one attitude sample (as the autopilot sent it), transform it (``attitude_transform``) and store it
         if plausible; True when stored."""
+        if self._older("attitude", s.time_usec):
+            return False
         v = self.gate.check_attitude(s.time_usec, s.q_wxyz)
         if not v.accepted:
             self._rejected(v)
@@ -116,6 +121,8 @@ class TelemetryIntake:
     def on_position(self, s: PositionSample) -> bool:
         """Gate one local-position sample (as the autopilot sent it); if plausible transform it
         (``position_transform``), smooth it and store it; True when stored."""
+        if self._older("position", s.time_usec):
+            return False
         v = self.gate.check_position(s.time_usec, s.pos_ned_m, s.vel_ned_m_s)
         if not v.accepted:
             self._rejected(v)
@@ -133,10 +140,28 @@ class TelemetryIntake:
             log.warning("telemetry: position stepped %.1f m (%s); position smoother restarted", jump,
                         v.reason or "autopilot reset")
             self.smoother.reset()
-        p = self.smoother.update(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+        try:
+            p = self.smoother.update(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+        except TurbineLocError as exc:  # never let one sample end the stream
+            self._rejected(GateVerdict(False, False, "LOCAL_POSITION_NED (smoother)", str(exc)))
+            return False
         return self.buffer.add_position(
             PositionSample(s.time_usec, (float(p[0]), float(p[1]), float(p[2])), s.vel_ned_m_s, s.autopilot_time_usec)
         )
+
+    def _older(self, stream: str, time_usec: int) -> bool:
+        """Whether a sample is older than the stream's newest one (dropped, not doubted: the clock mapping of the
+        autopilot's stamps can step back a little when it re-learns the offset after a stall)."""
+        last = self._newest.get(stream)
+        if last is not None and time_usec < last:
+            self.out_of_order[stream] = self.out_of_order.get(stream, 0) + 1
+            n = self.out_of_order[stream]
+            if n == 1 or n % 100 == 0:
+                log.warning("telemetry: %s sample %d us older than the newest dropped (%d so far)", stream,
+                            last - time_usec, n)
+            return True
+        self._newest[stream] = int(time_usec)
+        return False
 
     def _rejected(self, v: GateVerdict) -> None:
         self.rejected += 1

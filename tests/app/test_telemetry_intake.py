@@ -275,9 +275,10 @@ def test_random_datagrams_do_not_make_the_link_look_dead(mock: MockAutopilot) ->
 def test_an_announced_reset_is_accepted_and_transforms_see_only_accepted_samples() -> None:
     clock = FakeClock()
     seen: list[PositionSample] = []
+    raising_usec = clock.t + 30 * 33_000 + 99
 
     def transform(s: PositionSample) -> PositionSample:  # stands for the runner's GNSS anchor
-        if s.time_usec == clock.t + 99:
+        if s.time_usec == raising_usec:
             raise ValidationError("anchor: cannot take this one")
         seen.append(s)
         return s
@@ -290,7 +291,7 @@ def test_an_announced_reset_is_accepted_and_transforms_see_only_accepted_samples
     t += 30 * 33_000
     assert not it.on_position(PositionSample(t, (955.0, 0.0, -10.0), (-1403.0, 0.0, 0.0)))
     assert all(s.pos_ned_m[0] == 0.0 for s in seen) and len(seen) == 30  # the junk never reached the transform
-    assert not it.on_position(PositionSample(clock.t + 99, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0)))  # it raised: dropped
+    assert not it.on_position(PositionSample(raising_usec, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0)))  # it raised: dropped
     # an EKF reset the autopilot announced (ODOMETRY reset_counter): the 6 m step is the new reference at once
     it.expect_step()
     assert it.on_position(PositionSample(t + 33_000, (6.0, 0.0, -10.0), (0.0, 0.0, 0.0)))
@@ -299,3 +300,16 @@ def test_an_announced_reset_is_accepted_and_transforms_see_only_accepted_samples
     smoothed = it.smoother.position_ned_m
     assert smoothed is not None and smoothed[0] == pytest.approx(6.0)
     assert it.rejected == 2
+
+
+def test_a_sample_older_than_the_newest_is_dropped_without_doubt_or_exception() -> None:
+    """The clock mapping of the autopilot's stamps can step back a little when it re-learns after a stall (this once
+    raised in the smoother and restarted the position stream five times in a loaded live flight)."""
+    clock = FakeClock()
+    it = filled_intake(clock, clock.t)
+    t = clock.t
+    assert not it.on_position(PositionSample(t - 30_000, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0)))
+    assert not it.on_attitude(AttitudeSample(t - 30_000, (1.0, 0.0, 0.0, 0.0)))
+    assert it.out_of_order == {"position": 1, "attitude": 1} and it.rejected == 0
+    assert it.on_position(PositionSample(t + 20_000, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0)))
+    assert it.guard(t + 20_000).reason == ""  # trusted: nothing was doubted
