@@ -136,10 +136,13 @@ def write_truth_session(
     path: Path, session_path: Path, start_usec: int, rec: FlightRecord, flight: Flight
 ) -> RecorderStats | None:
     """A live flight's ground-truth companion file (``truth.mcap``), to open in Foxglove together with the
-    companion's ``session.mcap`` (open both files at once): ``/error/estimate`` for each estimate as the autopilot
-    received it (its arrival time, the pose and covariance it got), ``/error/telemetry`` and
-    ``/pose/telemetry/raw`` at 30 Hz, on the session's clock (``start_usec`` + flight time) and with the session's
-    wall-clock offset, so both files share one time axis. None (and a warning) when the session is unreadable."""
+    companion's ``session.mcap`` (open both files at once): ``/pose/received`` and ``/error/estimate`` for each
+    estimate as the autopilot received it (its arrival time, the pose and covariance it got), ``/pose/groundtruth``
+    (on the telemetry grid and at every arrival),
+    ``/error/telemetry`` and ``/pose/telemetry/raw`` at 30 Hz, on the session's clock (``start_usec`` + flight
+    time) and with the session's wall-clock offset, so both files share one time axis. None (and a warning) when
+    the session is unreadable. ``companion export session.mcap truth.mcap`` then writes exactly the trajectories
+    report.json scored."""
     from companion.errors import TurbineLocError
     from companion.io.mcap_read import read_metadata
 
@@ -170,7 +173,11 @@ def write_truth_session(
             if s.t_usec in gt:
                 out.log_pose_error(ls.TOPIC_ERROR_TELEMETRY, t, gt[s.t_usec], s.T_world_body)
                 paths.add(out, t, gt[s.t_usec], s.T_world_body, pub)
-        for s in sorted(rec.estimates, key=lambda e: e.t_usec):
+        # the truth on the telemetry grid and at every arrival, in time order: the exact pose report.json scores with
+        for t_f in sorted(set(gt) | {s.t_usec for s in ests}):
+            out.log_groundtruth(start_usec + t_f, gt[t_f] if t_f in gt else flight.pose_at(t_f))
+        for s in ests:
+            out.log_pose(ls.TOPIC_POSE_RECEIVED, start_usec + s.t_usec, s.T_world_body)
             out.log_pose_error(ls.TOPIC_ERROR_ESTIMATE, start_usec + s.t_usec, flight.pose_at(s.t_usec),
                                s.T_world_body, s.covariance_6x6)
     return out.stats()

@@ -9,7 +9,8 @@ HELP = __doc__.splitlines()[0] if __doc__ else ""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", type=Path, help="session log (.mcap)")
+    parser.add_argument("log", type=Path, nargs="+",
+                        help="session log (.mcap); a live sitl fly's truth.mcap may follow its session.mcap")
     parser.add_argument("--tum", type=Path, required=True, metavar="DIR",
                         help="write groundtruth/telemetry/estimate/optimised .tum files (and, with ground truth, "
                              "groundtruth_at_<name>.tum at each scored pose's time) into DIR")

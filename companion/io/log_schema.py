@@ -66,6 +66,8 @@ TOPIC_POSE_TELEMETRY_RAW: Final = "/pose/telemetry/raw"
 TOPIC_POSE_OPTIMISED: Final = "/pose/optimised"  # foxglove.PoseInFrame, graph estimate at keyframes
 TOPIC_POSE_PUBLISHED: Final = "/pose/published"  # foxglove.PoseInFrame, what went to the autopilot
 TOPIC_POSE_GROUNDTRUTH: Final = "/pose/groundtruth"  # foxglove.PoseInFrame, SITL truth
+#: foxglove.PoseInFrame, live SITL (truth.mcap): each estimate as the autopilot received it, at its arrival time
+TOPIC_POSE_RECEIVED: Final = "/pose/received"
 TOPIC_TF: Final = "/tf"  # foxglove.FrameTransform
 TOPIC_SCENE_TURBINE: Final = "/scene/turbine"  # foxglove.SceneUpdate, turbine skeleton
 TOPIC_SCENE_PATH: Final = "/scene/path"  # foxglove.SceneUpdate, keyframe path
@@ -93,6 +95,7 @@ ALL_TOPICS: Final = (
     TOPIC_POSE_OPTIMISED,
     TOPIC_POSE_PUBLISHED,
     TOPIC_POSE_GROUNDTRUTH,
+    TOPIC_POSE_RECEIVED,
     TOPIC_TF,
     TOPIC_SCENE_TURBINE,
     TOPIC_SCENE_PATH,

@@ -16,8 +16,9 @@ Files written by :func:`export_tum` (a file only when its source is in the log):
   sent it; SITL offline), else ``/pose/telemetry``
 * ``telemetry_smoothed.tum`` — ``/pose/telemetry`` (the app's smoothed telemetry, at publish ticks) when
   ``telemetry.tum`` is the raw one
-* ``estimate.tum``   — ``/pose/published`` (the poses sent to the autopilot), or, if that topic is
-  absent, the ``/mavlink/estimate_sent`` records (position + roll/pitch/yaw)
+* ``estimate.tum``   — ``/pose/received`` (live ``sitl fly``'s ``truth.mcap``: the estimates as the autopilot
+  received them, at their arrival times, as report.json scores them), else ``/pose/published`` (the poses sent to
+  the autopilot), else the ``/mavlink/estimate_sent`` records (position + roll/pitch/yaw)
 * ``optimised.tum``  — ``/pose/optimised`` (the pose graph's keyframe poses when they were made)
 * ``groundtruth_at_<name>.tum`` — the ground truth at each pose's own time of ``<name>.tum`` (lerp/slerp
   between the logged ground truth; poses farther than 0.5 s from ground truth are left out of both files): the
@@ -111,11 +112,12 @@ def session_trajectories(session: Session) -> dict[str, Trajectory]:
     """Trajectories of a :class:`~companion.io.mcap_read.Session`, by TUM file stem (see module doc)."""
     out: dict[str, Trajectory] = {}
     raw = bool(session.poses.get(ls.TOPIC_POSE_TELEMETRY_RAW))
+    received = bool(session.poses.get(ls.TOPIC_POSE_RECEIVED))
     sources = {
         "groundtruth": ls.TOPIC_POSE_GROUNDTRUTH,
         "telemetry": ls.TOPIC_POSE_TELEMETRY_RAW if raw else ls.TOPIC_POSE_TELEMETRY,
         "telemetry_smoothed": ls.TOPIC_POSE_TELEMETRY if raw else "",
-        "estimate": ls.TOPIC_POSE_PUBLISHED,
+        "estimate": ls.TOPIC_POSE_RECEIVED if received else ls.TOPIC_POSE_PUBLISHED,
         "optimised": ls.TOPIC_POSE_OPTIMISED,
     }
     for name, topic in sources.items():
@@ -159,21 +161,45 @@ def groundtruth_at(gt: Trajectory, times_usec: ArrayLike, max_gap_usec: int = GT
 SCORED = ("telemetry", "telemetry_smoothed", "estimate")
 
 
+def _merged(paths: Sequence[str | os.PathLike[str]], topics: Sequence[str]) -> tuple[Session, int | None]:
+    """One :class:`Session` of the pose topics of several files (a session and the files beside it, on one clock),
+    and the first ``time_origin_usec`` their metadata records (None: none does)."""
+    poses: dict[str, list[ls.PoseRecord]] = {}
+    sent: list[ls.EstimateSentRecord] = []
+    origin: int | None = None
+    for p in paths:
+        s = read_session(p, topics=topics)
+        for topic, recs in s.poses.items():
+            poses.setdefault(topic, []).extend(recs)
+        sent.extend(s.estimates_sent)
+        meta = s.metadata.get(ls.SESSION_METADATA_NAME, {}).get(ls.META_TIME_ORIGIN_USEC)
+        if origin is None and meta is not None:
+            try:
+                origin = int(meta)
+            except ValueError:
+                raise LogError(f"{p}: metadata {ls.META_TIME_ORIGIN_USEC} is not an integer: {meta!r}") from None
+    merged = Session(path=str(paths[0]), poses={k: tuple(v) for k, v in poses.items()}, estimates_sent=tuple(sent))
+    return merged, origin
+
+
 def export_tum(
-    log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], time_origin_usec: int | None = None
+    log_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    time_origin_usec: int | None = None,
 ) -> TumExportResult:
     """Write the TUM files of a session log (module docstring) into ``out_dir`` (created), stamped in seconds since
     ``time_origin_usec`` (None: the session's own ``time_origin_usec`` metadata, else 0); LogError if the log holds
-    no trajectory at all."""
+    no trajectory at all. ``log_path`` may list several files on one clock (a live ``sitl fly``'s ``session.mcap``
+    and ``truth.mcap``): their pose topics are merged, and ``/pose/received`` (the estimates as the autopilot got
+    them) is the estimate when present, as report.json scores it."""
     topics = [ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_TELEMETRY_RAW, ls.TOPIC_POSE_PUBLISHED,
-              ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_ESTIMATE_SENT]
-    session = read_session(log_path, topics=topics)
+              ls.TOPIC_POSE_RECEIVED, ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_ESTIMATE_SENT]
+    paths = [log_path] if isinstance(log_path, str | os.PathLike) else list(log_path)
+    if not paths:
+        raise LogError("export: no session log given")
+    session, origin = _merged(paths, topics)
     if time_origin_usec is None:
-        meta = session.metadata.get(ls.SESSION_METADATA_NAME, {}).get(ls.META_TIME_ORIGIN_USEC, "0")
-        try:
-            time_origin_usec = int(meta)
-        except ValueError:
-            raise LogError(f"{log_path}: metadata {ls.META_TIME_ORIGIN_USEC} is not an integer: {meta!r}") from None
+        time_origin_usec = 0 if origin is None else origin
     trajs = session_trajectories(session)
     gt = trajs.get("groundtruth")
     if gt is not None:
@@ -182,7 +208,7 @@ def export_tum(
                 g = groundtruth_at(gt, trajs[name].times_usec)
                 trajs[f"groundtruth_at_{name}"] = Trajectory(f"groundtruth_at_{name}", g.times_usec, g.poses)
     if not trajs:
-        raise LogError(f"{log_path}: no pose topics to export ({', '.join(topics)})")
+        raise LogError(f"{paths[0]}: no pose topics to export ({', '.join(topics)})")
     d = Path(out_dir)
     try:
         d.mkdir(parents=True, exist_ok=True)

@@ -216,3 +216,44 @@ def test_live_truth_file_shares_the_sessions_time_axis(tmp_path: Path):
     assert all(e.translation_m < 0.05 and e.position_sigma_m == pytest.approx(0.2) for e in est)
     assert est[5].position_nees == pytest.approx(est[5].translation_m**2 / 0.04)
     assert write_truth_session(tmp_path / "t2.mcap", tmp_path / "missing.mcap", start, rec_f, flight) is None
+
+
+def test_live_export_of_session_and_truth_reproduces_the_scoring(tmp_path: Path):
+    """The live report scores each estimate at its arrival time against the exact ground truth; `companion export
+    session.mcap truth.mcap` -> evo gives the same numbers (ground truth interpolated from 30 Hz)."""
+    from companion.core.frames import Pose, so3_exp
+    from companion.io.mcap_log import SessionRecorder
+    from sitl.offline import FlightRecord, PosedSample
+    from sitl.scenario import load_scenario
+    from sitl.scoring import score  # the report's own scoring
+    from sitl.session_record import write_truth_session
+
+    flight = load_scenario(SCENARIO).trajectory()
+    start = 7_000_000_000
+    session = tmp_path / "session.mcap"
+    rec_f = FlightRecord()
+    rng = np.random.default_rng(3)
+    with SessionRecorder(session, session_clock_now_usec=start) as rec:
+        for k in range(150):
+            t = k * 33_333
+            T = flight.pose_at(t)
+            rec_f.groundtruth.append(PosedSample(t, T))
+            rec_f.telemetry.append(PosedSample(t, Pose(T.R @ so3_exp([0, 0, 0.01]), T.t + [1.0, -0.5, 0.2])))
+            ta = t + int(rng.integers(1_000, 30_000))  # arrival: up to 30 ms after the tick
+            Ta = flight.pose_at(ta)
+            rec_f.estimates.append(PosedSample(ta, Pose(Ta.R @ so3_exp([0.003, 0, 0]), Ta.t + rng.normal(0, 0.2, 3)),
+                                               np.diag([0.04] * 3 + [1e-4] * 3)))
+            rec.log_pose(ls.TOPIC_POSE_PUBLISHED, start + t, Ta)  # what the companion sent (its own stamp)
+    write_truth_session(tmp_path / "truth.mcap", session, start, rec_f, flight)
+    from companion.io.tum import make_trajectory
+
+    tel = make_trajectory("telemetry", [s.t_usec for s in rec_f.telemetry], [s.T_world_body for s in rec_f.telemetry])
+    est = make_trajectory("estimate", [s.t_usec for s in rec_f.estimates], [s.T_world_body for s in rec_f.estimates])
+    sc = score(flight, tel, est)
+    res = export_tum([session, tmp_path / "truth.mcap"], tmp_path / "tum")
+    assert res.time_origin_usec == start  # from truth.mcap: the flight's start, report.json's time base
+    for name in ("telemetry", "estimate"):
+        t, r, n = _evo_ape(res.files[f"groundtruth_at_{name}"], res.files[name])
+        assert n == 150
+        assert t == pytest.approx(getattr(sc.ape_translation_rmse_m, name), rel=0.01)
+        assert r == pytest.approx(getattr(sc.ape_rotation_rmse_deg, name), rel=0.01)
