@@ -81,7 +81,7 @@ class AppTelemetry:
     def sent(self, t_usec: int) -> None:
         """An estimate went out (``companion run`` tells the anchor the same)."""
         if self.anchor is not None:
-            self.anchor.start(t_usec)
+            self.anchor.start()
 
 
 @dataclass

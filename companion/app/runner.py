@@ -243,11 +243,12 @@ class CompanionApp:
         self.intake.on_position(s)  # gated, then anchored, then smoothed
 
     def _anchored_attitude(self, s: AttitudeSample) -> AttitudeSample:
-        q = self.anchor.attitude(s.time_usec, np.asarray(s.q_wxyz))  # less the heading the autopilot fused
+        # the anchor takes every stream on the autopilot's own clock (its messages' time fields): one clock for all
+        q = self.anchor.attitude(_ap_time(s), np.asarray(s.q_wxyz))  # less the heading the autopilot fused
         return replace(s, q_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])))
 
     def _anchored_position(self, s: PositionSample) -> PositionSample:
-        p = self.anchor.position(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+        p = self.anchor.position(_ap_time(s), np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
         return replace(s, pos_ned_m=(float(p[0]), float(p[1]), float(p[2])))  # less the offset it fused
 
     def _on_link(self, c: Any) -> None:
@@ -264,7 +265,7 @@ class CompanionApp:
             )
 
     def _on_imu(self, m: Any) -> None:
-        self.anchor.gyro(m.time_usec, np.asarray(m.gyro_frd_rad_s))
+        self.anchor.gyro(_ap_time(m), np.asarray(m.gyro_frd_rad_s))
 
     def _on_reset(self, r: tuple[int, int]) -> None:
         resets = self.anchor.resets
@@ -281,7 +282,7 @@ class CompanionApp:
             except TurbineLocError:
                 fix = None
             if fix is not None:
-                self.anchor.gnss(g.time_usec, fix)
+                self.anchor.gnss(_ap_time(g), fix)
         if self._gps_count % 25 == 1:  # ~5 s at 5 Hz: GNSS quality for the log, not for the estimator
             self._diagnostics(g.time_usec, "gps", {"h_acc_m": g.h_acc_m, "v_acc_m": g.v_acc_m, "hdop": g.hdop})
 
@@ -455,10 +456,16 @@ class CompanionApp:
             return
         self.stats.estimates_sent += 1
         self._last_sent_usec = est.time_usec
-        self.anchor.start(est.time_usec)
+        self.anchor.start()
         if self.recorder is not None:
             self.recorder.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
             self.recorder.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, cov21, est.reset_counter)
+
+
+def _ap_time(s: Any) -> int:
+    """A telemetry sample's time on the autopilot's clock where the message carries one, else as mapped."""
+    t = getattr(s, "autopilot_time_usec", None)
+    return int(t) if t is not None else int(s.time_usec)
 
 
 class _ShutdownRequestError(Exception):

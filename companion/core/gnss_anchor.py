@@ -30,7 +30,11 @@ a pose that does not contain what it sent:
   ``o_pos`` afresh anyway).
 
 Without GNSS fixes the position offset stays where it was (dead reckoning on the autopilot's motion); without
-gyro samples the heading offset does. Pure: time comes in with every call (``time_usec``, the app's clock).
+gyro samples the heading offset does. Pure: time comes in with every call (``time_usec``), and every input must
+be on *one* clock: the autopilot's own (its messages' ``time_boot_ms`` / ``time_usec``), not times mapped onto
+the companion's clock per stream, whose mappings may step independently (a step of 0.2 s between the attitude
+and the gyro streams turns a 6 deg/s turn into a 1.2 deg heading error; between position and GNSS at 2 m/s into
+0.4 m).
 """
 
 from __future__ import annotations
@@ -126,11 +130,13 @@ class GnssAnchor:
     def started(self) -> bool:
         return self._ref is not None
 
-    def start(self, time_usec: int) -> None:
-        """The app sends its first estimate now: fix the reference offset, start carrying the heading (idempotent)."""
+    def start(self) -> None:
+        """The app sends its first estimate now: fix the reference offset (the mean over the fixes of the last
+        ``reference_s``), start carrying the heading. Idempotent."""
         if self._ref is not None:
             return
-        offs = [o for t, o in self._pre if t >= time_usec - int(self.config.reference_s * 1e6)]
+        last = self._pre[-1][0] if self._pre else 0
+        offs = [o for t, o in self._pre if t >= last - int(self.config.reference_s * 1e6)]
         self._ref = np.mean(offs, axis=0) if offs else self._offset.copy()
         self._pre.clear()
         log.info("anchor started: reference offset from GNSS (%.2f, %.2f, %.2f) m over %d fixes", *self._ref, len(offs))

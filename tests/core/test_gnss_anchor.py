@@ -36,7 +36,7 @@ def test_position_offset_fused_after_the_start_is_removed_and_the_one_before_kep
         t = k / 30.0
         t_usec = int(t * 1e6)
         if k == 90:
-            a.start(t_usec)  # the first estimate goes out at 3 s
+            a.start()  # the first estimate goes out at 3 s
         if k > 90:
             fused = np.minimum(fused + 0.02, 1.5)  # the autopilot then moves onto the app's correction
         p_ap = nav_pos(t) + origin_offset + fused
@@ -59,7 +59,7 @@ def test_heading_the_autopilot_fused_is_removed_with_the_gyro() -> None:
         t = k / 50.0
         t_usec = int(t * 1e6)
         if k == 50:
-            a.start(t_usec)
+            a.start()
         fused = 0.0 if k <= 50 else math.radians(min(3.0, 0.05 * (k - 50)))  # the autopilot takes the app's yaw
         true_yaw = 0.3 + rate * t
         roll = 0.05
@@ -78,7 +78,7 @@ def test_an_ekf_reset_is_not_taken_for_motion() -> None:
     vel = np.array([2.0, 1.0, 0.0])
     a.position(0, nav_pos(0.0), vel)
     a.gnss(0, nav_pos(0.0))
-    a.start(0)
+    a.start()
     a.reset_counter(0, 7)
     step = np.array([0.0, 2.5, 0.0])
     out = []
@@ -95,7 +95,7 @@ def test_switched_off_it_passes_the_telemetry_through() -> None:
     a = GnssAnchor(AnchorConfig(position="autopilot", heading="autopilot"))
     a.position(0, np.zeros(3), np.zeros(3))
     a.gnss(0, np.array([5.0, 0.0, 0.0]))
-    a.start(0)
+    a.start()
     assert np.allclose(a.position(10_000, np.ones(3), np.zeros(3)), 1.0)
     assert np.allclose(a.attitude(10_000, q_of(0.4)), q_of(0.4))
     with pytest.raises(ValidationError, match="anchor.position"):
