@@ -104,7 +104,7 @@ class TelemetryIntake:
         if plausible; True when stored."""
         if self._older("attitude", s.time_usec):
             return False
-        v = self.gate.check_attitude(s.time_usec, s.q_wxyz)
+        v = self.gate.check_attitude(s.time_usec, s.q_wxyz, s.autopilot_time_usec)
         if not v.accepted:
             self._rejected(v)
             return False
@@ -123,7 +123,7 @@ class TelemetryIntake:
         (``position_transform``), smooth it and store it; True when stored."""
         if self._older("position", s.time_usec):
             return False
-        v = self.gate.check_position(s.time_usec, s.pos_ned_m, s.vel_ned_m_s)
+        v = self.gate.check_position(s.time_usec, s.pos_ned_m, s.vel_ned_m_s, s.autopilot_time_usec)
         if not v.accepted:
             self._rejected(v)
             return False

@@ -118,12 +118,23 @@ class _PosRef:
     time_usec: int
     p: FloatArray
     v: FloatArray
+    autopilot_usec: int | None = None
 
 
 @dataclass(frozen=True)
 class _AttRef:
     time_usec: int
     R: FloatArray
+    autopilot_usec: int | None = None
+
+
+def _dt_s(a: _PosRef | _AttRef, b: _PosRef | _AttRef) -> float:
+    """Seconds from ``a`` to ``b``: the smaller of the app-clock interval and the autopilot's own (its message
+    stamps), so neither a stall that shifted the app's stamps nor a forged autopilot stamp widens the limits."""
+    dt = (b.time_usec - a.time_usec) * _USEC
+    if a.autopilot_usec is not None and b.autopilot_usec is not None:
+        dt = min(dt, (b.autopilot_usec - a.autopilot_usec) * _USEC)
+    return max(0.0, dt)
 
 
 class TelemetryGate:
@@ -147,8 +158,11 @@ class TelemetryGate:
         self._pos_cand = self._att_cand = None
 
     # ---- position ---------------------------------------------------------------------------------
-    def check_position(self, time_usec: int, pos_ned_m: object, vel_ned_m_s: object) -> GateVerdict:
-        """Gate one LOCAL_POSITION_NED sample (position m, velocity m/s, NED)."""
+    def check_position(
+        self, time_usec: int, pos_ned_m: object, vel_ned_m_s: object, autopilot_usec: int | None = None
+    ) -> GateVerdict:
+        """Gate one LOCAL_POSITION_NED sample (position m, velocity m/s, NED) at ``time_usec`` (app clock);
+        ``autopilot_usec``: its stamp on the autopilot's clock, when known (see :func:`_dt_s`)."""
         name = _Kind.POSITION.value
         p = np.asarray(pos_ned_m, dtype=np.float64).reshape(-1)
         v = np.asarray(vel_ned_m_s, dtype=np.float64).reshape(-1)
@@ -161,7 +175,7 @@ class TelemetryGate:
         speed = float(np.linalg.norm(v))
         if speed > self.config.max_speed_m_s:
             return self._reject(name, "vx/vy/vz", f"speed {speed:.1f} m/s beyond {self.config.max_speed_m_s:g} m/s")
-        ref = _PosRef(int(time_usec), p, v)
+        ref = _PosRef(int(time_usec), p, v, None if autopilot_usec is None else int(autopilot_usec))
         if self._pos is None:
             self._pos = ref
             return _OK
@@ -178,7 +192,7 @@ class TelemetryGate:
 
     def _position_step(self, a: _PosRef, b: _PosRef) -> tuple[str, str] | None:
         c = self.config
-        dt = max(0.0, (b.time_usec - a.time_usec) * _USEC)
+        dt = _dt_s(a, b)
         dv = float(np.linalg.norm(b.v - a.v))
         dv_max = c.max_velocity_step_m_s + c.max_accel_m_s2 * dt
         if dv > dv_max:
@@ -204,8 +218,9 @@ class TelemetryGate:
         return self._reject(name, field, reason)
 
     # ---- attitude ---------------------------------------------------------------------------------
-    def check_attitude(self, time_usec: int, q_wxyz: object) -> GateVerdict:
-        """Gate one ATTITUDE_QUATERNION sample (``q_wxyz`` of body FRD in local NED)."""
+    def check_attitude(self, time_usec: int, q_wxyz: object, autopilot_usec: int | None = None) -> GateVerdict:
+        """Gate one ATTITUDE_QUATERNION sample (``q_wxyz`` of body FRD in local NED); times as
+        :meth:`check_position`."""
         name = _Kind.ATTITUDE.value
         q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1)
         if q.shape != (4,):
@@ -216,7 +231,8 @@ class TelemetryGate:
         n = float(np.linalg.norm(q))
         if abs(n - 1.0) > self.config.max_quat_norm_error:
             return self._reject(name, "q", f"quaternion norm {n:.3f} is not 1")
-        ref = _AttRef(int(time_usec), rotation_from_quat_wxyz(quat_wxyz_normalized(q)))
+        ref = _AttRef(int(time_usec), rotation_from_quat_wxyz(quat_wxyz_normalized(q)),
+                      None if autopilot_usec is None else int(autopilot_usec))
         if self._att is None:
             self._att = ref
             return _OK
@@ -239,7 +255,7 @@ class TelemetryGate:
 
     def _attitude_step(self, a: _AttRef, b: _AttRef) -> tuple[str, str] | None:
         c = self.config
-        dt = max(0.0, (b.time_usec - a.time_usec) * _USEC)
+        dt = _dt_s(a, b)
         w = np.degrees(so3_log(a.R.T @ b.R))  # body-frame rotation (roll, pitch, yaw axes), degrees
         step = c.max_attitude_step_deg
         rp_max = step + c.max_roll_pitch_rate_deg_s * dt

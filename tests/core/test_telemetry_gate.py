@@ -147,3 +147,17 @@ def test_a_flip_is_refused_and_config_is_validated() -> None:
         TelemetryGateConfig(max_speed_m_s=0.0)
     with pytest.raises(ValidationError, match="resume_after_s"):
         TelemetryGateConfig(resume_after_s=6.0)
+
+
+def test_the_smaller_of_the_two_clocks_intervals_bounds_the_motion() -> None:
+    gate = TelemetryGate()
+    for k in range(30):  # 2.4 m/s; the app's stamps jump 1.9 s ahead at k=15 (a stall), the autopilot's do not
+        t_app = k * 33_333 + (1_900_000 if k >= 15 else 0)
+        v = gate.check_position(t_app, (2.4 * k / 30.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=k * 33_333)
+        assert v.accepted, k
+    # a forged autopilot stamp an hour ahead does not widen the limits: 50 m off in 33 ms is still refused
+    v = gate.check_position(31 * 33_333, (52.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=3_600_000_000)
+    assert not v.accepted and v.field == "LOCAL_POSITION_NED.x/y/z"
+    assert gate.check_attitude(0, q_rpy(0.0, 0.0, 0.0), autopilot_usec=0).accepted
+    v = gate.check_attitude(20_000, q_rpy(0.0, 0.0, 2.0), autopilot_usec=3_600_000_000)  # 115 deg of yaw
+    assert not v.accepted
