@@ -9,7 +9,8 @@ HELP = __doc__.splitlines()[0] if __doc__ else ""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", type=Path, help="session log (.mcap)")
+    parser.add_argument("log", type=Path, nargs="+",
+                        help="session log (.mcap); a live sitl fly's truth.mcap may follow its session.mcap")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="write report.html, summary.json and the figures into DIR")
 
@@ -17,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from companion.reporting import write_report
 
-    r = write_report(args.log, args.out)
+    r = write_report(args.log[0], args.out, args.log[1:])
     s = r.summary
     print(f"{r.html} ({len(r.figures)} figures), {r.summary_json}")
     err = s.get("error_vs_groundtruth")

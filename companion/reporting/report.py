@@ -9,7 +9,7 @@ import json
 import logging
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,7 +92,9 @@ def summarise(run: RunData) -> dict[str, Any]:
             "telemetry_smoothed": m.telemetry_smoothed_error,
             "published": m.published_error,
             "optimised_keyframes": m.keyframe_error,
-            "definitions": {**BASELINE_DEFINITIONS, "telemetry_source": run.telemetry_source},
+            "definitions": {
+                **BASELINE_DEFINITIONS, "telemetry_source": run.telemetry_source,
+                "published_source": ls.TOPIC_POSE_RECEIVED if len(run.received) else ls.TOPIC_POSE_PUBLISHED},
         } if len(run.groundtruth) else None,
         "published_position_std_m": {
             "median": _percentile(np.linalg.norm(run.published_pos_std_m, axis=1), 50)
@@ -427,9 +429,12 @@ _TITLES = {
 }
 
 
-def write_report(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> ReportResult:
-    """Write ``report.html``, ``summary.json`` and the figures (PNG) for one session into ``out_dir``."""
-    run = load_run(log_path)
+def write_report(
+    log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], extra: Sequence[str | os.PathLike[str]] = ()
+) -> ReportResult:
+    """Write ``report.html``, ``summary.json`` and the figures (PNG) for one session into ``out_dir``; ``extra``:
+    files beside it on its clock (a live ``sitl fly``'s ``truth.mcap``: raw telemetry, the estimates as received)."""
+    run = load_run(log_path, extra)
     d = Path(out_dir)
     _mkdir(d)
     figs: dict[str, Path] = {

@@ -29,7 +29,7 @@ FloatArray: TypeAlias = NDArray[np.float64]
 #: Topics :func:`load_run` reads (everything but images, heatmaps and annotations).
 RUN_TOPICS: tuple[str, ...] = (
     ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_TELEMETRY_RAW, ls.TOPIC_POSE_GROUNDTRUTH, ls.TOPIC_POSE_PUBLISHED,
-    ls.TOPIC_POSE_OPTIMISED,
+    ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_RECEIVED,
     ls.TOPIC_KEYFRAME, ls.TOPIC_HEALTH, ls.TOPIC_ESTIMATE_SENT, ls.TOPIC_SCENE_TURBINE,
 )
 
@@ -39,7 +39,8 @@ BASELINE_DEFINITIONS: Mapping[str, str] = {
     f"({ls.TOPIC_POSE_TELEMETRY_RAW}); sessions without that topic use {ls.TOPIC_POSE_TELEMETRY}",
     "telemetry_smoothed": "what the companion alone makes of the autopilot's pose (position smoothed with "
     f"velocity, no images), at each publish tick ({ls.TOPIC_POSE_TELEMETRY})",
-    "published": f"the estimates sent to the autopilot ({ls.TOPIC_POSE_PUBLISHED})",
+    "published": f"the estimates as the autopilot received them, at their arrival ({ls.TOPIC_POSE_RECEIVED}, a live "
+    f"sitl fly's truth.mcap), else as the companion sent them ({ls.TOPIC_POSE_PUBLISHED})",
     "method": "RMSE of the error against the ground truth interpolated (lerp/slerp) to each pose's own time, "
     "no alignment",
 }
@@ -102,6 +103,8 @@ class RunData:
     #: ``/pose/telemetry``: what the companion alone makes of the autopilot's pose (position smoothed, no images)
     telemetry_smoothed: Track = field(default_factory=lambda: Track.of([], []))
     telemetry_source: str = ls.TOPIC_POSE_TELEMETRY
+    #: ``/pose/received`` (live SITL, truth.mcap): the estimates as the autopilot received them
+    received: Track = field(default_factory=lambda: Track.of([], []))
 
     @property
     def t0_usec(self) -> int:
@@ -119,18 +122,23 @@ class RunData:
 _URT_DIAG = (0, 6, 11)  # x, y, z variances in MAVLink's 21-element upper-right triangle
 
 
-def load_run(path: str | os.PathLike[str]) -> RunData:
-    """Read the poses, keyframes, health and estimates of a session; LogError for a bad or empty file."""
+def load_run(path: str | os.PathLike[str], extra: Sequence[str | os.PathLike[str]] = ()) -> RunData:
+    """Read the poses, keyframes, health and estimates of a session; LogError for a bad or empty file. ``extra``:
+    files on the session's clock whose pose topics are added (a live ``sitl fly``'s ``truth.mcap``)."""
     s = read_session(path, topics=RUN_TOPICS)
     tr = s.time_range_usec
     if tr is None:
         raise LogError(f"{path}: the session holds no records to report on")
+    poses: dict[str, list[Any]] = {k: list(v) for k, v in s.poses.items()}
+    for p in extra:
+        for topic, recs in read_session(p, topics=RUN_TOPICS).poses.items():
+            poses.setdefault(topic, []).extend(recs)
 
     def track(topic: str) -> Track:
-        t, poses = s.pose_track(topic)
-        return Track.of(list(t), list(poses))
+        recs = poses.get(topic, [])
+        return Track.of([r.time_usec for r in recs], [r.pose for r in recs])
 
-    raw_topic = ls.TOPIC_POSE_TELEMETRY_RAW if s.poses.get(ls.TOPIC_POSE_TELEMETRY_RAW) else ls.TOPIC_POSE_TELEMETRY
+    raw_topic = ls.TOPIC_POSE_TELEMETRY_RAW if poses.get(ls.TOPIC_POSE_TELEMETRY_RAW) else ls.TOPIC_POSE_TELEMETRY
     est = s.estimates_sent
     cov = np.array([[e.covariance[k] for k in _URT_DIAG] for e in est], dtype=np.float64).reshape(-1, 3)
     scene = s.scenes.get(ls.TOPIC_SCENE_TURBINE, ())
@@ -141,6 +149,7 @@ def load_run(path: str | os.PathLike[str]) -> RunData:
         telemetry=track(raw_topic),
         telemetry_smoothed=track(ls.TOPIC_POSE_TELEMETRY),
         telemetry_source=raw_topic,
+        received=track(ls.TOPIC_POSE_RECEIVED),
         groundtruth=track(ls.TOPIC_POSE_GROUNDTRUTH),
         published=track(ls.TOPIC_POSE_PUBLISHED),
         optimised=track(ls.TOPIC_POSE_OPTIMISED),
@@ -284,7 +293,7 @@ def run_metrics(run: RunData) -> RunMetrics:
         keyframes=len(kfs),
         published=len(run.published),
         keyframe_error=error_series(run.groundtruth, run.optimised).stats(),
-        published_error=error_series(run.groundtruth, run.published).stats(),
+        published_error=error_series(run.groundtruth, run.received if len(run.received) else run.published).stats(),
         telemetry_error=error_series(run.groundtruth, run.telemetry).stats(),
         telemetry_smoothed_error=error_series(run.groundtruth, run.telemetry_smoothed).stats(),
         correspondences_mean=_mean([_n_corr(k) for k in kfs]),

@@ -257,3 +257,11 @@ def test_live_export_of_session_and_truth_reproduces_the_scoring(tmp_path: Path)
         assert n == 150
         assert t == pytest.approx(getattr(sc.ape_translation_rmse_m, name), rel=0.01)
         assert r == pytest.approx(getattr(sc.ape_rotation_rmse_deg, name), rel=0.01)
+    # companion report of the same two files: the same numbers under the same names
+    from companion.reporting import load_run, summarise
+
+    err = summarise(load_run(session, [tmp_path / "truth.mcap"]))["error_vs_groundtruth"]
+    assert err["definitions"]["published_source"] == ls.TOPIC_POSE_RECEIVED
+    for key, name in (("telemetry", "telemetry"), ("published", "estimate")):
+        assert err[key]["position_rmse_m"] == pytest.approx(getattr(sc.ape_translation_rmse_m, name), rel=1e-4)
+        assert err[key]["rotation_rmse_deg"] == pytest.approx(getattr(sc.ape_rotation_rmse_deg, name), rel=1e-4)
