@@ -8,7 +8,8 @@ follow from the last accepted sample by a motion the airframe can make in the ti
 - position: ``|p1 - p0 - (v0 + v1)/2 dt| <= max_position_step_m + max_accel dt^2 / 2``;
 - velocity: ``|v1 - v0| <= max_velocity_step_m_s + max_accel dt``, and ``|v1| <= max_speed``;
 - attitude: the body-frame rotation from the last accepted attitude, per axis (roll, pitch, yaw),
-  ``<= max_attitude_step_deg + max_rate dt``.
+  ``<= max_attitude_step_deg + max_rate dt``;
+- time: the interval on the app's clock agrees with the autopilot's own (``max_stamp_step_s``).
 
 The limits are a multirotor inspection drone's, from PX4's multicopter defaults (cite your own airframe's
 values if they differ): ``MPC_XY_VEL_MAX`` may be set up to 20 m/s (its documented maximum), so no
@@ -60,6 +61,10 @@ class TelemetryGateConfig:
     - ``max_velocity_step_m_s``: 1.5 (``EKF2_GPS_V_GATE`` x ``EKF2_GPS_V_NOISE``);
     - ``max_attitude_step_deg``: 5;
     - ``max_quat_norm_error``: 0.01 (MAVLink sends unit quaternions as float32);
+    - ``max_stamp_step_s``: 0.05, how far a sample's app-clock stamp may move against its autopilot stamp
+      (``time_boot_ms``) from one sample to the next: the clock mapping removes the link's jitter, so a larger
+      step is the mapping re-learning after a stall (every pose stamped with it would be placed wrongly) or a
+      forged stamp;
     - ``reanchor_after_s``: 1.0, how long rejected samples must agree with each other to become the new
       reference;
     - ``doubt_window_s``: 5.0, how long a rejection keeps the covariance inflated (the position smoother's
@@ -76,6 +81,7 @@ class TelemetryGateConfig:
     max_velocity_step_m_s: float = 1.5
     max_attitude_step_deg: float = 5.0
     max_quat_norm_error: float = 0.01
+    max_stamp_step_s: float = 0.05
     reanchor_after_s: float = 1.0
     doubt_window_s: float = 5.0
     stop_after_rejections: int = 5
@@ -84,7 +90,8 @@ class TelemetryGateConfig:
     def __post_init__(self) -> None:
         for name in ("max_speed_m_s", "max_accel_m_s2", "max_roll_pitch_rate_deg_s", "max_yaw_rate_deg_s",
                      "max_position_step_m", "max_velocity_step_m_s", "max_attitude_step_deg",
-                     "max_quat_norm_error", "reanchor_after_s", "doubt_window_s", "resume_after_s"):
+                     "max_quat_norm_error", "max_stamp_step_s", "reanchor_after_s", "doubt_window_s",
+                     "resume_after_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValidationError(f"telemetry {name} must be finite and positive, got {v}")
@@ -190,7 +197,18 @@ class TelemetryGate:
             why = ("x/y/z", "follows the samples rejected before it")
         return self._candidate_position(ref, *why)
 
+    def _stamp_step(self, a: _PosRef | _AttRef, b: _PosRef | _AttRef) -> tuple[str, str] | None:
+        if a.autopilot_usec is None or b.autopilot_usec is None:
+            return None
+        d = (b.time_usec - a.time_usec) - (b.autopilot_usec - a.autopilot_usec)
+        if abs(d) * _USEC > self.config.max_stamp_step_s:
+            return "time_boot_ms", f"stamp moved {d / 1e3:+.0f} ms against the autopilot's clock"
+        return None
+
     def _position_step(self, a: _PosRef, b: _PosRef) -> tuple[str, str] | None:
+        stamp = self._stamp_step(a, b)
+        if stamp is not None:
+            return stamp
         c = self.config
         dt = _dt_s(a, b)
         dv = float(np.linalg.norm(b.v - a.v))
@@ -254,6 +272,9 @@ class TelemetryGate:
         return self._reject(name, *why)
 
     def _attitude_step(self, a: _AttRef, b: _AttRef) -> tuple[str, str] | None:
+        stamp = self._stamp_step(a, b)
+        if stamp is not None:
+            return stamp
         c = self.config
         dt = _dt_s(a, b)
         w = np.degrees(so3_log(a.R.T @ b.R))  # body-frame rotation (roll, pitch, yaw axes), degrees

@@ -150,7 +150,8 @@ def test_junk_from_the_autopilot_itself_is_rejected_and_never_smoothed(mock: Moc
         asyncio.run(asyncio.wait_for(main(), 30.0))
     finally:
         spoof.close()
-    assert set(it.gate.rejected) >= {"LOCAL_POSITION_NED.vx/vy/vz", "ATTITUDE_QUATERNION.q"}, it.gate.rejected
+    rej = it.gate.rejected  # the flipped attitude is caught by its stamp (time_boot_ms 1 s) or its rotation
+    assert "LOCAL_POSITION_NED.vx/vy/vz" in rej and sum(k.startswith("ATTITUDE_QUATERNION") for k in rej) >= 2, rej
     assert it.rejected >= 4, it.gate.rejected
     # the smoother never saw them: the stored positions are the autopilot's circle (one wild sample smoothed in
     # would put them ~6 m off: 955 m x dt / tau_s)

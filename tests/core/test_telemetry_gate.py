@@ -149,15 +149,26 @@ def test_a_flip_is_refused_and_config_is_validated() -> None:
         TelemetryGateConfig(resume_after_s=6.0)
 
 
+def test_stamps_that_jump_against_the_autopilots_clock_are_refused_then_reanchored() -> None:
+    gate = TelemetryGate()
+    out = []
+    for k in range(90):  # 2.4 m/s; the app's stamps jump 1.9 s ahead at k=15 (a mapping reset), the autopilot's do not
+        t_app = k * 33_333 + (1_900_000 if k >= 15 else 0) + (k % 3) * 2_000  # and a few ms of jitter throughout
+        out.append(gate.check_position(t_app, (2.4 * k / 30.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=k * 33_333))
+    assert all(v.accepted for v in out[:15])
+    assert not out[15].accepted and out[15].field == "LOCAL_POSITION_NED.time_boot_ms" and "+1896 ms" in out[15].reason
+    first = next(k for k in range(15, 90) if out[k].accepted)  # the new mapping holds: a new reference after 1 s
+    assert out[first].reanchored and 44 <= first <= 47 and all(v.accepted for v in out[first:])
+
+
 def test_the_smaller_of_the_two_clocks_intervals_bounds_the_motion() -> None:
     gate = TelemetryGate()
-    for k in range(30):  # 2.4 m/s; the app's stamps jump 1.9 s ahead at k=15 (a stall), the autopilot's do not
-        t_app = k * 33_333 + (1_900_000 if k >= 15 else 0)
-        v = gate.check_position(t_app, (2.4 * k / 30.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=k * 33_333)
+    for k in range(30):
+        v = gate.check_position(k * 33_333, (2.4 * k / 30.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=k * 33_333)
         assert v.accepted, k
     # a forged autopilot stamp an hour ahead does not widen the limits: 50 m off in 33 ms is still refused
     v = gate.check_position(31 * 33_333, (52.0, 0.0, -20.0), (2.4, 0.0, 0.0), autopilot_usec=3_600_000_000)
-    assert not v.accepted and v.field == "LOCAL_POSITION_NED.x/y/z"
+    assert not v.accepted and v.field == "LOCAL_POSITION_NED.time_boot_ms"
     assert gate.check_attitude(0, q_rpy(0.0, 0.0, 0.0), autopilot_usec=0).accepted
     v = gate.check_attitude(20_000, q_rpy(0.0, 0.0, 2.0), autopilot_usec=3_600_000_000)  # 115 deg of yaw
     assert not v.accepted
