@@ -36,7 +36,7 @@ from companion.io.mcap_read import list_channels, read_session, recover
 
 T0 = 1_700_000_000_000_000  # a realistic epoch in microseconds
 POSE_TOPICS = (ls.TOPIC_POSE_TELEMETRY, ls.TOPIC_POSE_TELEMETRY_FRAME, ls.TOPIC_POSE_TELEMETRY_RAW,
-               ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_PUBLISHED)
+               ls.TOPIC_POSE_OPTIMISED, ls.TOPIC_POSE_PUBLISHED, ls.TOPIC_POSE_RECEIVED)
 
 
 def _pose(k: int) -> Pose:
