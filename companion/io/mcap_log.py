@@ -141,8 +141,10 @@ class SessionRecorder:
     """Writes one session MCAP file; see the module docstring for threading and crash safety.
 
     ``path`` is a file path (created/truncated) or a binary file-like object with ``write``, ``tell``
-    and ``flush`` (left open on close). All ``log_*`` methods take integer microseconds, return True
-    if the message was queued and False if it was dropped or decimated, and never block on I/O.
+    and ``flush`` (left open on close). All ``log_*`` methods take integer microseconds on the session clock,
+    return True if the message was queued and False if it was dropped or decimated, and never block on I/O.
+    Time base (:mod:`companion.io.log_schema`): MCAP ``publish_time`` = the session clock, ``log_time`` and the
+    Foxglove ``timestamp`` fields = wall clock, ``time_usec + log_time_offset_usec`` with one offset per session.
     """
 
     def __init__(

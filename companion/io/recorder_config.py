@@ -31,7 +31,8 @@ class RecorderConfig:
         6.9 MB per minute, every pose, estimate, keyframe record, transform, health event and log line kept.
         Replay (``companion replay``) needs every frame: leave them at 0 to replay a session.
     heatmap_format: encoding of the colourised heatmap images.
-    display_frame: parent frame of ``ned`` published once on /tf (``enu``: z up for Foxglove); None = off.
+    display_frame: parent frame of ``ned`` on /tf (``enu``: z up for Foxglove), published with the first message
+        and with every camera frame (:func:`companion.app.session_log.log_frame`); None = off.
     """
 
     chunk_size_bytes: int = 512 * 1024
