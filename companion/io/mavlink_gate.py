@@ -62,6 +62,32 @@ _MAV_FRAME_LOCAL_NED = 1
 _MAV_FRAME_MOCAP_NED = 14  # deprecated (RESERVED_14 in today's common.xml)
 
 
+def _frames(data: bytes) -> list[tuple[int, int, int]]:
+    """``(system id, start, end)`` of each MAVLink 1/2 frame in a datagram, by its header alone; a run of bytes that
+    is no frame (garbage, a frame cut short) gives one ``(-1, start, end)`` and the scan resumes at the next magic."""
+    out: list[tuple[int, int, int]] = []
+    i, n = 0, len(data)
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 10 <= n:
+            end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            sysid = data[i + 5]
+        elif magic == 0xFE and i + 6 <= n:
+            end = i + 8 + data[i + 1]
+            sysid = data[i + 3]
+        else:
+            end = n + 1
+            sysid = -1
+        if end <= n:
+            out.append((sysid, i, end))
+            i = end
+            continue
+        nxt = min((j for j in (data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)) if j >= 0), default=n)
+        out.append((-1, i, nxt))
+        i = nxt
+    return out
+
+
 def _holds_odometry(data: bytes, msgid: int = _MAVLINK_MSG_ID_ODOMETRY) -> bool:
     """Whether a MAVLink 2 frame in ``data`` (MAVSDK's output: whole frames) is an ODOMETRY (or ``msgid``)."""
     i = 0
@@ -294,6 +320,9 @@ class UdpGate:
         if locked and src != st.peer:  # only before connect() on udpin; the kernel filters after
             st.dropped_before_lock += 1
             return
+        if self._key is None and not self._is_stream and st.autopilot_system_id is not None and locked:
+            self._pass_frames(data, st.autopilot_system_id)  # the hot path: header checks only, no decoding
+            return
         msgs = self._parse(data)
         if not locked or st.autopilot_system_id is None:  # udpin: no peer yet; udpout/serial: system id not yet known
             hb = next((m for m in msgs if m.get_type() == "HEARTBEAT" and m.autopilot != _MAV_AUTOPILOT_INVALID
@@ -318,6 +347,23 @@ class UdpGate:
                 continue
             out += m.get_msgbuf()
             st.messages_in += 1
+        if out:
+            self._mavsdk.pass_received_raw_bytes(bytes(out))
+
+    def _pass_frames(self, data: bytes, sysid: int) -> None:
+        """Whole unsigned datagrams from the locked peer: pass on every frame of the autopilot's system id as it is
+        (MAVSDK checks each frame's CRC itself); count the others. About 1 µs a frame instead of pymavlink's ~12."""
+        st = self.stats
+        self._last_rx = time.monotonic()
+        out = bytearray()
+        for frame_sysid, start, end in _frames(data):
+            if frame_sysid < 0:
+                st.dropped_unparsable += 1
+            elif frame_sysid != sysid:
+                st.dropped_other_system += 1
+            else:
+                out += data[start:end]
+                st.messages_in += 1
         if out:
             self._mavsdk.pass_received_raw_bytes(bytes(out))
 

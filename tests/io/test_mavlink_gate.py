@@ -337,3 +337,24 @@ def test_signing_over_a_serial_line(tmp_path: Path) -> None:
     assert stats.autopilot_system_id == 1 and stats.dropped_bad_signature == 0
     with PtyPeer(1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
         asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
+
+
+def test_frames_are_split_by_their_headers() -> None:
+    """The hot path's frame splitter: MAVLink 2 and 1 frames, signed ones, garbage and a torn tail."""
+    from pymavlink.dialects.v10 import ardupilotmega as m1
+    from pymavlink.dialects.v20 import ardupilotmega as m2
+
+    from companion.io.mavlink_gate import _frames, signing_timestamp_now
+
+    mav = m2.MAVLink(None, srcSystem=7, srcComponent=1)
+    hb = bytes(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav))
+    mav.signing.secret_key, mav.signing.sign_outgoing = KEY, True
+    mav.signing.timestamp = signing_timestamp_now()
+    mav.srcSystem = 42
+    signed = bytes(mav.attitude_quaternion_encode(1, 1, 0, 0, 0, 0, 0, 0).pack(mav))
+    v1 = bytes(m1.MAVLink(None, srcSystem=9, srcComponent=1).heartbeat_encode(2, 12, 0, 0, 4).pack(
+        m1.MAVLink(None, srcSystem=9, srcComponent=1)))
+    data = hb + b"junk" + signed + v1 + signed[:7]
+    a, b, c = len(hb), len(hb) + 4, len(hb) + 4 + len(signed)
+    assert _frames(data) == [(7, 0, a), (-1, a, b), (42, b, c), (9, c, c + len(v1)), (-1, c + len(v1), len(data))]
+    assert _frames(b"") == [] and _frames(b"\xfd\x05") == [(-1, 0, 2)]
