@@ -423,7 +423,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     rec.keyframe_latency_ms = [float(x) for x in stats.get("keyframe_latency_ms", [])]
     rec.health_events = [f"{s.text}" for s in autopilot.status_texts()]
     truth = out / "truth.mcap" if opts.record and session.is_file() else None  # SITL channels beside the session
-    if truth is not None and write_truth_session(truth, session, start, rec, traj) is None:
+    if truth is not None and write_truth_session(truth, session, start, rec, scenario.scoring_trajectory()) is None:
         truth = None
     closed: dict[str, Any] = {}
     if fusion is not None and profile is not None:

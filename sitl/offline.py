@@ -124,7 +124,7 @@ def run_offline(
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
     smoother = PositionSmoother(config.smoother)
-    session = None if session_path is None else OfflineSession(session_path, config, pipeline, scenario.name)
+    session = None if session_path is None else OfflineSession(session_path, config, pipeline, scenario)
 
     def telemetry(t_usec: int) -> tuple[Pose, Pose]:
         """(raw telemetry pose, the pose the app uses: position smoothed with velocity) at ``t_usec``."""
@@ -180,7 +180,7 @@ def run_offline(
             est = publisher.estimate(next_pub, tel_p)
             if session is not None:
                 session.health(status)
-                session.tick(next_pub, raw_p, tel_p, gt_p, est)
+                session.tick(next_pub, raw_p, tel_p, est)
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
             rec.telemetry.append(PosedSample(next_pub, raw_p))

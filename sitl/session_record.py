@@ -8,8 +8,9 @@ time (microseconds since the flight's start, the time base of ``report.json`` an
 
 SITL only (truth never reaches the companion's estimator; it is only logged):
 
-* ``/pose/groundtruth`` and ``/pose/telemetry/raw`` (the autopilot's pose before the companion smooths it) at
-  every publish tick, the same grid the report scores;
+* ``/pose/groundtruth`` (the truth report.json scores against: :meth:`sitl.scenario.Scenario.scoring_trajectory`,
+  the flight relative to the surveyed turbine) and ``/pose/telemetry/raw`` (the autopilot's pose before the
+  companion smooths it) at every publish tick, the same grid the report scores;
 * ``/error/estimate`` (each estimate sent: position error, rotation error, position NEES with the covariance
   sent) and ``/error/telemetry`` (the raw telemetry's error), so Foxglove's Plot panel shows what ``flight.png``
   shows.
@@ -38,6 +39,7 @@ from companion.io import log_schema as ls
 from companion.io.config import AppConfig
 from companion.io.mcap_log import RecorderConfig, RecorderStats, SessionRecorder
 from sitl.flight import Trajectory as Flight
+from sitl.scenario import Scenario
 
 if TYPE_CHECKING:
     from sitl.offline import FlightRecord
@@ -75,18 +77,20 @@ class OfflineSession:
     order, then :meth:`close`. The recorder's queue is unbounded in practice (an offline flight runs faster than
     real time and must lose nothing; the memory held is at most a few seconds of frames)."""
 
-    def __init__(self, path: Path, config: AppConfig, pipeline: LocalisationPipeline, scenario: str) -> None:
+    def __init__(self, path: Path, config: AppConfig, pipeline: LocalisationPipeline, scenario: Scenario) -> None:
         rc = replace(config.log.recorder, fsync=False, queue_max_messages=100_000, queue_max_bytes=1 << 30)
         self.rec = SessionRecorder(
             path,
             rc,
-            session={"app": "sitl fly --offline", "scenario": scenario, ls.META_TIME_ORIGIN_USEC: "0"},
+            session={"app": "sitl fly --offline", "scenario": scenario.name, ls.META_TIME_ORIGIN_USEC: "0"},
             session_clock_now_usec=0,
             session_clock="flight time (sitl fly --offline)",
         )
         self.rec.add_metadata("config", config_metadata(config))
         self.rec.add_metadata("model", {"path": str(config.perception.model), "mode": config.perception.mode.value})
         self.pipeline = pipeline
+        #: the truth report.json scores against (relative to the surveyed turbine: Scenario.scoring_trajectory)
+        self.truth = scenario.scoring_trajectory()
         self.now_usec = 0
         self._path: list[NDArray[np.float64]] = []
         self._paths = _PathLog()
@@ -106,12 +110,11 @@ class OfflineSession:
         for ev in status.events:
             self.rec.log_health(ev.time_usec, ev.state, status.quality_percent, ev.reason)
 
-    def tick(
-        self, time_usec: int, T_raw: Pose, T_telemetry: Pose, T_truth: Pose, est: Estimate | None
-    ) -> None:
+    def tick(self, time_usec: int, T_raw: Pose, T_telemetry: Pose, est: Estimate | None) -> None:
         """One publish tick: truth, raw and smoothed telemetry, the estimate sent (if any) and the errors."""
         self.now_usec = time_usec
         rec = self.rec
+        T_truth = self.truth.pose_at(time_usec)
         rec.log_groundtruth(time_usec, T_truth)
         rec.log_pose(ls.TOPIC_POSE_TELEMETRY_RAW, time_usec, T_raw)
         rec.log_pose(ls.TOPIC_POSE_TELEMETRY, time_usec, T_telemetry)
@@ -160,7 +163,7 @@ def write_truth_session(
         session_clock="host monotonic (the companion session's)",
         log_time_offset_usec=offset,
     ) as out:
-        gt = {s.t_usec: s.T_world_body for s in rec.groundtruth}
+        gt = {s.t_usec: flight.pose_at(s.t_usec) for s in rec.telemetry}  # the truth report.json scores with
         paths = _PathLog()
         ests = sorted(rec.estimates, key=lambda e: e.t_usec)
         k = 0

@@ -162,15 +162,16 @@ SCORED = ("telemetry", "telemetry_smoothed", "estimate")
 
 
 def _merged(paths: Sequence[str | os.PathLike[str]], topics: Sequence[str]) -> tuple[Session, int | None]:
-    """One :class:`Session` of the pose topics of several files (a session and the files beside it, on one clock),
-    and the first ``time_origin_usec`` their metadata records (None: none does)."""
+    """One :class:`Session` of the pose topics of several files (a session and the files beside it, on one clock;
+    a topic in a later file replaces the same topic of the earlier ones), and the first ``time_origin_usec`` their
+    metadata records (None: none does)."""
     poses: dict[str, list[ls.PoseRecord]] = {}
     sent: list[ls.EstimateSentRecord] = []
     origin: int | None = None
     for p in paths:
         s = read_session(p, topics=topics)
-        for topic, recs in s.poses.items():
-            poses.setdefault(topic, []).extend(recs)
+        for topic, recs in s.poses.items():  # a later file's topic replaces an earlier one's (truth.mcap's truth)
+            poses[topic] = list(recs)
         sent.extend(s.estimates_sent)
         meta = s.metadata.get(ls.SESSION_METADATA_NAME, {}).get(ls.META_TIME_ORIGIN_USEC)
         if origin is None and meta is not None:

@@ -132,7 +132,7 @@ def load_run(path: str | os.PathLike[str], extra: Sequence[str | os.PathLike[str
     poses: dict[str, list[Any]] = {k: list(v) for k, v in s.poses.items()}
     for p in extra:
         for topic, recs in read_session(p, topics=RUN_TOPICS).poses.items():
-            poses.setdefault(topic, []).extend(recs)
+            poses[topic] = list(recs)  # replaces the session's (truth.mcap's ground truth is the scored one)
 
     def track(topic: str) -> Track:
         recs = poses.get(topic, [])
