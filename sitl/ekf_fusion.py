@@ -289,7 +289,10 @@ class VisionFusion:
         base = np.array(nav.pos_ned_m, dtype=np.float64)
         if not self.config.fuse_gps:  # the horizontal base: GNSS velocity integrated
             last = self._last_nav
-            if self._base_h is None or last is None or not self._hist:
+            # Before the first estimate PX4 dead-reckons on GNSS velocity, but the start of fusion resets the
+            # position onto the estimate anyway: the base starts at the navigation position then (here, a state_fn
+            # frozen before take-off would otherwise integrate one velocity noise sample for a minute).
+            if self._base_h is None or last is None or not self._hist or self._reset_counter is None:
                 self._base_h = base[:2].copy()
             else:
                 dt = max(0.0, (t_usec - self._hist[-1].t_usec) * 1e-6)

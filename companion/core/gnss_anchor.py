@@ -9,11 +9,13 @@ a pose that does not contain what it sent:
 
 - **Position**: at every GNSS fix (GPS_RAW_INT, the receiver's own solution; PX4 streams it whatever
   ``EKF2_GPS_CTRL`` fuses), the autopilot's offset from it, ``o_pos = p_autopilot(t_fix) - p_gnss(t_fix)``.
-  Its mean over the fixes of the last ``reference_s`` before the app first sent anything is the reference
-  ``o_ref`` (whatever differs between the two before any fusion: the EKF origin against the home position, the
-  antenna's lever arm, the EKF's smoothing). Each telemetry position is then ``p - (o_pos - o_ref)``: what the
-  autopilot has moved away from GNSS since the app began sending is taken out, with the autopilot's own
-  short-term motion between fixes. The app's position smoother (``[smoother]``) filters the receiver's noise.
+  From the first estimate sent on, each telemetry position is ``p - (o_pos - o_ref)``: GNSS-anchored, with the
+  autopilot's own short-term motion between fixes. ``o_ref`` is 0 by default: the fix is converted to local NED
+  about HOME_POSITION, which PX4 sets where it arms, at its EKF origin (the first GNSS fix) unless the vehicle
+  was carried away after power-on. With ``reference_s`` > 0 it is the mean offset over the fixes of the last
+  ``reference_s`` before the first estimate (for an autopilot whose origin differs from its home); not in
+  profile C, whose position before the first estimate is dead-reckoned on GNSS velocity and drifts. The app's
+  position smoother (``[smoother]``) filters the receiver's noise.
 - **Heading**: the autopilot's heading less its change that the gyro (HIGHRES_IMU body rates, turned into a
   heading rate with the autopilot's roll and pitch, which EV yaw fusion leaves alone) does not show:
   ``o_yaw += dyaw_autopilot - dyaw_gyro`` per attitude sample from the first estimate sent on. What remains
@@ -77,17 +79,17 @@ class AnchorConfig:
     position: str = "gnss"
     heading: str = "gyro"
     max_fix_gap_s: float = 2.0
-    reference_s: float = 10.0
+    reference_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.position not in ("gnss", "autopilot"):
             raise ValidationError(f'anchor.position must be "gnss" or "autopilot", got {self.position!r}')
         if self.heading not in ("gyro", "autopilot"):
             raise ValidationError(f'anchor.heading must be "gyro" or "autopilot", got {self.heading!r}')
-        for k in ("max_fix_gap_s", "reference_s"):
-            v = getattr(self, k)
-            if not (isinstance(v, float | int) and math.isfinite(v) and v > 0):
-                raise ValidationError(f"anchor.{k} must be > 0, got {v}")
+        if not (math.isfinite(self.max_fix_gap_s) and self.max_fix_gap_s > 0):
+            raise ValidationError(f"anchor.max_fix_gap_s must be > 0, got {self.max_fix_gap_s}")
+        if not (math.isfinite(self.reference_s) and self.reference_s >= 0):
+            raise ValidationError(f"anchor.reference_s must be >= 0, got {self.reference_s}")
 
 
 @dataclass(frozen=True)
@@ -131,13 +133,17 @@ class GnssAnchor:
         return self._ref is not None
 
     def start(self) -> None:
-        """The app sends its first estimate now: fix the reference offset (the mean over the fixes of the last
-        ``reference_s``), start carrying the heading. Idempotent."""
+        """The app sends its first estimate now: fix the reference offset (0, or with ``reference_s`` the mean over
+        the fixes of the last ``reference_s``), start carrying the heading. Idempotent."""
         if self._ref is not None:
             return
         last = self._pre[-1][0] if self._pre else 0
         offs = [o for t, o in self._pre if t >= last - int(self.config.reference_s * 1e6)]
-        self._ref = np.mean(offs, axis=0) if offs else self._offset.copy()
+        if self.config.reference_s <= 0:
+            offs = []
+            self._ref = np.zeros(3)
+        else:
+            self._ref = np.mean(offs, axis=0) if offs else self._offset.copy()
         self._pre.clear()
         log.info("anchor started: reference offset from GNSS (%.2f, %.2f, %.2f) m over %d fixes", *self._ref, len(offs))
 

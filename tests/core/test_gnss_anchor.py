@@ -27,7 +27,7 @@ def nav_pos(t: float) -> np.ndarray:
 
 
 def test_position_offset_fused_after_the_start_is_removed_and_the_one_before_kept() -> None:
-    a = GnssAnchor()
+    a = GnssAnchor(AnchorConfig(reference_s=10.0))
     vel = np.array([2.0, 1.0, 0.0])
     origin_offset = np.array([1.0, -0.5, 0.2])  # EKF origin vs home, lever arm: there before any fusion
     fused = np.zeros(3)
@@ -49,6 +49,19 @@ def test_position_offset_fused_after_the_start_is_removed_and_the_one_before_kep
     assert np.max(np.linalg.norm(out_a[91:], axis=1)) < 0.21
     assert a.state.fixes == 50 and a.started
     assert np.allclose(a.state.offset_ned_m, fused, atol=0.13)
+
+
+def test_by_default_the_position_is_anchored_on_gnss_absolutely() -> None:
+    """Profile C before the first estimate: the autopilot's position has drifted on GNSS velocity alone; from the
+    first estimate on the app's telemetry is on GNSS, not on the drifted position."""
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    drift = np.array([3.0, -2.0, 0.0])
+    a.position(0, nav_pos(0.0) + drift, vel)
+    a.gnss(0, nav_pos(0.0))
+    assert np.allclose(a.position(1000, nav_pos(0.001) + drift, vel), nav_pos(0.001) + drift)  # not yet sending
+    a.start()
+    assert np.allclose(a.position(2000, nav_pos(0.002) + drift, vel), nav_pos(0.002), atol=1e-3)
 
 
 def test_heading_the_autopilot_fused_is_removed_with_the_gyro() -> None:
@@ -101,4 +114,4 @@ def test_switched_off_it_passes_the_telemetry_through() -> None:
     with pytest.raises(ValidationError, match="anchor.position"):
         AnchorConfig(position="raw")
     with pytest.raises(ValidationError, match="reference_s"):
-        AnchorConfig(reference_s=0.0)
+        AnchorConfig(reference_s=-1.0)
