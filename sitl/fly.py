@@ -136,8 +136,10 @@ def write_outputs(
     # the ground truth at each estimate's own time too: evo_ape pairs by nearest stamp, scoring by the same time
     gt_est = make_trajectory("groundtruth_at_estimate", est.times_usec,
                              [flight.pose_at(int(t)) for t in est.times_usec])
+    gt_tel = make_trajectory("groundtruth_at_telemetry", tel.times_usec,
+                             [flight.pose_at(int(t)) for t in tel.times_usec])
     smoothed = traj("telemetry_smoothed", rec.telemetry_smoothed)
-    for t in (gt, tel, est, gt_est, *((smoothed,) if smoothed.poses else ())):
+    for t in (gt, tel, est, gt_est, gt_tel, *((smoothed,) if smoothed.poses else ())):
         write_tum(out_dir / f"{t.name}.tum", t)
     sc = score(flight, tel, est)
     sm_t, sm_r = ape_series(flight, smoothed).rmse()
@@ -159,7 +161,7 @@ def write_outputs(
         "telemetry_smoothed": {"ape_translation_rmse_m": sm_t, "ape_rotation_rmse_deg": sm_r,
                                "poses": len(smoothed.poses)},
         "baseline_definitions": dict(BASELINE_DEFINITIONS),
-        "evo_ape": {"telemetry": f"evo_ape tum {out_dir / 'groundtruth.tum'} {out_dir / 'telemetry.tum'}",
+        "evo_ape": {"telemetry": f"evo_ape tum {out_dir / 'groundtruth_at_telemetry.tum'} {out_dir / 'telemetry.tum'}",
                     "estimate": f"evo_ape tum {out_dir / 'groundtruth_at_estimate.tum'} {out_dir / 'estimate.tum'}"},
         "vision_messages_received": len(rec.estimates),
         "publish_rate_hz": rate,

@@ -166,8 +166,10 @@ def test_export_then_evo_ape_reproduces_report_json(flight: tuple[Path, dict[str
     # the export is in the run's own time base: its estimate file is sitl fly's, pose for pose
     assert res.files["estimate"].read_text().splitlines()[1:] == (out / "estimate.tum").read_text().splitlines()[1:]
     # and sitl fly's own files give the same numbers with evo (ground truth at the estimate times too)
-    t, _, _ = _evo_ape(out / "groundtruth_at_estimate.tum", out / "estimate.tum")
-    assert t == pytest.approx(report["ape_translation_rmse_m"]["estimate"], rel=0.01)
+    for name in ("telemetry", "estimate"):
+        t, r, _ = _evo_ape(out / f"groundtruth_at_{name}.tum", out / f"{name}.tum")
+        assert t == pytest.approx(report["ape_translation_rmse_m"][name], rel=0.01)
+        assert r == pytest.approx(report["ape_rotation_rmse_deg"][name], rel=0.01)
 
 
 @pytest.mark.slow
