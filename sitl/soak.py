@@ -1,8 +1,11 @@
 """``sitl soak``: a long offline flight in one process, watching memory and keyframe latency over time.
 
-A benchmark, not a test. The scenario's inspection is flown over ``duration_s`` of simulated time (the plan
-stretched, one continuous session: one pipeline, graph, filter and buffer for the whole hour, as on a drone
-that inspects for an hour), offline (:func:`sitl.offline.run_offline`, the same pipeline as ``companion run``).
+A benchmark, not a test. The scenario's inspection is flown forth and back (:class:`PingPongTrajectory`: each
+lap the previous one in reverse, so the path stays continuous; every lap ends at rest on the ground, where the
+flight begins and ends) for ``duration_s`` of simulated time, in one continuous session: one pipeline, graph,
+correction filter and telemetry buffer for the whole hour, offline (:func:`sitl.offline.run_offline`, the same
+pipeline as ``companion run``). Stretching the plan over an hour instead would fly it 40x slower, below what the
+keyframe and health rules expect (a keyframe every ~0.75 m): tracking is then lost, and nothing is measured.
 A thread samples the process's resident memory (``VmRSS`` of ``/proc/self/status``) every ``sample_s`` of
 wall time; keyframe latencies are split into ``segments`` consecutive groups of keyframes. "Flat" is judged from
 the second half of the run (start-up, imports and first allocations excluded): the RSS slope in MB per hour of
@@ -25,10 +28,48 @@ import numpy as np
 
 from companion.perception import SHIPPED_MODEL
 from sitl.companion_config import write_companion_config
+from sitl.flight import TrajectorySamples
 from sitl.offline import run_offline
 from sitl.scenario import load_scenario
 
 log = logging.getLogger(__name__)
+
+
+class PingPongTrajectory:
+    """``inner`` flown forth, back, forth ... over ``duration_usec``: lap ``k`` maps time ``t`` to the inner flight's
+    ``t mod D`` (even laps) or ``D - t mod D`` (odd laps), with velocities and body rates negated on the odd ones
+    (specific force is even in time). Everything else is the inner trajectory's."""
+
+    def __init__(self, inner: Any, duration_usec: int) -> None:
+        self._inner = inner
+        self._lap = int(inner.duration_usec)
+        self._duration_usec = int(duration_usec)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    @property
+    def duration_usec(self) -> int:
+        return self._duration_usec
+
+    def sample(self, time_usec: Any) -> TrajectorySamples:
+        tu = np.asarray(time_usec, dtype=np.int64).reshape(-1)
+        lap, rem = np.divmod(np.clip(tu, 0, self._duration_usec), self._lap)
+        back = (lap % 2) == 1
+        s = self._inner.sample(np.where(back, self._lap - rem, rem))
+        sign = np.where(back, -1.0, 1.0)[:, None]
+        inside = (tu >= 0) & (tu <= self._duration_usec)
+        return TrajectorySamples(tu, s.pos_ned_m, s.vel_ned_m_s * sign, s.q_wxyz, s.ang_vel_frd_rad_s * sign,
+                                 s.accel_frd_m_s2, s.armed & inside, s.in_air & inside)
+
+    def state_at(self, time_usec: int) -> Any:
+        return self.sample([int(time_usec)]).state(0)
+
+    def pose_at(self, time_usec: int) -> Any:
+        return self.state_at(time_usec).T_world_body
+
+    def camera_pose_at(self, time_usec: int) -> Any:
+        return self.pose_at(time_usec) @ self._inner.mount.T_body_cam
 
 
 def rss_mb() -> float:
@@ -76,7 +117,8 @@ def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perc
     from companion.io.config import load_config
 
     base = load_scenario(scenario)
-    stretched = replace(base, flight=replace(base.flight, duration_s=float(duration_s), view_gaps=()), view_gaps=())
+    stretched = replace(base)  # a copy whose (cached) trajectory is the forth-and-back one
+    stretched.__dict__["_trajectory"] = PingPongTrajectory(base.trajectory(), int(duration_s * 1e6))
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_companion_config(out_dir / "companion.toml", stretched, mavlink_url="udpin://127.0.0.1:14540",
                                       camera_url="tcp://127.0.0.1:5600", perception_mode=perception,
