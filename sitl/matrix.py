@@ -305,17 +305,19 @@ def format_matrix(flights: list[dict[str, Any]], summary: dict[str, dict[str, An
     def cell(v: Any, spec: str) -> str:
         return "n/a" if v is None else format(v, spec)
 
-    head = f"{'scenario':18s}{'profile':10s}{'seed':>5s}" + "".join(f"{h:>10s}" for _, h, _ in COLUMNS)
+    ws = 2 + max([len("scenario"), len("mean"), *(len(str(r["scenario"])) for r in flights)])
+    wp = 2 + max([len("profile"), *(len(str(r["profile"])) for r in flights), *(len(k) for k in summary)])
+    head = f"{'scenario':{ws}s}{'profile':{wp}s}{'seed':>5s}" + "".join(f"{h:>10s}" for _, h, _ in COLUMNS)
     lines = [head, "-" * len(head)]
     for r in flights:
-        lead = f"{r['scenario']:18s}{r['profile']:10s}{cell(r['seed'], 'd'):>5s}"
+        lead = f"{r['scenario']:{ws}s}{r['profile']:{wp}s}{cell(r['seed'], 'd'):>5s}"
         if "error" in r:
             lines.append(f"{lead}  FAILED: {r['error']}")
         else:
             lines.append(lead + "".join(f"{cell(r.get(k), f):>10s}" for k, _, f in COLUMNS))
     lines.append("-" * len(head))
     for name, s in summary.items():
-        lead = f"{'mean':18s}{name:10s}{s['flights']:>5d}"
+        lead = f"{'mean':{ws}s}{name:{wp}s}{s['flights']:>5d}"
         lines.append(lead + "".join(f"{cell(s.get(k), f):>10s}" for k, _, f in COLUMNS))
     lines.append(
         "tel/est: APE RMSE of telemetry and estimate; x: improvement; sent: fraction of the flight with estimates; "
