@@ -10,7 +10,9 @@ carries a fault's effect past its end):
   direction of their own error (``|e| / sqrt(e^T C e / |e|^2)``, C the position covariance sent), or whose
   attitude is more than 3 sigma off (the rotation angle over the largest sigma of the attitude covariance sent:
   a lenient test);
-- ``max_error_m`` / ``max_rotation_error_deg`` over both;
+- ``max_error_m`` / ``max_rotation_error_deg`` over both; ``age_min_ms`` / ``age_max_ms``: the estimates' ages as
+  the autopilot sees them (arrival minus their ``usec`` mapped through TIMESYNC): negative or large when a
+  fault shifted the time stamps;
 - ``longest_gap_s``: the longest time without an estimate within the window and the ``after_s``;
 - ``recovery_s``: from the window's end to the first estimate that starts a ``steady_s`` (1 s) stretch with
   no gap over 200 ms (the project's no-dropout goal; PX4's EKF2 EV timeout is 400 ms) and no bad estimate
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +49,8 @@ class ScoredEstimate:
     rotation_error_deg: float
     sigmas: float  # position error over the sent sigma along the error's direction (NaN: no covariance)
     rotation_sigmas: float = math.nan  # rotation angle over the largest attitude sigma sent (NaN: no covariance)
+    #: arrival - the estimate's time as the autopilot maps it (TIMESYNC), ms: < 0 or large = stamped wrong
+    age_ms: float = math.nan
 
     @property
     def bad(self) -> bool:
@@ -86,6 +90,9 @@ class FaultRow:
     bad_after: int
     max_error_m: float | None
     max_rotation_error_deg: float | None
+    #: the estimates' ages as the autopilot sees them (arrival - usec mapped by TIMESYNC), ms
+    age_min_ms: float | None
+    age_max_ms: float | None
     longest_gap_s: float
     recovery_s: float | None
     recovery_window_s: float
@@ -138,11 +145,13 @@ def fault_table(
         both = during + after
         errs = [e.error_m for e in both if math.isfinite(e.error_m)]
         rots = [e.rotation_error_deg for e in both if math.isfinite(e.rotation_error_deg)]
+        ages = [e.age_ms for e in both if math.isfinite(e.age_ms)]
         rows.append(FaultRow(
             fault=f.label, kind=f.kind.value, start_s=f.start_s, end_s=end,
             sent_during=len(during), bad_during=sum(e.bad for e in during),
             sent_after=len(after), bad_after=sum(e.bad for e in after),
             max_error_m=max(errs) if errs else None, max_rotation_error_deg=max(rots) if rots else None,
+            age_min_ms=min(ages) if ages else None, age_max_ms=max(ages) if ages else None,
             longest_gap_s=_longest_gap(times, f.start_s, post),
             recovery_s=_recovery(est, end, post),
             recovery_window_s=post - end,
@@ -166,7 +175,8 @@ def score_received(
         except Exception:  # NaN or a zero quaternion: as bad as it gets
             out.append(ScoredEstimate(t / 1e6, math.inf, math.nan, math.inf))
             continue
-        out.append(score_estimate(t / 1e6, T, e.covariance_6x6(), pose_at(t)))
+        sc = score_estimate(t / 1e6, T, e.covariance_6x6(), pose_at(t))
+        out.append(replace(sc, age_ms=(e.arrival_time_usec - e.synced_time_usec) / 1e3))
     return out
 
 
@@ -180,18 +190,22 @@ def format_fault_table(rows: Sequence[dict[str, Any]]) -> str:
     def f(v: Any, spec: str = ".2f") -> str:
         return "-" if v is None else format(v, spec)
 
+    def age(r: dict[str, Any]) -> str:
+        lo, hi = r.get("age_min_ms"), r.get("age_max_ms")
+        return "-" if lo is None or hi is None else f"{lo:.0f}..{hi:.0f}"
+
     def recov(r: dict[str, Any]) -> str:
         return f(r["recovery_s"]) if r["recovery_s"] is not None else f">{r['recovery_window_s']:.1f}"
 
     head = (f"{'fault':28s}{'window [s]':>14s}{'sent':>7s}{'bad':>5s}{'sent+10s':>9s}{'bad':>5s}"
-            f"{'max err m':>10s}{'max deg':>9s}{'gap s':>7s}{'recov s':>8s}{'texts':>6s}")
+            f"{'max err m':>10s}{'max deg':>9s}{'age ms':>13s}{'gap s':>7s}{'recov s':>8s}{'texts':>6s}")
     lines = [f"faults (bad: > {BAD_ERROR_M:g} m or > {BAD_SIGMAS:g} sigma from the truth; +10s: the 10 s after the "
              "window, to the next fault at most; recov: to 1 s of good estimates without a gap over 0.2 s)", head]
     for r in rows:
         lines.append(
             f"{r['fault'][:27]:28s}{r['start_s']:>6.1f}-{r['end_s']:<7.1f}{r['sent_during']:>7d}"
             f"{r['bad_during']:>5d}{r['sent_after']:>9d}{r['bad_after']:>5d}{f(r['max_error_m'], '.1f'):>10s}"
-            f"{f(r['max_rotation_error_deg'], '.1f'):>9s}{r['longest_gap_s']:>7.2f}{recov(r):>8s}"
+            f"{f(r['max_rotation_error_deg'], '.1f'):>9s}{age(r):>13s}{r['longest_gap_s']:>7.2f}{recov(r):>8s}"
             f"{r['statustexts']:>6d}")
     return "\n".join(lines)
 
