@@ -120,6 +120,7 @@ def run_offline(
     t_wall = time.perf_counter()
     camera = SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
+    truth = scenario.scoring_trajectory()  # relative to the surveyed turbine the companion is given
     perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
@@ -161,7 +162,7 @@ def run_offline(
             locked = publisher.status is not None and publisher.status.send_allowed
             verdict = publisher.on_keyframe(out, HealthInputs(t, 0.0, 0.0, visible))
             if locked or rec.keyframe_refusals:
-                refused, good = refused_good_correction(out, verdict.gate.accepted, sent, traj.pose_at(t))
+                refused, good = refused_good_correction(out, verdict.gate.accepted, sent, truth.pose_at(t))
                 rec.keyframe_refusals.append((t, refused, good))
             rec.keyframes += 1
             rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)

@@ -33,12 +33,18 @@ from companion.core.edges import (
     prepare_gray,
     refine_lines,
 )
-from companion.core.frames import CameraMount, Pose
+from companion.core.frames import CameraMount, Pose, so3_log
 from companion.core.graph import BodyWidths, GraphConfig, GraphSeed, KeyframeEstimator
 from companion.core.heatmaps import PRIOR_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.keyframes import KeyframeDecision, KeyframePolicy, KeyframeSelector, image_quality
 from companion.core.occlusion import occluded_line_samples
-from companion.core.search import Correspondences, Occlusion, SearchConfig, find_correspondences
+from companion.core.search import (
+    Correspondences,
+    Occlusion,
+    SearchConfig,
+    find_correspondences,
+    window_for_uncertainty,
+)
 from companion.core.skeleton import TurbineModel
 from companion.errors import ValidationError
 from companion.io.frame_source import Frame
@@ -137,6 +143,9 @@ class LocalisationPipeline:
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph, self.body_widths)
         self.n_keyframes = 0
         self._reinit_pending = False
+        #: Consecutive keyframes whose images the graph's gate refused: (refused fit, prediction).
+        self._refusals: list[tuple[Pose | None, Pose]] = []
+        self.relocks = 0
 
     @classmethod
     def from_config(cls, config: AppConfig, perception: Perception) -> LocalisationPipeline:
@@ -162,6 +171,7 @@ class LocalisationPipeline:
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths, seed)
         self.selector.reset()
         self._reinit_pending = True
+        self._refusals.clear()
 
     def prior_visible_fraction(self, T_world_body: Pose) -> float:
         proj = project_skeleton(self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton)
@@ -222,9 +232,17 @@ class LocalisationPipeline:
         occluded = [0]
         gray_full = prepare_gray(frame.rgb, self.edges) if self.edges.enabled else None
 
+        first = [True]
+
         def measure(T_world_body: Pose) -> Correspondences:
             T_world_cam = T_world_body @ self.T_body_cam
-            c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, self.search)
+            search = self.search
+            if first[0]:  # at the prediction: windows sized from its covariance (a first lock, a re-lock)
+                first[0] = False
+                search = window_for_uncertainty(
+                    search, self.cam_hm, T_world_cam, self.skeleton.points_ned_m, self.estimator.prediction_covariance
+                )
+            c = find_correspondences(heatmaps, self.cam_hm, T_world_cam, self.skeleton, search)
             occluded[0] = 0
             if self.search.occlusion is not Occlusion.KEEP and c.n_lines:
                 covered = occluded_line_samples(
@@ -291,4 +309,31 @@ class LocalisationPipeline:
             T_world_body_refused=result.T_world_body_refused,
         )
         self.n_keyframes += 1
+        self._check_relock(result.image_rejected, result.T_world_body_refused, T_pred)
         return out
+
+    def _check_relock(self, image_rejected: bool, refused: Pose | None, predicted: Pose) -> None:
+        """Restart the graph when it keeps refusing this many images in a row (``GraphConfig.relock_after_refusals``)
+        unless the corrections they asked for disagree with each other (outliers do; a GNSS step does not). The
+        next keyframe starts a new graph at the GPS/IMU pose, which its images place again."""
+        n = self.graph_config.relock_after_refusals
+        if not image_rejected or n is None:
+            self._refusals.clear()
+            return
+        self._refusals.append((refused, predicted))
+        if len(self._refusals) < n:
+            return
+        last = self._refusals[-n:]
+        fits = [(f, p) for f, p in last if f is not None]
+        if len(fits) >= 2:
+            d_t = np.array([f.t - p.t for f, p in fits])
+            d_r = np.array([so3_log(f.R @ p.R.T) for f, p in fits])
+            mean_t = d_t.mean(axis=0)
+            tol_m = self.graph_config.relock_consistency_m + 0.2 * float(np.linalg.norm(mean_t))
+            spread_t = float(np.max(np.linalg.norm(d_t - mean_t, axis=1)))
+            spread_r = float(np.max(np.linalg.norm(d_r - d_r.mean(axis=0), axis=1)))
+            if spread_t > tol_m or spread_r > np.radians(1.0):
+                return  # different corrections each time: outliers, rightly refused
+        log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it from the GPS/IMU pose", n)
+        self.relocks += 1
+        self.reinitialise()

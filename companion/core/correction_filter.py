@@ -17,8 +17,11 @@ turbine's, and it is modelled as a real GNSS/INS errs, not as one simulated drif
   magnetometer near the steel tower. Its variance over a carry of ``dt`` grows as
   ``sigma^2 (1 - exp(-2 dt / tau))``, bounded, where a random walk's grows without bound.
 
-The filter holds ``(b, w)`` (12 states); a keyframe measures ``b + w``. GPS/compass errors change slowly, so
-the correction is smoothed over keyframes, and a carried correction's covariance grows honestly with time.
+The filter holds ``(b, w)`` (12 states); a keyframe measures ``b + w``. By default an accepted keyframe's
+correction is adopted with its covariance (``fuse_keyframes = false``): the graph's estimate of a keyframe already
+holds every earlier keyframe through its chain, so fusing it again as an independent measurement would shrink
+the covariance far below the error. The filter then gates each keyframe against the carried correction, and
+carries it between and after keyframes, its covariance grown by the process model above.
 
 Why not the pose product ``T_opt @ T_tel^-1``: it rotates the telemetry *position* about the local origin
 too, so its translation holds ``(I - C.R) p_tel``, which changes as the vehicle moves (a 2.5 deg heading
@@ -68,10 +71,16 @@ class CorrectionFilterConfig:
     #: Figures: a single-frequency GNSS receiver's position error wanders by about a metre with correlation
     #: times of 30 s to several minutes (u-blox NEO-M9N: 1.5 m CEP; the time constant PX4's EKF2 assumes for
     #: nothing, so one is stated here: 60 s); the compass heading by 1-3 deg, more within ~20 m of a steel tower.
-    wander_sigma_position_m: float = 0.0
-    wander_sigma_roll_pitch_deg: float = 0.0
-    wander_sigma_yaw_deg: float = 0.0
+    wander_sigma_position_m: float = 1.0
+    wander_sigma_roll_pitch_deg: float = 0.1
+    wander_sigma_yaw_deg: float = 2.0
     wander_tau_s: float = 60.0
+    #: How an accepted keyframe enters the state. The graph's estimate of a keyframe already holds every earlier
+    #: keyframe's information (its chain), so fusing it as an independent measurement counts that information
+    #: again at every keyframe and the covariance shrinks far faster than the error: ``false`` (adopt) takes the
+    #: accepted correction and its covariance as the state, and the filter only gates and carries it; ``true``
+    #: fuses (the earlier behaviour, smoother, and over-confident without ``persistent_sigma_*``).
+    fuse_keyframes: bool = False
     gate_chi2: float = CHI2_6DOF_99
     max_consecutive_rejections: int = 5
     #: Plausibility bound: a keyframe whose optimised pose lies further than this from the GPS/IMU pose (at the
@@ -372,6 +381,9 @@ class CorrectionFilter:
                 return GateResult(GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total)
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
+        if not self.config.fuse_keyframes:
+            self.reset(z, R)
+            return self._result(GateOutcome.ACCEPTED, d2)
         self._kf.update((x + y).reshape(6, 1), R=R)
         state = np.asarray(self._kf.x, dtype=np.float64).reshape(12)
         total = so3_log(so3_exp(state[3:6] + state[9:12]))  # keep the rotation vector canonical (|r| <= pi)

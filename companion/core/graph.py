@@ -212,7 +212,10 @@ class GraphConfig:
     drift_rate_sigma_m_per_s_sqrt_s: float | None = 0.003
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
-    prior_sigma_translation_m: float = 1.0  # first keyframe, from its GPS/IMU pose
+    #: The first keyframe's prior around its GPS/IMU pose: the frame offset's prior, as the correction filter's
+    #: (``[filter] prior_sigma_*``: a standard GNSS's origin offset plus the turbine's survey, 3 m; the compass
+    #: and the nacelle's yaw, 3 deg). 1 m (the earlier value) refused a first lock from a realistic offset.
+    prior_sigma_translation_m: float = 3.0
     prior_sigma_rotation_rad: float = 0.05
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
     point_sigma_px: float = 4.0  # beta^p
@@ -231,6 +234,13 @@ class GraphConfig:
     #: would otherwise move the whole chain along that direction, anchored only by the first prior.
     telemetry_sigma_translation_m: float | None = None
     telemetry_sigma_rotation_rad: float | None = None
+    #: How long the GPS/IMU error stays correlated (seconds; None: white, each keyframe's prior independent). A
+    #: GNSS/INS error is an offset that wanders with a time constant of tens of seconds to minutes (the
+    #: correction filter's ``wander_tau_s``): a keyframe ``dt`` after the previous one brings only ``dt / tau`` of
+    #: an independent fix, so its prior's sigmas are scaled by ``sqrt(tau / dt)``. Otherwise a hundred keyframes
+    #: pin the pose to the telemetry ten times tighter than its error, and the weakly seen directions (the tower
+    #: alone: along it and around it) keep the GPS/IMU offset with a covariance that denies it.
+    telemetry_correlation_s: float | None = 60.0
     #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
     #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
     line_effective_samples: float | None = 4.0
@@ -277,6 +287,14 @@ class GraphConfig:
     #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF)
     #: against the predicted covariance (None: no gate).
     innovation_gate_chi2: float | None = 50.0
+    #: Re-lock: when this many consecutive keyframes had their images refused (innovation gate or fit check)
+    #: and the corrections the gate's fits asked for agree with each other (within ``relock_consistency_m`` plus
+    #: a fifth of their size, and 1 deg; outliers disagree), the chain is what is wrong (a GNSS step or an EKF
+    #: reset carried into it: 0.5-3 m), not the images: the pipeline restarts the graph from the GPS/IMU pose
+    #: with the first keyframe's prior (``prior_sigma_*``), and the images place it again (None: never). 4
+    #: keyframes: about 1 s at the default rate, well within the carried correction's trust (``[health]``).
+    relock_after_refusals: int | None = 4
+    relock_consistency_m: float = 0.3
     #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
     max_correction_m: float = 20.0
     max_correction_rad: float = 0.6
@@ -328,6 +346,7 @@ class GraphConfig:
             ("drift_rate_sigma_m_per_s_sqrt_s", self.drift_rate_sigma_m_per_s_sqrt_s),
             ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
             ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
+            ("telemetry_correlation_s", self.telemetry_correlation_s),
             ("line_effective_samples", self.line_effective_samples),
             ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
             ("max_fit_rms_px", self.max_fit_rms_px),
@@ -348,6 +367,10 @@ class GraphConfig:
             )
         if self.min_correspondences < 1:
             raise ConfigError(f"graph config min_correspondences must be >= 1, got {self.min_correspondences}")
+        if self.relock_after_refusals is not None and self.relock_after_refusals < 2:
+            raise ConfigError(f"graph config relock_after_refusals must be >= 2, got {self.relock_after_refusals}")
+        if not (np.isfinite(self.relock_consistency_m) and self.relock_consistency_m > 0.0):
+            raise ConfigError(f"graph config relock_consistency_m must be positive, got {self.relock_consistency_m}")
         if not 0.0 <= self.min_line_search_angle_deg < 90.0:
             raise ConfigError(
                 f"graph config min_line_search_angle_deg must be within [0, 90), got {self.min_line_search_angle_deg}"
@@ -1091,14 +1114,13 @@ class _PoseGraphEstimator:
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
         if rel is not None and (cfg.telemetry_sigma_translation_m or cfg.telemetry_sigma_rotation_rad):
-            factors.add(
-                pose_prior_factor(
-                    key,
-                    T_world_body_gps,
-                    cfg.telemetry_sigma_translation_m or _UNCONSTRAINED,
-                    cfg.telemetry_sigma_rotation_rad or _UNCONSTRAINED,
-                )
-            )
+            # The GPS/IMU error persists over its correlation time: the keyframes within it share one error,
+            # so together they may hold the pose no tighter than one prior of these sigmas.
+            dt_s = max(step[1], 1e-3) if step is not None else 1.0
+            inflate = float(np.sqrt(max(1.0, (cfg.telemetry_correlation_s or 0.0) / dt_s)))
+            st, sr = cfg.telemetry_sigma_translation_m, cfg.telemetry_sigma_rotation_rad
+            st, sr = st * inflate if st else _UNCONSTRAINED, sr * inflate if sr else _UNCONSTRAINED
+            factors.add(pose_prior_factor(key, T_world_body_gps, st, sr))
         P_pred = self.predicted_covariance(rel)
         self.prediction_covariance = P_pred
         self._refused_fit = None

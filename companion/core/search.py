@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass
 from enum import Enum
 from typing import TypeAlias
@@ -103,6 +104,15 @@ class SearchConfig:
     occlusion: Occlusion = Occlusion.BOTH
     #: Image distance (px) beyond a body's half width within which another body's sample counts as covered.
     occlusion_margin_px: float = 2.0
+    #: The first association of a keyframe, at its predicted pose, searches this many sigmas of the prediction's
+    #: uncertainty projected into the image (:func:`window_for_uncertainty`; None: the fixed windows above
+    #: always). A first lock from several metres and degrees, or a re-lock after a GNSS step, then finds the
+    #: turbine where the fixed windows (a few decimetres at 20 m) would not; while tracking, the prediction is
+    #: good to centimetres and the fixed windows apply. The later associations, at fits, use the fixed ones.
+    window_sigmas: float | None = 3.0
+    #: ... up to this half width (px): beyond it a window would take in a neighbouring blade or the other
+    #: side of the tower (heatmap pixels; a fifth of the default 320 px heatmap).
+    max_window_half_px: float = 60.0
 
     def __post_init__(self) -> None:
         require_finite(
@@ -138,6 +148,10 @@ class SearchConfig:
             raise ValidationError(
                 f"search line_max_angle_deg must be within (0, 90], got {self.line_max_angle_deg}"
             )
+        if self.window_sigmas is not None and not (math.isfinite(self.window_sigmas) and self.window_sigmas > 0.0):
+            raise ValidationError(f"search window_sigmas must be positive, got {self.window_sigmas}")
+        if not (math.isfinite(self.max_window_half_px) and 1.0 <= self.max_window_half_px <= 200.0):
+            raise ValidationError(f"search max_window_half_px must be within [1, 200], got {self.max_window_half_px}")
         if not 0.0 <= self.occlusion_margin_px <= 50.0:
             raise ValidationError(
                 f"search occlusion_margin_px must be within [0, 50], got {self.occlusion_margin_px}"
@@ -448,3 +462,46 @@ def _ridge_crosses_search(
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(flat, 1.0, cn / np.where(flat, -1.0, l1))
     return flat | (ratio >= cos2)
+
+
+def window_for_uncertainty(
+    config: SearchConfig,
+    cam: CameraIntrinsics,
+    T_world_cam: Pose,
+    skeleton_points_ned_m: FloatArray,
+    covariance_rot_trans: FloatArray | None,
+) -> SearchConfig:
+    """``config`` with its windows widened to ``window_sigmas`` of a pose uncertainty seen in the image.
+
+    ``covariance_rot_trans``: 6x6 covariance of the pose searched from, GTSAM tangent order (rotation rad,
+    translation m; e.g. :attr:`companion.core.graph.KeyframeEstimator.prediction_covariance`). Its largest
+    rotation and translation sigmas move the skeleton by ``f * (sigma_rot + sigma_t / z)`` pixels, ``z`` the
+    median depth of the skeleton points in front of the camera. The windows (point radius, line search half
+    length) grow to that many sigmas, never below the configured ones nor above ``max_window_half_px``; a
+    line search keeps its sample spacing. Unchanged without a covariance or ``window_sigmas``.
+    """
+    if config.window_sigmas is None or covariance_rot_trans is None:
+        return config
+    P = np.asarray(covariance_rot_trans, dtype=np.float64)
+    if P.shape != (6, 6) or not np.all(np.isfinite(P)):
+        return config
+    pts_cam = T_world_cam.inverse().apply(np.asarray(skeleton_points_ned_m, dtype=np.float64))
+    z = pts_cam[:, 2][pts_cam[:, 2] > config.min_depth_m]
+    if len(z) == 0:
+        return config
+    sig_r = math.sqrt(max(float(np.linalg.eigvalsh(P[:3, :3]).max()), 0.0))
+    sig_t = math.sqrt(max(float(np.linalg.eigvalsh(P[3:, 3:]).max()), 0.0))
+    sigma_px = max(cam.fx_px, cam.fy_px) * (sig_r + sig_t / float(np.median(z)))
+    half = min(config.window_sigmas * sigma_px, config.max_window_half_px)
+    line_half = 0.5 * config.line_search_length_px
+    if half <= max(config.point_radius_px, line_half):
+        return config
+    spacing = config.line_search_length_px / (config.line_samples - 1)
+    length = max(config.line_search_length_px, 2.0 * half)
+    samples = int(2 * math.ceil(0.5 * length / spacing) + 1)
+    return dataclasses.replace(
+        config,
+        point_radius_px=max(config.point_radius_px, half),
+        line_search_length_px=length,
+        line_samples=min(samples, 1001),
+    )

@@ -48,7 +48,10 @@ def test_estimate_error_far_below_telemetry(flight: FlightRecord):
     tel, est, _ = _errors(flight)
     rmse_tel, rmse_est = np.sqrt(np.mean(tel**2)), np.sqrt(np.mean(est**2))
     assert rmse_est < 0.3
-    assert rmse_est < rmse_tel / 3.0
+    # 2.5x: this benign scenario's GPS/IMU error starts at zero and grows (0.7 m RMS); the estimator no longer
+    # assumes that (the GPS/IMU prior is taken as one persistent offset, ``[graph] telemetry_correlation_s``), so
+    # it follows the telemetry less closely where the images see little (measured 0.25 m, 2.9x).
+    assert rmse_est < rmse_tel / 2.5
     assert flight.keyframes > 30
 
 

@@ -24,6 +24,12 @@ SIG = np.array([0.5, 0.5, 0.5, 0.01, 0.01, 0.01])
 COV = np.diag(SIG**2)
 
 
+#: The filter fusing keyframes as independent measurements (``fuse_keyframes``), without the wander state.
+FUSE = CorrectionFilterConfig(
+    fuse_keyframes=True, wander_sigma_position_m=0.0, wander_sigma_roll_pitch_deg=0.0, wander_sigma_yaw_deg=0.0
+)
+
+
 def _noisy(rng: np.random.Generator) -> np.ndarray:
     return TRUE_XI + rng.normal(0.0, SIG)
 
@@ -67,7 +73,7 @@ def test_correction_holds_independent_position_and_heading_errors_anywhere():
 
 def test_smooths_noisy_corrections():
     rng = np.random.default_rng(4)
-    f = CorrectionFilter()
+    f = CorrectionFilter(FUSE)
     single = []
     for _ in range(40):
         f.predict(0.5)
@@ -118,7 +124,11 @@ def test_consecutive_rejections_force_reinitialisation():
 
 def test_predict_grows_covariance():
     cfg = CorrectionFilterConfig(
-        random_walk_translation_m_per_sqrt_s=0.1, random_walk_rotation_deg_per_sqrt_s=0.2
+        random_walk_translation_m_per_sqrt_s=0.1,
+        random_walk_rotation_deg_per_sqrt_s=0.2,
+        wander_sigma_position_m=0.0,
+        wander_sigma_roll_pitch_deg=0.0,
+        wander_sigma_yaw_deg=0.0,
     )
     f = CorrectionFilter(cfg)
     f.predict(1.0)  # before initialisation: nothing to predict
@@ -133,7 +143,7 @@ def test_predict_grows_covariance():
 
 
 def test_rotation_innovation_wraps_around_pi():
-    f = CorrectionFilter()
+    f = CorrectionFilter(FUSE)
     cov = np.diag([0.25] * 3 + [np.radians(10.0) ** 2] * 3)
     f.reset(np.array([0, 0, 0, 0, 0, np.radians(175.0)]), cov)
     r = f.update(np.array([0, 0, 0, 0, 0, np.radians(-175.0)]), cov)  # 10 deg away, not 350
@@ -184,6 +194,7 @@ def test_wander_grows_bounded_and_a_wandering_offset_is_tracked():
     cfg = CorrectionFilterConfig(
         random_walk_translation_m_per_sqrt_s=0.01,
         random_walk_rotation_deg_per_sqrt_s=0.01,
+        fuse_keyframes=True,
         wander_sigma_position_m=1.0,
         wander_sigma_roll_pitch_deg=0.1,
         wander_sigma_yaw_deg=2.0,
@@ -223,3 +234,19 @@ def test_wander_grows_bounded_and_a_wandering_offset_is_tracked():
             nees.append(float(e @ np.linalg.solve(f.covariance[:3, :3], e)))
     assert 2.0 < np.mean(nees) < 4.5
     assert rejected < 0.03 * 2000  # the 99 % gate refuses about 1 % of consistent measurements
+
+
+def test_adopting_keyframes_takes_each_accepted_correction_and_its_covariance():
+    """The default: the graph's estimate already holds the earlier keyframes, so an accepted one is adopted,
+    not fused again (its covariance does not shrink below the graph's); outliers are still gated."""
+    rng = np.random.default_rng(5)
+    f = CorrectionFilter()
+    assert not f.config.fuse_keyframes
+    for _ in range(20):
+        f.predict(0.3)
+        z = _noisy(rng)
+        assert f.update(z, COV).accepted
+        assert np.allclose(f.xi, z) and np.allclose(f.covariance, COV)
+    f.predict(0.3)
+    assert f.update(TRUE_XI + np.array([5.0, 0, 0, 0, 0, 0]), COV).outcome is GateOutcome.REJECTED
+    assert np.allclose(f.xi, z)

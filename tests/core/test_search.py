@@ -281,3 +281,35 @@ def test_line_with_one_end_behind_the_camera():
     for p, i in zip(c.line_uv_px, c.line_index, strict=True):  # the top-hub line is partly visible too
         seg = proj.lines_uv_px[i]
         assert seg is not None and _dist_to_segment(p, seg[0], seg[-1]) < 0.5
+
+
+def test_windows_sized_from_the_pose_uncertainty_find_a_far_off_turbine(truth):
+    """From 4 m and 6 deg off (a first lock on a standard GNSS and compass near the tower; here 170 m away, where
+    the heading dominates: ~24 px), the fixed windows miss most lines; windows sized from that pose's
+    covariance (3 sigma, projected at the skeleton's depth) find them, on the true lines."""
+    from companion.core.search import window_for_uncertainty
+
+    proj, heat = truth
+    T_far = Pose(T_TRUE.R @ so3_exp([0.0, np.radians(6.0), 0.0]), T_TRUE.t + np.array([0.0, 3.0, 2.5]))
+    cfg = SearchConfig()
+    P = np.diag([np.radians(4.0) ** 2] * 3 + [4.0**2] * 3)
+    wide = window_for_uncertainty(cfg, CAM, T_far, SKELETON.points_ned_m, P)
+    assert wide.line_search_length_px > cfg.line_search_length_px and wide.point_radius_px > cfg.point_radius_px
+    assert wide.line_search_length_px <= 2 * cfg.max_window_half_px + 1e-9
+    spacing = cfg.line_search_length_px / (cfg.line_samples - 1)
+    assert wide.line_search_length_px / (wide.line_samples - 1) <= spacing + 1e-9
+    fixed = find_correspondences(heat, CAM, T_far, SKELETON, cfg)
+    found = find_correspondences(heat, CAM, T_far, SKELETON, wide)
+    assert found.n_lines > 2 * fixed.n_lines
+    ends = proj.points_uv_px
+    dist = [
+        _dist_to_segment(p, ends[LINES[i][0]], ends[LINES[i][1]])
+        for p, i in zip(found.line_uv_px, found.line_index, strict=True)
+    ]
+    assert np.median(dist) < 1.0
+    # A tight covariance (tracking) leaves the configured windows; none or no sigmas: unchanged.
+    tight = np.diag([np.radians(0.05) ** 2] * 3 + [0.05**2] * 3)
+    assert window_for_uncertainty(cfg, CAM, T_far, SKELETON.points_ned_m, tight) == cfg
+    assert window_for_uncertainty(cfg, CAM, T_far, SKELETON.points_ned_m, None) == cfg
+    off = SearchConfig(window_sigmas=None)
+    assert window_for_uncertainty(off, CAM, T_far, SKELETON.points_ned_m, P) == off
