@@ -182,17 +182,17 @@ class Scenario:
 
     def scoring_trajectory(self) -> Trajectory:
         """The ground truth to score the telemetry and the estimates against: the true flight in the frame of
-        the surveyed turbine the companion is given (:class:`TurbineFrameTrajectory`), since what the drone
-        needs, and what the images can tell, is its pose relative to the turbine. Without a survey error (the
-        ``benign`` profile) it is :meth:`trajectory` itself."""
+        the surveyed tower the companion is given (:class:`TurbineFrameTrajectory`, shifted by the survey's
+        position error), since what the drone needs, and what the images can tell, is its pose relative to the
+        turbine. The nacelle yaw's survey error does not move that frame: the tower stands where it stands,
+        and a rotor turned a few degrees from the one the companion is given is a model error the estimator
+        must bear (or estimate), not a reason to score it elsewhere. Without a survey error (the ``benign``
+        profile) it is :meth:`trajectory` itself."""
         e = self.error_model().survey()
-        if e.base_ned_m == (0.0, 0.0, 0.0) and e.nacelle_yaw_deg == 0.0:
+        if e.base_ned_m == (0.0, 0.0, 0.0):
             return self.trajectory()
         return TurbineFrameTrajectory(
-            self.trajectory(),
-            np.asarray(self.turbine.base_ned_m),
-            np.asarray(e.base_ned_m),
-            math.radians(e.nacelle_yaw_deg),
+            self.trajectory(), np.asarray(self.turbine.base_ned_m), np.asarray(e.base_ned_m), 0.0
         )
 
     @property

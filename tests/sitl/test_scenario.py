@@ -162,16 +162,27 @@ def test_missing_files_and_names() -> None:
         load_scenario("/nonexistent/x.toml")
 
 
-def test_scoring_truth_is_the_flight_seen_from_the_surveyed_turbine() -> None:
+def test_scoring_truth_is_the_flight_seen_from_the_surveyed_tower() -> None:
     benign = load_scenario("onshore_default")
     assert benign.scoring_trajectory() is benign.trajectory()  # no survey error: the true flight itself
     sc = load_scenario("onshore_default", errors="harsh")
     true_sk, surveyed_sk = sc.turbine.skeleton(), sc.surveyed_turbine().skeleton()
     assert np.abs(surveyed_sk.points_ned_m - true_sk.points_ned_m).max() > 0.5
+    assert sc.surveyed_turbine().nacelle_yaw_deg != sc.turbine.nacelle_yaw_deg
     mapped = sc.scoring_trajectory()
     for t in (20_000_000, 45_000_000, 70_000_000):
         T_true, T_map = sc.trajectory().pose_at(t), mapped.pose_at(t)
-        # every skeleton point is where it was, seen from the body: the relative geometry is kept
-        rel_true = (true_sk.points_ned_m - T_true.t) @ T_true.R
-        rel_map = (surveyed_sk.points_ned_m - T_map.t) @ T_map.R
+        # the tower (base and top) is where it was, seen from the body; the attitude is the true one
+        rel_true = (true_sk.points_ned_m[:2] - T_true.t) @ T_true.R
+        rel_map = (surveyed_sk.points_ned_m[:2] - T_map.t) @ T_map.R
         np.testing.assert_allclose(rel_map, rel_true, atol=1e-6)
+        np.testing.assert_allclose(T_map.R, T_true.R, atol=1e-12)
+    # the map itself with a yaw: the whole turbine's geometry is kept relative to the body
+    from sitl.scenario import TurbineFrameTrajectory
+
+    yawed = TurbineFrameTrajectory(sc.trajectory(), np.asarray(true_sk.points_ned_m[0]), np.zeros(3), np.radians(3.0))
+    T_true, T_y = sc.trajectory().pose_at(45_000_000), yawed.pose_at(45_000_000)
+    c, s3 = np.cos(np.radians(3.0)), np.sin(np.radians(3.0))
+    Rz = np.array([[c, -s3, 0.0], [s3, c, 0.0], [0.0, 0.0, 1.0]])
+    moved = (true_sk.points_ned_m - true_sk.points_ned_m[0]) @ Rz.T + true_sk.points_ned_m[0]
+    np.testing.assert_allclose((moved - T_y.t) @ T_y.R, (true_sk.points_ned_m - T_true.t) @ T_true.R, atol=1e-6)
