@@ -8,7 +8,7 @@ random bytes and on real JPEGs cut and flipped, and a few random streams through
 
 The properties: nothing raises but the package's own errors (``ValidationError`` / ``LinkError``), and nothing
 non-finite comes out (a pose the buffer returns, a covariance, a mapped time, a decoded image).
-Together 7,540 examples holding more than 2 x 10^4 inputs (a telemetry example is up to 12 messages, a
+Together 10,040 examples holding more than 3 x 10^4 inputs (a telemetry example is up to 12 messages, a
 clock one up to 60 time stamps), in a few tens of seconds.
 """
 
@@ -83,7 +83,7 @@ def _finite_pose(buf: TelemetryBuffer, t: int) -> None:
             assert all(math.isfinite(v) for v in look.vel_ned_m_s)
 
 
-@fuzz(1200)
+@fuzz(1500)
 @given(st.lists(st.one_of(st.tuples(st.just("attitude"), attitude_fields),
                           st.tuples(st.just("position"), position_fields)), min_size=1, max_size=12),
        st.lists(st.integers(0, 200_000), min_size=12, max_size=12))
@@ -107,7 +107,7 @@ def test_telemetry_through_the_link_conversion_gate_and_buffer(msgs: list[tuple[
             assert np.all(np.isfinite(decision.inflation_6x6))
 
 
-@fuzz(1500)
+@fuzz(2000)
 @given(st.one_of(st.tuples(st.just("gps"), gps_fields), st.tuples(st.just("imu"), imu_fields),
                  st.tuples(st.just("gps_info"), gps_fields),
                  st.tuples(st.just("home"), st.fixed_dictionaries({}, optional={
@@ -124,7 +124,7 @@ def test_other_messages_convert_without_crashing(msg: tuple[str, dict]) -> None:
     _finite_pose(buf, 10**9)
 
 
-@fuzz(1000)
+@fuzz(1500)
 @given(st.one_of(
     st.none(),
     st.lists(st.floats(), min_size=0, max_size=40),
@@ -142,7 +142,7 @@ def test_covariance_21_is_finite_or_refused(cov: Any) -> None:
         assert cov is None and math.isnan(out[0])
 
 
-@fuzz(800)
+@fuzz(1000)
 @given(st.lists(st.tuples(uint32, st.integers(0, 10**7)), min_size=1, max_size=60))
 def test_clock_mapper_on_any_timestamps(samples: list[tuple[int, int]]) -> None:
     m = ClockMapper(latency_usec=1000)
@@ -164,7 +164,7 @@ def _jpeg(w: int = 64, h: int = 48) -> bytes:
 JPEG = _jpeg()
 
 
-@fuzz(1500)
+@fuzz(2000)
 @given(st.one_of(
     st.binary(max_size=600),
     st.tuples(st.integers(0, len(JPEG)), st.lists(st.tuples(st.integers(0, len(JPEG) - 1), st.integers(0, 255)),
@@ -197,7 +197,7 @@ headers = st.one_of(
 )
 
 
-@fuzz(1500)
+@fuzz(2000)
 @given(headers)
 def test_parse_header_gives_a_valid_header_or_a_link_error(raw: bytes) -> None:
     try:
