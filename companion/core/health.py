@@ -10,14 +10,14 @@ States (:class:`HealthState`)::
 
 Estimates may be sent only in TRACKING and DEGRADED (``send_allowed``). **Graceful degradation**: without good
 keyframes the app keeps sending the last trusted correction carried forward on the telemetry, whose covariance
-grows with time (the correction filter's process model, :mod:`companion.core.correction_filter`), as long as
-that carried correction is still trustworthy: its sent sigmas (``HealthInputs.carried_sigma_*``) within
-``max_carried_sigma_position_m`` / ``max_carried_sigma_yaw_deg``, and at most ``max_carry_s`` since the last good
-keyframe. Only then is the turbine LOST and sending stops, so the autopilot never gets a pose whose
-covariance understates its error, and never a self-inflicted gap: a stretch of keyframes without usable
-correspondences (the tower climb, where the parked blade hangs in front of the tower and every line sample
-is covered) no longer stops the stream. Without carried sigmas (a caller that does not know them) the old
-rule holds: LOST after ``lost_after_s`` without a good keyframe. Coming back to TRACKING
+grows with time (the correction filter's process model, :mod:`companion.core.correction_filter`), as long as that
+carried correction is still trustworthy: from ``degraded_after_s`` after the last good keyframe on, its sent sigmas
+(``HealthInputs.carried_sigma_*``) within ``max_carried_sigma_position_m`` / ``max_carried_sigma_yaw_deg``, and at
+most ``max_carry_s`` since the last good keyframe. Only beyond them is the turbine LOST and sending stops, so the
+autopilot never gets a pose whose covariance understates its error, and never a self-inflicted gap: a stretch of
+keyframes without usable correspondences (the tower climb, where the parked blade hangs in front of the tower and
+every line sample is covered) no longer stops the stream. Without carried sigmas (a caller that does not know them)
+the old rule holds: LOST after ``lost_after_s`` without a good keyframe. Coming back to TRACKING
 after LOST, or after the link dropped while tracking, sets ``reinitialise`` (and ``reinit_cause``: which of
 the two): the caller restarts the estimator and increments the estimate's ``reset_counter``.
 
@@ -328,6 +328,8 @@ class HealthMonitor:
         self._carry_limit_s = c.lost_after_s if sp is None or sy is None else c.max_carry_s
         if sp is None or sy is None:
             return f"no good keyframe {_age(age_s)}" if age_s > c.lost_after_s else None
+        if age_s <= c.degraded_after_s:
+            return None  # a good keyframe is this recent: its own covariance vouches for it (trace bound)
         if age_s > c.max_carry_s:
             return f"no good keyframe {_age(age_s)}"
         if not sp <= c.max_carried_sigma_position_m:

@@ -220,11 +220,14 @@ def test_carried_correction_lost_when_its_sigma_or_age_exceeds_the_bounds():
     _, st = _carrying_clock([0.6] * int(cfg.max_carry_s * 10 + 5))
     k_lost = next(i for i, s in enumerate(st) if not s.send_allowed)
     assert k_lost == pytest.approx(cfg.max_carry_s * 10, abs=1)
-    # The yaw bound likewise.
+    # The yaw bound likewise, from degraded_after_s after the last good keyframe on (before, its own covariance
+    # vouches for it: no flapping between a good keyframe and the carried bound).
     c = _tracking()
-    c.t += 100 * MS
-    s = c.m.update(HealthInputs(c.t, 0.2, 0.02, 1.0, FEW, carried_sigma_position_m=0.6, carried_sigma_yaw_deg=3.5))
-    assert s.state is HealthState.LOST and "yaw" in s.reason
+    for k in range(16):
+        c.t += 100 * MS
+        s = c.m.update(HealthInputs(c.t, 0.2, 0.02, 1.0, FEW, carried_sigma_position_m=0.6, carried_sigma_yaw_deg=3.5))
+        assert (s.state is HealthState.LOST) == (k == 15), (k, s.state)
+    assert "yaw" in s.reason
     with pytest.raises(ValidationError, match="carried_sigma_position_m"):
         c.m.update(
             HealthInputs(c.t + 1, 0.2, 0.02, 1.0, None, carried_sigma_position_m=math.nan, carried_sigma_yaw_deg=1.0)
