@@ -207,9 +207,14 @@ class GraphConfig:
     #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
     #: seen over the last keyframes carries on (:func:`companion.core.factors.drift_rate_factor`): where the
     #: images fix a direction weakly, the chain follows the drift's trend instead of holding a constant offset.
-    #: 0.003, measured on nine SITL flights (whose drift is an integrated random walk, 2-5 m over a flight):
-    #: see the README. Set it from your vehicle's logs (the correction's rate over time) before trusting it.
-    drift_rate_sigma_m_per_s_sqrt_s: float | None = 0.003
+    #: The factor assumes an integrated random walk (a drifting velocity bias). Off by default: on the errors
+    #: of a real GNSS/INS (an offset present from take-off that wanders as a Gauss-Markov process, with steps;
+    #: ``sitl`` profiles ``realistic``, ``harsh``) it extrapolates a rate that is not there: 0.003 against
+    #: none, three scenarios x 40 s offline, position 0.76 vs 0.54 m (realistic, worse on all three), 2.10 vs
+    #: 1.59 m (harsh, default scenario), attitude 0.59 vs 0.62 deg. On the model it assumes (``benign``) 0.003 was
+    #: -10 % position on nine flights (README): set it there, or from your vehicle's logs if its correction
+    #: drifts at a steady rate.
+    drift_rate_sigma_m_per_s_sqrt_s: float | None = None
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
     #: The first keyframe's prior around its GPS/IMU pose: the frame offset's prior, as the correction filter's

@@ -785,7 +785,7 @@ def test_drift_rate_factor_carries_the_gps_drift_trend_where_the_images_stop() -
         odom_sigma_rotation_rad=defaults.odom_sigma_rotation_rad,
         tilt_sigma_rad=defaults.tilt_sigma_rad,
     )
-    assert defaults.drift_rate_sigma_m_per_s_sqrt_s == 0.003 and cfg.drift_rate_sigma_m_per_s_sqrt_s is None
+    assert defaults.drift_rate_sigma_m_per_s_sqrt_s is None and cfg.drift_rate_sigma_m_per_s_sqrt_s is None
     with_rate = _run(
         KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(cfg, drift_rate_sigma_m_per_s_sqrt_s=0.003)), gt, gps, measures
     )

@@ -62,7 +62,7 @@ def test_edge_refinement_is_on_unless_switched_off(tmp_path: Path):
 
 def test_optional_settings_are_switched_off_with_none(tmp_path: Path):
     cfg = load_config(_write(tmp_path, GOOD))
-    assert cfg.graph.drift_rate_sigma_m_per_s_sqrt_s == 0.003 and cfg.graph.tilt_sigma_rad == 0.01
+    assert cfg.graph.drift_rate_sigma_m_per_s_sqrt_s is None and cfg.graph.tilt_sigma_rad == 0.01  # drift: off
     off = GOOD.replace("[graph]\n", '[graph]\ndrift_rate_sigma_m_per_s_sqrt_s = "none"\ntilt_sigma_rad = "none"\n')
     cfg = load_config(_write(tmp_path, off))
     assert cfg.graph.drift_rate_sigma_m_per_s_sqrt_s is None and cfg.graph.tilt_sigma_rad is None
