@@ -416,6 +416,7 @@ class GraphConfig:
 #: measurement of a thin skeleton, loose rotation factors. Its simulated evaluation corrupts all three rotation
 #: axes alike (so there the autopilot's tilt is no better than its heading) and renders exact heatmaps.
 PAPER_GRAPH = GraphConfig(
+    prior_sigma_translation_m=1.0,
     odom_sigma_translation_m=0.1,
     odom_sigma_rotation_rad=0.035,
     drift_rate_sigma_m_per_s_sqrt_s=None,

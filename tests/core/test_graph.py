@@ -442,7 +442,9 @@ def test_tilt_factor_keeps_the_autopilots_roll_and_pitch_and_images_fix_heading(
     gt = _arc_path(30)
     gps = _heading_drift_chain(gt, 0.1, np.array([1.0, -0.8, 0.4]))
     measures = [_exact_measure(T, jitter_px=0.5, seed=i) for i, T in enumerate(gt)]
-    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam), gt, gps, measures)
+    # a first prior that knows the GPS/IMU offset to 1 m (the default, 3 m, lets the weakly seen depth wander)
+    cfg = replace(GraphConfig(), prior_sigma_translation_m=1.0)
+    res = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg), gt, gps, measures)
     in_t, in_r = _mean_errors(gps, gt)
     out_t, out_r = _mean_errors([r.T_world_body for r in res], gt)
     assert in_t > 0.4 and in_r > 1.0
@@ -648,7 +650,8 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
         return max(r.T_world_body.distance_to(g)[0] for r, g in zip(res, gt, strict=True))
 
     # A loose chain (0.1 m per step): over a long enough stretch, any chain lets a consistent bias through.
-    loose = GraphConfig(odom_sigma_translation_m=0.1)
+    # The prior taken as white (telemetry_correlation_s None): the GPS/IMU poses here are exact.
+    loose = GraphConfig(odom_sigma_translation_m=0.1, telemetry_correlation_s=None)
     free = worst_error_m(loose)
     held = worst_error_m(replace(loose, telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
     assert free > 0.4 and held < 0.5 * free, (free, held)
