@@ -19,7 +19,6 @@ import pytest
 
 from companion.core.frames import GeodeticPoint, quat_angle_rad
 from companion.errors import ConfigError, LinkError, ValidationError
-from companion.io.mavlink_gate import GateConfig
 from companion.io.mavsdk_link import (
     LinkConfig,
     MavsdkLink,
