@@ -137,7 +137,7 @@ class LocalisationPipeline:
         w, h = perception.size_px
         self.cam_hm = cam.scaled(w, h)
         self.graph_config = graph
-        self.body_widths = BodyWidths.of(turbine.appearance)
+        self.body_widths = BodyWidths.of(turbine.appearance, (turbine.base_ned_m[0], turbine.base_ned_m[1]))
         self.keyframe_policy = keyframes
         self.selector = KeyframeSelector(keyframes)
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph, self.body_widths)

@@ -260,6 +260,11 @@ class GraphConfig:
     nacelle_axis_sigma_heights: float = 0.22  # of the nacelle's height
     blade_axis_sigma_chords: float = 0.03  # of the blade's root chord
     point_body_sigma_hub_diameters: float = 0.16  # of the hub's diameter
+    #: How well the turbine description's nacelle yaw is known (deg, 1 sigma; None: exactly). It turns with the
+    #: wind, and the yaw a SCADA log or a survey gives is good to a few degrees: the rotor's samples, r metres
+    #: from the tower's axis, are then r * sigma off (a blade tip at 45 m: 2.4 m for 3 deg), while the round
+    #: tower is not. Needs the tower's position (``BodyWidths.tower_axis_ne_m``; the pipeline gives it).
+    nacelle_yaw_sigma_deg: float | None = 3.0
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
     robust_k: float | None = None
@@ -352,6 +357,7 @@ class GraphConfig:
             ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
             ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
             ("telemetry_correlation_s", self.telemetry_correlation_s),
+            ("nacelle_yaw_sigma_deg", self.nacelle_yaw_sigma_deg),
             ("line_effective_samples", self.line_effective_samples),
             ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
             ("max_fit_rms_px", self.max_fit_rms_px),
@@ -417,6 +423,7 @@ class GraphConfig:
 #: axes alike (so there the autopilot's tilt is no better than its heading) and renders exact heatmaps.
 PAPER_GRAPH = GraphConfig(
     prior_sigma_translation_m=1.0,
+    nacelle_yaw_sigma_deg=None,
     odom_sigma_translation_m=0.1,
     odom_sigma_rotation_rad=0.035,
     drift_rate_sigma_m_per_s_sqrt_s=None,
@@ -444,15 +451,19 @@ class BodyWidths:
     nacelle_m: float
     blade_m: float
     hub_m: float
+    #: Where the tower's axis stands (north, east; m, world NED), for the nacelle yaw's uncertainty
+    #: (``GraphConfig.nacelle_yaw_sigma_deg``; None: not known, not added).
+    tower_axis_ne_m: tuple[float, float] | None = None
 
     @classmethod
-    def of(cls, appearance: TurbineAppearance) -> BodyWidths:
+    def of(cls, appearance: TurbineAppearance, tower_axis_ne_m: tuple[float, float] | None = None) -> BodyWidths:
         a = appearance
         return cls(
             0.5 * (a.tower_base_diameter_m + a.tower_top_diameter_m),
             a.nacelle_height_m,
             a.blade_root_chord_m,
             a.hub_diameter_m,
+            tower_axis_ne_m,
         )
 
 
@@ -902,6 +913,11 @@ class _PoseGraphEstimator:
         body_m = np.concatenate(
             [np.full(meas.n_points, self._point_body_sigma_m), self._line_body_sigma_m[line_index]]
         )
+        axis = self.body_widths.tower_axis_ne_m
+        if cfg.nacelle_yaw_sigma_deg is not None and axis is not None:
+            # The rotor turns with the nacelle about the tower's axis: a sample r metres from it is r * sigma off.
+            r = np.hypot(meas.world_ned_m[:, 0] - axis[0], meas.world_ned_m[:, 1] - axis[1])
+            body_m = np.hypot(body_m, r * np.radians(cfg.nacelle_yaw_sigma_deg))
         if not np.any(body_m > 0.0):
             return meas
         T_cam_world = (T_world_body @ self.T_body_cam).inverse()

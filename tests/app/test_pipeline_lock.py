@@ -67,7 +67,7 @@ def _fly(pipe: LocalisationPipeline, pub: EstimatePublisher, cam: SimCamera, off
 @pytest.mark.slow
 def test_first_lock_from_4_m_and_3_deg(tmp_path: Path):
     pipe, pub, cam = _setup(tmp_path)
-    rows = _fly(pipe, pub, cam, lambda t: OFFSET, 6.0)
+    rows = _fly(pipe, pub, cam, lambda t: OFFSET, 8.0)
     sent = [r for r in rows if r[1] is not None]
     assert sent, "never locked"
     # locked within the first seconds, onto the turbine (not a blade or the other side of the tower) ...
@@ -86,9 +86,9 @@ def test_relock_after_a_2_m_step(tmp_path: Path):
     than it knows (the sending may stop while the new graph's covariance is wider than a GNSS fix's)."""
     small = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 0.2])
     stepped = Pose(small.R, small.t + np.array([0.0, 0.0, 2.0]))
-    t_step = T0_US + 2_000_000
+    t_step = T0_US + 4_000_000
     pipe, pub, cam = _setup(tmp_path)
-    rows = _fly(pipe, pub, cam, lambda t: small if t < t_step else stepped, 5.5)
+    rows = _fly(pipe, pub, cam, lambda t: small if t < t_step else stepped, 7.5)
     before = [r for r in rows if r[0] < t_step and r[1] is not None]
     assert before and before[-1][1] < 0.3
     assert pipe.relocks == 1

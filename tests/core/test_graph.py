@@ -549,6 +549,29 @@ def test_body_off_axis_sigma_scales_with_the_turbine_and_shrinks_with_depth() ->
     np.testing.assert_allclose(paper.sigma_px, 1.0)
 
 
+def test_nacelle_yaw_uncertainty_weighs_the_rotor_by_its_distance_from_the_tower() -> None:
+    """A nacelle yaw known to 3 deg: a rotor sample r metres from the tower's axis gains f * r * sigma / z pixels
+    of sigma; the tower's own samples (on the axis) none."""
+    T = _arc_path(1)[0]
+    corr = _exact_measure(T)(T)
+    cfg = replace(GraphConfig(line_effective_samples=None), point_sigma_px=1.0, line_sigma_px=1.0)
+    plain = BodyWidths(3.4, 3.6, 3.2, 3.2)
+    axis = (TURBINE.base_ned_m[0], TURBINE.base_ned_m[1])
+    ms = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, plain).measurements(corr, T)
+    mn = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, replace(plain, tower_axis_ne_m=axis)).measurements(corr, T)
+    assert cfg.nacelle_yaw_sigma_deg == 3.0
+    z = (T @ MOUNT.T_body_cam).inverse().apply(ms.world_ned_m)[:, 2]
+    r = np.hypot(ms.world_ned_m[:, 0] - axis[0], ms.world_ned_m[:, 1] - axis[1])
+    f = 0.5 * (CAM.fx_px + CAM.fy_px)
+    tower = np.concatenate([np.zeros(ms.n_points, bool), corr.line_index == 0])
+    np.testing.assert_allclose(mn.sigma_px[tower], ms.sigma_px[tower], rtol=1e-6)
+    blade = np.concatenate([np.zeros(ms.n_points, bool), corr.line_index >= 2])
+    body = cfg.blade_axis_sigma_chords * 3.2
+    expected = np.sqrt(1.0 + (f * np.hypot(body, r[blade] * np.radians(3.0)) / z[blade]) ** 2)
+    np.testing.assert_allclose(mn.sigma_px[blade], expected)
+    assert np.max(mn.sigma_px[blade] / ms.sigma_px[blade]) > 3.0  # the far blade samples weigh far less
+
+
 def test_keyframe_whose_image_no_pose_explains_loses_its_image_factor() -> None:
     """Half the lines 12 px one way, half the other (a network seeing something else): after the update the
     fit stays far above max_fit_rms_px, so the image factor is removed and the keyframe follows the chain."""
