@@ -60,7 +60,7 @@ from companion.core.frames import (
     rotation_from_quat_wxyz,
 )
 from companion.errors import ValidationError
-from sitl.mock_autopilot import ReceivedEstimate, VehicleState
+from sitl.mavlink_records import ReceivedEstimate, VehicleState
 
 logger = logging.getLogger(__name__)
 

@@ -15,7 +15,9 @@ What it does, the way PX4's ``mavlink`` module on an onboard link (``MAV_x_MODE 
   byte-wise, as PX4 does); MISSION_REQUEST_LIST with an empty mission.
 - **Records** every VISION_POSITION_ESTIMATE and ODOMETRY it receives (:class:`ReceivedEstimate`, with
   the arrival time and the estimate's time mapped onto this autopilot's clock through TIMESYNC, as
-  PX4's ``MavlinkTimesync::sync_stamp`` does) and every STATUSTEXT (chunks reassembled).
+  PX4's ``MavlinkTimesync::sync_stamp`` does) and every STATUSTEXT (chunks reassembled). These records and
+  :class:`VehicleState` live in :mod:`sitl.mavlink_records` (shared with :mod:`sitl.ekf_fusion`, so neither
+  module imports the other for them); they are re-exported here.
 - Optionally **fuses** the received estimates (:mod:`sitl.ekf_fusion`) so that the telemetry it sends
   is the corrected estimate, like EKF2 output, for closed-loop tests. GPS_RAW_INT stays the receiver's fix
   (the state before fusion), as on PX4; :meth:`MockAutopilot.inject_reset` steps the EKF's output and its
@@ -33,7 +35,6 @@ accessor is thread-safe. ``sitl autopilot`` runs one in its own process.
 from __future__ import annotations
 
 import bisect
-import enum
 import logging
 import math
 import select
@@ -55,12 +56,18 @@ from companion.core.frames import (
     euler_rpy_from_rotation,
     ned_to_geodetic,
     quat_wxyz_from_rotation,
-    quat_wxyz_normalized,
     rotation_from_euler_rpy,
     rotation_from_quat_wxyz,
 )
-from companion.errors import LinkError, ValidationError, require_finite
+from companion.errors import LinkError, ValidationError
 from companion.io.clock import monotonic_usec
+from sitl.mavlink_records import (
+    EstimateMessage,
+    Px4FlightMode,
+    ReceivedEstimate,
+    ReceivedStatusText,
+    VehicleState,
+)
 
 if TYPE_CHECKING:
     from sitl.ekf_fusion import VisionFusion
@@ -77,89 +84,9 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-# ---- vehicle state ----------------------------------------------------------------------------
-class Px4FlightMode(enum.Enum):
-    """PX4 flight modes as (main_mode, sub_mode) of PX4's ``custom_mode`` union."""
-
-    MANUAL = (1, 0)
-    ALTCTL = (2, 0)
-    POSCTL = (3, 0)
-    HOLD = (4, 3)  # AUTO_LOITER
-    TAKEOFF = (4, 2)
-    MISSION = (4, 4)
-    RTL = (4, 5)
-    LAND = (4, 6)
-    OFFBOARD = (6, 0)
-    STABILIZED = (7, 0)
-
-    @property
-    def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
-
-
-def _vec(x: ArrayLike, n: int, name: str) -> FloatArray:
-    a = np.array(x, dtype=np.float64).reshape(-1)
-    if a.shape != (n,):
-        raise ValidationError(f"VehicleState.{name} must have {n} elements, got shape {a.shape}")
-    require_finite(f"VehicleState.{name}", a)
-    a.setflags(write=False)
-    return a
-
-
-@dataclass(frozen=True)
-class VehicleState:
-    """What the autopilot believes at one instant (arrays are converted to read-only float64).
-
-    - ``pos_ned_m`` (3,), ``vel_ned_m_s`` (3,): local NED about home.
-    - ``q_wxyz`` (4,): attitude of ``R_world_body`` (FRD -> NED).
-    - ``ang_vel_frd_rad_s`` (3,): body rates (roll, pitch, yaw rate).
-    - ``accel_frd_m_s2`` (3,): specific force as the accelerometer measures it (level and at rest:
-      ``(0, 0, -9.81)``).
-    """
-
-    pos_ned_m: FloatArray
-    vel_ned_m_s: FloatArray
-    q_wxyz: FloatArray
-    ang_vel_frd_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
-    accel_frd_m_s2: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, -9.80665]))
-    armed: bool = False
-    in_air: bool = False
-    flight_mode: Px4FlightMode = Px4FlightMode.POSCTL
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "pos_ned_m", _vec(self.pos_ned_m, 3, "pos_ned_m"))
-        object.__setattr__(self, "vel_ned_m_s", _vec(self.vel_ned_m_s, 3, "vel_ned_m_s"))
-        q = quat_wxyz_normalized(_vec(self.q_wxyz, 4, "q_wxyz"))
-        q.setflags(write=False)
-        object.__setattr__(self, "q_wxyz", q)
-        object.__setattr__(self, "ang_vel_frd_rad_s", _vec(self.ang_vel_frd_rad_s, 3, "ang_vel_frd_rad_s"))
-        object.__setattr__(self, "accel_frd_m_s2", _vec(self.accel_frd_m_s2, 3, "accel_frd_m_s2"))
-
-    @staticmethod
-    def coerce(obj: object) -> VehicleState:
-        """This class from any object with the same attributes (e.g. ``sitl.flight.VehicleState``, which
-        adds ``time_usec`` and has no ``flight_mode``: POSCTL is assumed then)."""
-        if isinstance(obj, VehicleState):
-            return obj
-        try:
-            return VehicleState(obj.pos_ned_m, obj.vel_ned_m_s, obj.q_wxyz,  # type: ignore[attr-defined]
-                                obj.ang_vel_frd_rad_s, obj.accel_frd_m_s2,  # type: ignore[attr-defined]
-                                bool(obj.armed), bool(obj.in_air),  # type: ignore[attr-defined]
-                                getattr(obj, "flight_mode", Px4FlightMode.POSCTL))
-        except AttributeError as exc:
-            raise ValidationError(f"state_fn returned a {type(obj).__name__} without {exc.name!r}") from exc
-
-    @staticmethod
-    def hover(pos_ned_m: ArrayLike = (0.0, 0.0, -10.0), yaw_rad: float = 0.0) -> VehicleState:
-        """Armed, in the air, level, still at ``pos_ned_m`` heading ``yaw_rad``."""
-        R = rotation_from_euler_rpy(0.0, 0.0, yaw_rad)
-        return VehicleState(np.asarray(pos_ned_m, float), np.zeros(3), quat_wxyz_from_rotation(R),
-                            armed=True, in_air=True)
-
-
-#: ``state_fn(time_usec)``: the autopilot's belief at that time on the mock's clock. It may return this
-#: module's :class:`VehicleState` or any object with the same attributes (see :meth:`VehicleState.coerce`).
+#: ``state_fn(time_usec)``: the autopilot's belief at that time on the mock's clock. It may return
+#: :class:`~sitl.mavlink_records.VehicleState` or any object with the same attributes
+#: (see :meth:`VehicleState.coerce`).
 StateFn = Callable[[int], Any]
 
 
@@ -254,73 +181,11 @@ class MockAutopilotConfig:
 
 
 # ---- what it records --------------------------------------------------------------------------
-class EstimateMessage(enum.Enum):
-    VISION_POSITION_ESTIMATE = "VISION_POSITION_ESTIMATE"
-    ODOMETRY = "ODOMETRY"
-
-
 def _frame_name(frame_id: int) -> str:
     if frame_id == 14:  # deprecated MAV_FRAME_MOCAP_NED, "RESERVED_14" in pymavlink, still sent by MAVSDK
         return "MAV_FRAME_MOCAP_NED"
     entry = mavlink2.enums["MAV_FRAME"].get(frame_id)
     return entry.name if entry is not None else f"MAV_FRAME_{frame_id}"
-
-
-@dataclass(frozen=True)
-class ReceivedEstimate:
-    """One external-vision message as it arrived.
-
-    - ``arrival_time_usec``: this mock's clock (``clock()``) when it was read off the socket.
-    - ``time_usec``: the message's own timestamp, as sent (the companion's clock).
-    - ``synced_time_usec``: that timestamp mapped onto this mock's clock via TIMESYNC, or the arrival
-      time while TIMESYNC has not converged (PX4 does the same).
-    - ``frame``: ``"VISION_POSITION_ESTIMATE"`` has no frame field and PX4 reads it as local NED:
-      ``"MAV_FRAME_LOCAL_NED"``; for ODOMETRY the name of its ``frame_id`` (``MAV_FRAME_MOCAP_NED``,
-      ``MAV_FRAME_LOCAL_FRD`` ...). ``child_frame`` likewise (ODOMETRY only).
-    - ``pos_m`` (x, y, z) in that frame; ``rpy_rad`` and ``q_wxyz`` both given (one converted from the
-      other); ``covariance_21`` the pose covariance's upper triangle as received (first entry NaN
-      when unknown); ``reset_counter``; ODOMETRY extras (velocities, quality, estimator type) else None.
-    """
-
-    arrival_time_usec: int
-    message: EstimateMessage
-    time_usec: int
-    synced_time_usec: int
-    frame: str
-    pos_m: tuple[float, float, float]
-    rpy_rad: tuple[float, float, float]
-    q_wxyz: tuple[float, float, float, float]
-    covariance_21: tuple[float, ...]
-    reset_counter: int
-    source_system: int
-    source_component: int
-    child_frame: str | None = None
-    vel_m_s: tuple[float, float, float] | None = None
-    ang_vel_rad_s: tuple[float, float, float] | None = None
-    velocity_covariance_21: tuple[float, ...] | None = None
-    quality_percent: int | None = None
-    estimator_type: int | None = None
-
-    @property
-    def covariance_known(self) -> bool:
-        return len(self.covariance_21) == 21 and math.isfinite(self.covariance_21[0])
-
-    def covariance_6x6(self) -> FloatArray | None:
-        """Symmetric 6x6 (x, y, z, roll, pitch, yaw) from the upper triangle, or None if unknown."""
-        if not self.covariance_known:
-            return None
-        C = np.zeros((6, 6))
-        C[np.triu_indices(6)] = self.covariance_21
-        return C + np.triu(C, 1).T
-
-
-@dataclass(frozen=True)
-class ReceivedStatusText:
-    arrival_time_usec: int
-    severity: int
-    text: str
-    source_system: int
-    source_component: int
 
 
 # ---- the autopilot ----------------------------------------------------------------------------
