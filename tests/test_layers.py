@@ -20,8 +20,8 @@ LAYERS = {
     "io": 2,
     "perception": 2,
     "app": 3,
-    "reporting": 3,  # the offline tools (report, compare, benchmarks): beside app
-    "bench_graph": 3,
+    "reporting": 3,  # the offline tools (report, compare): beside app
+    "tools": 3,  # the other offline tools (the graph benchmark): beside app
     "cli": 4,
 }
 #: the package's __init__ (version, the shipped paths) sits with errors

@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.bench_graph import BenchGraphConfig, BenchRun, GpsErrorModel, run_bench_graph
+    from companion.tools.bench_graph import BenchGraphConfig, BenchRun, GpsErrorModel, run_bench_graph
 
     cfg = BenchGraphConfig(
         sizes=args.sizes,
