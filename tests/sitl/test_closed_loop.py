@@ -111,7 +111,11 @@ def fly_closed_loop(anchor: AnchorConfig | None, profile: str = "B", duration_s:
     rng = np.random.default_rng(3)
     fusion = fusion_for_profile(profile)
     app = AppTelemetry(anchor, SmootherConfig())
-    pub = EstimatePublisher(CorrectionFilterConfig(), HealthConfig())
+    # The earlier correction filter (fusing keyframes, no wander), where counting the fused telemetry twice shows:
+    # with the default filter (adopting each keyframe's correction, Gauss-Markov wander) "today" measured as good
+    # as anchored here (yaw 0.11 vs 0.11 deg, position 0.10 vs 0.10 m; engineer F, surgical edit).
+    filt = CorrectionFilterConfig(fuse_keyframes=True, wander_sigma_position_m=0.0, wander_sigma_yaw_deg=0.0)
+    pub = EstimatePublisher(filt, HealthConfig())
     pos_err, yaw_err, nees_p, nees_y, beyond3, ap_err = [], [], [], [], 0, []
     ticks = sent = 0
     k = 0
