@@ -16,11 +16,13 @@ from companion.app.perception import PerceptionConfig, PerceptionMode
 from companion.core.correction_filter import CorrectionFilterConfig
 from companion.core.edges import EdgeConfig
 from companion.core.frames import CameraMount, GeodeticPoint, geodetic_to_ned
+from companion.core.gnss_anchor import AnchorConfig
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
 from companion.core.search import SearchConfig
 from companion.core.telemetry_filter import SmootherConfig
+from companion.core.telemetry_gate import TelemetryGateConfig
 from companion.errors import ConfigError
 from companion.io.calibration import load_opencv_calibration
 from companion.io.config import (
@@ -113,6 +115,8 @@ def _sections(cfg: AppConfig) -> dict[str, tuple[object, object]]:
         "output": (cfg.output, OutputConfig()),
         "filter": (cfg.filter, CorrectionFilterConfig()),
         "smoother": (cfg.smoother, SmootherConfig()),
+        "telemetry": (cfg.telemetry, TelemetryGateConfig()),
+        "anchor": (cfg.anchor, AnchorConfig()),
         "health": (cfg.health, HealthConfig()),
         "log": (cfg.log, LogConfig()),
         "log.recorder": (cfg.log.recorder, RecorderConfig()),
@@ -146,6 +150,41 @@ def test_example_config_shows_true_defaults(cfg: AppConfig) -> None:
         assert getattr(loaded, key) == getattr(default, key), f"[{section}] {key} is not the default"
         checked += 1
     assert checked > 50
+
+
+#: config keys the example leaves out on purpose (solver and encoder internals, the network's input size, the
+#: exact log path): a new key of a section above must be listed in the example (or commented out, "# key = ...")
+#: or named here
+UNLISTED = {
+    "keyframes": {"min_contrast"},
+    "edges": {"min_width_px", "max_width_px", "blur_sigma_px", "step_px", "consistency_px", "min_line_samples"},
+    "graph": {"robust_k", "local_association_iterations", "reassociation_iterations", "min_line_search_angle_deg",
+              "max_image_condition", "min_depth_m", "relinearize_threshold_rad", "relinearize_threshold_m",
+              "relinearize_skip", "relinearize_window_keyframes", "fixed_lag_keyframes", "batch_max_iterations",
+              "batch_relative_error_tol"},
+    "perception": {"heatmap_width_px", "heatmap_height_px"},
+    "log": {"path"},
+    "log.recorder": {"chunk_size_bytes", "queue_max_messages", "queue_max_bytes", "image_format",
+                     "heatmap_decimation", "heatmap_format", "display_frame"},
+}
+
+
+def test_example_config_lists_every_key(cfg: AppConfig) -> None:
+    """Every field of each section's dataclass is in the example with its default, or in UNLISTED."""
+    text = CONFIG.read_text()
+    listed: dict[str, set[str]] = {}
+    for section, key in _keys_with_markers(text):
+        listed.setdefault(section, set()).add(key)
+    commented = set(re.findall(r"^#\s*([a-z_0-9]+)\s*=", text, re.M))
+    missing = []
+    for section, (_, default) in _sections(cfg).items():
+        in_file = listed.get("log" if section == "log.recorder" else section, set()) | commented
+        for f in dataclasses.fields(default):  # type: ignore[arg-type]
+            if dataclasses.is_dataclass(getattr(default, f.name)):
+                continue  # a sub-table ([connection.rates] ...), checked as its own section
+            if f.name not in in_file | UNLISTED.get(section, set()):
+                missing.append(f"[{section}] {f.name}")
+    assert not missing, "keys missing from deploy/companion.example.toml: " + ", ".join(missing)
 
 
 def test_every_config_key_is_in_the_parsed_file() -> None:
