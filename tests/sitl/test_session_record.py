@@ -27,7 +27,9 @@ SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     out = tmp_path_factory.mktemp("fly")
-    report = fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, offline=True, duration_s=6.0))
+    # 20 s: the first estimate is sent at 17.8 s, once the images fix the pose better than a GNSS fix (the
+    # tower climb's first views leave the height free; engineer F's estimator, surgical edit)
+    report = fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, offline=True, duration_s=20.0))
     assert report["session_log"] == str(out / "session.mcap")
     return out, report
 
@@ -89,7 +91,7 @@ def test_every_topic_and_field_of_the_shipped_layout_is_in_the_session(flight: t
     assert {h.state for h in s.health} >= {"TRACKING"}
     last = s.scenes[ls.TOPIC_SCENE_PATHS][-1].named_paths_m
     assert set(last) == {"groundtruth", "telemetry", "published"}
-    assert len(last["groundtruth"]) == 31  # 0 to 6 s at 5 Hz, the last sent at 6 s
+    assert len(last["groundtruth"]) == 101  # 0 to 20 s at 5 Hz, the last sent at 20 s
 
 
 def test_transform_tree_resolves_camera_to_ned_at_every_image_time(flight: tuple[Path, dict[str, Any]]):
