@@ -58,6 +58,7 @@ from companion.core.frames import (
     quat_wxyz_from_rotation,
     rotation_from_euler_rpy,
     rotation_from_quat_wxyz,
+    wrap_angle_rad,
 )
 from companion.errors import ValidationError
 from sitl.mavlink_records import ReceivedEstimate, VehicleState
@@ -75,10 +76,6 @@ PX4_PROFILES: dict[str, dict[str, tuple[float, bool]]] = {
     "B": {"EKF2_EV_CTRL": (11, True), "EKF2_GPS_CTRL": (7, True), "EKF2_HGT_REF": (1, True)},
     "C": {"EKF2_EV_CTRL": (11, True), "EKF2_GPS_CTRL": (6, True), "EKF2_HGT_REF": (1, True)},
 }
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _yaw(q_wxyz: np.ndarray) -> float:
@@ -253,8 +250,8 @@ class VisionFusion:
         with self._lock:
             self._x[:3] += d
             self._out[:3] += d
-            self._x[3] = _wrap(self._x[3] + d_yaw_rad)
-            self._out[3] = _wrap(self._out[3] + d_yaw_rad)
+            self._x[3] = wrap_angle_rad(self._x[3] + d_yaw_rad)
+            self._out[3] = wrap_angle_rad(self._out[3] + d_yaw_rad)
             if np.any(d):
                 self.position_reset_count += 1
             if d_yaw_rad:
@@ -333,9 +330,9 @@ class VisionFusion:
             dt = (t_usec - self._t_out_usec) * 1e-6
             a = 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0
             d = self._x - self._out
-            d[3] = _wrap(d[3])
+            d[3] = wrap_angle_rad(d[3])
             self._out = self._out + a * d
-            self._out[3] = _wrap(self._out[3])
+            self._out[3] = wrap_angle_rad(self._out[3])
         if self._t_out_usec is None or t_usec > self._t_out_usec:
             self._t_out_usec = t_usec
 
@@ -421,17 +418,17 @@ class VisionFusion:
         if c.fuse_yaw:
             var_yaw = max(float(cov[20]), c.ev_yaw_noise_rad**2) if known else c.ev_yaw_noise_rad**2
             var_yaw = max(var_yaw, c.min_yaw_sigma_rad**2)
-            y = _wrap(est.rpy_rad[2] - nav.yaw_rad - self._x[3])
+            y = wrap_angle_rad(est.rpy_rad[2] - nav.yaw_rad - self._x[3])
             if reset:  # PX4 resets its yaw onto the estimate's
-                self._x[3] = _wrap(self._x[3] + y)
-                self._out[3] = _wrap(self._out[3] + y)
+                self._x[3] = wrap_angle_rad(self._x[3] + y)
+                self._out[3] = wrap_angle_rad(self._out[3] + y)
                 self._P[3, :] = 0.0
                 self._P[:, 3] = 0.0
                 self._P[3, 3] = var_yaw
                 self.yaw_reset_count += 1
             else:
                 ok, ratio = self._update([3], np.array([y]), np.array([var_yaw]), c.ev_yaw_gate_sigma)
-                self._x[3] = _wrap(self._x[3])
+                self._x[3] = wrap_angle_rad(self._x[3])
                 stats = replace(stats, last_yaw_test_ratio=ratio, yaw_accepted=stats.yaw_accepted + ok,
                                 yaw_rejected=stats.yaw_rejected + (not ok))
         self._stats = stats

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
+from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation, wrap_angle_rad
 from companion.errors import DataError, ValidationError
 from companion.io import tum
 from companion.io.tum import make_trajectory, write_tum
@@ -222,7 +222,7 @@ def covariance_consistency(
         G = gt.pose_at(int(t))
         d = T.t - G.t
         dyaw = float(euler_rpy_from_rotation(T.R)[2] - euler_rpy_from_rotation(G.R)[2])
-        dyaw = (dyaw + math.pi) % (2.0 * math.pi) - math.pi  # yaw error (rad), as the covariance has it
+        dyaw = wrap_angle_rad(dyaw)  # yaw error (rad), as the covariance has it
         try:
             nees_p.append(float(d @ np.linalg.solve(C[:3, :3], d)))
         except np.linalg.LinAlgError:

@@ -27,7 +27,7 @@ from companion.core.correction_filter import (
     pose_from_xi,
     xi_from_pose,
 )
-from companion.core.frames import Pose, euler_rpy_from_rotation, rotation_from_euler_rpy
+from companion.core.frames import Pose, euler_rpy_from_rotation, rotation_from_euler_rpy, wrap_angle_rad
 from companion.core.graph import GraphSeed
 from companion.core.health import (
     HealthConfig,
@@ -282,7 +282,7 @@ class EstimatePublisher:
             d = np.zeros(6)
             d[k] = eps
             dy = f(xi0 + d) - y0
-            dy[3:] = (dy[3:] + np.pi) % (2 * np.pi) - np.pi
+            dy[3:] = wrap_angle_rad(dy[3:])
             J[:, k] = dy / eps
         c = self.filter.config
         rp, yaw = math.radians(c.persistent_sigma_roll_pitch_deg), math.radians(c.persistent_sigma_yaw_deg)

@@ -111,6 +111,11 @@ def quat_wxyz_from_rotation(R: ArrayLike) -> FloatArray:
     return np.array(_unit_quat_from_matrix(Rm))
 
 
+def wrap_angle_rad(a):  # type: ignore[no-untyped-def]
+    """Angle(s) in radians wrapped into [-pi, pi): a float, or a numpy array element-wise."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def quat_angle_rad(q1_wxyz: ArrayLike, q2_wxyz: ArrayLike) -> float:
     """Angle of the rotation between two quaternions, in radians, in [0, pi]; sign-invariant."""
     a = quat_wxyz_normalized(q1_wxyz)

@@ -54,14 +54,11 @@ from companion.core.frames import (
     quat_wxyz_from_rotation,
     rotation_from_euler_rpy,
     rotation_from_quat_wxyz,
+    wrap_angle_rad,
 )
 from companion.errors import ValidationError
 
 log = logging.getLogger(__name__)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -226,7 +223,8 @@ class GnssAnchor:
         if self._att_prev is not None and g is not None and self._gyro_int_at_att is not None:
             t0, yaw0 = self._att_prev
             if time_usec > t0:
-                self._heading_offset = _wrap(self._heading_offset + _wrap(yaw - yaw0) - (g - self._gyro_int_at_att))
+                self._heading_offset = wrap_angle_rad(
+                    self._heading_offset + wrap_angle_rad(yaw - yaw0) - (g - self._gyro_int_at_att))
         if self._att_prev is None or time_usec > self._att_prev[0]:
             self._att_prev = (time_usec, yaw)
             self._gyro_int_at_att = g
