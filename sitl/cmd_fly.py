@@ -62,6 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "relay and the camera stream, and print what was sent during each",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
+    parser.add_argument(
+        "--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="override a key of the generated companion config (repeatable; VALUE in TOML, e.g. "
+        "graph.telemetry_correlation_s=none, filter.fuse_keyframes=true): an A/B of an estimator setting",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
             errors=args.errors,
             clock_rate=args.clock_rate,
             faults=args.faults,
+            companion_set=tuple(args.companion_set),
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -41,6 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma-separated PX4 profiles the autopilot fuses with (A, B, C, none = open loop), each flight once "
         "per profile (sitl fly --fusion; default none)",
     )
+    parser.add_argument(
+        "--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="override a key of every flight's companion config (repeatable; as for `sitl fly`)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
             perception=args.perception,
             model=args.model,
             fusions=tuple(None if f.lower() == "none" else f.upper() for f in args.fusion),
+            companion_set=tuple(args.companion_set),
         )
     )
     print(format_matrix(res.flights, res.summary))

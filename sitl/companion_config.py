@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 
 from companion.core.skeleton import TurbineModel
@@ -149,6 +151,32 @@ def companion_config_text(
         lines.append("")
     lines.extend(_turbine_table(scenario.surveyed_turbine()))  # as surveyed; the renderer has the true one
     return "\n".join(lines) + "\n"
+
+
+def parse_companion_set(items: Sequence[str]) -> dict[str, dict[str, object]]:
+    """``--companion-set SECTION.KEY=VALUE`` overrides as ``extra`` for :func:`companion_config_text`.
+
+    VALUE is a TOML value (``1.0``, ``true``, ``"none"``, ``[1, 2]``); a bare word that is not one is taken as a
+    string (``none``, ``huber``). SECTION may itself be dotted (``camera.stream.latency_usec=0``). The app's own
+    loader validates the key and value when the config is read.
+    """
+    from companion.errors import ConfigError
+
+    out: dict[str, dict[str, object]] = {}
+    for item in items:
+        name, eq, raw = item.partition("=")
+        section, dot, key = name.strip().rpartition(".")
+        if not eq or not dot or not section or not key:
+            raise ConfigError(
+                f"--companion-set {item!r}: expected SECTION.KEY=VALUE (e.g. graph.prior_sigma_translation_m=1)"
+            )
+        raw = raw.strip()
+        try:
+            value: object = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        out.setdefault(section, {})[key] = value
+    return out
 
 
 def write_companion_config(path: Path, scenario: Scenario, **kwargs: object) -> Path:

@@ -35,7 +35,7 @@ from companion.io.frame_source import monotonic_usec
 from companion.io.tum import make_trajectory, write_tum
 from companion.perception import SHIPPED_MODEL
 from companion.reporting import BASELINE_DEFINITIONS
-from sitl.companion_config import write_companion_config
+from sitl.companion_config import parse_companion_set, write_companion_config
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
 from sitl.scoring import ape_series, check_goals, covariance_consistency, plot_flight, score
@@ -76,6 +76,9 @@ class FlyOptions:
     #: live only: a fault file (sitl.faults): a fault-injecting MAVLink relay and camera filter, and the table
     #: of what was sent during each fault (``report["faults"]``, ``OUT/faults.json``)
     faults: Path | None = None
+    #: companion config overrides, ``SECTION.KEY=VALUE`` each (``sitl.companion_config.parse_companion_set``),
+    #: written into the generated companion config on top of what ``sitl`` sets (an A/B of an estimator setting)
+    companion_set: tuple[str, ...] = ()
 
 
 def _free_port(kind: int) -> int:
@@ -237,6 +240,7 @@ def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         perception_mode=opts.perception,
         model=opts.model.resolve(),
         log_path=None,
+        extra=parse_companion_set(opts.companion_set),
     )
     config = load_config(cfg_path)
     session = opts.out_dir / "session.mcap" if opts.record else None
@@ -328,6 +332,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         perception_mode=opts.perception,
         model=opts.model.resolve(),
         log_path=session.resolve() if opts.record else None,
+        extra=parse_companion_set(opts.companion_set),
     )
     camera = SimCamera(scenario)
     server = CameraServer(camera, "127.0.0.1", cam_port, 0, flight_usec)
@@ -476,4 +481,5 @@ def fly(opts: FlyOptions) -> dict[str, Any]:
         raise TurbineLocError("--faults needs a live flight (the relay sits in the MAVLink path): drop --offline")
     if opts.perception == "cnn" and not opts.model.is_file():
         raise TurbineLocError(f"{opts.model}: shipped model not found (train one with `companion train`)")
+    parse_companion_set(opts.companion_set)  # a malformed override fails before anything flies
     return fly_offline(scenario, opts) if opts.offline else fly_live(scenario, opts)

@@ -67,8 +67,13 @@ class MatrixOptions:
     #: closed loop: each flight also with the autopilot fusing the estimates (``sitl fly --fusion``: "A", "B",
     #: "C"; None: open loop); the row's profile is then ``<error profile>+<fusion>``
     fusions: tuple[str | None, ...] = (None,)
+    #: companion config overrides for every flight (``sitl fly --companion-set``; recorded in matrix.json)
+    companion_set: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        from sitl.companion_config import parse_companion_set
+
+        parse_companion_set(self.companion_set)
         for f in self.fusions:
             if f not in (None, "A", "B", "C"):
                 raise TurbineLocError(f"--fusion: unknown PX4 profile {f!r} (A, B, C or none)")
@@ -95,6 +100,7 @@ class FlightJob:
     model: Path
     threads: int
     fusion: str | None = None
+    companion_set: tuple[str, ...] = ()
 
     @property
     def row_profile(self) -> str:
@@ -133,7 +139,8 @@ def plan_jobs(opts: MatrixOptions) -> list[FlightJob]:
                     tag = Path(s).stem
                     leaf = f"seed{'-' if seed is None else seed}"
                     sub = opts.out_dir / tag / (p if fu is None else f"{p}+{fu}") / leaf
-                    jobs.append(FlightJob(s, p, seed, sub, opts.duration_s, opts.perception, opts.model, threads, fu))
+                    jobs.append(FlightJob(s, p, seed, sub, opts.duration_s, opts.perception, opts.model, threads, fu,
+                                          opts.companion_set))
     return jobs
 
 
@@ -180,6 +187,7 @@ def run_job(job: FlightJob) -> dict[str, Any]:
             duration_s=job.duration_s,
             record=False,
             fusion=job.fusion,
+            companion_set=job.companion_set,
         )
         report = fly_offline(sc, opts)
         row.update(summarise_report(report))

@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.errors import ConfigError
 from companion.io.config import load_config
 from sitl.companion_config import (
     ORACLE_MEASUREMENT_MODEL,
     RECEIVER_PRIOR_SIGMAS,
+    parse_companion_set,
     telemetry_prior_sigmas,
     write_companion_config,
 )
@@ -75,3 +77,23 @@ def test_companion_gets_the_surveyed_turbine(tmp_path: Path) -> None:
         else:
             assert float(np.linalg.norm(d)) == 0.0 and dyaw == 0.0
         assert t.tower_height_m == sc.turbine.tower_height_m and t.rotor_phase_deg == sc.turbine.rotor_phase_deg
+
+
+def test_companion_set_overrides_reach_the_loaded_config(tmp_path: Path) -> None:
+    extra = parse_companion_set([
+        "graph.telemetry_correlation_s=none", "graph.prior_sigma_translation_m=1", "filter.fuse_keyframes=true",
+        "search.window_sigmas=none", "camera.stream.latency_usec=5000",
+    ])
+    path = write_companion_config(tmp_path / "c.toml", load_scenario("onshore_default"),
+                                  mavlink_url="udpin://0.0.0.0:14550", camera_url="tcp://127.0.0.1:5600", extra=extra)
+    cfg = load_config(path)
+    assert cfg.graph.telemetry_correlation_s is None and cfg.graph.prior_sigma_translation_m == 1.0
+    assert cfg.graph.telemetry_sigma_translation_m == 2.5  # sitl's own keys of the section are kept
+    assert cfg.filter.fuse_keyframes is True and cfg.search.window_sigmas is None
+    assert cfg.stream.latency_usec == 5000
+    with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
+        parse_companion_set(["prior_sigma_translation_m=1"])
+    bad = write_companion_config(tmp_path / "b.toml", load_scenario("onshore_default"), mavlink_url="udpin://0.0.0.0:1",
+                                 camera_url="tcp://127.0.0.1:5600", extra=parse_companion_set(["graph.no_such_key=1"]))
+    with pytest.raises(ConfigError, match="no_such_key"):
+        load_config(bad)

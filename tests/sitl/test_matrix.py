@@ -58,6 +58,8 @@ def test_tiny_matrix_flies_in_parallel_and_reads_back(tmp_path: Path, capsys: py
 def test_plan_and_summaries() -> None:
     jobs = plan_jobs(MatrixOptions(profiles=("benign", "rtk"), seeds=(1, 2), workers=2))
     assert len(jobs) == len(scenario_names()) * 2 * 2 and len({j.out_dir for j in jobs}) == len(jobs)
+    sets = ("graph.telemetry_correlation_s=none", "filter.fuse_keyframes=true")
+    assert {j.companion_set for j in plan_jobs(MatrixOptions(profiles=("benign",), companion_set=sets))} == {sets}
     assert geometric_mean([1.0, 4.0, None, 0.0]) == pytest.approx(2.0) and geometric_mean([None]) is None
     rows = [
         {"profile": "a", "estimate_m": 0.1, "sent_fraction": 0.0, "refused_max_s": 1.0},
@@ -74,6 +76,8 @@ def test_bad_options_fail_in_one_line(tmp_path: Path) -> None:
         MatrixOptions(profiles=("gentle",))
     with pytest.raises(TurbineLocError, match="--duration"):
         MatrixOptions(duration_s=-1.0)
+    with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
+        MatrixOptions(companion_set=("no_section=1",))
     with pytest.raises(ConfigError, match="no such scenario"):
         plan_jobs(MatrixOptions(scenarios=("nowhere",)))
     bad = tmp_path / "x.json"
