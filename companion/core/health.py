@@ -360,8 +360,7 @@ class HealthMonitor:
         if state is self._state:
             return
         ev = HealthEvent(int(self._time_usec or 0), self._state, state, reason, _SEVERITY[state])
-        log.log(logging.WARNING if ev.severity <= Severity.WARNING else logging.INFO, "%s", ev.text)
-        events.append(ev)
+        events.append(ev)  # logged once, by whoever handles the events (companion.app.runner), not here
         self._state = state
 
     def _status(
