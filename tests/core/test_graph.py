@@ -496,7 +496,7 @@ def test_image_factor_callbacks_get_the_live_linearisation_point_not_a_copy(monk
     a rebuild after a solver failure, and the frozen (outside the relinearisation window) keys are counted."""
     import gtsam
 
-    import companion.core.graph as graph_mod
+    import companion.core.graph.estimator as graph_mod
     from companion.core.factors import ImageKernel
 
     seen: list[bool] = []

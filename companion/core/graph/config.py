@@ -1,0 +1,363 @@
+"""The pose graph's settings and the types at its boundary: :class:`GraphConfig` (and the paper's
+:data:`PAPER_GRAPH`), :class:`GraphSeed`, :class:`BodyWidths`, :class:`KeyframeResult`, :class:`RelativeMotionFrame`.
+
+See :mod:`companion.core.graph` for the graph itself."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from companion.core.factors import DEFAULT_ROBUST_K, LineResidual, RobustLoss
+from companion.core.frames import FloatArray, Pose
+from companion.core.skeleton import TurbineAppearance
+from companion.errors import ConfigError, ValidationError, require_finite
+
+
+class RelativeMotionFrame(StrEnum):
+    """How the relative-motion factor takes the GPS/IMU translation between two keyframes."""
+
+    #: The GPS/IMU displacement in the world frame (GNSS positions), turned into the previous keyframe's
+    #: estimated body frame: the heading error of the GPS/IMU attitude does not bend it (the default).
+    WORLD = "world"
+    #: ``T_gps[i-1]^-1 @ T_gps[i]``: the displacement in the GPS/IMU body frame (dead reckoning; the paper).
+    BODY = "body"
+
+
+@dataclass(frozen=True)
+class GraphSeed:
+    """Where a restarted graph begins: its first keyframe's prior is the correction applied to its GPS/IMU
+    pose (:func:`companion.core.correction_filter.apply_correction`).
+
+    ``correction`` (:func:`~companion.core.correction_filter.correction_from_poses`: rotation at the vehicle,
+    position offset in world NED) as last trusted before the restart, with the 1-sigma
+    uncertainty (metres, radians; isotropic) it has grown to since. GPS/IMU errors change slowly, so after a
+    loss of seconds this is a far better start than the bare GPS/IMU pose (metres off late in a flight).
+    """
+
+    correction: Pose
+    sigma_translation_m: float
+    sigma_rotation_rad: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.correction, Pose):
+            raise ValidationError(f"graph seed correction must be a Pose, got {type(self.correction).__name__}")
+        require_finite("graph seed sigmas", [self.sigma_translation_m, self.sigma_rotation_rad])
+        if self.sigma_translation_m <= 0.0 or self.sigma_rotation_rad <= 0.0:
+            raise ValidationError(
+                f"graph seed sigmas must be positive, got {self.sigma_translation_m} m / {self.sigma_rotation_rad} rad"
+            )
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Pose-graph settings (the paper's symbols in comments). Sigmas are standard deviations."""
+
+    #: The GPS/IMU relative motion between keyframes: position smoothed with the velocity (metres), attitude
+    #: integrated from the gyros (~0.1 deg per step: heading drifts by degrees per minute, not per step). Taken
+    #: as a world-frame displacement it carries no heading error, only the GNSS drift since the last keyframe
+    #: and what the smoother leaves of the GPS noise: a few centimetres. 0.03 m, measured on nine SITL flights
+    #: (v4, against 0.1 m, the value for body-frame steps, which the heading error bent): position -11 %,
+    #: attitude -9 %; 0.015 m and 0.05 m gave -7 % and -6 %. With 0.1 m a network's offset that persists for a
+    #: few seconds (a weakly seen stretch of the inspection) dragged the chain along with it.
+    odom_sigma_translation_m: float = 0.03  # beta^t, per keyframe step
+    odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
+    #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
+    #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
+    #: seen over the last keyframes carries on (:func:`companion.core.factors.drift_rate_factor`): where the
+    #: images fix a direction weakly, the chain follows the drift's trend instead of holding a constant offset.
+    #: The factor assumes an integrated random walk (a drifting velocity bias). Off by default: on the errors
+    #: of a real GNSS/INS (an offset present from take-off that wanders as a Gauss-Markov process, with steps;
+    #: ``sitl`` profiles ``realistic``, ``harsh``) it extrapolates a rate that is not there: 0.003 against
+    #: none, three scenarios x 40 s offline, position 0.76 vs 0.54 m (realistic, worse on all three), 2.10 vs
+    #: 1.59 m (harsh, default scenario), attitude 0.59 vs 0.62 deg. On the model it assumes (``benign``) 0.003 was
+    #: -10 % position on nine flights (README): set it there, or from your vehicle's logs if its correction
+    #: drifts at a steady rate.
+    drift_rate_sigma_m_per_s_sqrt_s: float | None = None
+    #: The frame of the relative motion's translation (see the module docstring).
+    relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
+    #: The first keyframe's prior around its GPS/IMU pose: the frame offset's prior, as the correction filter's
+    #: (``[filter] prior_sigma_*``: a standard GNSS's origin offset plus the turbine's survey, 3 m; the compass
+    #: and the nacelle's yaw, 3 deg). 1 m (the earlier value) refused a first lock from a realistic offset.
+    prior_sigma_translation_m: float = 3.0
+    prior_sigma_rotation_rad: float = 0.05
+    #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
+    point_sigma_px: float = 4.0  # beta^p
+    line_sigma_px: float = 1.5  # beta^q of the line correspondences
+    #: Sigma (px) of a tower or blade sample where another body's projection passes near
+    #: (``Correspondences.line_ambiguous``): the network's response there may be the other body's, and the edge
+    #: refinement leaves it alone. Measured at the true pose with v4 on two SITL flights: RMS 2.0-3.3 px
+    #: against 0.8-1.7 px for the other unrefined samples and 0.3-0.9 px for refined ones. 3 px on nine flights
+    #: (against line_sigma_px for all): attitude -10 %, position unchanged (+0.5 %) (None: line_sigma_px).
+    ambiguous_line_sigma_px: float | None = 3.0
+    #: Roll/pitch prior on every keyframe from its GPS/IMU attitude (rad; None: none, the paper's graph).
+    tilt_sigma_rad: float | None = 0.01
+    #: A weak prior on every keyframe from its own GPS/IMU pose (metres, rad; None: none, the paper's graph,
+    #: where only the first keyframe has one). Where the images fix a direction weakly (the tower alone in
+    #: view: its column trades heading against sideways position), a small consistent bias of the network
+    #: would otherwise move the whole chain along that direction, anchored only by the first prior.
+    telemetry_sigma_translation_m: float | None = None
+    telemetry_sigma_rotation_rad: float | None = None
+    #: How long the GPS/IMU error stays correlated (seconds; None: white, each keyframe's prior independent). A
+    #: GNSS/INS error is an offset that wanders with a time constant of tens of seconds to minutes (the
+    #: correction filter's ``wander_tau_s``): a keyframe ``dt`` after the previous one brings only ``dt / tau`` of
+    #: an independent fix, so its prior's sigmas are scaled by ``sqrt(tau / dt)``. Otherwise a hundred keyframes
+    #: pin the pose to the telemetry ten times tighter than its error, and the weakly seen directions (the tower
+    #: alone: along it and around it) keep the GPS/IMU offset with a covariance that denies it.
+    telemetry_correlation_s: float | None = 60.0
+    #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
+    #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
+    line_effective_samples: float | None = 4.0
+    #: How far (1 sigma) the visible middle of each body may lie off its skeleton line or point, as a fraction
+    #: of the body's size (0: an ideal thin skeleton, as the paper and the oracle heatmaps assume). A round
+    #: tower's silhouette is centred on its axis; a blade's (flat, elliptic) and the nacelle's are not, seen
+    #: obliquely; the hub centre and the tower top are inside bodies. For a 2 MW turbine: 0.1 m (tower),
+    #: 0.8 m (nacelle), 0.1 m (blade), 0.5 m (points). The blade's was 0.125 chords (0.4 m), set with v1 before
+    #: the edge refinement put blade samples on the silhouette's middle; with v4 and edges on, 0.03 chords,
+    #: measured on nine SITL flights: position -12 %, attitude -2 % (0.06: -9 %, -3 %).
+    tower_axis_sigma_diameters: float = 0.03  # of the tower's mean diameter
+    nacelle_axis_sigma_heights: float = 0.22  # of the nacelle's height
+    blade_axis_sigma_chords: float = 0.03  # of the blade's root chord
+    point_body_sigma_hub_diameters: float = 0.16  # of the hub's diameter
+    #: How well the turbine description's nacelle yaw is known (deg, 1 sigma; None: exactly). It turns with the
+    #: wind, and the yaw a SCADA log or a survey gives is good to a few degrees: the rotor's samples, r metres
+    #: from the tower's axis, are then r * sigma off (a blade tip at 45 m: 2.4 m for 3 deg), while the round
+    #: tower is not. Needs the tower's position (``BodyWidths.tower_axis_ne_m``; the pipeline gives it).
+    nacelle_yaw_sigma_deg: float | None = 3.0
+    robust_loss: RobustLoss = RobustLoss.HUBER
+    #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
+    robust_k: float | None = None
+    #: Point-to-line by default: a line match observes only the offset across the line (see the paper eval).
+    line_residual: LineResidual = LineResidual.POINT_TO_LINE
+    #: Re-associations at the keyframe's own fit (image + prediction, see ``local_fit``) before it enters the
+    #: graph (cheap: no solver update), then re-associations at the graph's estimate, each replacing the image
+    #: factor through ``removeFactorIndices``.
+    local_association_iterations: int = 1
+    reassociation_iterations: int = 1
+    #: When the first association of a keyframe (at the GPS/IMU prediction) is to be fitted, fit first only the
+    #: landmarks of which the turbine has one (tower base, top, hub; tower and nacelle lines), then associate
+    #: everything at that fit. The three blades share a class and are associated by proximity: a prediction
+    #: tens of degrees off can lay one blade's projection on another's (the paper eval's 10 deg/node cells).
+    #: Off: one association of all classes at the prediction (the live app's predictions are within ~1 deg).
+    single_instance_first: bool = False
+    #: Sigma floor (px) of the first association of each keyframe, made at the GPS/IMU prediction: found that
+    #: far from the truth, a correspondence may belong to a neighbouring line or tip. The fit it gives only
+    #: seeds the re-associations, which use the sigmas above (None: no floor; set it when those sigmas are far
+    #: below a pixel, as for the paper eval's error-free heatmaps).
+    prediction_sigma_px: float | None = None
+    min_correspondences: int = 3
+    #: Drop a line whose matched samples run within this angle of the search direction.
+    min_line_search_angle_deg: float = 30.0
+    #: After its update, a keyframe whose correspondences still miss its estimate by more than this RMS
+    #: (heatmap pixels: points by distance, lines along their normal) loses its image factor and follows the
+    #: GPS/IMU chain (None: no check). Catches network outputs no pose near the prediction explains, which
+    #: would otherwise drag the graph (a CNN fits to ~2 px where it sees the turbine right).
+    max_fit_rms_px: float | None = 4.0
+    #: Refuse a keyframe's correspondences whose correction of the prediction has a larger chi2 (6 DoF)
+    #: against the predicted covariance (None: no gate).
+    innovation_gate_chi2: float | None = 50.0
+    #: Re-lock: when this many consecutive keyframes had their images refused (innovation gate or fit check)
+    #: and the corrections the gate's fits asked for agree with each other (within ``relock_consistency_m`` plus
+    #: a fifth of their size, and 1 deg; outliers disagree), the chain is what is wrong (a GNSS step or an EKF
+    #: reset carried into it: 0.5-3 m), not the images: the pipeline restarts the graph from the GPS/IMU pose
+    #: with the first keyframe's prior (``prior_sigma_*``), and the images place it again (None: never). 4
+    #: keyframes: about 1 s at the default rate, well within the carried correction's trust (``[health]``).
+    relock_after_refusals: int | None = 4
+    relock_consistency_m: float = 0.3
+    #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
+    max_correction_m: float = 20.0
+    max_correction_rad: float = 0.6
+    #: Degenerate above this condition number of the image information (see ``image_condition``).
+    max_image_condition: float = 1e5
+    #: Points nearer than this in front of the camera are ignored at a linearisation point.
+    min_depth_m: float = 0.2
+    #: iSAM2 relinearises a keyframe whose update exceeds these (rotation rad, translation m).
+    relinearize_threshold_rad: float = 1e-2
+    relinearize_threshold_m: float = 5e-2
+    relinearize_skip: int = 1
+    #: Only the newest N keyframes are relinearised by iSAM2 (older ones keep their linearisation point; None:
+    #: all). Bounds the cost of an update on long flights.
+    relinearize_window_keyframes: int | None = 20
+    #: Fixed-lag smoothing window, in keyframes or seconds (at most one; neither = full iSAM2).
+    fixed_lag_keyframes: int | None = None
+    fixed_lag_s: float | None = None
+    #: Batch Gauss-Newton stopping rule.
+    batch_max_iterations: int = 50
+    batch_relative_error_tol: float = 1e-10
+
+    def __post_init__(self) -> None:
+        fields = {
+            "odom_sigma_translation_m": self.odom_sigma_translation_m,
+            "odom_sigma_rotation_rad": self.odom_sigma_rotation_rad,
+            "prior_sigma_translation_m": self.prior_sigma_translation_m,
+            "prior_sigma_rotation_rad": self.prior_sigma_rotation_rad,
+            "point_sigma_px": self.point_sigma_px,
+            "line_sigma_px": self.line_sigma_px,
+            "max_image_condition": self.max_image_condition,
+            "max_correction_m": self.max_correction_m,
+            "max_correction_rad": self.max_correction_rad,
+        }
+        for name, v in fields.items():
+            if not (np.isfinite(v) and v > 0.0):
+                raise ConfigError(f"graph config {name} must be positive and finite, got {v}")
+        if self.innovation_gate_chi2 is not None and not self.innovation_gate_chi2 > 0.0:
+            raise ConfigError(f"graph config innovation_gate_chi2 must be positive, got {self.innovation_gate_chi2}")
+        for name, v in (
+            ("tower_axis_sigma_diameters", self.tower_axis_sigma_diameters),
+            ("nacelle_axis_sigma_heights", self.nacelle_axis_sigma_heights),
+            ("blade_axis_sigma_chords", self.blade_axis_sigma_chords),
+            ("point_body_sigma_hub_diameters", self.point_body_sigma_hub_diameters),
+        ):
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
+        for name, opt in (
+            ("tilt_sigma_rad", self.tilt_sigma_rad),
+            ("drift_rate_sigma_m_per_s_sqrt_s", self.drift_rate_sigma_m_per_s_sqrt_s),
+            ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
+            ("telemetry_sigma_rotation_rad", self.telemetry_sigma_rotation_rad),
+            ("telemetry_correlation_s", self.telemetry_correlation_s),
+            ("nacelle_yaw_sigma_deg", self.nacelle_yaw_sigma_deg),
+            ("line_effective_samples", self.line_effective_samples),
+            ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
+            ("max_fit_rms_px", self.max_fit_rms_px),
+            ("prediction_sigma_px", self.prediction_sigma_px),
+        ):
+            if opt is not None and not (np.isfinite(opt) and opt > 0.0):
+                raise ConfigError(f"graph config {name} must be positive and finite, got {opt}")
+        if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
+            raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
+        if not 0 <= self.reassociation_iterations <= 20:
+            raise ConfigError(
+                f"graph config reassociation_iterations must be within [0, 20], got {self.reassociation_iterations}"
+            )
+        if not 0 <= self.local_association_iterations <= 20:
+            raise ConfigError(
+                "graph config local_association_iterations must be within [0, 20], "
+                f"got {self.local_association_iterations}"
+            )
+        if self.min_correspondences < 1:
+            raise ConfigError(f"graph config min_correspondences must be >= 1, got {self.min_correspondences}")
+        if self.relock_after_refusals is not None and self.relock_after_refusals < 2:
+            raise ConfigError(f"graph config relock_after_refusals must be >= 2, got {self.relock_after_refusals}")
+        if not (np.isfinite(self.relock_consistency_m) and self.relock_consistency_m > 0.0):
+            raise ConfigError(f"graph config relock_consistency_m must be positive, got {self.relock_consistency_m}")
+        if not 0.0 <= self.min_line_search_angle_deg < 90.0:
+            raise ConfigError(
+                f"graph config min_line_search_angle_deg must be within [0, 90), got {self.min_line_search_angle_deg}"
+            )
+        for name, v in (
+            ("relinearize_threshold_rad", self.relinearize_threshold_rad),
+            ("relinearize_threshold_m", self.relinearize_threshold_m),
+        ):
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"graph config {name} must be >= 0, got {v}")
+        if self.relinearize_window_keyframes is not None and self.relinearize_window_keyframes < 2:
+            raise ConfigError(
+                f"graph config relinearize_window_keyframes must be >= 2, got {self.relinearize_window_keyframes}"
+            )
+        if self.relinearize_skip < 1:
+            raise ConfigError(f"graph config relinearize_skip must be >= 1, got {self.relinearize_skip}")
+        if self.fixed_lag_keyframes is not None and self.fixed_lag_s is not None:
+            raise ConfigError("graph config: set fixed_lag_keyframes or fixed_lag_s, not both")
+        if self.fixed_lag_keyframes is not None and self.fixed_lag_keyframes < 2:
+            raise ConfigError(f"graph config fixed_lag_keyframes must be >= 2, got {self.fixed_lag_keyframes}")
+        if self.fixed_lag_s is not None and not (np.isfinite(self.fixed_lag_s) and self.fixed_lag_s > 0.0):
+            raise ConfigError(f"graph config fixed_lag_s must be positive, got {self.fixed_lag_s}")
+        if self.min_depth_m <= 0.0:
+            raise ConfigError(f"graph config min_depth_m must be positive, got {self.min_depth_m}")
+        if self.batch_max_iterations < 1:
+            raise ConfigError("graph config batch_max_iterations must be >= 1")
+
+    @property
+    def robust_threshold(self) -> float:
+        return DEFAULT_ROBUST_K[self.robust_loss] if self.robust_k is None else float(self.robust_k)
+
+    @property
+    def fixed_lag(self) -> bool:
+        return self.fixed_lag_keyframes is not None or self.fixed_lag_s is not None
+
+
+#: The paper's graph (III-C) with ideal measurements: no tilt factor, every line sample an independent 1-px
+#: measurement of a thin skeleton, loose rotation factors. Its simulated evaluation corrupts all three rotation
+#: axes alike (so there the autopilot's tilt is no better than its heading) and renders exact heatmaps.
+PAPER_GRAPH = GraphConfig(
+    prior_sigma_translation_m=1.0,
+    nacelle_yaw_sigma_deg=None,
+    odom_sigma_translation_m=0.1,
+    odom_sigma_rotation_rad=0.035,
+    drift_rate_sigma_m_per_s_sqrt_s=None,
+    prior_sigma_rotation_rad=0.1,
+    point_sigma_px=1.0,
+    line_sigma_px=1.0,
+    tilt_sigma_rad=None,
+    line_effective_samples=None,
+    ambiguous_line_sigma_px=None,
+    tower_axis_sigma_diameters=0.0,
+    nacelle_axis_sigma_heights=0.0,
+    blade_axis_sigma_chords=0.0,
+    point_body_sigma_hub_diameters=0.0,
+    max_fit_rms_px=None,
+    relative_motion_frame=RelativeMotionFrame.BODY,
+)
+
+
+@dataclass(frozen=True)
+class BodyWidths:
+    """Sizes (m) of the turbine's bodies that scale the off-axis sigmas (:class:`GraphConfig`): the tower's
+    mean diameter, the nacelle's height, a blade's root chord, the hub's diameter."""
+
+    tower_m: float
+    nacelle_m: float
+    blade_m: float
+    hub_m: float
+    #: Where the tower's axis stands (north, east; m, world NED), for the nacelle yaw's uncertainty
+    #: (``GraphConfig.nacelle_yaw_sigma_deg``; None: not known, not added).
+    tower_axis_ne_m: tuple[float, float] | None = None
+
+    @classmethod
+    def of(cls, appearance: TurbineAppearance, tower_axis_ne_m: tuple[float, float] | None = None) -> BodyWidths:
+        a = appearance
+        return cls(
+            0.5 * (a.tower_base_diameter_m + a.tower_top_diameter_m),
+            a.nacelle_height_m,
+            a.blade_root_chord_m,
+            a.hub_diameter_m,
+            tower_axis_ne_m,
+        )
+
+
+@dataclass(frozen=True)
+class KeyframeResult:
+    """The estimate of one keyframe right after it was added (what goes to the autopilot).
+
+    ``covariance_6x6``: x, y, z (m, NED), roll, pitch, yaw (rad) — VISION_POSITION_ESTIMATE order.
+    ``n_points`` / ``n_lines``: correspondences in the final image factor (0 when none was added);
+    ``image_condition``: see :meth:`KeyframeEstimator.image_condition` (inf without an image factor);
+    ``image_rejected``: the correspondences were refused by the innovation gate (chi2 ``innovation_chi2`` of
+    the correction they asked for, against the predicted covariance) or by the post-fit check
+    (``max_fit_rms_px``); ``solver_failure``: the solver threw on this keyframe's image factor (e.g. an
+    indeterminate system), which was dropped and the graph re-solved. ``solve_time_s``: time spent in the graph
+    (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
+    ``measure()``. ``T_world_body_refused``: when ``image_rejected`` by the innovation gate, the pose this
+    keyframe's image alone asked for (its local fit; for diagnostics and scoring: how long good corrections
+    were refused), else None.
+    """
+
+    index: int
+    time_usec: int
+    T_world_body: Pose
+    T_world_body_predicted: Pose
+    covariance_6x6: FloatArray
+    n_points: int
+    n_lines: int
+    degenerate: bool
+    image_rejected: bool
+    solver_failure: bool
+    innovation_chi2: float
+    image_condition: float
+    solve_time_s: float
+    measure_time_s: float
+    associations: int
+    T_world_body_refused: Pose | None = None
