@@ -34,7 +34,92 @@ MAT_PAINT = 0
 MAT_NACELLE = 1
 MAT_TIP_BAND = 2
 MAT_BASE_BAND = 3
-N_MATERIALS = 4
+MAT_DOOR = 4
+N_MATERIALS = 5
+
+
+class NacelleShape(Enum):
+    """Nacelle housings seen on modern turbines (:class:`TurbineStyle`)."""
+
+    BOX = "box"  # most European and Chinese 2-15 MW machines (Vestas, Siemens Gamesa, Nordex, GE)
+    ROUND = "round"  # a cylinder with a rounded rear (GE 1.5 MW, older Vestas, many offshore designs)
+    EGG = "egg"  # an ellipsoid housing (Enercon)
+
+
+@dataclass(frozen=True)
+class TurbineStyle:
+    """Detailed turbine geometry and wear for the renderer (``SceneAppearance.style``; None: the classic look).
+
+    Blade (planform from the NREL 5-MW, DTU 10-MW and IEA 15-MW reference turbines: Jonkman et al. 2009,
+    NREL/TP-500-38060; Bak et al. 2013, DTU Wind Energy Report-I-0092; Gaertner et al. 2020, NREL/TP-5000-75698):
+    a root cylinder of ``root_diameter_frac`` times the largest chord (0.76, 0.87, 0.90 in those three) over the
+    first 4 % of the span, widening to the largest chord (the turbine's ``blade_root_chord_m``) at
+    ``max_chord_span`` (about 0.2-0.27 of the span), then tapering to ``blade_tip_chord_m``. The chord is turned
+    out of the rotor plane by the pitch plus a twist of ``twist_deg`` inboard (13.3, 14.5, 15.6 deg), falling to
+    about 0 at the tip. Sections are ellipses of 100 % (root) to 18 % (tip) thickness, not airfoil profiles; the
+    blade rotates about its pitch axis, which lies at 50 % of the chord at the root cylinder and at
+    ``pitch_axis_frac`` of the chord from the leading edge outboard of the largest chord (about 0.25-0.35 in the
+    reference designs), so a face-on blade's silhouette is wider on its trailing-edge side of the axis.
+
+    Wear: ``erosion`` darkens the leading edge over the outer 35 % of the span (rain erosion, worst at the tip);
+    ``soiling`` adds streaky dirt to the paint (0: clean, 1: heavily soiled). ``flanges``: bolted tower section
+    joints (towers are 3-5 sections of 20-30 m); ``door``: the tower door at the base, facing ``door_azimuth_deg``.
+    """
+
+    nacelle: NacelleShape = NacelleShape.BOX
+    cone_spinner: bool = False
+    root_diameter_frac: float = 0.8
+    max_chord_span: float = 0.22
+    twist_deg: float = 13.0
+    pitch_axis_frac: float = 0.3
+    erosion: float = 0.0
+    soiling: float = 0.0
+    flanges: int = 3
+    door: bool = True
+    door_azimuth_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        require_finite(
+            "turbine style",
+            [self.root_diameter_frac, self.max_chord_span, self.twist_deg, self.pitch_axis_frac, self.erosion,
+             self.soiling, self.door_azimuth_deg],
+        )
+        checks = [
+            ("root_diameter_frac", self.root_diameter_frac, 0.3, 1.0),
+            ("max_chord_span", self.max_chord_span, 0.1, 0.33),
+            ("twist_deg", self.twist_deg, -5.0, 30.0),
+            ("pitch_axis_frac", self.pitch_axis_frac, 0.2, 0.5),
+            ("erosion", self.erosion, 0.0, 1.0),
+            ("soiling", self.soiling, 0.0, 1.0),
+        ]
+        for name, v, lo, hi in checks:
+            if not lo <= v <= hi:
+                raise ValidationError(f"turbine style {name} must be within [{lo}, {hi}], got {v}")
+        if not 0 <= self.flanges <= 8:
+            raise ValidationError(f"turbine style flanges must be within [0, 8], got {self.flanges}")
+
+
+def sample_style(rng: np.random.Generator) -> TurbineStyle:
+    """A random :class:`TurbineStyle` within the documented ranges (see its docstring for the sources).
+
+    Nacelle box 60 %, round 25 %, egg 15 %; cone spinner 40 %; root cylinder 0.7-0.92 of the largest chord at
+    0.18-0.28 of the span; twist 10-16 deg; pitch axis 0.25-0.38 of the chord; erosion 0 (40 %) or up to 1;
+    soiling 0-0.8; 2-4 flanges; a door on 85 % of towers, facing anywhere.
+    """
+    nac = [NacelleShape.BOX, NacelleShape.ROUND, NacelleShape.EGG][int(rng.choice(3, p=[0.6, 0.25, 0.15]))]
+    return TurbineStyle(
+        nacelle=nac,
+        cone_spinner=bool(rng.random() < 0.4),
+        root_diameter_frac=float(rng.uniform(0.7, 0.92)),
+        max_chord_span=float(rng.uniform(0.18, 0.28)),
+        twist_deg=float(rng.uniform(10.0, 16.0)),
+        pitch_axis_frac=float(rng.uniform(0.25, 0.38)),
+        erosion=0.0 if rng.random() < 0.4 else float(rng.uniform(0.0, 1.0)),
+        soiling=float(rng.uniform(0.0, 0.8)),
+        flanges=int(rng.integers(2, 5)),
+        door=bool(rng.random() < 0.85),
+        door_azimuth_deg=float(rng.uniform(0.0, 360.0)),
+    )
 
 
 class SurfaceKind(Enum):
@@ -85,6 +170,9 @@ class SceneAppearance:
     base_band: bool = False  # yellow transition piece at the tower base (offshore)
     base_band_rgb: RGB = (0.90, 0.72, 0.08)
     blade_pitch_deg: float = 4.0
+    door_rgb: RGB = (0.35, 0.36, 0.37)
+    #: Detailed geometry and wear (None: the classic primitives: box nacelle, three-cone blades).
+    style: TurbineStyle | None = None
     # ---- camera ----------------------------------------------------------------------------------
     exposure: float = 1.0
     defocus_sigma_px: float = 0.0
@@ -96,7 +184,7 @@ class SceneAppearance:
 
     def __post_init__(self) -> None:
         rgbs = [self.sky_zenith_rgb, self.sky_horizon_rgb, self.cloud_rgb, self.ground_rgb_a, self.ground_rgb_b]
-        rgbs += [self.haze_rgb, self.tip_band_rgb, self.base_band_rgb]
+        rgbs += [self.haze_rgb, self.tip_band_rgb, self.base_band_rgb, self.door_rgb]
         if self.paint_rgb is not None:
             rgbs.append(self.paint_rgb)
         for c in rgbs:
@@ -175,6 +263,7 @@ class SceneAppearance:
         pal[MAT_NACELLE] = np.clip(paint * self.nacelle_shade, 0.0, 1.0)
         pal[MAT_TIP_BAND] = self.tip_band_rgb
         pal[MAT_BASE_BAND] = self.base_band_rgb
+        pal[MAT_DOOR] = self.door_rgb
         return pal
 
 
@@ -203,8 +292,15 @@ def _lerp(a: RGB, b: RGB, f: float) -> RGB:
     return (a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f, a[2] + (b[2] - a[2]) * f)
 
 
-def sample_appearance(rng: np.random.Generator, surface: SurfaceKind | None = None) -> SceneAppearance:
-    """Draw a varied, plausible appearance (weather, light, surface, paint, camera artefacts)."""
+def sample_appearance(
+    rng: np.random.Generator, surface: SurfaceKind | None = None, detailed: bool = False
+) -> SceneAppearance:
+    """Draw a varied, plausible appearance (weather, light, surface, paint, camera artefacts).
+
+    ``detailed``: also draw a :class:`TurbineStyle` (:func:`sample_style`), after every other draw, so the rest
+    of the appearance is the same as without it for the same generator state (the SITL flights' camera uses the
+    classic look: their numbers stay comparable).
+    """
     if surface is None:
         surface = SurfaceKind.SEA if rng.random() < 0.4 else SurfaceKind.LAND
     weather = rng.choice(["clear", "cloudy", "overcast", "low_sun"], p=[0.35, 0.3, 0.2, 0.15])
@@ -290,6 +386,7 @@ def sample_appearance(rng: np.random.Generator, surface: SurfaceKind | None = No
         noise_sigma=float(rng.uniform(0.003, 0.03)),
         jpeg_quality=int(rng.integers(35, 96)),
         seed=int(rng.integers(2**31 - 1)),
+        style=sample_style(rng) if detailed else None,
     )
 
 

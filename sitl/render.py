@@ -1,13 +1,9 @@
 """The synthetic camera: a photo-like image of wind turbines from any camera pose, by ray casting.
 
-Each turbine is a handful of analytic primitives in world NED metres (see :func:`turbine_primitives`):
-
-- tower: a truncated cone from ``tower_base_diameter_m`` to ``tower_top_diameter_m``, split into
-  segments (tighter screen bounding boxes);
-- nacelle: a box along the (tilted) nacelle axis, from just behind the hub back over the tower top;
-- hub: an ellipsoidal spinner around the skeleton's hub point;
-- blades: tapered elliptic cones (chord root -> tip, thickness a fraction of the chord) from the hub
-  along the skeleton's tip directions, pitched by ``SceneAppearance.blade_pitch_deg``.
+Each turbine is a handful of analytic primitives in world NED metres (:mod:`sitl.render_geometry`: the
+classic cones, box and ellipsoid, or the detailed style of ``SceneAppearance.style``: reference-planform
+twisted blades about their pitch axis, several nacelle shapes and spinners, tower flanges and door, leading-edge
+erosion and soiling).
 
 Rendering casts one ray per pixel through an undistorted pinhole (``x = (u - cx) / fx``,
 ``y = (v - cy) / fy``, ``z = 1``, so a hit's ray parameter is its camera depth), intersects every
@@ -26,7 +22,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import IntEnum
 from functools import lru_cache
 from typing import Any, TypeAlias
 
@@ -39,10 +34,6 @@ from companion.core.frames import FloatArray, Pose
 from companion.core.skeleton import TurbineModel
 from companion.errors import ValidationError
 from sitl.appearance import (
-    MAT_BASE_BAND,
-    MAT_NACELLE,
-    MAT_PAINT,
-    MAT_TIP_BAND,
     TILE_SIZE,
     SceneAppearance,
     SurfaceKind,
@@ -50,6 +41,9 @@ from sitl.appearance import (
     default_appearance,
     noise_tile,
 )
+from sitl.render_geometry import Kind, Part, Primitive, blade_chord_m, turbine_primitives
+
+__all__ = ["Part", "Primitive", "RenderResult", "blade_chord_m", "render", "turbine_primitives"]
 
 log = logging.getLogger(__name__)
 
@@ -61,16 +55,6 @@ RENDER_NEAR_M = 0.05
 _MAX_CANVAS_SCALE = 2.5
 #: Largest pixel count of that canvas relative to the output image.
 _MAX_CANVAS_PIXELS = 1.6
-
-
-class Part(IntEnum):
-    """Values of :attr:`RenderResult.part_mask`."""
-
-    BACKGROUND = 0
-    TOWER = 1
-    NACELLE = 2
-    HUB = 3
-    BLADE = 4
 
 
 @dataclass(frozen=True)
@@ -88,149 +72,6 @@ class RenderResult:
     instance_mask: NDArray[np.uint8]
 
 
-# ---- primitives -------------------------------------------------------------------------------------
-class _Kind(IntEnum):
-    CONE = 0
-    ELLIPSOID = 1
-    BOX = 2
-
-
-@dataclass(frozen=True)
-class Primitive:
-    """One analytic solid in world NED metres.
-
-    Local coordinates are ``scale * (axes @ (p - origin))`` (``axes`` rows are unit local axes).
-    CONE: ``x^2 + y^2 = (r0 + k z)^2`` for ``0 <= z <= length`` (z in metres, x/y possibly scaled);
-    ELLIPSOID: unit sphere; BOX: the cube ``[-1, 1]^3``. ``corners_ned_m`` (8, 3) bound the solid.
-    ``bands``: (z_from, z_to, material) along a cone's axis, offset by ``z_offset`` (e.g. the blade
-    span position of the segment's start).
-    """
-
-    kind: _Kind
-    part: Part
-    material: int
-    origin_ned_m: FloatArray
-    axes: FloatArray
-    scale: FloatArray
-    corners_ned_m: FloatArray
-    r0: float = 0.0
-    k: float = 0.0
-    length: float = 0.0
-    z_offset: float = 0.0
-    bands: tuple[tuple[float, float, int], ...] = ()
-
-
-def _corners(origin: FloatArray, axes: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    bits = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64)
-    local = lo[None, :] + bits * (hi - lo)[None, :]
-    return origin[None, :] + local @ axes
-
-
-def _unit(v: FloatArray) -> FloatArray:
-    return v / np.linalg.norm(v)
-
-
-#: Blade segments: span fractions, chord fraction of the root chord at each boundary is set below.
-_BLADE_SPLITS = (0.0, 0.22, 0.6, 1.0)
-_BLADE_THICKNESS = (0.42, 0.3, 0.24)  # thickness / chord per segment
-_TOWER_SEGMENTS = 4
-
-
-def turbine_primitives(
-    model: TurbineModel, blade_pitch_deg: float = 4.0, tip_bands: bool = False, base_band: bool = False
-) -> tuple[Primitive, ...]:
-    """The solids of one turbine (tower, nacelle, hub, blades) in world NED metres."""
-    return _turbine_primitives(model, float(blade_pitch_deg), bool(tip_bands), bool(base_band))
-
-
-@lru_cache(maxsize=256)
-def _turbine_primitives(
-    model: TurbineModel, blade_pitch_deg: float, tip_bands: bool, base_band: bool
-) -> tuple[Primitive, ...]:
-    ap = model.appearance
-    sk = model.skeleton()
-    base, top, hub = sk.points_ned_m[0], sk.points_ned_m[1], sk.points_ned_m[2]
-    tips = sk.points_ned_m[3:]
-    up = np.array([0.0, 0.0, -1.0])
-    prims: list[Primitive] = []
-
-    # Tower: cone along world up, extended a little into the nacelle so the two always meet.
-    rb, rt = ap.tower_base_diameter_m / 2.0, ap.tower_top_diameter_m / 2.0
-    H = model.tower_height_m
-    k_t = (rt - rb) / H
-    h_ext = H + 0.3 * ap.nacelle_height_m
-    t_axes = np.stack([np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0]), up])  # right-handed
-    bands_t = ((-1.0, min(0.14 * H, 20.0), MAT_BASE_BAND),) if base_band else ()
-    edges = np.linspace(0.0, h_ext, _TOWER_SEGMENTS + 1)
-    for z0, z1 in zip(edges[:-1], edges[1:], strict=True):
-        o = base + up * z0
-        r_lo = rb + k_t * z0
-        rmax = max(r_lo, rb + k_t * z1)
-        prims.append(
-            Primitive(
-                _Kind.CONE, Part.TOWER, MAT_PAINT, o, t_axes, np.ones(3),
-                _corners(o, t_axes, np.array([-rmax, -rmax, 0.0]), np.array([rmax, rmax, z1 - z0])),
-                r0=r_lo, k=k_t, length=float(z1 - z0), z_offset=float(z0), bands=bands_t,
-            )
-        )
-
-    # Nacelle: a box on the tilted rotor axis, its front just behind the hub centre.
-    a = model.rotor_axis_ned
-    up_n = _unit(up - np.dot(up, a) * a)
-    side_n = np.cross(up_n, a)
-    n_axes = np.stack([a, side_n, up_n])
-    yaw = np.radians(model.nacelle_yaw_deg)
-    a_h = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    L, Wn, Hn = ap.nacelle_length_m, ap.nacelle_width_m, ap.nacelle_height_m
-    front = model.hub_overhang_m - 0.25 * ap.hub_diameter_m
-    centre = top + a_h * (front - L / 2.0) + up * (Hn / 2.0)
-    half = np.array([L / 2.0, Wn / 2.0, Hn / 2.0])
-    prims.append(
-        Primitive(
-            _Kind.BOX, Part.NACELLE, MAT_NACELLE, centre, n_axes, 1.0 / half, _corners(centre, n_axes, -half, half)
-        )
-    )
-
-    # Hub: an ellipsoidal spinner, pointing upwind.
-    d = ap.hub_diameter_m
-    h_axes = np.stack([a, up_n, side_n])
-    h_centre = hub + a * (0.2 * d)
-    semi = np.array([0.65 * d, 0.5 * d, 0.5 * d])
-    prims.append(
-        Primitive(_Kind.ELLIPSOID, Part.HUB, MAT_PAINT, h_centre, h_axes, 1.0 / semi,
-                  _corners(h_centre, h_axes, -semi, semi))
-    )
-
-    # Blades: tapered elliptic cones, chord in the rotor plane turned by the pitch angle.
-    Lb = model.blade_length_m
-    c_root, c_tip = ap.blade_root_chord_m, ap.blade_tip_chord_m
-    chord_at = {0.0: 0.72 * c_root, 0.22: c_root, 0.6: c_root + (c_tip - c_root) * (0.6 - 0.22) / 0.78, 1.0: c_tip}
-    bands_b = ((0.9 * Lb, Lb + 1.0, MAT_TIP_BAND), (0.72 * Lb, 0.8 * Lb, MAT_TIP_BAND)) if tip_bands else ()
-    p = np.radians(blade_pitch_deg)
-    for tip in tips:
-        b = _unit(tip - hub)
-        c0 = _unit(np.cross(a, b))
-        chord = np.cos(p) * c0 + np.sin(p) * a
-        thick = np.cross(b, chord)
-        b_axes = np.stack([chord, thick, b])
-        for i in range(len(_BLADE_SPLITS) - 1):
-            f0, f1 = _BLADE_SPLITS[i], _BLADE_SPLITS[i + 1]
-            z0, z1 = f0 * Lb, f1 * Lb
-            r_lo, r_hi = chord_at[f0] / 2.0, chord_at[f1] / 2.0
-            ratio = _BLADE_THICKNESS[i]
-            rmax = max(r_lo, r_hi)
-            o = hub + b * z0
-            prims.append(
-                Primitive(
-                    _Kind.CONE, Part.BLADE, MAT_PAINT, o, b_axes, np.array([1.0, 1.0 / ratio, 1.0]),
-                    _corners(o, b_axes, np.array([-rmax, -rmax * ratio, 0.0]), np.array([rmax, rmax * ratio, z1 - z0])),
-                    r0=r_lo, k=(r_hi - r_lo) / (z1 - z0), length=z1 - z0, z_offset=z0, bands=bands_b,
-                )
-            )
-    return tuple(prims)
-
-
-# ---- camera ray grids -----------------------------------------------------------------------------
 # ---- camera ray grids -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _Rays:
@@ -443,7 +284,7 @@ def _render_pinhole(
     for k in order:
         m = models[k]
         pal = app.material_palette(m.appearance.paint_rgb)
-        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band)
+        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, app.style)
         corners = np.stack([p.corners_ned_m for p in prims])  # (P, 8, 3)
         corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
         boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
@@ -701,9 +542,9 @@ def _draw_primitives(
         Dz = _lin(x, y, M[2, 0], M[2, 1], M[2, 2])
         zl: F32 | None = None
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            if p.kind is _Kind.CONE:
+            if p.kind is Kind.CONE:
                 t, gx, gy, gz, zl = _hit_cone(Dx, Dy, Dz, O, p.r0, p.k, p.length)
-            elif p.kind is _Kind.ELLIPSOID:
+            elif p.kind is Kind.ELLIPSOID:
                 t, gx, gy, gz = _hit_ellipsoid(Dx, Dy, Dz, O)
             else:
                 t, gx, gy, gz = _hit_box(Dx, Dy, Dz, O)
@@ -764,6 +605,34 @@ def _draw_primitives(
                 band = win & (zg >= lo) & (zg <= hi)
                 for ch, v in zip(buf.albedo, pal[m], strict=True):
                     np.copyto(ch[sl], v, where=band)
+        if zl is not None and app.style is not None and (p.soil or p.erosion_from_m < p.z_offset + p.length):
+            with np.errstate(invalid="ignore"):  # NaN where the rays missed: masked by ``win``
+                _weather(p, app, zl, gx, gy, win, buf, sl)
+
+
+def _weather(
+    p: Primitive, app: SceneAppearance, zl: F32, gx: F32, gy: F32, win: NDArray[np.bool_], buf: _Buffers,
+    sl: tuple[slice, slice],
+) -> None:
+    """Soiling (streaks along the cone's axis) and leading-edge erosion (local x < 0) on a cone's albedo."""
+    assert app.style is not None
+    zg = zl + np.float32(p.z_offset)
+    ang = cv2.phase(gx, gy)  # angle round the (scaled, circular) section, 0..2 pi
+    tile = noise_tile((app.cloud_tile + 3) % 8)
+    mu = _wrap(ang * np.float32(TILE_SIZE / (2.0 * np.pi)), TILE_SIZE)
+    mv = _wrap(zg * np.float32(TILE_SIZE / 40.0), TILE_SIZE)
+    tex = cv2.remap(tile, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    f = np.ones_like(zg)
+    if p.soil:
+        f -= np.float32(0.35 * app.style.soiling) * cv2.max(tex - np.float32(0.35), 0.0)
+    if p.erosion_from_m < p.z_offset + p.length:
+        r = zl * np.float32(p.k) + np.float32(p.r0)
+        le = cv2.max(-gx / cv2.max(r, 1e-3) - np.float32(0.55), 0.0) * np.float32(1.0 / 0.45)  # 0 .. 1 at the edge
+        out = np.clip((zg - np.float32(p.erosion_from_m)) * np.float32(0.2), 0.0, 1.0)  # over 5 m
+        f -= le * out * (np.float32(0.25) + np.float32(0.45) * tex) * np.float32(app.style.erosion)
+    for ch in buf.albedo:
+        reg = ch[sl]
+        np.copyto(reg, reg * f, where=win)
 
 
 def _hit_cone(
