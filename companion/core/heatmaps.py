@@ -4,6 +4,12 @@ A heatmap stack is a float32 array of shape (7, H, W), values in 0..1, channels 
 :data:`CHANNEL_NAMES`: 3 line classes (tower, tower-to-hub, blade) then 4 point classes
 (base, top, hub, tip). Each channel is: a 1 at each landmark / along each line, Gaussian blur,
 renormalised so its maximum is 1 (an empty channel stays all zero).
+
+A line label is the skeleton segment's projection, whatever the body's apparent width: for a blade, its pitch
+axis (hub -> tip), one ridge of sigma 5 px along the axis also when the blade is 60 px wide, the line the active
+search (:mod:`companion.core.search`) samples. Where a blade's chord is not centred on its pitch axis (real blades,
+and the renderer's detailed style: axis at 25-38 % of the chord), the label stays on the axis, off the silhouette's
+middle (``tests/sitl/test_render_label_ridge.py``).
 """
 
 from __future__ import annotations
