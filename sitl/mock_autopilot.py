@@ -13,6 +13,14 @@ What it does, the way PX4's ``mavlink`` module on an onboard link (``MAV_x_MODE 
   with ``MAV_RESULT_UNSUPPORTED``; TIMESYNC requests; PING; PARAM_REQUEST_LIST / _READ / PARAM_SET on a
   small table of PX4 parameters (the external-vision ones: ``EKF2_EV_CTRL`` ...; INT32 values are sent
   byte-wise, as PX4 does); MISSION_REQUEST_LIST with an empty mission.
+- Has an **EKF origin** (:attr:`MockAutopilotConfig.origin`, the home point by default) and sends
+  GPS_GLOBAL_ORIGIN the way PX4's ``GPS_GLOBAL_ORIGIN`` stream does: once when the origin is set (which may be
+  ``origin_delay_s`` after boot, PX4's first GNSS fix), again whenever it changes, and on
+  ``MAV_CMD_REQUEST_MESSAGE`` (refused with ``MAV_RESULT_FAILED`` while no origin is set, as PX4's
+  ``request_message`` fails then). LOCAL_POSITION_NED, ODOMETRY and HOME_POSITION's x/y/z are about that origin.
+  :meth:`MockAutopilot.set_origin` moves it in flight (an EKF origin reset: the local frame jumps and ODOMETRY's
+  ``reset_counter`` steps, as PX4's does), :meth:`MockAutopilot.reboot` goes silent, restarts its boot clock and
+  sets a new origin later; :attr:`MockAutopilotConfig.origin_moves` schedules such moves.
 - **Records** every VISION_POSITION_ESTIMATE and ODOMETRY it receives (:class:`ReceivedEstimate`, with
   the arrival time and the estimate's time mapped onto this autopilot's clock through TIMESYNC, as
   PX4's ``MavlinkTimesync::sync_stamp`` does) and every STATUSTEXT (chunks reassembled). These records and
@@ -54,6 +62,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.core.frames import (
     GeodeticPoint,
     euler_rpy_from_rotation,
+    geodetic_to_ned,
     ned_to_geodetic,
     quat_wxyz_from_rotation,
     rotation_from_euler_rpy,
@@ -139,7 +148,33 @@ DEFAULT_PARAMS: dict[str, tuple[float, bool]] = {
     "EKF2_GPS_CTRL": (7, True),
     "EKF2_GPS_P_NOISE": (0.5, False),  # m
     "EKF2_HGT_REF": (1, True),  # 0 baro, 1 GNSS, 2 range, 3 vision
+    "EKF2_EV_POS_X": (0.0, False),  # m, EV sensor position in body frame: 0, the app refers its pose to the body
+    "EKF2_EV_POS_Y": (0.0, False),
+    "EKF2_EV_POS_Z": (0.0, False),
+    "EKF2_EV_QMIN": (0, True),
+    "EKF2_DELAY_MAX": (200.0, False),  # ms, PX4's default
+    "MAV_ODOM_LP": (0, True),
 }
+
+#: What a mis-configured vehicle has (``companion check`` must fail on it): the camera's offset entered in
+#: EKF2_EV_POS_X although the app already refers its pose to the body, and an EV delay beyond EKF2_DELAY_MAX.
+WRONG_PARAMS: dict[str, tuple[float, bool]] = {
+    **DEFAULT_PARAMS,
+    "EKF2_EV_POS_X": (0.12, False),
+    "EKF2_EV_DELAY": (250.0, False),
+}
+
+
+@dataclass(frozen=True)
+class OriginMove:
+    """A scheduled change of the mock's EKF origin, ``at_s`` after start: to ``origin`` in flight (an EKF origin
+    reset), or with ``reboot_s`` > 0 a reboot: silent for that long, then a new boot whose origin ``origin`` is set
+    ``origin_delay_s`` after it (None: the config's home)."""
+
+    at_s: float
+    origin: GeodeticPoint | None = None
+    reboot_s: float = 0.0
+    origin_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -170,6 +205,10 @@ class MockAutopilotConfig:
     #: the boot-time clock (every MAVLink time field) runs at ``clock_rate`` x the host clock, as a lockstep
     #: simulator's does at its real-time factor (Gazebo's is rarely exactly 1; 0.973-0.98 has been measured)
     clock_rate: float = 1.0
+    #: the EKF origin (LOCAL_POSITION_NED's 0, 0, 0): None is ``home``; set ``origin_delay_s`` after boot
+    origin: GeodeticPoint | None = None
+    origin_delay_s: float = 0.0
+    origin_moves: tuple[OriginMove, ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.clock_rate) and 0.5 <= self.clock_rate <= 2.0):
@@ -283,6 +322,15 @@ class MockAutopilot:
         self._last_nav: VehicleState | None = None  # before fusion: what the GNSS receiver reports
         self._published: list[tuple[int, VehicleState]] = []  # with fusion: every state sent (mock clock)
         self._ping_seq = 0
+        # the EKF origin: None until set (origin_delay_s after boot); what the GPS_GLOBAL_ORIGIN stream last sent
+        self._origin: GeodeticPoint | None = None
+        self._origin_set_boot_us = 0
+        self._origin_announced: GeodeticPoint | None = None
+        self._origin_due_usec: int | None = None  # when the origin of this boot gets set
+        self._next_origin: GeodeticPoint | None = None
+        self._origin_resets = 0  # origin resets, added to ODOMETRY's reset_counter
+        self._silent_until_usec = 0  # rebooting: nothing sent or answered before
+        self._moves = sorted(self.config.origin_moves, key=lambda m: m.at_s)
         self.error: BaseException | None = None
         self._streams = self._make_streams()
 
@@ -304,6 +352,8 @@ class MockAutopilot:
         mav.robust_parsing = True
         self._mav = mav
         self._boot_usec = self._clock()
+        self._schedule_origin(self.config.origin, self.config.origin_delay_s)
+        self._start_usec = self._boot_usec
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"mock-autopilot:{self.config.port}", daemon=True)
         self._thread.start()
@@ -396,6 +446,73 @@ class MockAutopilot:
             with self._cond:
                 self._cond.wait(timeout=min(remaining, 0.1))
 
+    @property
+    def origin(self) -> GeodeticPoint | None:
+        """The EKF origin now (None: not set yet, or rebooting)."""
+        with self._lock:
+            return self._origin
+
+    def set_origin(self, origin: GeodeticPoint) -> None:
+        """An EKF origin reset in flight: the local frame is about ``origin`` from now on, ODOMETRY's
+        ``reset_counter`` steps and GPS_GLOBAL_ORIGIN announces it on the stream's next tick (PX4: 1 Hz)."""
+        with self._lock:
+            if self._origin is not None:
+                self._origin_resets += 1
+            self._origin = origin
+            self._origin_set_boot_us = self._boot_us(self._clock())
+            self._origin_due_usec = None
+        logger.info("mock autopilot: EKF origin now %.7f %.7f %.1f", origin.lat_deg, origin.lon_deg, origin.alt_m)
+
+    def reboot(self, down_s: float, origin: GeodeticPoint | None = None, origin_delay_s: float = 0.0) -> None:
+        """Go silent for ``down_s`` (MAVSDK declares the link lost after 3 s), then boot again: the boot clock
+        restarts, TIMESYNC is redone and the origin (``origin``, None: home) is set ``origin_delay_s`` later."""
+        now = self._clock()
+        with self._lock:
+            self._silent_until_usec = now + int(down_s * 1e6)
+            self._origin = None
+            self._origin_announced = None
+        logger.info("mock autopilot: rebooting (%.1f s silent)", down_s)
+        self._reboot_origin = (origin, origin_delay_s)
+
+    def _schedule_origin(self, origin: GeodeticPoint | None, delay_s: float) -> None:
+        with self._lock:
+            self._next_origin = origin if origin is not None else self.config.home
+            self._origin_due_usec = self._clock() + int(delay_s * 1e6)
+
+    def _origin_tick(self, now: int) -> None:
+        """Scheduled moves, the end of a reboot, an origin due to be set."""
+        while self._moves and now - self._start_usec >= self._moves[0].at_s * 1e6:
+            mv = self._moves.pop(0)
+            if mv.reboot_s > 0:
+                self.reboot(mv.reboot_s, mv.origin, mv.origin_delay_s)
+            else:
+                self.set_origin(mv.origin if mv.origin is not None else self.config.home)
+        with self._lock:
+            rebooted = self._silent_until_usec and now >= self._silent_until_usec
+        if rebooted:
+            with self._lock:
+                self._silent_until_usec = 0
+                self._boot_usec = now
+                self._timesync = _TimesyncEstimator()
+            origin, delay = getattr(self, "_reboot_origin", (None, 0.0))
+            self._schedule_origin(origin, delay)
+            logger.info("mock autopilot: booted again")
+        with self._lock:
+            due = self._origin_due_usec is not None and now >= self._origin_due_usec and not self._silent_until_usec
+            nxt = self._next_origin
+        if due and nxt is not None:
+            self.set_origin(nxt)
+
+    def _silent(self, now: int) -> bool:
+        return bool(self._silent_until_usec) and now < self._silent_until_usec
+
+    def _local_ned(self, pos_home_ned_m: FloatArray) -> FloatArray:
+        """A position of the state (NED about ``config.home``) in the local frame about the EKF origin."""
+        o = self._origin
+        if o is None or o == self.config.home:
+            return np.asarray(pos_home_ned_m, dtype=np.float64)
+        return geodetic_to_ned(ned_to_geodetic(pos_home_ned_m, self.config.home), o)
+
     def inject_reset(self, d_pos_ned_m: ArrayLike, d_yaw_rad: float = 0.0) -> None:
         """An EKF reset of the autopilot's own: a step in what it publishes and a new ODOMETRY ``reset_counter``
         (needs the emulated fusion, which holds the EKF's output correction)."""
@@ -431,6 +548,13 @@ class MockAutopilot:
                 s.next_due_usec = now  # everything once right away: MAVSDK discovers us sooner
             while not self._stop.is_set():
                 now = self._clock()
+                self._origin_tick(now)
+                if self._silent(now):  # rebooting: nothing sent, nothing answered
+                    assert self._sock is not None
+                    ready, _, _ = select.select([self._sock], [], [], 0.05)
+                    if ready:
+                        self._drain(discard=True)
+                    continue
                 due = [s for s in self._streams.values() if s.hz > 0 and s.next_due_usec <= now]
                 if due:
                     state = self._sample_state(now)
@@ -473,7 +597,7 @@ class MockAutopilot:
                 self._published.append((now, out))
         return out
 
-    def _drain(self) -> None:
+    def _drain(self, discard: bool = False) -> None:
         assert self._sock is not None
         while True:
             try:
@@ -483,6 +607,8 @@ class MockAutopilot:
             except OSError:
                 return  # e.g. ICMP port unreachable reported on a later recv
             arrival = self._clock()
+            if discard:
+                continue
             msgs = self._mav.parse_buffer(data) or []
             for msg in msgs:
                 self._handle(msg, arrival)
@@ -522,6 +648,8 @@ class MockAutopilot:
             ("SYSTEM_TIME", m.MAVLINK_MSG_ID_SYSTEM_TIME, r.system_time_hz, self._send_system_time),
             ("TIMESYNC", m.MAVLINK_MSG_ID_TIMESYNC, r.timesync_hz, self._send_timesync_request),
             ("ODOMETRY", m.MAVLINK_MSG_ID_ODOMETRY, r.odometry_hz, self._send_odometry),
+            # PX4 onboard mode: 1 Hz, but the stream sends only when the origin was set or changed
+            ("GPS_GLOBAL_ORIGIN", m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 1.0, self._stream_gps_origin),
         ]
         return {mid: _Stream(name, mid, hz, fn, hz) for name, mid, hz, fn in specs}
 
@@ -550,7 +678,7 @@ class MockAutopilot:
         self._send(self._mav.attitude_encode(self._boot_ms(now), r, p, y, w[0], w[1], w[2]))
 
     def _send_local_position(self, now: int, s: VehicleState) -> None:
-        p, v = s.pos_ned_m, s.vel_ned_m_s
+        p, v = self._local_ned(s.pos_ned_m), s.vel_ned_m_s
         self._send(self._mav.local_position_ned_encode(self._boot_ms(now), p[0], p[1], p[2], v[0], v[1], v[2]))
 
     def _send_global_position(self, now: int, s: VehicleState) -> None:
@@ -588,13 +716,13 @@ class MockAutopilot:
         R = rotation_from_quat_wxyz(s.q_wxyz)
         v_body = R.T @ s.vel_ned_m_s
         w = s.ang_vel_frd_rad_s
-        p = s.pos_ned_m
+        p = self._local_ned(s.pos_ned_m)
         nan21 = [math.nan] * 21
-        reset = self.fusion.reset_counter if self.fusion is not None else 0
+        reset = (self.fusion.reset_counter if self.fusion is not None else 0) + self._origin_resets
         self._send(self._mav.odometry_encode(
             self._boot_us(now), m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
             [float(x) for x in s.q_wxyz], v_body[0], v_body[1], v_body[2], w[0], w[1], w[2], nan21, nan21,
-            reset, m.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100))
+            reset % 256, m.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100))
 
     def _send_imu(self, now: int, s: VehicleState) -> None:
         a, w = s.accel_frd_m_s2, s.ang_vel_frd_rad_s
@@ -608,15 +736,30 @@ class MockAutopilot:
 
     def _send_home(self, now: int, s: VehicleState) -> None:
         h = self.config.home
+        x, y, z = self._local_ned(np.zeros(3))  # home in the local frame (PX4 sends it too)
         self._send(self._mav.home_position_encode(
             int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
-            0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self._boot_us(now)))
+            float(x), float(y), float(z), (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self._boot_us(now)))
 
-    def _send_gps_origin(self, now: int) -> None:
-        h = self.config.home
+    def _send_gps_origin(self, now: int) -> bool:
+        """GPS_GLOBAL_ORIGIN of the current origin (``time_usec``: the boot time it was set, PX4's
+        ``ref_timestamp``); False while none is set."""
+        with self._lock:
+            o, t_set = self._origin, self._origin_set_boot_us
+        if o is None:
+            return False
         self._send(self._mav.gps_global_origin_encode(
-            int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
-            self._boot_us(now)))
+            int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000)), t_set))
+        with self._lock:
+            self._origin_announced = o
+        return True
+
+    def _stream_gps_origin(self, now: int, s: VehicleState) -> None:
+        """PX4's GPS_GLOBAL_ORIGIN stream: sends only when the origin was set or changed since it last did."""
+        with self._lock:
+            changed = self._origin is not None and self._origin != self._origin_announced
+        if changed:
+            self._send_gps_origin(now)
 
     def _send_extended_sys_state(self, now: int, s: VehicleState) -> None:
         m = mavlink2
@@ -708,6 +851,9 @@ class MockAutopilot:
             self._ack(msg, m.MAV_RESULT_ACCEPTED)
             self._send_autopilot_version()
         elif msg_id == m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            if self.origin is None:  # PX4: the stream's request_message() fails while no origin is set
+                self._ack(msg, m.MAV_RESULT_FAILED)
+                return
             self._ack(msg, m.MAV_RESULT_ACCEPTED)
             self._send_gps_origin(now)
         elif msg_id in self._streams:
@@ -895,7 +1041,7 @@ def circle_state(center_ned_m: ArrayLike = (0.0, 0.0, -20.0), radius_m: float = 
 
 
 __all__ = [
-    "DEFAULT_PARAMS", "EstimateMessage", "GpsReport", "MockAutopilot", "MockAutopilotConfig",
-    "Px4FlightMode", "ReceivedEstimate", "ReceivedStatusText", "StateFn", "StreamRates", "VehicleState",
+    "DEFAULT_PARAMS", "EstimateMessage", "GpsReport", "MockAutopilot", "MockAutopilotConfig", "OriginMove",
+    "Px4FlightMode", "WRONG_PARAMS", "ReceivedEstimate", "ReceivedStatusText", "StateFn", "StreamRates", "VehicleState",
     "circle_state", "constant_state", "free_udp_port", "monotonic_usec",
 ]

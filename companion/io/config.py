@@ -21,6 +21,8 @@ and the key. Paths are relative to the config file. Sections::
     [telemetry]       companion.core.telemetry_gate.TelemetryGateConfig (airframe limits for telemetry plausibility)
     [anchor]          companion.core.gnss_anchor.AnchorConfig (telemetry without what the autopilot fused from us)
     [log]             session recording (MCAP): enabled, dir, + companion.io.mcap_log.RecorderConfig keys
+    [origin]          companion.core.origin.OriginConfig (following the autopilot's EKF origin)
+    [home]            optional: where the config expects the EKF origin (checked against the autopilot's)
 
 See ``deploy/companion.example.toml`` for a real drone and ``sitl`` for the simulator's generated config.
 """
@@ -39,11 +41,12 @@ from companion.core.gnss_anchor import AnchorConfig
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
+from companion.core.origin import OriginConfig, TurbineSite
 from companion.core.search import SearchConfig
 from companion.core.skeleton import TurbineModel
 from companion.core.telemetry_filter import SmootherConfig
 from companion.core.telemetry_gate import TelemetryGateConfig
-from companion.errors import ConfigError
+from companion.errors import ConfigError, ValidationError
 from companion.io.calibration import parse_camera_table
 from companion.io.dataclass_table import parse_dataclass
 from companion.io.frame_source import SourceKind
@@ -51,7 +54,7 @@ from companion.io.mavlink_gate import gate_applies, read_signing_key
 from companion.io.mavsdk_link import LinkConfig
 from companion.io.mcap_log import RecorderConfig
 from companion.io.tomlfile import Table, read_toml
-from companion.io.turbine_file import load_turbine, parse_turbine
+from companion.io.turbine_file import EXAMPLES, parse_turbine
 from companion.perception.config import PerceptionConfig
 
 
@@ -134,14 +137,23 @@ class AppConfig:
     edges: EdgeConfig = EdgeConfig()
     anchor: AnchorConfig = AnchorConfig()
     telemetry: TelemetryGateConfig = TelemetryGateConfig()
+    #: where the turbine's base is (geodetic, or local NED); ``turbine`` holds it about ``home`` (or, for a geodetic
+    #: base loaded with ``origin_from_autopilot`` and no ``[home]``, at 0, 0, 0 until the autopilot's origin is known)
+    site: TurbineSite | None = None
+    origin: OriginConfig = OriginConfig()
 
 
 _SECTIONS = {"connection", "camera", "turbine", "keyframes", "search", "graph", "perception", "output", "filter"}
-_SECTIONS |= {"health", "log", "home", "smoother", "edges", "anchor", "telemetry"}
+_SECTIONS |= {"health", "log", "home", "smoother", "edges", "anchor", "telemetry", "origin"}
 
 
-def load_config(path: str | Path) -> AppConfig:
-    """Load and validate the app config; ConfigError names the file and key at fault."""
+def load_config(path: str | Path, *, origin_from_autopilot: bool = False) -> AppConfig:
+    """Load and validate the app config; ConfigError names the file and key at fault.
+
+    ``origin_from_autopilot`` (``companion run``, ``companion check``): a geodetic turbine base needs no ``[home]``,
+    since the app places it about the EKF origin the autopilot reports (:mod:`companion.app.origin_watch`); without
+    it (offline tools) a geodetic base is converted about ``[home]``, which must then be given.
+    """
     p = Path(path)
     root = Table(read_toml(p), str(p))
     base = p.resolve().parent
@@ -164,7 +176,7 @@ def load_config(path: str | Path) -> AppConfig:
     mount_t.check_unknown()
     camera = parse_camera_table(cam_t, base)
     cam_t.check_unknown()
-    turbine = _turbine(root.sub("turbine", required=True), base, home)
+    turbine, site = _turbine(root.sub("turbine", required=True), base, home, origin_from_autopilot)
     log_t = root.sub("log")
     rec_t, own_t = log_t.split(set(RecorderConfig.__dataclass_fields__))
     recorder = parse_dataclass(RecorderConfig, rec_t, base)
@@ -191,6 +203,8 @@ def load_config(path: str | Path) -> AppConfig:
         edges=parse_dataclass(EdgeConfig, root.sub("edges"), base),
         anchor=parse_dataclass(AnchorConfig, root.sub("anchor"), base),
         telemetry=parse_dataclass(TelemetryGateConfig, root.sub("telemetry"), base),
+        site=site,
+        origin=parse_dataclass(OriginConfig, root.sub("origin"), base),
     )
     if cfg.connection.gate.signing_key_file is not None:  # a missing or malformed key: found now, not in flight
         read_signing_key(cfg.connection.gate.signing_key_file)
@@ -218,9 +232,32 @@ def _check_log_location(p: Path, log: LogConfig) -> None:
         raise ConfigError(f"{p}: log.path: {log.path} is a folder, expected a file name")
 
 
-def _turbine(t: Table, base: Path, home: GeodeticPoint | None) -> TurbineModel:
+def _turbine(t: Table, base: Path, home: GeodeticPoint | None,
+             origin_from_autopilot: bool) -> tuple[TurbineModel, TurbineSite]:
     if t.has("file"):
         f = Path(t.get("file", str))
         t.check_unknown()
-        return load_turbine(f if f.is_absolute() or str(f) in ("onshore", "offshore") else base / f, home)
-    return parse_turbine(t, home)
+        p = EXAMPLES[str(f)] if str(f) in EXAMPLES else f if f.is_absolute() else base / f
+        root = Table(read_toml(p), str(p))
+        model, site = _turbine_table(root.sub("turbine", required=True), home, origin_from_autopilot)
+        root.check_unknown()
+        return model, site
+    return _turbine_table(t, home, origin_from_autopilot)
+
+
+def _turbine_table(t: Table, home: GeodeticPoint | None, origin_from_autopilot: bool) -> tuple[TurbineModel,
+                                                                                               TurbineSite]:
+    """The turbine and its site. A geodetic base without ``[home]`` (allowed with ``origin_from_autopilot``) is
+    parsed about itself, i.e. at 0, 0, 0, until the app knows the autopilot's origin."""
+    gp: GeodeticPoint | None = None
+    if t.has("base_geodetic") and not t.has("base_ned_m"):
+        g = t.sub("base_geodetic")
+        try:
+            gp = GeodeticPoint(g.number("lat_deg"), g.number("lon_deg"), g.number("alt_m"))
+        except ValidationError as exc:
+            raise t.error("base_geodetic", str(exc)) from None
+    ref = home if home is not None or gp is None or not origin_from_autopilot else gp
+    model = parse_turbine(t, ref)
+    if gp is not None:
+        return model, TurbineSite(base_geodetic=gp)
+    return model, TurbineSite(base_ned_m=model.base_ned_m, reference=home)
