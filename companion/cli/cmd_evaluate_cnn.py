@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 
 HELP = __doc__.splitlines()[0] if __doc__ else ""
+#: the figures need matplotlib, which only the [report] extra installs (the onboard install leaves it out)
+NEEDS_EXTRA = ("report", ("matplotlib",))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -5,6 +5,7 @@ This module imports nothing heavy, so command-line start-up paths may take :data
 
 from pathlib import Path
 
-#: The network the app, ``sitl fly`` and ``companion bench-cnn`` use by default (shipped in ``models/``; nothing
-#: downloads weights).
-SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "skeleton_cnn_v4.pt"
+#: The network the app, ``sitl fly`` and ``companion bench-cnn`` use by default. It is package data
+#: (``companion/data/models/``, in the wheel: ``pip install .`` needs no checkout), and ``models/skeleton_cnn_v4.pt``
+#: in a checkout is a link to it. Nothing downloads weights.
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "data" / "models" / "skeleton_cnn_v4.pt"
