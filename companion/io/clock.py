@@ -232,6 +232,25 @@ class ClockMapper:
         est = fit.offset_at(remote)
         return min(arrival, remote + int(round(est))) - self.latency_usec
 
+    def to_remote(self, companion_usec: int) -> int | None:
+        """The inverse of :meth:`map`: the autopilot clock's reading (µs since its boot) at ``companion_usec``
+        on our clock, by the fitted offset *and rate*; None before the first sample.
+
+        This is how the link stamps what it sends the autopilot (issue 25): it answers the autopilot's TIMESYNC
+        requests with ``to_remote(now)`` and stamps each estimate ``to_remote(capture time)``. The autopilot's
+        TIMESYNC filter (PX4's ``Timesync``) then sees a clock that runs at its own rate, so its offset is a
+        constant near 0 and ``sync_stamp`` maps the estimate onto the capture time within the mapping's jitter;
+        the assumed ``latency_usec`` cancels (it biases both the answers and the stamps alike). MAVSDK's own
+        TIMESYNC shifts an offset only, every 5 s: at a 5 % rate difference the stamps it makes drift 250 ms
+        between its exchanges.
+        """
+        fit = self._fit
+        if fit is None:
+            return None
+        # companion = remote + offset_usec + slope * (remote - ref) - latency, solved for remote
+        local = float(companion_usec) + self.latency_usec
+        return int(round((local - fit.offset_usec + fit.slope * fit.remote_usec) / (1.0 + fit.slope)))
+
     # ---- report --------------------------------------------------------------------------------
     @property
     def fit(self) -> ClockFit | None:
@@ -244,6 +263,11 @@ class ClockMapper:
         if self._fit is None or self._last_remote is None:
             return None
         return int(round(self._fit.offset_at(self._last_remote)))
+
+    @property
+    def rate_fitted(self) -> bool:
+        """Whether the current line's points span ``min_rate_span_usec`` (its rate measured, not assumed 1)."""
+        return self._fit is not None and self._fit.span_usec >= self.min_rate_span_usec
 
     @property
     def rate(self) -> float | None:

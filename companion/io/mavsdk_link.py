@@ -19,16 +19,24 @@ offers:
 
 Time stamps: see :mod:`companion.io.telemetry`. Arrival times are taken in MAVSDK's callback thread
 (not when the asyncio loop gets round to the record), so a busy loop does not skew them. Outgoing
-``time_usec`` arguments are the companion's monotonic clock (µs). MAVSDK's mocap plugin expects its own
-``SystemTimePoint``, which is **UNIX-epoch** time (``system_clock``; the proto says "UNIX Epoch time"),
-and converts that into the autopilot's boot time with its TIMESYNC offset before sending (passing
-monotonic time there underflows to a garbage uint64). So the link converts at send time:
-``unix_usec = time_usec + (time.time_ns() - clock_ns)``, which keeps the pose's age exact even if
-the wall clock was stepped earlier. MAVSDK only runs TIMESYNC (and only answers the autopilot's
-TIMESYNC requests, which PX4 needs for its ``sync_stamp``) after ``System.enable_timesync()``, so
-:meth:`MavsdkLink.connect` calls it (``LinkConfig.timesync``). MAVSDK answers the autopilot's requests
-only once its own exchange (one every 5 s) has succeeded, so for up to ~5 s after connecting the
-autopilot cannot map estimate timestamps yet and stamps them on arrival (PX4 and the mock alike).
+``time_usec`` arguments are the companion's monotonic clock (µs).
+
+Outgoing stamps and TIMESYNC (issue 25): the link runs TIMESYNC itself (``LinkConfig.timesync``), not
+MAVSDK. MAVSDK's exchange (``System.enable_timesync()``) estimates an offset only, once every 5 s, and
+answers the autopilot's requests on that shifted clock: with the autopilot's clock 5 % slow (a lockstep
+simulator's real-time factor) its stamps drifted up to 250 ms between exchanges, and PX4's ``sync_stamp``
+saw the estimates -48..+237 ms old. Instead one :class:`~companion.io.clock.ClockMapper` learns the
+autopilot clock's offset and rate from the bound autopilot's TIMESYNC messages (its requests carry its time
+in ``ts1``, its answers to ours in ``tc1``; the link asks once per HEARTBEAT), the link answers the
+autopilot's requests with ``to_remote(now)`` and stamps every estimate with ``to_remote(time_usec)``: the
+autopilot's TIMESYNC filter sees a clock running at its own rate (offset constant), and the stamps and the
+answers share one clock, so ``sync_stamp`` gives the capture time back within the mapping's jitter. The
+stamp goes through MAVSDK's mocap plugin, whose ``time_in`` adds MAVSDK's own offset, which stays 0 while
+MAVSDK's TIMESYNC is off (``AutopilotTime::time_in``), so the field carries the stamp as made. The link
+answers only once the mapper's points span a second (its rate measured): until then the autopilot is not
+synced and stamps estimates on arrival (PX4 and the mock alike), as it did for up to 5 s with MAVSDK's
+exchange; before the autopilot's first TIMESYNC message the stamp is the companion's own clock. A TIMESYNC
+answer from any other component never enters the mapping (it is still reported: ``LinkTrust.timesync_suspect``).
 
 Streams are async generators: end them deterministically with ``contextlib.aclosing`` (or by
 cancelling the task that iterates them). Merely breaking out of ``async for`` leaves the MAVSDK
@@ -205,7 +213,8 @@ class LinkConfig:
     - ``latency_usec``: assumed one-way delay from the autopilot's measurement to our callback,
       subtracted from arrival stamps (1-3 ms on UDP/serial at 921600 baud; 0 on loopback).
     - ``rates``: message rates to request (``set_rates_on_connect``).
-    - ``timesync``: run MAVLink TIMESYNC with the autopilot (``System.enable_timesync()``).
+    - ``timesync``: run MAVLink TIMESYNC with the autopilot: answer its requests, ask once per HEARTBEAT
+      (the link's own, on the rate-fitted clock of the module docstring; MAVSDK's is left off).
     - ``queue_size``: records kept per subscription when the consumer lags (oldest dropped).
     - ``route_mavsdk_log``: MAVSDK's log into Python logging (logger ``mavsdk``), see :func:`route_mavsdk_log`.
     - ``autopilot_system_id``: the autopilot's MAVLink system id (PX4 ``MAV_SYS_ID``, ArduPilot
@@ -377,6 +386,11 @@ class MavsdkLink:
         self._stranger_ts: int | None = None
         self._stranger_ts_from: tuple[int, int] | None = None
         self._genuine_ts: int | None = None
+        # the autopilot's clock (offset and rate) from its TIMESYNC messages; fed in MAVSDK's callback thread,
+        # read at send time on the loop: see the module docstring
+        self._ap_clock = ClockMapper(self.config.latency_usec, name="autopilot (TIMESYNC)")
+        self._ap_clock_lock = threading.Lock()
+        self.timesync_answers_sent = 0
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def connect(self) -> None:
@@ -427,8 +441,7 @@ class MavsdkLink:
             self._server_utility = ServerUtilityAsync(system)
             logger.info("autopilot %d/%d connected on %s; telemetry from other components is ignored",
                         *(self._bound or (sysid, 0)), cfg.url)
-            if cfg.timesync:
-                await system.enable_timesync()
+            # TIMESYNC: the link's own (_on_timesync, _on_heartbeat), not MAVSDK's enable_timesync()
             if cfg.set_rates_on_connect:
                 await self.set_rates(cfg.rates)
         except BaseException:
@@ -512,6 +525,8 @@ class MavsdkLink:
             return
         if self._is_bound(m):
             self._last_heartbeat = arrival
+            if self.config.timesync:  # ask the autopilot's time once per HEARTBEAT (1 Hz on PX4)
+                self._send_timesync(0, arrival * 1000)
         elif claims_autopilot(fields) and ids not in self._rogues:
             with self._trust_lock:
                 self._rogues.append(ids)
@@ -520,21 +535,65 @@ class MavsdkLink:
     def _on_timesync(self, m: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
         arrival = self._clock()
         try:
-            tc1 = int(json.loads(m.fields_json).get("tc1", 0))
-        except (ValueError, TypeError):
+            fields = json.loads(m.fields_json)
+            tc1, ts1 = int(fields.get("tc1", 0)), int(fields.get("ts1", 0))
+        except (ValueError, TypeError, AttributeError):
             return
         if self._bound is None:
             return
         if self._is_bound(m):
+            remote_ns = tc1 if tc1 != 0 else ts1  # an answer: its time in tc1; a request: in ts1
+            if remote_ns > 0:
+                with self._ap_clock_lock:
+                    self._ap_clock.map(remote_ns // 1000, arrival)
             if tc1 != 0:
                 self._genuine_ts = arrival
-        elif tc1 != 0:  # an answer: MAVSDK applies it to its time base whoever sent it
+            elif ts1 > 0 and self.config.timesync:  # a request: answer on the mapped clock, once its rate is
+                # measured (a clock assumed at rate 1 first, then corrected, would teach the autopilot's
+                # TIMESYNC filter a skew it then unlearns for seconds)
+                with self._ap_clock_lock:
+                    fitted = self._ap_clock.rate_fitted
+                now = self.autopilot_time_usec(self._clock()) if fitted else None
+                if now is not None:
+                    self._send_timesync(now * 1000, ts1)
+                    self.timesync_answers_sent += 1
+        elif tc1 != 0:  # an answer from someone else: never in the mapping, reported (LinkTrust.timesync_suspect)
             with self._trust_lock:
                 first = self._stranger_ts_from is None
                 self._stranger_ts, self._stranger_ts_from = arrival, (int(m.system_id), int(m.component_id))
             if first:
-                logger.warning("TIMESYNC answer from %d/%d, not the autopilot: outgoing time stamps are suspect "
+                logger.warning("TIMESYNC answer from %d/%d, not the autopilot: ignored; reported as suspect "
                                "until the autopilot's next answer", *self._stranger_ts_from)
+
+    def _send_timesync(self, tc1_ns: int, ts1_ns: int) -> None:
+        """TIMESYNC to the bound autopilot through mavlink_direct (MAVSDK's callback thread or the loop)."""
+        direct = self._direct
+        if direct is None or self._telemetry is None or not self.connected:  # not before connect() bound it
+            return
+        from mavsdk.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
+
+        bound = self._bound or (0, 0)
+        # zero fields are left out: the message's default, and MAVSDK's JSON setter logs a failure for a 0
+        # written to an int64 field
+        fields = json.dumps({k: v for k, v in (("tc1", int(tc1_ns)), ("ts1", int(ts1_ns)),
+                                               ("target_system", bound[0]), ("target_component", bound[1])) if v})
+        try:
+            direct.send_message(MavlinkMessage("TIMESYNC", 0, 0, bound[0], bound[1], fields))
+        except MavlinkDirectError as exc:
+            logger.warning("TIMESYNC not sent: %s", exc)
+
+    def autopilot_time_usec(self, time_usec: int) -> int | None:
+        """Our clock (µs) -> the autopilot's (µs since its boot) by the TIMESYNC-fitted offset and rate, or None
+        before the autopilot's first TIMESYNC message (module docstring)."""
+        with self._ap_clock_lock:
+            t = self._ap_clock.to_remote(int(time_usec))
+        return t if t is not None and t > 0 else None
+
+    @property
+    def autopilot_clock(self) -> tuple[float | None, int | None]:
+        """(rate, offset µs) of the autopilot's clock as the link's TIMESYNC mapper estimates it."""
+        with self._ap_clock_lock:
+            return self._ap_clock.rate, self._ap_clock.offset_usec
 
     def set_system_status(self, mav_state: int) -> bool:
         """The ``system_status`` (MAV_STATE: 3 STANDBY, 4 ACTIVE, ...) our HEARTBEAT reports from now on.
@@ -647,9 +706,11 @@ class MavsdkLink:
             self._queues.discard(q)
             unsubscribe(handle)
 
-    def _mavsdk_time_usec(self, time_usec: int) -> int:
-        """Our clock -> MAVSDK's SystemTimePoint (UNIX epoch µs), offset taken now."""
-        return time_usec + (time.time_ns() // 1000 - self._clock())
+    def _outgoing_usec(self, time_usec: int) -> int:
+        """An estimate's ``usec`` field: our clock mapped onto the autopilot's (module docstring); our own clock
+        before the mapping exists (the autopilot, not synced, then stamps on arrival)."""
+        t = self.autopilot_time_usec(time_usec)
+        return int(time_usec) if t is None else t
 
     def _mapped(self, mapper: ClockMapper, autopilot_usec: int, arrival: int) -> int:
         if autopilot_usec > 0:
@@ -836,7 +897,7 @@ class MavsdkLink:
         cov = covariance_21("vision estimate covariance", covariance)
         if self._mocap is None:
             raise LinkError("autopilot link is not connected")
-        msg = VisionPositionEstimate(self._mavsdk_time_usec(t), PositionBody(*p), AngleBody(*r), Covariance(cov),
+        msg = VisionPositionEstimate(self._outgoing_usec(t), PositionBody(*p), AngleBody(*r), Covariance(cov),
                                      int(reset_counter) % 256)
         try:
             await self._mocap.set_vision_position_estimate(msg)
@@ -897,7 +958,7 @@ class MavsdkLink:
         if self.gate is not None and frame is not OdometryFrame.LOCAL_FRD:
             self.gate.expect_odometry(frame is OdometryFrame.LOCAL_NED)
         msg = Odometry(
-            time_usec=self._mavsdk_time_usec(t),
+            time_usec=self._outgoing_usec(t),
             frame_id=Odometry.MavFrame["MOCAP_NED" if frame is OdometryFrame.LOCAL_NED else frame.value],
             position_body=PositionBody(*p), q=Quaternion(*(float(x) for x in q)), speed_body=SpeedBody(*v),
             angular_velocity_body=AngularVelocityBody(*w), pose_covariance=Covariance(pc),

@@ -164,3 +164,17 @@ def test_removes_jitter_and_detects_reboot() -> None:
     assert m.rate == pytest.approx(1.0, abs=1e-5)
     assert m.map(1000, 7_000_000_000) == 1000 + (7_000_000_000 - 1000) - 1000  # reboot: fresh estimate
     assert m.resets == 1
+
+
+@pytest.mark.parametrize("rate", [0.95, 1.05])
+def test_to_remote_inverts_the_mapping_with_the_rate(rate: float) -> None:
+    """Outgoing stamps (issue 25): our clock -> the autopilot's, by offset and rate, within a few ms for
+    +-5 %; an offset-only mapping would be off by the rate error times the time since its offset was taken."""
+    m, _, _ = _simulate(rate, latency_usec=500)
+    boot = 7_000_000_000
+    for t in (boot + 30_000_000, boot + 42_000_000, boot + 45_000_000):  # within the samples and 2-5 s beyond
+        remote = m.to_remote(t)
+        assert remote is not None
+        truth = (t - boot) * rate
+        assert abs(remote - truth) < 3_000, (rate, t, remote - truth)
+    assert ClockMapper().to_remote(1_000_000) is None

@@ -36,15 +36,10 @@ def test_estimates_are_sent_and_track(report: dict) -> None:
 
 
 @pytest.mark.slow
-def test_estimate_time_as_the_autopilot_sees_it(report: dict, request: pytest.FixtureRequest) -> None:
+def test_estimate_time_as_the_autopilot_sees_it(report: dict) -> None:
     """The autopilot maps each estimate's ``usec`` onto its clock (TIMESYNC, PX4's ``sync_stamp``): the age it
-    sees must be >= 0 and well under PX4's 400 ms EV timeout. At 1.05x this held in the runs measured (age
-    p1/p50/p99 0/36/56 ms) but nothing guarantees it yet, so only the slow clock is checked."""
-    if report["clock_rate"] != 0.95:
-        pytest.skip("checked at 0.95x only (see the docstring)")
-    request.applymarker(pytest.mark.xfail(strict=True, reason=(
-        "outgoing stamps: MAVSDK converts the estimate's time to the autopilot's with an offset-only TIMESYNC "
-        "exchange every 5 s, so at 0.95x usec drifts up to 250 ms late between exchanges (measured ages "
-        "p1 -48 ms, p99 237 ms); the link must stamp with the ClockMapper's offset and rate")))
+    sees must be >= 0 and well under PX4's 400 ms EV timeout, at 0.95x and 1.05x alike. The link stamps with its
+    TIMESYNC-fitted offset and rate and answers the autopilot's requests on the same clock (MavsdkLink); with
+    MAVSDK's offset-only TIMESYNC (one exchange every 5 s) the ages at 0.95x were p1 -48 ms, p99 237 ms."""
     age = report["estimate_age_ms"]
     assert age["p1"] is not None and age["p1"] >= -5.0 and age["p99"] < 150.0, age
