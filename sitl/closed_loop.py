@@ -27,7 +27,7 @@ from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
 from sitl.ekf_fusion import PX4_PROFILES, FusionConfig, VisionFusion
 from sitl.mock_autopilot import EstimateMessage, ReceivedEstimate, VehicleState
-from sitl.offline import FlightRecord, PosedSample, _after_health
+from sitl.offline import FlightRecord, PosedSample, _after_health, frame_ticker
 from sitl.scenario import Scenario
 from sitl.sim_camera import SimCamera
 
@@ -95,9 +95,14 @@ class ClosedLoopRecord:
 
 
 def run_closed_loop(
-    scenario: Scenario, config: AppConfig, profile: str, duration_s: float | None = None
+    scenario: Scenario,
+    config: AppConfig,
+    profile: str,
+    duration_s: float | None = None,
+    show_progress: bool = False,
 ) -> tuple[FlightRecord, ClosedLoopRecord]:
-    """Fly ``scenario`` on simulated time with the autopilot fusing the estimates (profile ``B`` or ``C``)."""
+    """Fly ``scenario`` on simulated time with the autopilot fusing the estimates (profile ``B`` or ``C``);
+    ``show_progress``: a bar of the frames flown, on a terminal."""
     t_wall = time.perf_counter()
     camera = SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
@@ -136,6 +141,7 @@ def run_closed_loop(
     pub_dt = int(1e6 / config.output.rate_hz)
     rec, loop = FlightRecord(), ClosedLoopRecord()
     next_pub, visible, reinit, t, seq = 0, 0.0, False, 0, 0
+    tick, close_bar = frame_ticker(end_usec, frame_dt, f"fly (offline, fusion {profile})", show_progress)
     while t <= end_usec:
         f = camera.frame_at(t)
         frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
@@ -171,6 +177,8 @@ def run_closed_loop(
             next_pub += pub_dt
         t += frame_dt
         seq += 1
+        tick()
+    close_bar()
     st = fusion.stats
     loop.fusion_stats = {k: float(v) for k, v in st.__dict__.items()}
     loop.position_resets, loop.yaw_resets = fusion.position_reset_count, fusion.yaw_reset_count

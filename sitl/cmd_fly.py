@@ -62,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "relay and the camera stream, and print what was sent during each",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (none either off a terminal)")
     parser.add_argument(
         "--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
         help="override a key of the generated companion config (repeatable; VALUE in TOML, e.g. "
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
             clock_rate=args.clock_rate,
             faults=args.faults,
             companion_set=tuple(args.companion_set),
+            show_progress=not args.no_progress,
         )
     )
     print(json.dumps(report, indent=2) if args.json else format_table(report))

@@ -45,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
         help="override a key of every flight's companion config (repeatable; as for `sitl fly`)",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
             model=args.model,
             fusions=tuple(None if f.lower() == "none" else f.upper() for f in args.fusion),
             companion_set=tuple(args.companion_set),
-        )
+        ),
+        show_progress=not args.no_progress,
     )
     print(format_matrix(res.flights, res.summary))
     print(f"matrix: {args.out / 'matrix.json'}, {args.out / 'matrix.png'} ({res.wall_s:.0f} s)")

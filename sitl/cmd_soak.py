@@ -16,6 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=["cnn", "oracle"], default="cnn", help="default %(default)s")
     parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, wall s (default %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("runs/soak"), help="output folder (default %(default)s)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -24,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.duration > 0 and args.sample > 0):
         raise TurbineLocError("--duration and --sample must be > 0")
-    report = run_soak(args.scenario, args.duration, args.perception, args.out, args.sample)
+    report = run_soak(args.scenario, args.duration, args.perception, args.out, args.sample,
+                      show_progress=not args.no_progress)
     print(format_soak(report))
     print(f"report: {args.out / 'soak.json'}")
     return 0

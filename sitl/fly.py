@@ -79,6 +79,8 @@ class FlyOptions:
     #: companion config overrides, ``SECTION.KEY=VALUE`` each (``sitl.companion_config.parse_companion_set``),
     #: written into the generated companion config on top of what ``sitl`` sets (an A/B of an estimator setting)
     companion_set: tuple[str, ...] = ()
+    #: progress bars on a terminal (the offline flight's frames, the live pre-render; `sitl fly --no-progress`)
+    show_progress: bool = False
 
 
 def _free_port(kind: int) -> int:
@@ -249,12 +251,13 @@ def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     if profile is not None:
         from sitl.closed_loop import run_closed_loop
 
-        rec, loop = run_closed_loop(scenario, config, profile, opts.duration_s)
+        rec, loop = run_closed_loop(scenario, config, profile, opts.duration_s, opts.show_progress)
         session = None
         closed = closed_loop_report(scenario, profile, loop.autopilot, loop.fusion_stats,
                                     loop.position_resets, loop.yaw_resets)
     else:
-        rec, _ = run_offline(scenario, config, opts.duration_s, session_path=session)
+        rec, _ = run_offline(scenario, config, opts.duration_s, session_path=session,
+                             show_progress=opts.show_progress)
     return write_outputs(
         scenario,
         rec,
@@ -362,7 +365,8 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
             t_render = time.perf_counter()
             workers = max(1, min(4, os.cpu_count() or 1))
             frames: list[RenderedFrame] = await asyncio.get_running_loop().run_in_executor(
-                None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers
+                None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers,
+                opts.show_progress,
             )
             dt_s = time.perf_counter() - t_render
             log.info("%d camera frames rendered in %.1f s (%d processes)", len(frames), dt_s, workers)

@@ -26,6 +26,7 @@ from typing import Any
 
 from companion.errors import TurbineLocError
 from companion.perception import SHIPPED_MODEL
+from companion.progress import progress
 from sitl.gps_imu_error import PROFILES
 from sitl.scenario import load_scenario, scenario_names
 
@@ -256,8 +257,9 @@ def summarise(flights: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def run_matrix(opts: MatrixOptions) -> MatrixResult:
-    """Fly the matrix and write ``matrix.json`` and ``matrix.png`` under ``opts.out_dir``."""
+def run_matrix(opts: MatrixOptions, show_progress: bool = False) -> MatrixResult:
+    """Fly the matrix and write ``matrix.json`` and ``matrix.png`` under ``opts.out_dir``; ``show_progress``: a
+    bar of the flights done, on a terminal (:func:`companion.progress.progress`)."""
     jobs = plan_jobs(opts)
     workers = min(opts.workers or default_workers(), len(jobs))
     t0 = time.perf_counter()
@@ -265,7 +267,7 @@ def run_matrix(opts: MatrixOptions) -> MatrixResult:
     log.info("matrix: %d flights on %d worker processes", len(jobs), workers)
     rows: list[dict[str, Any] | None] = [None] * len(jobs)
     if workers == 1:
-        for i, j in enumerate(jobs):
+        for i, j in progress(enumerate(jobs), len(jobs), "matrix", show_progress):
             rows[i] = run_job(j)
             log.info("done %s", j.label)
     else:
@@ -274,7 +276,7 @@ def run_matrix(opts: MatrixOptions) -> MatrixResult:
             max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),)
         ) as pool:
             futures = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
-            for fut in as_completed(futures):
+            for fut in progress(as_completed(futures), len(futures), "matrix", show_progress):
                 rows[futures[fut]] = fut.result()
                 log.info("done %s", jobs[futures[fut]].label)
     res.flights = [r for r in rows if r is not None]

@@ -2,15 +2,27 @@
 
 The same :class:`~companion.app.pipeline.LocalisationPipeline` and
 :class:`~companion.app.publisher.EstimatePublisher` as ``companion run``, fed with rendered frames and
-GPS/IMU-corrupted telemetry at exact simulated times: deterministic for a scenario seed, and as fast as the
-CPU allows (no real-time pacing), for long flights and sweeps.
+GPS/IMU-corrupted telemetry on simulated time: deterministic for a scenario seed, and as fast as the CPU allows
+(no real-time pacing), for long flights and sweeps.
+
+The telemetry takes the live app's path (issue 20: offline must validate what runs live): the autopilot's
+ATTITUDE_QUATERNION and LOCAL_POSITION_NED, sampled at the mock autopilot's stream rates
+(:class:`sitl.mock_autopilot.StreamRates`: 50 Hz and 30 Hz, PX4's onboard-link rates), go through the same
+:class:`~companion.app.telemetry_intake.TelemetryIntake` (the plausibility gate, then the position smoother, then
+the :class:`~companion.io.telemetry.TelemetryBuffer`) on a clock that is the simulated time; each frame takes its
+pose from the buffer at its capture time, and each publish tick asks the intake's guard whether it may send and
+its ``pose_to_publish`` what it is built on, as ``companion run`` does. What the live path has and this one
+has not: the link (no latency, no loss: every sample arrives at its own time), and the GNSS anchor (open loop:
+the autopilot fuses nothing here, so there is nothing to remove; the closed loop is :mod:`sitl.closed_loop`).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +30,15 @@ import numpy as np
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
 from companion.app.publisher import EstimatePublisher
+from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import FloatArray, Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
+from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
+from companion.progress import progress
+from sitl.mock_autopilot import StreamRates
 from sitl.scenario import Scenario
 from sitl.session_record import OfflineSession
 from sitl.sim_camera import SimCamera
@@ -55,6 +71,8 @@ class FlightRecord:
     frames: int = 0
     publish_ticks: int = 0
     health_events: list[str] = field(default_factory=list)
+    #: estimates the telemetry intake's guard held back (doubted or stale telemetry), offline only
+    estimates_guarded: int = 0
     wall_s: float = 0.0
     #: Every keyframe from the first lock on: (flight time us, refused by the app, its correction good), from
     #: :func:`refused_good_correction`.
@@ -108,15 +126,34 @@ def refused_good_correction(
     return refused, good
 
 
+def frame_ticker(
+    end_usec: int, frame_dt_usec: int, desc: str, enabled: bool
+) -> tuple[Callable[[], None], Callable[[], None]]:
+    """(tick, close) of a progress bar over the camera frames of a flight ``[0, end_usec]``, drawn only when
+    ``enabled`` and stderr is a terminal (:func:`companion.progress.progress`); otherwise both do nothing."""
+    n = end_usec // frame_dt_usec + 1
+    bar = iter(progress(range(n), n, desc, enabled))
+
+    def tick() -> None:
+        next(bar, None)
+
+    def close() -> None:
+        getattr(bar, "close", lambda: None)()
+
+    return tick, close
+
+
 def run_offline(
     scenario: Scenario,
     config: AppConfig,
     duration_s: float | None = None,
     keep_outputs: bool = False,
     session_path: Path | None = None,
+    show_progress: bool = False,
 ) -> tuple[FlightRecord, list[KeyframeOutput]]:
     """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``; with
-    ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`)."""
+    ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`);
+    ``show_progress``: a bar of the frames flown, on a terminal (:func:`frame_ticker`)."""
     t_wall = time.perf_counter()
     camera = SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
@@ -124,13 +161,8 @@ def run_offline(
     perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
-    smoother = PositionSmoother(config.smoother)
     session = None if session_path is None else OfflineSession(session_path, config, pipeline, scenario)
-
-    def telemetry(t_usec: int) -> tuple[Pose, Pose]:
-        """(raw telemetry pose, the pose the app uses: position smoothed with velocity) at ``t_usec``."""
-        s = errors.corrupt(traj.state_at(t_usec))
-        return s.T_world_body, Pose(s.T_world_body.R, smoother.update(t_usec, s.pos_ned_m, s.vel_ned_m_s))
+    telemetry = _OfflineTelemetry(traj, errors, config)
 
     end_usec = traj.duration_usec if duration_s is None else min(traj.duration_usec, int(duration_s * 1e6))
     frame_dt = int(1e6 / scenario.camera.fps)
@@ -140,27 +172,34 @@ def run_offline(
     next_pub = 0
     visible = 0.0
     reinit = False
+    last_sent: int | None = None
     t = 0
     seq = 0
+    tick, close_bar = frame_ticker(end_usec, frame_dt, "fly (offline)", show_progress)
     while t <= end_usec:
-        _, tel = telemetry(t)
+        telemetry.feed(t)
         f = camera.frame_at(t)
-        frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
         rec.frames += 1
+        look = telemetry.intake.buffer.pose_at(t)
+        tel = look.T_world_body
+        out: KeyframeOutput | FrameSkipped | None = None
         t0 = time.perf_counter()
-        if reinit:  # health asked for it since the last frame: before this one, as companion run does
-            reinit = False
-            pipeline.reinitialise(publisher.reinit_seed(t, tel))
-        out = pipeline.process(frame, tel)
-        if session is not None:
-            session.frame(t, f.rgb, tel)
+        if tel is not None:  # as companion run: a frame without a telemetry pose is not processed
+            frame = Frame(t, seq, f.rgb, None,
+                          {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
+            if reinit:  # health asked for it since the last frame: before this one, as companion run does
+                reinit = False
+                pipeline.reinitialise(publisher.reinit_seed(t, tel))
+            out = pipeline.process(frame, tel)
+            if session is not None:
+                session.frame(t, f.rgb, tel)
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
-        else:
+        elif out is not None and tel is not None:
             visible = pipeline.prior_visible_fraction(out.T_world_body)
             sent = publisher.filter.apply(tel) if publisher.filter.initialised else tel
             locked = publisher.status is not None and publisher.status.send_allowed
-            verdict = publisher.on_keyframe(out, HealthInputs(t, 0.0, 0.0, visible))
+            verdict = publisher.on_keyframe(out, telemetry.health_inputs(t, visible))
             if locked or rec.keyframe_refusals:
                 refused, good = refused_good_correction(out, verdict.gate.accepted, sent, truth.pose_at(t))
                 rec.keyframe_refusals.append((t, refused, good))
@@ -174,28 +213,87 @@ def run_offline(
                 outputs.append(out)
         # publish ticks until the next frame
         while next_pub < t + frame_dt and next_pub <= end_usec:
+            telemetry.feed(next_pub)
             gt_p = traj.pose_at(next_pub)
-            raw_p, tel_p = telemetry(next_pub)
-            status = publisher.tick(HealthInputs(next_pub, 0.0, 0.0, visible))
+            raw_p = errors.corrupt(traj.state_at(next_pub)).T_world_body
+            status = publisher.tick(telemetry.health_inputs(next_pub, visible))
             reinit |= _after_health(status, rec)
-            est = publisher.estimate(next_pub, tel_p)
-            if session is not None:
+            decision = telemetry.intake.guard(next_pub)
+            lookup = telemetry.intake.pose_to_publish(next_pub, last_sent)
+            tel_p = None if lookup is None else lookup.T_world_body
+            est = None
+            if lookup is not None and tel_p is not None:
+                est = publisher.estimate(lookup.time_usec, tel_p)
+                if est is not None and not decision.send:
+                    rec.estimates_guarded += 1
+                    est = None
+                if est is not None and decision.inflation_6x6 is not None:
+                    est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
+            if session is not None and tel_p is not None:
                 session.health(status)
                 session.tick(next_pub, raw_p, tel_p, est)
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, gt_p))
             rec.telemetry.append(PosedSample(next_pub, raw_p))
-            rec.telemetry_smoothed.append(PosedSample(next_pub, tel_p))
+            if tel_p is not None:
+                rec.telemetry_smoothed.append(PosedSample(next_pub, tel_p))
             if est is not None:
-                rec.estimates.append(PosedSample(next_pub, est.T_world_body, est.covariance_6x6))
+                last_sent = est.time_usec
+                rec.estimates.append(PosedSample(est.time_usec, est.T_world_body, est.covariance_6x6))
                 rec.reset_counters.append(est.reset_counter)
             next_pub += pub_dt
         t += frame_dt
         seq += 1
+        tick()
+    close_bar()
     rec.wall_s = time.perf_counter() - t_wall
     if session is not None:
         session.close()
     return rec, outputs
+
+
+class _OfflineTelemetry:
+    """The autopilot's attitude and local position streams on simulated time, into a
+    :class:`~companion.app.telemetry_intake.TelemetryIntake` whose clock is that time (module docstring)."""
+
+    def __init__(self, traj: object, errors: object, config: AppConfig, rates: StreamRates | None = None) -> None:
+        r = rates or StreamRates()
+        self._traj, self._errors = traj, errors
+        self._att_hz, self._pos_hz = r.attitude_quaternion_hz, r.local_position_ned_hz
+        self._att_k = self._pos_k = 0
+        self._now = 0
+        self.intake = TelemetryIntake(TelemetryBuffer(), PositionSmoother(config.smoother), config.telemetry,
+                                      config.output.max_telemetry_age_s, clock=lambda: self._now)
+
+    def _state(self, t_usec: int):  # type: ignore[no-untyped-def]
+        return self._errors.corrupt(self._traj.state_at(t_usec))  # type: ignore[attr-defined]
+
+    def feed(self, until_usec: int) -> None:
+        """Every sample of both streams up to ``until_usec``, in time order (each stamped with its own time, the
+        autopilot's stamp the same: offline there is one clock)."""
+        while True:
+            t_att = int(round(self._att_k * 1e6 / self._att_hz))
+            t_pos = int(round(self._pos_k * 1e6 / self._pos_hz))
+            t = min(t_att, t_pos)
+            if t > until_usec:
+                break
+            self._now = t
+            s = self._state(t)
+            if t_att == t:
+                q = s.q_wxyz
+                self.intake.on_attitude(AttitudeSample(t, (float(q[0]), float(q[1]), float(q[2]), float(q[3])), t))
+                self._att_k += 1
+            if t_pos == t:
+                p, v = s.pos_ned_m, s.vel_ned_m_s
+                self.intake.on_position(PositionSample(t, (float(p[0]), float(p[1]), float(p[2])),
+                                                       (float(v[0]), float(v[1]), float(v[2])), t))
+                self._pos_k += 1
+        self._now = until_usec
+
+    def health_inputs(self, t_usec: int, visible: float) -> HealthInputs:
+        """Health's inputs at ``t_usec``: the link is always heard offline; the telemetry's age as the buffer has it."""
+        age = self.intake.telemetry_age_s(t_usec)
+        return HealthInputs(t_usec, 0.0, age if math.isfinite(age) else 0.0, visible)
 
 
 def _after_health(status: HealthStatus, rec: FlightRecord) -> bool:

@@ -113,7 +113,7 @@ def _slope_mb_per_h(samples: list[tuple[float, float]]) -> float | None:
 
 def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perception: str = "cnn",
              out_dir: Path = Path("runs/soak"), sample_s: float = 10.0, segments: int = 10,
-             model: Path = SHIPPED_MODEL) -> dict[str, Any]:
+             model: Path = SHIPPED_MODEL, show_progress: bool = False) -> dict[str, Any]:
     from companion.io.config import load_config
 
     base = load_scenario(scenario)
@@ -128,7 +128,7 @@ def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perc
     sampler.start()
     t0 = time.perf_counter()
     try:
-        rec, _ = run_offline(stretched, config, duration_s)
+        rec, _ = run_offline(stretched, config, duration_s, show_progress=show_progress)
     finally:
         sampler.stop()
     wall = time.perf_counter() - t0

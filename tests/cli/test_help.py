@@ -77,6 +77,16 @@ def test_top_level_help_describes_every_command(prog: str, capsys: pytest.Captur
     for choice in sub._choices_actions:
         assert choice.help, f"{prog} {choice.dest}: no one-line help"
         assert choice.dest in out
+    top = build_parser(prog, "", cli.COMMANDS)
+    for action in top._actions:  # the options before COMMAND (-v, --version, ...)
+        if isinstance(action, argparse._HelpAction | argparse._SubParsersAction):
+            continue
+        opt = "/".join(action.option_strings)
+        assert isinstance(action.help, str) and action.help.strip(), f"{prog} {opt}: no help text"
+        if isinstance(action, argparse._CountAction | argparse._VersionAction) or default_text(action.default) is None:
+            continue
+        shown = top._get_formatter()._get_help_string(action) or ""
+        assert "default" in shown.lower(), f"{prog} {opt}: help does not show the default"
 
 
 def test_command_help_through_the_real_entry_point(capsys: pytest.CaptureFixture[str]) -> None:

@@ -46,3 +46,17 @@ def test_prerender_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setattr(sys, "stderr", pipe)
     assert [f.t_usec for f in prerender(scenario, 200_000, workers=1)] == times
     assert pipe.getvalue() == ""
+
+
+@pytest.mark.parametrize("no_progress", [False, True])
+def test_offline_fly_bar_and_no_progress(
+    no_progress: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    err = _Tty()
+    monkeypatch.setattr(sys, "stderr", err)
+    argv = ["fly", "--offline", "--scenario", str(SCENARIO), "--duration", "0.4", "--perception", "oracle"]
+    argv += ["--no-record", "--json", "--out", str(tmp_path)]
+    assert cli.main(argv + (["--no-progress"] if no_progress else [])) == 0
+    frames = json.loads((tmp_path / "report.json").read_text())["frames"]
+    assert frames > 0 and '"frames"' in capsys.readouterr().out  # the same flight either way
+    assert ("fly (offline)" in err.getvalue() and f"/{frames} " in err.getvalue()) is not no_progress
