@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "report": "companion.cli.cmd_report",
     "log-recover": "companion.cli.cmd_log_recover",
     "calibrate": "companion.cli.cmd_calibrate",
+    "check": "companion.cli.cmd_check",
 }
 
 

@@ -51,7 +51,7 @@ the gate) or LOCAL_FRD (EKF2 then treats it as an FRD frame of arbitrary heading
 Whom the telemetry comes from (issue 20): MAVSDK's Telemetry plugin merges every component of the
 autopilot's system id, so any component claiming system 1 (a rogue 1/99) fed its attitude and position
 straight into the estimate. The streams the estimate is built from (:meth:`attitude`, :meth:`position`,
-:meth:`imu`, :meth:`gps`, :meth:`gps_info`, :meth:`home`) therefore come through MAVSDK's
+:meth:`imu`, :meth:`gps`, :meth:`gps_info`, :meth:`home`, :meth:`origin`) therefore come through MAVSDK's
 ``mavlink_direct`` plugin, which hands over each raw message with its system and component id, and only
 messages from **the bound autopilot component** are converted. At :meth:`connect` the link binds to the
 first HEARTBEAT of the autopilot's system whose ``type`` is a vehicle's ``MAV_TYPE`` and whose
@@ -95,6 +95,8 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
+from companion.core.frames import GeodeticPoint
+from companion.core.origin import EkfOrigin
 from companion.errors import ConfigError, LinkError, ValidationError, require_finite
 from companion.io.clock import ClockMapper, monotonic_usec
 from companion.io.mavlink_gate import GateConfig, UdpGate, binds_all_interfaces, gate_applies
@@ -379,6 +381,7 @@ class MavsdkLink:
         self._trust_lock = threading.Lock()
         self._bound: tuple[int, int] | None = None
         self._bound_event = threading.Event()
+        self._autopilot_kind: str | None = None
         self._last_heard: int | None = None
         self._last_heartbeat: int | None = None
         self._foreign: dict[str, int] = {}
@@ -519,6 +522,7 @@ class MavsdkLink:
             want = self.config.autopilot_component_id
             if claims_autopilot(fields) and (want == 0 or ids[1] == want):
                 self._bound = ids
+                self._autopilot_kind = AUTOPILOT_TYPES[int(fields["autopilot"])]
                 self._bound_event.set()
                 logger.info("bound to autopilot %d/%d (%s, MAV_TYPE %d)", ids[0], ids[1],
                             AUTOPILOT_TYPES[int(fields["autopilot"])], int(fields["type"]))
@@ -805,6 +809,68 @@ class MavsdkLink:
             return HomeSample(lat, lon, alt, arrival)
 
         return self._stream("home", sub, unsub, convert)
+
+    def origin(self) -> AsyncGenerator[EkfOrigin, None]:
+        """GPS_GLOBAL_ORIGIN from the bound autopilot as :class:`~companion.core.origin.EkfOrigin` (its EKF origin:
+        PX4 sends it when the origin is set or changes, and on request, :meth:`request_origin`)."""
+        sub, unsub = self._direct_source("GPS_GLOBAL_ORIGIN")
+
+        def convert(f: dict[str, Any], arrival: int) -> EkfOrigin | None:
+            lat, lon, alt = _f(f, "latitude") * 1e-7, _f(f, "longitude") * 1e-7, _f(f, "altitude") * 1e-3
+            if not all(math.isfinite(x) for x in (lat, lon, alt)) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
+                logger.warning("GPS_GLOBAL_ORIGIN ignored: not a position (%r, %r, %r)", lat, lon, alt)
+                return None
+            ts = int(f.get("time_usec") or 0)
+            return EkfOrigin(GeodeticPoint(lat, lon, alt), arrival, ts or None)
+
+        return self._stream("origin", sub, unsub, convert)
+
+    def request_origin(self) -> None:
+        """Ask the autopilot for GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE through MAVSDK's telemetry plugin, which
+        retries); the answer arrives on :meth:`origin` (from the bound autopilot only). Returns at once."""
+        tel = self._require()
+
+        def done(result: Any, _origin: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
+            if getattr(result, "name", "SUCCESS") != "SUCCESS":
+                logger.debug("GPS_GLOBAL_ORIGIN request: %s", getattr(result, "name", result))
+
+        tel.get_gps_global_origin_async(done)
+
+    async def read_params(self, names: Sequence[str], timeout_s: float = 3.0) -> dict[str, float | None]:
+        """The autopilot's parameters ``names`` (MAVSDK's param plugin: PARAM_REQUEST_READ, INT32 as PX4 encodes
+        it), each as a number or None when it could not be read (unknown name, no answer within ``timeout_s``)."""
+        if self._system is None:
+            raise LinkError("autopilot link is not connected")
+        from mavsdk.plugins.param import Param
+
+        plugin = Param(self._system._system)
+        loop = asyncio.get_running_loop()
+        out: dict[str, float | None] = {}
+
+        def read(name: str) -> float | None:
+            for getter in (plugin.get_param_int, plugin.get_param_float):
+                try:
+                    return float(getter(name))
+                except Exception as exc:  # ParamError(WRONG_TYPE | TIMEOUT | ...): try the other type, then give up
+                    if "WRONG_TYPE" not in str(exc):
+                        logger.debug("param %s not read: %s", name, exc)
+                        return None
+            return None
+
+        try:
+            for name in names:
+                try:
+                    out[name] = await asyncio.wait_for(loop.run_in_executor(None, read, name), timeout_s)
+                except TimeoutError:
+                    out[name] = None
+        finally:
+            plugin.destroy()
+        return out
+
+    @property
+    def autopilot_kind(self) -> str | None:
+        """"PX4" or "ARDUPILOTMEGA": what the bound autopilot's HEARTBEAT says; None before binding."""
+        return self._autopilot_kind
 
     async def flight_state(self) -> AsyncGenerator[FlightState, None]:
         """Armed, in-air and flight mode combined; yields once all three are known, then on every change."""
