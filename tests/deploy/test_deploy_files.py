@@ -20,6 +20,7 @@ from companion.core.gnss_anchor import AnchorConfig
 from companion.core.graph import GraphConfig
 from companion.core.health import HealthConfig
 from companion.core.keyframes import KeyframePolicy
+from companion.core.origin import OriginConfig
 from companion.core.search import SearchConfig
 from companion.core.telemetry_filter import SmootherConfig
 from companion.core.telemetry_gate import TelemetryGateConfig
@@ -120,6 +121,7 @@ def _sections(cfg: AppConfig) -> dict[str, tuple[object, object]]:
         "health": (cfg.health, HealthConfig()),
         "log": (cfg.log, LogConfig()),
         "log.recorder": (cfg.log.recorder, RecorderConfig()),
+        "origin": (cfg.origin, OriginConfig()),
     }
 
 
