@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
+
+#: the app's normal events ("autopilot link up", health changes such as TRACKING) are INFO: shown by default
+LOG_LEVEL = logging.INFO
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,13 +21,8 @@ def run(args: argparse.Namespace) -> int:
     from companion.app.runner import run_companion
     from companion.io.config import load_config
 
-    config = load_config(args.config)
+    config = load_config(args.config, origin_from_autopilot=True)  # the turbine is placed about the EKF origin
     stats = run_companion(config)
-    if args.stats_out is not None:
-        import json
-        from dataclasses import asdict
-
-        args.stats_out.write_text(json.dumps(asdict(stats)))
     if args.stats_out is not None:
         import json
         from dataclasses import asdict
