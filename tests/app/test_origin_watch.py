@@ -1,0 +1,57 @@
+"""OriginWatch: when the app may send, and when its frame is new (no I/O: samples and times in)."""
+
+from __future__ import annotations
+
+from companion.app.origin_watch import OriginState, OriginWatch
+from companion.core.frames import GeodeticPoint, ned_to_geodetic
+from companion.core.origin import EkfOrigin, OriginConfig, TurbineSite
+
+HOME = GeodeticPoint(53.5506, 8.5867, 5.0)
+SITE = TurbineSite(base_geodetic=ned_to_geodetic((60.0, 20.0, 0.0), HOME))
+
+
+def test_nothing_may_be_sent_before_an_origin_then_a_first_frame() -> None:
+    w = OriginWatch(OriginConfig(), SITE)
+    assert not w.send_allowed and w.turbine_base_ned_m() is None and "no EKF origin" in w.reason
+    ev = w.on_origin(EkfOrigin(HOME, 1))
+    assert [e.kind for e in ev] == ["set"] and ev[0].new_epoch
+    assert w.send_allowed and w.epoch == 1
+
+
+def test_a_link_loss_pauses_until_confirmed_and_a_moved_origin_starts_a_new_frame() -> None:
+    w = OriginWatch(OriginConfig(), SITE)
+    w.on_origin(EkfOrigin(HOME, 1))
+    assert [e.kind for e in w.on_link(2, False)] == ["doubted"]
+    assert w.state is OriginState.CONFIRMING and not w.send_allowed and w.request_due(2)
+    assert [e.kind for e in w.on_origin(EkfOrigin(HOME, 3))] == ["confirmed"]
+    assert w.send_allowed and w.epoch == 1  # the same frame: nothing to re-initialise
+    ev = w.on_origin(EkfOrigin(ned_to_geodetic((25.0, -18.0, 0.0), HOME), 4))
+    assert [e.kind for e in ev] == ["changed"] and "moved 30.8 m" in ev[0].text
+    assert w.epoch == 2 and w.changes == 1
+    assert abs(w.turbine_base_ned_m()[0] - 35.0) < 1e-3  # type: ignore[index]
+
+
+def test_an_ekf_reset_pauses_unless_configured_off() -> None:
+    w = OriginWatch(OriginConfig(), SITE)
+    w.on_origin(EkfOrigin(HOME, 1))
+    assert w.on_reset(2) and not w.send_allowed
+    off = OriginWatch(OriginConfig(confirm_after_reset=False), SITE)
+    off.on_origin(EkfOrigin(HOME, 1))
+    assert off.on_reset(2) == [] and off.send_allowed
+
+
+def test_a_home_far_from_the_origin_warns() -> None:
+    far = OriginWatch(OriginConfig(home_mismatch_warn_m=5.0), SITE, home=ned_to_geodetic((6.0, 0.0, 0.0), HOME))
+    assert [e.kind for e in far.on_origin(EkfOrigin(HOME, 1))] == ["set", "home_mismatch"]
+    near = OriginWatch(OriginConfig(home_mismatch_warn_m=5.0), SITE, home=ned_to_geodetic((4.0, 0.0, 0.0), HOME))
+    assert [e.kind for e in near.on_origin(EkfOrigin(HOME, 1))] == ["set"]
+
+
+def test_requests_are_paced() -> None:
+    w = OriginWatch(OriginConfig(request_interval_s=10.0, retry_interval_s=1.0), SITE)
+    assert w.request_due(0)
+    w.requested(0)
+    assert not w.request_due(500_000) and w.request_due(1_000_000)  # unknown: every second
+    w.on_origin(EkfOrigin(HOME, 1))
+    w.requested(1_000_000)
+    assert not w.request_due(5_000_000) and w.request_due(11_000_000)  # known: every 10 s
