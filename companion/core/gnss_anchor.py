@@ -25,11 +25,26 @@ a pose that does not contain what it sent:
   gyro's offsets; a MEMS gyro's in-run bias of ~0.003 deg/s, ICM-42688-P class, is ~1 deg in 5 minutes). The
   graph's heading prior must allow for that (``[graph] telemetry_sigma_*``), and the images correct it.
 - **Resets**: an EKF reset (position or yaw, e.g. a lane switch or the reset onto the estimate at the start
-  of EV fusion without GNSS lon/lat) is a step in the autopilot's pose with a new ODOMETRY ``reset_counter``
-  (LOCAL_POSITION_NED has none). The heading step needs nothing (the gyro does not see it); the position
-  step, between the last sample before the counter changed and the first after it less the velocity's
-  motion, is added to ``o_pos`` at once, so that it is never taken for motion (the next GNSS fix measures
-  ``o_pos`` afresh anyway).
+  of EV fusion without GNSS lon/lat) is a step in the autopilot's pose with a new ODOMETRY ``reset_counter``.
+  PX4 puts the sum of EKF2's quaternion, NE/D velocity and NE/D position reset counts there
+  (``EKF2::PublishOdometry``); it is the only reset counter on MAVLink: LOCAL_POSITION_NED has none, and
+  ESTIMATOR_STATUS (230) carries flags, innovation test ratios and accuracies but no counter (uORB's
+  ``vehicle_local_position.xy_reset_counter`` / ``heading_reset_counter`` do not reach MAVLink). The heading
+  step needs nothing (the gyro does not see it); the position step, between the last sample before it and
+  the first after it less the velocity's motion, is added to ``o_pos`` at once, so that it is never taken
+  for motion (the next GNSS fix measures ``o_pos`` afresh anyway). ODOMETRY and LOCAL_POSITION_NED are
+  separate streams, so the step may arrive before the counter does: when the counter changes, the last
+  half second of positions is searched for a step first (a jump beyond ``reset_min_step_m`` and 10x the
+  samples' other residuals), and only if none is there the next position is taken as the step.
+- **GNSS jumps** (a multipath step or a satellite gained or lost near the tower shifts the receiver's
+  solution by 0.5-3 m within one epoch): each fix's offset is checked against the offset predicted from the
+  accepted fixes (its last value, carried on with its rate over the last 2 s: the autopilot fusing a
+  correction moves it smoothly). A fix beyond ``gnss_gate_m`` or 3x the median of the last 50 innovations
+  (of the fixes taken and of scattered held ones; from the 11th fix on), whichever is larger, is held out
+  and the offset kept (the position then dead-reckons on the autopilot's motion); if the held fixes stay at
+  one new level for ``gnss_confirm_s`` the level is taken, as one step (counted in ``resets``, like an
+  autopilot reset: a discontinuity of the anchored pose), and until then :attr:`AnchorState.held_m` says
+  how far GNSS disagrees (for a consumer to inflate a prior by).
 
 Without GNSS fixes the position offset stays where it was (dead reckoning on the autopilot's motion); without
 gyro samples the heading offset does. Pure: time comes in with every call (``time_usec``), and every input must
@@ -77,6 +92,14 @@ class AnchorConfig:
     heading: str = "gyro"
     max_fix_gap_s: float = 2.0
     reference_s: float = 0.0
+    #: a fix whose offset moves more than this against the prediction is held (module docstring); 0 disables
+    #: the gate. 0.3 m: well above a GNSS receiver's epoch-to-epoch noise (carrier-smoothed single-point
+    #: solutions move centimetres per epoch; the robust scale takes over for noisier ones), below 0.5 m.
+    gnss_gate_m: float = 0.3
+    #: a held level persisting this long is taken as a step of the GNSS solution
+    gnss_confirm_s: float = 5.0
+    #: the smallest sample-to-sample jump taken as an autopilot reset's step already received
+    reset_min_step_m: float = 0.05
 
     def __post_init__(self) -> None:
         if self.position not in ("gnss", "autopilot"):
@@ -87,18 +110,27 @@ class AnchorConfig:
             raise ValidationError(f"anchor.max_fix_gap_s must be > 0, got {self.max_fix_gap_s}")
         if not (math.isfinite(self.reference_s) and self.reference_s >= 0):
             raise ValidationError(f"anchor.reference_s must be >= 0, got {self.reference_s}")
+        for name in ("gnss_gate_m", "gnss_confirm_s", "reset_min_step_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValidationError(f"anchor.{name} must be >= 0, got {v}")
 
 
 @dataclass(frozen=True)
 class AnchorState:
     """What the anchor removes now: the autopilot's position offset from GNSS (m, NED) and heading offset
-    (rad), and how many GNSS fixes, gyro samples and resets it has taken."""
+    (rad), and how many GNSS fixes, gyro samples and resets it has taken; ``held_m``: how far the fixes held
+    out by the GNSS jump gate disagree with the offset kept (0 when none is held), ``gnss_held`` how many
+    fixes were held in all, ``gnss_steps`` how many held levels were taken as steps (also in ``resets``)."""
 
     offset_ned_m: tuple[float, float, float]
     heading_offset_rad: float
     fixes: int
     gyro_samples: int
     resets: int
+    held_m: float = 0.0
+    gnss_held: int = 0
+    gnss_steps: int = 0
 
 
 class GnssAnchor:
@@ -121,9 +153,19 @@ class GnssAnchor:
         self._gyro_int_at_att: float | None = None
         self._counter: int | None = None
         self._reset_pending = False
+        self._step_since_fix = False  # a reset step was added after the last fix (cleared by the next fix)
+        # GNSS jump gate: the last accepted fix (t, offset), the offset's rate, |innovation| history, held fixes
+        self._fix_prev: tuple[int, FloatArray] | None = None
+        self._last_seen_fix: int | None = None  # the last fix of any kind, held or accepted
+        self._offset_rate = np.zeros(3)
+        self._accepted: deque[tuple[int, FloatArray]] = deque()
+        self._innov: deque[float] = deque(maxlen=50)
+        self._held: list[tuple[int, FloatArray]] = []
         self.fixes = 0
         self.gyro_samples = 0
         self.resets = 0
+        self.gnss_held = 0
+        self.gnss_steps = 0
 
     @property
     def started(self) -> bool:
@@ -147,8 +189,9 @@ class GnssAnchor:
     @property
     def state(self) -> AnchorState:
         o = self._offset - (self._ref if self._ref is not None else self._offset)
+        held = float(np.linalg.norm(self._held[-1][1] - self._offset)) if self._held else 0.0
         return AnchorState((float(o[0]), float(o[1]), float(o[2])), self._heading_offset, self.fixes,
-                           self.gyro_samples, self.resets)
+                           self.gyro_samples, self.resets, held, self.gnss_held, self.gnss_steps)
 
     # ---- inputs -----------------------------------------------------------------------------------
     def position(self, time_usec: int, pos_ned_m: FloatArray, vel_ned_m_s: FloatArray) -> FloatArray:
@@ -157,18 +200,14 @@ class GnssAnchor:
         v = np.asarray(vel_ned_m_s, dtype=np.float64)
         if self._reset_pending and self._pos_hist:
             t0, p0, v0 = self._pos_hist[-1]
-            step = p - (p0 + 0.5 * (v0 + v) * max(0.0, (time_usec - t0) * 1e-6))
-            if self.config.position == "gnss":
-                self._offset = self._offset + step
-                self._pre.clear()
-            log.info("autopilot reset: position step (%.2f, %.2f, %.2f) m not taken as motion", *step)
+            self._add_step(p - (p0 + 0.5 * (v0 + v) * max(0.0, (time_usec - t0) * 1e-6)))
         self._reset_pending = False
         self._pos_hist.append((time_usec, p, v))
         while self._pos_hist and self._pos_hist[0][0] < time_usec - self._history_usec:
             self._pos_hist.popleft()
         if self.config.position != "gnss" or self._ref is None:
             return p
-        last = self._last_fix_usec
+        last = self._last_seen_fix
         if last is not None and not self._gap_logged and time_usec - last > self.config.max_fix_gap_s * 1e6:
             log.warning("no GNSS fix for %.1f s: position offset held", (time_usec - last) / 1e6)
             self._gap_logged = True
@@ -187,7 +226,10 @@ class GnssAnchor:
         p = self._autopilot_position_at(time_usec)
         if p is None:
             return
+        if not self._gate(time_usec, p - g):
+            return
         self._offset = p - g
+        self._step_since_fix = False
         if self._ref is None:
             self._pre.append((time_usec, self._offset.copy()))
             while self._pre and self._pre[0][0] < time_usec - int(self.config.reference_s * 1e6):
@@ -233,12 +275,104 @@ class GnssAnchor:
         return quat_wxyz_from_rotation(rotation_from_euler_rpy(0.0, 0.0, -self._heading_offset) @ R)
 
     def reset_counter(self, time_usec: int, counter: int) -> None:
-        """The autopilot's ODOMETRY ``reset_counter``: a change means its next position may step."""
+        """The autopilot's ODOMETRY ``reset_counter``: a change means its position may step, now or already."""
         if self._counter is not None and counter != self._counter:
-            self._reset_pending = True
             self.resets += 1
             log.info("autopilot EKF reset (reset_counter %d -> %d) at %d us", self._counter, counter, time_usec)
+            step = self._received_step()
+            if step is None:
+                self._reset_pending = True
+            else:
+                self._add_step(step)
         self._counter = counter
+
+    # ---- resets and GNSS jumps ----------------------------------------------------------------------
+    def _add_step(self, step: FloatArray) -> None:
+        if self.config.position == "gnss":
+            self._offset = self._offset + step
+            self._pre.clear()
+            self._step_since_fix = True
+            if self._fix_prev is not None:  # the gate predicts from the stepped offset
+                self._fix_prev = (self._fix_prev[0], self._fix_prev[1] + step)
+            self._held = [(t, o + step) for t, o in self._held]
+        log.info("autopilot reset: position step (%.2f, %.2f, %.2f) m not taken as motion", *step)
+
+    def _received_step(self) -> FloatArray | None:
+        """The step of a reset already among the positions (the counter came later): the largest residual of
+        the last 0.5 s beyond ``reset_min_step_m`` and 10x the others' median, else None."""
+        h = list(self._pos_hist)
+        if len(h) < 3:
+            return None
+        t_end = h[-1][0]
+        res: list[tuple[float, FloatArray, int]] = []
+        for (t0, p0, v0), (t1, p1, v1) in zip(h, h[1:], strict=False):
+            if t1 < t_end - 500_000:
+                continue
+            r = p1 - (p0 + 0.5 * (v0 + v1) * max(0.0, (t1 - t0) * 1e-6))
+            res.append((float(np.linalg.norm(r)), r, t1))
+        if not res:
+            return None
+        k = max(range(len(res)), key=lambda i: res[i][0])
+        others = [n for i, (n, _, _) in enumerate(res) if i != k]
+        floor = 10.0 * float(np.median(others)) if others else 0.0
+        if res[k][0] < max(self.config.reset_min_step_m, floor):
+            return None
+        # a fix measured on the stepped positions already holds the step in the offset
+        if self._last_fix_usec is not None and self._last_fix_usec >= res[k][2] and not self._step_since_fix:
+            return np.zeros(3)
+        return res[k][1]
+
+    def _gate(self, time_usec: int, offset: FloatArray) -> bool:
+        """The GNSS jump gate (module docstring): whether this fix's ``offset`` is taken."""
+        cfg = self.config
+        prev = self._fix_prev
+        seen, self._last_seen_fix = self._last_seen_fix, time_usec  # held fixes count: a hold is not a gap
+        self._gap_logged = False
+        if cfg.gnss_gate_m <= 0 or prev is None or seen is None or time_usec <= prev[0] \
+                or time_usec - seen > cfg.max_fix_gap_s * 1e6:  # first fix, or after a gap: nothing to predict
+            self._held = []
+            self._accept(time_usec, offset, None if prev is None or seen is None else prev)
+            return True
+        dt = (time_usec - prev[0]) * 1e-6
+        innov = float(np.linalg.norm(offset - (prev[1] + self._offset_rate * dt)))
+        gate = max(cfg.gnss_gate_m, 3.0 * float(np.median(self._innov))) if len(self._innov) >= 10 else math.inf
+        if innov <= gate:  # (the first 10 fixes teach the scale)
+            self._innov.append(innov)
+            self._accept(time_usec, offset, prev)
+            if self._held:
+                log.info("GNSS back within %.2f m of the anchor's offset after %d held fixes", gate, len(self._held))
+                self._held = []
+            return True
+        if self._held and float(np.linalg.norm(offset - np.mean([o for _, o in self._held], axis=0))) > gate:
+            self._held = []  # not one level but scatter: start over, and let the scale learn it
+            self._innov.append(innov)
+        self._held.append((time_usec, offset.copy()))
+        self.gnss_held += 1
+        if len(self._held) == 1:
+            log.warning("GNSS fix %.2f m off the autopilot's motion (gate %.2f m): held, the position dead-reckons",
+                        innov, gate)
+        if (time_usec - self._held[0][0]) * 1e-6 >= cfg.gnss_confirm_s:
+            level = np.mean([o for _, o in self._held], axis=0)
+            log.warning("GNSS stayed %.2f m off for %.1f s: taken as a step of its solution",
+                        float(np.linalg.norm(level - self._offset)), (time_usec - self._held[0][0]) * 1e-6)
+            self._held = []
+            self.gnss_steps += 1
+            self.resets += 1
+            self._fix_prev = None  # the rate is not carried across the step
+            self._offset_rate = np.zeros(3)
+            self._accept(time_usec, offset, None)
+            return True
+        return False
+
+    def _accept(self, time_usec: int, offset: FloatArray, prev: tuple[int, FloatArray] | None) -> None:
+        if prev is None:
+            self._accepted.clear()
+        self._accepted.append((time_usec, offset.copy()))
+        while self._accepted[0][0] < time_usec - 2_000_000:  # the rate over the last 2 s of accepted fixes
+            self._accepted.popleft()
+        t0, o0 = self._accepted[0]
+        self._offset_rate = (offset - o0) / ((time_usec - t0) * 1e-6) if time_usec > t0 + 500_000 else np.zeros(3)
+        self._fix_prev = (time_usec, offset.copy())
 
     # ---- internals --------------------------------------------------------------------------------
     def _autopilot_position_at(self, t: int) -> FloatArray | None:

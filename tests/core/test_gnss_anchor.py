@@ -115,3 +115,94 @@ def test_switched_off_it_passes_the_telemetry_through() -> None:
         AnchorConfig(position="raw")
     with pytest.raises(ValidationError, match="reference_s"):
         AnchorConfig(reference_s=-1.0)
+
+
+def test_an_ekf_reset_whose_counter_comes_after_the_step_is_not_taken_for_motion() -> None:
+    """ODOMETRY (the counter) and LOCAL_POSITION_NED (the step) are separate streams: the stepped positions may
+    be in before the new counter. The step is found among them; the positions after the counter are right."""
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    a.position(0, nav_pos(0.0), vel)
+    a.gnss(0, nav_pos(0.0))
+    a.start()
+    a.reset_counter(0, 7)
+    step = np.array([1.5, -0.8, 0.0])
+    out = []
+    for k in range(1, 12):
+        t = k / 30.0
+        if k == 6:  # two stepped positions (k = 4, 5) arrived before it
+            a.reset_counter(int(t * 1e6) - 1000, 8)
+        p_ap = nav_pos(t) + (step if k >= 4 else 0.0)
+        out.append(a.position(int(t * 1e6), p_ap, vel) - nav_pos(t))
+    err = np.linalg.norm(np.array(out), axis=1)
+    assert np.max(err[5:]) < 1e-4  # from the counter on
+    assert np.max(err[3:5]) == pytest.approx(np.linalg.norm(step))  # before it, the step was not known yet
+    assert a.state.resets == 1
+
+
+def test_a_reset_counter_without_a_step_adds_nothing() -> None:
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    for k in range(12):
+        t = k / 30.0
+        if k == 0:
+            a.gnss(0, nav_pos(0.0))
+            a.start()
+            a.reset_counter(0, 1)
+        if k == 6:
+            a.reset_counter(int(t * 1e6), 2)  # a yaw reset: the position does not step
+        assert np.linalg.norm(a.position(int(t * 1e6), nav_pos(t), vel) - nav_pos(t)) < 1e-4
+        if k == 0:
+            a.gnss(0, nav_pos(0.0))
+
+
+def _gnss_flight(jump: np.ndarray, jump_from_s: float, jump_to_s: float, seconds: float = 20.0,
+                 noise_m: float = 0.03, cfg: AnchorConfig | None = None) -> tuple[GnssAnchor, np.ndarray, np.ndarray]:
+    """30 Hz positions, 5 Hz GNSS with ``noise_m`` epoch noise per axis and a ``jump`` of its solution between
+    ``jump_from_s`` and ``jump_to_s``; the autopilot's position is the truth here. Returns the anchor, the
+    times (s) and the anchored position's error (m)."""
+    rng = np.random.default_rng(3)
+    a = GnssAnchor(cfg)
+    vel = np.array([2.0, 1.0, 0.0])
+    ts, err = [], []
+    for k in range(int(seconds * 30)):
+        t = k / 30.0
+        t_usec = int(t * 1e6)
+        if k == 30:
+            a.start()
+        out = a.position(t_usec, nav_pos(t), vel)
+        ts.append(t)
+        err.append(float(np.linalg.norm(out - nav_pos(t))))
+        if k % 6 == 0:
+            j = jump if jump_from_s <= t < jump_to_s else 0.0
+            a.gnss(t_usec, nav_pos(t) + j + noise_m * rng.standard_normal(3))
+    return a, np.array(ts), np.array(err)
+
+
+@pytest.mark.parametrize("size_m", [0.5, 3.0])
+def test_a_short_gnss_jump_is_held_out_not_taken_as_motion(size_m: float) -> None:
+    jump = size_m * np.array([0.6, 0.8, 0.0])
+    a, ts, err = _gnss_flight(jump, 6.0, 9.0)  # a 3 s multipath step
+    assert np.max(err[ts > 1.5]) < 0.2  # receiver noise only: the jump never reached the anchored position
+    assert a.state.gnss_held >= 14 and a.state.gnss_steps == 0 and a.state.resets == 0
+    assert a.state.held_m == 0.0  # back on the offset kept
+
+
+def test_a_lasting_gnss_jump_is_taken_as_one_step_after_the_confirmation_time() -> None:
+    jump = np.array([0.0, 2.0, 0.0])
+    a, ts, err = _gnss_flight(jump, 6.0, 1e9)
+    held = (ts > 6.0) & (ts < 6.0 + 4.9)
+    assert np.max(err[held]) < 0.2  # held during the confirmation time
+    assert np.all(np.abs(err[ts > 11.5] - 2.0) < 0.2)  # then GNSS's new level, as one step
+    assert a.state.gnss_steps == 1 and a.state.resets == 1
+
+
+def test_without_the_gate_a_gnss_jump_goes_straight_through() -> None:
+    _, ts, err = _gnss_flight(np.array([0.0, 2.0, 0.0]), 6.0, 9.0, cfg=AnchorConfig(gnss_gate_m=0.0))
+    assert np.max(err[(ts > 6.2) & (ts < 9.0)]) > 1.8
+
+
+def test_noisy_fixes_are_not_held_for_their_noise() -> None:
+    """A receiver with 0.5 m of epoch-to-epoch noise per axis: the gate widens with the innovations' scale."""
+    a, _, _ = _gnss_flight(np.zeros(3), 0.0, 0.0, seconds=60.0, noise_m=0.5)
+    assert a.state.gnss_held <= 0.02 * a.state.fixes and a.state.gnss_steps == 0
