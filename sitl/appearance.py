@@ -13,7 +13,7 @@ periodic 1/f noise tiles (:func:`noise_tile`), built once per process from fixed
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from functools import lru_cache
 
@@ -64,6 +64,7 @@ class TurbineStyle:
     Wear: ``erosion`` darkens the leading edge over the outer 35 % of the span (rain erosion, worst at the tip);
     ``soiling`` adds streaky dirt to the paint (0: clean, 1: heavily soiled). ``flanges``: bolted tower section
     joints (towers are 3-5 sections of 20-30 m); ``door``: the tower door at the base, facing ``door_azimuth_deg``.
+    ``shadows``: the turbine's cast shadows on itself.
     """
 
     nacelle: NacelleShape = NacelleShape.BOX
@@ -77,6 +78,8 @@ class TurbineStyle:
     flanges: int = 3
     door: bool = True
     door_azimuth_deg: float = 0.0
+    #: Cast shadows of the turbine on itself (blades on the tower and nacelle; :mod:`sitl.render_shadows`).
+    shadows: bool = True
 
     def __post_init__(self) -> None:
         require_finite(
@@ -297,9 +300,9 @@ def sample_appearance(
 ) -> SceneAppearance:
     """Draw a varied, plausible appearance (weather, light, surface, paint, camera artefacts).
 
-    ``detailed``: also draw a :class:`TurbineStyle` (:func:`sample_style`), after every other draw, so the rest
-    of the appearance is the same as without it for the same generator state (the SITL flights' camera uses the
-    classic look: their numbers stay comparable).
+    ``detailed``: also draw a :class:`TurbineStyle` (:func:`sample_style`) and, for half the scenes, feathered
+    blades (pitch 80-90 deg), after every other draw, so the rest of the appearance is the same as without it for
+    the same generator state (the SITL flights' camera uses the classic look: their numbers stay comparable).
     """
     if surface is None:
         surface = SurfaceKind.SEA if rng.random() < 0.4 else SurfaceKind.LAND
@@ -347,7 +350,7 @@ def sample_appearance(
     paint = _jitter(rng, (grey, grey * rng.uniform(0.99, 1.01), grey * rng.uniform(0.99, 1.03)), 0.01)
     motion = float(rng.uniform(1.0, 6.0)) if rng.random() < 0.25 else 0.0
     defocus = float(rng.uniform(0.3, 1.5)) if rng.random() < 0.3 else 0.0
-    return SceneAppearance(
+    app = SceneAppearance(
         surface=surface,
         sky_zenith_rgb=zenith,
         sky_horizon_rgb=horizon,
@@ -386,8 +389,14 @@ def sample_appearance(
         noise_sigma=float(rng.uniform(0.003, 0.03)),
         jpeg_quality=int(rng.integers(35, 96)),
         seed=int(rng.integers(2**31 - 1)),
-        style=sample_style(rng) if detailed else None,
     )
+    if detailed:
+        style = sample_style(rng)
+        # Inspections are flown with the rotor stopped and, on most sites, the blades feathered (pitched to
+        # 80-90 deg, chord along the wind: a parked turbine's state, e.g. the NREL 5-MW's parked load cases at 90 deg).
+        pitch = float(rng.uniform(80.0, 90.0)) if rng.random() < 0.5 else app.blade_pitch_deg
+        app = replace(app, style=style, blade_pitch_deg=pitch)
+    return app
 
 
 # ---- procedural noise tiles -------------------------------------------------------------------------

@@ -19,14 +19,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=60, help="sampled scenes per size (default 60)")
     parser.add_argument("--repeats", type=int, default=2, help="passes over the scenes (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument(
+        "--detailed", action="store_true", help="also render the same scenes with the detailed turbine style"
+    )
+    parser.add_argument(
+        "--close-fraction", type=float, default=0.0, help="share of close-range (5-20 m) views (default 0)"
+    )
+    parser.add_argument("--sizes", default="320x240,640x480", help="image sizes, WxH comma-separated")
 
 
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from companion.errors import ValidationError
     from sitl.gallery import benchmark_render
 
-    res = benchmark_render(n_scenes=args.scenes, repeats=args.repeats, seed=args.seed)
+    try:
+        sizes = tuple((int(a), int(b)) for a, b in (t.lower().split("x") for t in args.sizes.split(",")))
+    except ValueError:
+        raise ValidationError(f"--sizes must look like 320x240,640x480, got {args.sizes!r}") from None
+    res = benchmark_render(sizes=sizes, n_scenes=args.scenes, repeats=args.repeats, seed=args.seed,
+                           detailed=args.detailed, close_fraction=args.close_fraction)
     for size, entry in res["results"].items():
         full, geo = entry["full"], entry["render_only"]
         print(

@@ -1,6 +1,7 @@
 """Write a synthetic COCO-keypoints dataset (images/*.jpg + annotations.json) of rendered turbines.
 
-Example: ``sitl synth-data --out data/synth --n 2000 --seed 1 --width 320 --height 240 --workers 2``.
+Example: ``sitl synth-data --out data/synth --n 2000 --seed 1 --width 320 --height 240 --workers 2``; for
+inspection range add ``--close-fraction 0.5 --detailed``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="share of views taken from along random inspection flights instead of free views (default 0)",
     )
+    parser.add_argument(
+        "--close-fraction",
+        type=float,
+        default=0.0,
+        help="share of the other views taken at 5-20 m: blade passes, hub surveys, tower climbs, often cut by the"
+        " image border (default 0)",
+    )
+    parser.add_argument(
+        "--detailed",
+        action="store_true",
+        help="detailed turbines: twisted reference-planform blades, nacelle shapes, tower flanges and door, wear",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
@@ -40,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         inspection_fraction=args.inspection_fraction,
         show_progress=not args.no_progress,
+        close_fraction=args.close_fraction,
+        detailed=args.detailed,
     )
     dt = time.perf_counter() - t0
     print(f"{args.n} images in {dt:.1f} s ({args.n / max(dt, 1e-9):.1f} images/s) -> {path}")

@@ -240,8 +240,14 @@ def benchmark_render(
     warmup: int = 8,
     repeats: int = 2,
     seed: int = 0,
+    detailed: bool = False,
+    close_fraction: float = 0.0,
 ) -> dict[str, Any]:
     """Images/s of :func:`sitl.render.render` on one core, per image size, over sampled scenes.
+
+    ``detailed``: also measure the same scenes with the detailed turbine style (entries ``WxH detailed``, right
+    after the classic ones of the same size: a baseline in the same process). ``close_fraction``: the scenes'
+    share of close-range views (:func:`sitl.synth_data.sample_scene`).
 
     Each size renders the same ``n_scenes`` scenes (:func:`sitl.synth_data.sample_scene`: whole and
     close partial views, both example turbines and random sizes, some wind farms and distorted lenses)
@@ -260,8 +266,10 @@ def benchmark_render(
     except ImportError:  # pragma: no cover - torch is a dependency, but the renderer does not need it
         pass
     results: dict[str, Any] = {}
-    for w, h in sizes:
-        scenes = [sample_scene(np.random.default_rng([seed, i]), w, h) for i in range(n_scenes)]
+    variants = [(w, h, d) for w, h in sizes for d in ((False, True) if detailed else (False,))]
+    for w, h, det in variants:
+        scenes = [sample_scene(np.random.default_rng([seed, i]), w, h, close_fraction=close_fraction, detailed=det)
+                  for i in range(n_scenes)]
         for k in range(warmup):
             s = scenes[k % n_scenes]
             render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance)
@@ -291,13 +299,14 @@ def benchmark_render(
         }
         entry["distorted"] = sum(1 for s in scenes if s.cam.has_distortion)
         entry["wind_farms"] = sum(1 for s in scenes if len(s.turbines) > 1)
-        results[f"{w}x{h}"] = entry
+        results[f"{w}x{h}" + (" detailed" if det else "")] = entry
     return {
         "benchmark": "sitl.render.render, one core",
         "seed": seed,
         "n_scenes": n_scenes,
         "warmup": warmup,
         "repeats": repeats,
+        "close_fraction": close_fraction,
         "cv2_threads": cv2.getNumThreads(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,

@@ -42,6 +42,7 @@ from sitl.appearance import (
     noise_tile,
 )
 from sitl.render_geometry import Kind, Part, Primitive, blade_chord_m, turbine_primitives
+from sitl.render_shadows import sun_occluded
 
 __all__ = ["Part", "Primitive", "RenderResult", "blade_chord_m", "render", "turbine_primitives"]
 
@@ -55,6 +56,8 @@ RENDER_NEAR_M = 0.05
 _MAX_CANVAS_SCALE = 2.5
 #: Largest pixel count of that canvas relative to the output image.
 _MAX_CANVAS_PIXELS = 1.6
+#: Surface points per turbine pass tested for cast shadows (the rest interpolated).
+_SHADOW_SAMPLES = 2500
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,7 @@ class _Buffers:
     albedo: tuple[F32, F32, F32]
     part: NDArray[np.uint8]
     inst: NDArray[np.uint8]
+    direct: F32 | None = None  # the sun's direct share of ``inten`` (for cast shadows), when kept
 
 
 def render(
@@ -336,11 +340,16 @@ def _turbine_pass(
         part=np.zeros((sh, sw), dtype=np.uint8),
         inst=np.zeros((sh, sw), dtype=np.uint8),
     )
+    shadows = app.style is not None and app.style.shadows and app.sun_elevation_deg > 0.0 and app.sun_strength > 0.05
+    if shadows:
+        buf.direct = np.zeros((sh, sw), np.float32)
     _draw_primitives([(instance, p, pal) for p in prims], corners_cam, sub_rays, R, c, fx * ss, fy * ss, scx, scy,
                      sw, sh, app, buf)
     hit = buf.part > 0
     if not hit.any():
         return
+    if shadows:
+        _cast_shadows(prims, buf, sub_rays, R, c, app)
     hitf = hit.astype(np.float32)
     keep = cv2.exp(buf.depth * np.float32(-1.0 / app.visibility_m))  # 1 - haze
     keep *= hitf
@@ -372,6 +381,26 @@ def _turbine_pass(
     np.copyto(depth[sl], np.take_along_axis(d, k, axis=2)[..., 0], where=covered)
     np.copyto(part[sl], np.take_along_axis(blocks(buf.part), k, axis=2)[..., 0], where=covered)
     np.copyto(inst[sl], np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0], where=covered)
+
+
+def _cast_shadows(prims: tuple[Primitive, ...], buf: _Buffers, rays: _Rays, R: FloatArray, c: FloatArray,
+                  app: SceneAppearance) -> None:
+    """Take the sun's direct light off the pass's surface points that the turbine's own solids shade."""
+    assert buf.direct is not None
+    h, w = buf.depth.shape
+    step = max(1, int(np.ceil(np.sqrt(h * w / _SHADOW_SAMPLES))))
+    hs, ws = (h + step - 1) // step, (w + step - 1) // step
+    d = buf.depth[::step, ::step]
+    ok = (buf.part[::step, ::step] > 0) & np.isfinite(d)
+    if not ok.any():
+        return
+    z = d[ok].astype(np.float64)
+    pc = np.stack([rays.X[::step, ::step][ok] * z, rays.Y[::step, ::step][ok] * z, z], axis=1)
+    shade = np.zeros((hs, ws), np.float32)
+    shade[ok] = sun_occluded(prims, c + pc @ R.T, app.sun_dir_ned)
+    if step > 1:
+        shade = cv2.resize(shade, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
+    buf.inten -= buf.direct * shade
 
 
 def _background(
@@ -577,6 +606,9 @@ def _draw_primitives(
             nV *= ivd
             np.negative(nV, out=nV)
             flip = nV < 0.0  # hit from inside (through an open end): light the inner face
+            if p.outer_only and flip.any():  # ... or, for overlapping segments, see through to the next one
+                win &= ~flip
+                flip[:] = False
             if flip.any():
                 np.negative(nL, out=nL, where=flip)
                 np.negative(nU, out=nU, where=flip)
@@ -590,6 +622,9 @@ def _draw_primitives(
             nH *= nH
             inten = cv2.addWeighted(nU, 0.38 / 0.62 * amb, cv2.max(nL, 0.0), sun_s, amb)
             inten += nH * spec_s
+            if buf.direct is not None:
+                direct = cv2.addWeighted(cv2.max(nL, 0.0), sun_s, nH, float(spec_s), 0.0)
+                np.copyto(buf.direct[sl], direct, where=win)
         np.copyto(dep, t, where=win)
         np.copyto(buf.inten[sl], inten, where=win)
         np.copyto(buf.part[sl], np.uint8(p.part), where=win)
@@ -605,7 +640,9 @@ def _draw_primitives(
                 band = win & (zg >= lo) & (zg <= hi)
                 for ch, v in zip(buf.albedo, pal[m], strict=True):
                     np.copyto(ch[sl], v, where=band)
-        if zl is not None and app.style is not None and (p.soil or p.erosion_from_m < p.z_offset + p.length):
+        if zl is not None and app.style is not None and (
+            (p.soil and app.style.soiling >= 0.05) or p.erosion_from_m < p.z_offset + p.length
+        ):
             with np.errstate(invalid="ignore"):  # NaN where the rays missed: masked by ``win``
                 _weather(p, app, zl, gx, gy, win, buf, sl)
 
@@ -623,7 +660,7 @@ def _weather(
     mv = _wrap(zg * np.float32(TILE_SIZE / 40.0), TILE_SIZE)
     tex = cv2.remap(tile, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     f = np.ones_like(zg)
-    if p.soil:
+    if p.soil and app.style.soiling >= 0.05:
         f -= np.float32(0.35 * app.style.soiling) * cv2.max(tex - np.float32(0.35), 0.0)
     if p.erosion_from_m < p.z_offset + p.length:
         r = zl * np.float32(p.k) + np.float32(p.r0)

@@ -19,6 +19,7 @@ that axis projected, at any apparent width.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
@@ -74,16 +75,31 @@ class Primitive:
     erosion_from_m: float = float("inf")
     #: ... and the paint takes the style's soiling.
     soil: bool = False
+    #: Hits on the inner face (a ray in through an open end) do not count: overlapping segments of a body
+    #: (the detailed blade's) then show no seams where a fatter segment ends.
+    outer_only: bool = False
+
+
+_BITS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64)
 
 
 def _corners(origin: FloatArray, axes: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    bits = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64)
-    local = lo[None, :] + bits * (hi - lo)[None, :]
+    local = lo[None, :] + _BITS * (hi - lo)[None, :]
     return origin[None, :] + local @ axes
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.cross`` of two 3-vectors (without its axis handling, ~20x faster)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _unit(v: FloatArray) -> FloatArray:
     return v / np.linalg.norm(v)
+
+
+def _unit3(v: FloatArray) -> FloatArray:
+    """``_unit`` of a 3-vector, without ``np.linalg.norm``'s overhead (detailed geometry)."""
+    return v / math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
 
 
 #: Blade segments: span fractions, chord fraction of the root chord at each boundary is set below.
@@ -264,11 +280,11 @@ def _cone(
 ) -> Primitive:
     """An elliptic cone from ``p0`` to ``p1`` (radius ``r0`` -> ``r1`` along ``across``, ``ratio`` times that
     the other way)."""
-    ez = _unit(p1 - p0)
-    ex = _unit(across - np.dot(across, ez) * ez)
-    ey = np.cross(ez, ex)
-    axes = np.stack([ex, ey, ez])
-    length = float(np.linalg.norm(p1 - p0))
+    ez = _unit3(p1 - p0)
+    ex = _unit3(across - np.dot(across, ez) * ez)
+    ey = _cross(ez, ex)
+    axes = np.array([ex, ey, ez])
+    length = math.dist(p1, p0)
     rmax = max(r0, r1)
     corners = _corners(p0, axes, np.array([-rmax, -rmax * ratio, 0.0]), np.array([rmax, rmax * ratio, length]))
     return Primitive(
@@ -320,13 +336,13 @@ def detailed_primitives(
         out = np.array([np.cos(az), np.sin(az), 0.0])
         z_door = 0.3 + 1.1 if not base_band else min(0.14 * H, 20.0) + 1.2
         centre = base + up * z_door + out * (rb + k_t * z_door)
-        prims.append(_box(Part.TOWER, MAT_DOOR, centre, np.stack([out, np.cross(up, out), up]),
+        prims.append(_box(Part.TOWER, MAT_DOOR, centre, np.stack([out, _cross(up, out), up]),
                           np.array([0.06, 0.5, 1.1])))
 
     # Nacelle along the tilted rotor axis, its front just behind the hub centre.
     a = model.rotor_axis_ned
-    up_n = _unit(up - np.dot(up, a) * a)
-    side_n = np.cross(up_n, a)
+    up_n = _unit3(up - np.dot(up, a) * a)
+    side_n = _cross(up_n, a)
     n_axes = np.stack([a, side_n, up_n])
     yaw = np.radians(model.nacelle_yaw_deg)
     a_h = np.array([np.cos(yaw), np.sin(yaw), 0.0])
@@ -361,8 +377,8 @@ def detailed_primitives(
     nodes = _detailed_nodes(style)
     erosion_from = 0.65 * Lb if style.erosion > 0.0 else float("inf")
     for tip in tips:
-        b = _unit(tip - hub)
-        c0 = _unit(np.cross(a, b))  # towards the trailing edge in the rotor plane (the blade moves along -c0)
+        b = _unit3(tip - hub)
+        c0 = _unit3(_cross(a, b))  # towards the trailing edge in the rotor plane (the blade moves along -c0)
         for i in range(len(nodes) - 1):
             f0, f1 = nodes[i], nodes[i + 1]
             th = np.radians(blade_pitch_deg + _detailed_twist_deg(style, 0.5 * (f0 + f1)))
@@ -372,8 +388,14 @@ def detailed_primitives(
             o_hi = (0.5 - _pitch_axis_frac(style, f1)) * c_hi
             p0 = hub + b * (f0 * Lb) + te * o_lo
             p1 = hub + b * (f1 * Lb) + te * o_hi
+            # Each segment reaches back inside the one before (by up to a chord): through the fatter segment's
+            # open end, the ray finds this one, not a seam.
+            back = 0.0 if i == 0 else min(c_lo, 0.5 * (nodes[i] - nodes[i - 1]) * Lb)
+            ez = (p1 - p0) / math.dist(p1, p0)
+            k = (c_hi - c_lo) / 2.0 / math.dist(p1, p0)
             prims.append(
-                _cone(Part.BLADE, MAT_PAINT, p0, p1, te, c_lo / 2.0, c_hi / 2.0, _DETAILED_THICKNESS[i],
-                      z_offset=float(f0 * Lb), bands=bands_b, erosion_from_m=erosion_from, soil=soil)
+                _cone(Part.BLADE, MAT_PAINT, p0 - ez * back, p1, te, max(c_lo / 2.0 - k * back, 0.05), c_hi / 2.0,
+                      _DETAILED_THICKNESS[i], z_offset=float(f0 * Lb - back), bands=bands_b,
+                      erosion_from_m=erosion_from, soil=soil, outer_only=True)
             )
     return tuple(prims)

@@ -42,6 +42,7 @@ from companion.core.skeleton import LINES, POINT_NAMES, TurbineAppearance, Turbi
 from companion.errors import DataError, ValidationError
 from companion.progress import progress
 from sitl.appearance import SceneAppearance, SurfaceKind, sample_appearance
+from sitl.close_views import CLOSE_RANGE_M, sample_close_pose
 from sitl.inspection_plan import PlanOptions, sample_keyframe_poses
 from sitl.render import Part, RenderResult, render
 
@@ -67,6 +68,7 @@ class ViewKind(Enum):
     WHOLE = "whole"
     PARTIAL = "partial"
     INSPECTION = "inspection"
+    CLOSE = "close"  # 5-20 m along an inspection (sitl.close_views)
 
 
 @dataclass(frozen=True)
@@ -257,18 +259,20 @@ def sample_view(
     raise ValidationError(f"could not sample a clear {kind.value} view of turbine {model.name!r}")
 
 
-def sample_inspection_view(rng: np.random.Generator, model: TurbineModel) -> ViewSample:
+def sample_inspection_view(
+    rng: np.random.Generator, model: TurbineModel, standoff_range_m: tuple[float, float] = (10.0, 25.0)
+) -> ViewSample:
     """A camera pose from along an inspection of ``model`` (:func:`sitl.inspection_plan.plan_inspection`).
 
-    The plan's options are drawn at random (standoff 10-25 m, blade side offset 1.5-5 m, tower climb 0-40 deg
-    round from the rotor axis, blades in random order, the hub kept 12-35 deg from the optical axis during
-    blade passes), and so is the camera mount (pitched up 0-25 deg). A random point of the path is taken and
-    the camera aimed a little off the plan's look-at (up to 4 deg, plus a degree of roll), as a drone does. These
-    are the views a flight brings, many of which the free-view sampler rarely draws: the blade hanging in front
-    of the tower, close blade passes with the hub at the image edge, the hub survey.
+    The plan's options are drawn at random (standoff ``standoff_range_m``, default 10-25 m, blade side offset
+    1.5-5 m, tower climb 0-40 deg round from the rotor axis, blades in random order, the hub kept 12-35 deg from
+    the optical axis during blade passes), and so is the camera mount (pitched up 0-25 deg). A random point of
+    the path is taken and the camera aimed a little off the plan's look-at (up to 4 deg, plus a degree of roll),
+    as a drone does. These are the views a flight brings, many of which the free-view sampler rarely draws: the
+    blade hanging in front of the tower, close blade passes with the hub at the image edge, the hub survey.
     """
     opts = PlanOptions(
-        standoff_m=float(rng.uniform(10.0, 25.0)),
+        standoff_m=float(rng.uniform(*standoff_range_m)),
         climb_azimuth_deg=float(rng.choice([0.0, 0.0, rng.uniform(-40.0, 40.0)])),
         blades=tuple(int(b) for b in rng.permutation([1, 2, 3])),
         blade_side_offset_m=float(rng.uniform(1.5, 5.0)),
@@ -388,12 +392,20 @@ class SyntheticSample:
 
 
 def sample_scene(
-    rng: np.random.Generator, width_px: int, height_px: int, inspection_fraction: float = 0.0
+    rng: np.random.Generator,
+    width_px: int,
+    height_px: int,
+    inspection_fraction: float = 0.0,
+    close_fraction: float = 0.0,
+    detailed: bool = False,
 ) -> SyntheticSample:
     """Draw a turbine (an example or a random size), a camera, a view, an appearance and maybe neighbours.
 
     ``inspection_fraction``: share of views taken from along an inspection flight
-    (:func:`sample_inspection_view`) instead of the free-view sampler (:func:`sample_view`)."""
+    (:func:`sample_inspection_view`) instead of the free-view sampler (:func:`sample_view`).
+    ``close_fraction``: share of the remaining views taken at 5-20 m (:func:`sitl.close_views.sample_close_view`:
+    blade passes, hub surveys, tower climbs, often cut by the border). ``detailed``: the detailed turbine style
+    (:class:`sitl.appearance.TurbineStyle`). With both at their defaults the draws are those of earlier releases."""
     ex = example_turbines()
     r = rng.random()
     if r < 0.25:
@@ -408,9 +420,21 @@ def sample_scene(
     cam = sample_intrinsics(rng, width_px, height_px)
     if inspection_fraction > 0.0 and rng.random() < inspection_fraction:
         view = sample_inspection_view(rng, model)
+    elif close_fraction > 0.0 and rng.random() < close_fraction:
+        close: ViewSample | None = None
+        if rng.random() < 0.15:  # a point of a plan flown close (its transit legs, farther out, are skipped)
+            for _ in range(5):
+                v = sample_inspection_view(rng, model, standoff_range_m=CLOSE_RANGE_M)
+                if clearance_m(model, v.T_world_cam.t) <= CLOSE_RANGE_M[1] + 2.0:
+                    close = replace(v, kind=ViewKind.CLOSE)
+                    break
+        if close is None:
+            T, part, tgt, dist = sample_close_pose(rng, model, cam, clearance_m)
+            close = ViewSample(T, ViewKind.CLOSE, part, tgt, dist)
+        view = close
     else:
         view = sample_view(rng, model, cam)
-    app = sample_appearance(rng, surface)
+    app = sample_appearance(rng, surface, detailed=detailed)
     turbines = [model]
     if rng.random() < 0.3:  # a wind farm: neighbours in a row, 4-8 rotor diameters apart
         row_dir = rng.uniform(0.0, 2.0 * np.pi)
@@ -441,11 +465,13 @@ def _image_seed(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
-def _make_one(task: tuple[Path, int, int, int, int, float]) -> tuple[dict[str, Any], dict[str, Any], float]:
-    images_dir, seed, index, width, height, inspection_fraction = task
+def _make_one(
+    task: tuple[Path, int, int, int, int, float, float, bool],
+) -> tuple[dict[str, Any], dict[str, Any], float]:
+    images_dir, seed, index, width, height, inspection_fraction, close_fraction, detailed = task
     t0 = time.perf_counter()
     rng = _image_seed(seed, index)
-    sample = sample_scene(rng, width, height, inspection_fraction)
+    sample = sample_scene(rng, width, height, inspection_fraction, close_fraction, detailed)
     res = render_sample(sample, jpeg=False)
     name = f"{index:06d}.jpg"
     quality = sample.appearance.jpeg_quality if sample.appearance.jpeg_quality is not None else 92
@@ -474,12 +500,14 @@ def write_synthetic_dataset(
     workers: int = 1,
     inspection_fraction: float = 0.0,
     show_progress: bool = False,
+    close_fraction: float = 0.0,
+    detailed: bool = False,
 ) -> Path:
     """Render ``n`` synthetic images into ``out_dir/images`` and write ``out_dir/annotations.json``.
 
     Returns the path of ``annotations.json``. ``workers`` > 1 renders in that many processes (the
-    result does not depend on it). ``inspection_fraction``: see :func:`sample_scene`. ``show_progress``: a bar
-    of the images rendered, on a terminal.
+    result does not depend on it). ``inspection_fraction``, ``close_fraction``, ``detailed``: see
+    :func:`sample_scene`. ``show_progress``: a bar of the images rendered, on a terminal.
     """
     if n < 0:
         raise ValidationError(f"n must be >= 0, got {n}")
@@ -489,13 +517,15 @@ def write_synthetic_dataset(
         raise ValidationError(f"workers must be >= 1, got {workers}")
     if not 0.0 <= inspection_fraction <= 1.0:
         raise ValidationError(f"inspection_fraction must be within [0, 1], got {inspection_fraction}")
+    if not 0.0 <= close_fraction <= 1.0:
+        raise ValidationError(f"close_fraction must be within [0, 1], got {close_fraction}")
     out = Path(out_dir)
     images_dir = out / "images"
     try:
         images_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"{images_dir}: cannot create the image folder ({exc.strerror})") from None
-    tasks = [(images_dir, seed, i, width, height, inspection_fraction) for i in range(n)]
+    tasks = [(images_dir, seed, i, width, height, inspection_fraction, close_fraction, detailed) for i in range(n)]
     t0 = time.perf_counter()
     if workers == 1 or n < 2:
         _worker_init()
@@ -527,6 +557,8 @@ def write_synthetic_dataset(
             "width": width,
             "height": height,
             "inspection_fraction": inspection_fraction,
+            "close_fraction": close_fraction,
+            "detailed": detailed,
         },
         "categories": [COCO_CATEGORY],
         "images": [r[0] for r in results],

@@ -1,0 +1,109 @@
+"""The detailed turbine style (nacelle shapes, spinners, cast shadows, wear), close-range views and their data set."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.frames import look_at
+from companion.core.heatmaps import project_skeleton
+from companion.core.skeleton import TurbineModel
+from companion.perception.coco import load_coco
+from sitl.appearance import NacelleShape, TurbineStyle, default_appearance, sample_appearance
+from sitl.close_views import CLOSE_CLEARANCE_M
+from sitl.render import Part, render
+from sitl.synth_data import ViewKind, clearance_m, example_turbines, sample_scene, write_synthetic_dataset
+
+CAM = CameraIntrinsics.from_fov(320, 240, 70.0)
+
+
+@pytest.fixture(scope="module")
+def onshore() -> TurbineModel:
+    return replace(example_turbines()["onshore"], rotor_phase_deg=60.0, nacelle_yaw_deg=0.0)
+
+
+def test_detailed_appearance_keeps_the_classic_draws() -> None:
+    """The flights' camera draws the classic look; the detailed draw only adds a style (and maybe feathering)."""
+    for seed in range(5):
+        a = sample_appearance(np.random.default_rng(seed))
+        b = sample_appearance(np.random.default_rng(seed), detailed=True)
+        assert a.style is None and b.style is not None
+        assert replace(b, style=None, blade_pitch_deg=a.blade_pitch_deg) == a
+        assert b.blade_pitch_deg == a.blade_pitch_deg or 80.0 <= b.blade_pitch_deg <= 90.0
+
+
+@pytest.mark.parametrize("shape", list(NacelleShape))
+def test_every_nacelle_shape_and_spinner_is_seen_at_the_tower_top(onshore: TurbineModel, shape: NacelleShape) -> None:
+    pts = onshore.skeleton().points_ned_m
+    T = look_at(pts[2] + np.array([12.0, 30.0, -4.0]), pts[1] + np.array([0.0, 0.0, -2.0]))
+    counts = {}
+    for cone in (False, True):
+        app = replace(default_appearance(), style=TurbineStyle(nacelle=shape, cone_spinner=cone))
+        res = render(onshore, CAM, T, app, camera_effects=False)
+        counts[cone] = np.bincount(res.part_mask.ravel(), minlength=len(Part))
+        top = project_points(CAM, T.inverse(), pts[1:2]).uv_px[0]
+        u, v = int(round(top[0])), int(round(top[1]))
+        win = res.part_mask[max(v - 25, 0) : v + 5, max(u - 25, 0) : u + 25]
+        assert np.any(win == Part.NACELLE), f"{shape}: no nacelle above the tower top"
+    assert counts[False][Part.HUB] > 20 and counts[True][Part.HUB] > 20
+    assert counts[False][Part.NACELLE] > 200
+
+
+def test_cast_shadows_darken_the_tower_under_the_nacelle_and_change_nothing_else(onshore: TurbineModel) -> None:
+    pts = onshore.skeleton().points_ned_m
+    T = look_at(pts[2] + np.array([-15.0, 12.0, 0.0]), pts[1])
+    base = replace(default_appearance(), sun_azimuth_deg=200.0, sun_elevation_deg=35.0)
+    lit = render(onshore, CAM, T, replace(base, style=TurbineStyle(shadows=False)), camera_effects=False)
+    shaded = render(onshore, CAM, T, replace(base, style=TurbineStyle(shadows=True)), camera_effects=False)
+    assert np.array_equal(lit.part_mask, shaded.part_mask)
+    assert np.array_equal(lit.depth_m, shaded.depth_m)
+    diff = lit.image_rgb.astype(int).sum(axis=2) - shaded.image_rgb.astype(int).sum(axis=2)
+    assert diff.min() >= 0, "a shadow may only take light away"
+    darker = diff > 30
+    assert np.count_nonzero(darker & (lit.part_mask == Part.TOWER)) > 300  # the nacelle's shadow on the tower
+    assert not np.any(darker & (lit.part_mask == Part.BACKGROUND))
+
+
+def test_leading_edge_erosion_and_soiling_darken_only_the_paint(onshore: TurbineModel) -> None:
+    sk = onshore.skeleton().points_ned_m
+    tip = sk[3]
+    T = look_at(tip + onshore.rotor_axis_ned * 14.0 + np.array([0.0, 0.0, 2.0]), sk[2] + (tip - sk[2]) * 0.85)
+    clean = render(onshore, CAM, T, replace(default_appearance(), style=TurbineStyle()), camera_effects=False)
+    worn = render(onshore, CAM, T, replace(default_appearance(), style=TurbineStyle(erosion=1.0, soiling=0.8)),
+                  camera_effects=False)
+    blade = clean.part_mask == Part.BLADE
+    assert np.count_nonzero(blade) > 2000
+    d = clean.image_rgb.astype(int).sum(axis=2) - worn.image_rgb.astype(int).sum(axis=2)
+    assert d.min() >= 0 and np.count_nonzero(d[blade] > 15) > 200
+    assert np.all(d[~blade & (clean.part_mask == Part.BACKGROUND)] == 0)
+
+
+def test_close_views_are_5_to_20_m_clear_of_the_structure_and_often_cut_by_the_border() -> None:
+    cut = 0
+    n = 40
+    for i in range(n):
+        s = sample_scene(np.random.default_rng([11, i]), 320, 240, close_fraction=1.0)
+        assert s.view.kind is ViewKind.CLOSE
+        model = s.turbines[0]
+        gap = clearance_m(model, s.view.T_world_cam.t)
+        assert CLOSE_CLEARANCE_M - 1e-6 <= gap <= 25.0, f"view {i}: {gap:.1f} m from the nearest surface"
+        proj = project_skeleton(s.cam, s.view.T_world_cam, model.skeleton())
+        # cut by the border: a line is seen and one of its ends is not in the image
+        seen = [k for k, seg in enumerate(proj.lines_uv_px) if seg is not None]
+        ends = ((0, 1), (1, 2), (2, 3), (2, 4), (2, 5))
+        if any(not (proj.points_in_image[ends[k][0]] and proj.points_in_image[ends[k][1]]) for k in seen):
+            cut += 1
+    assert cut >= n // 2
+
+
+def test_close_detailed_data_set_reads_back(tmp_path: Path) -> None:
+    ann = write_synthetic_dataset(tmp_path, 4, seed=3, close_fraction=1.0, detailed=True)
+    ds = load_coco(ann)
+    assert len(ds) == 4
+    assert all(it.has_turbine for it in ds.items)
+    doc = ann.read_text(encoding="utf-8")
+    assert '"view": "close"' in doc and '"detailed": true' in doc
