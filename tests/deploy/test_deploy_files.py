@@ -70,6 +70,8 @@ MAVLINK_NAMES = [
 OTHER_NAMES = [  # code identifiers quoted in the docs, not parameters
     r"EV_MAX_INTERVAL", r"CAP_V4L2", r"CAP_PROP_FPS", r"IMREAD_GRAYSCALE", r"TERM_CRITERIA_(EPS|MAX_ITER)",
     r"SQUARE_M", r"COMPANION_COMPUTER", r"OMP_NUM_THREADS",
+    # systemd (turbine-loc.service, COMPANION_COMPUTER.md): the notify protocol, the journal, socket families
+    r"NOTIFY_SOCKET", r"WATCHDOG_(USEC|PID)", r"JOURNAL_STREAM", r"AF_(UNIX|INET6?|NETLINK)",
 ]
 KNOWN = [re.compile(p) for p in PX4_PARAMS + ARDUPILOT_PARAMS + MAVLINK_NAMES + OTHER_NAMES]
 #: An upper-case identifier with at least one underscore (``EKF2_IMU_POS_*`` included).
