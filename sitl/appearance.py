@@ -159,6 +159,8 @@ class SceneAppearance:
     glint: float = 0.0  # sun glint strength on water
     haze_rgb: RGB = (0.78, 0.83, 0.90)
     visibility_m: float = 4000.0  # distance where haze reaches 63 %
+    horizon_relief_deg: float = 0.0  # distant hills over the horizon, up to this high (0: a flat horizon)
+    horizon_haze: float = 0.6  # their haze, 0 (ground colour) .. 1 (haze colour)
     # ---- light ---------------------------------------------------------------------------------
     sun_azimuth_deg: float = 135.0
     sun_elevation_deg: float = 40.0
@@ -182,6 +184,7 @@ class SceneAppearance:
     motion_blur_px: float = 0.0
     motion_blur_angle_deg: float = 0.0
     noise_sigma: float = 0.008  # Gaussian sensor noise, fraction of full scale
+    auto_exposure: bool = False  # scale the exposure to a mean luminance of 0.55 (times ``exposure``)
     jpeg_quality: int | None = None  # None: no JPEG round trip
     seed: int = 0  # noise realisation
 
@@ -205,6 +208,8 @@ class SceneAppearance:
             self.ground_stretch,
             self.glint,
             self.visibility_m,
+            self.horizon_relief_deg,
+            self.horizon_haze,
             self.sun_azimuth_deg,
             self.sun_elevation_deg,
             self.sun_strength,
@@ -231,6 +236,8 @@ class SceneAppearance:
             ("ground_stretch", self.ground_stretch, 0.1, 10.0),
             ("glint", self.glint, 0.0, 5.0),
             ("visibility_m", self.visibility_m, 10.0, 1e6),
+            ("horizon_relief_deg", self.horizon_relief_deg, 0.0, 10.0),
+            ("horizon_haze", self.horizon_haze, 0.0, 1.0),
             ("sun_elevation_deg", self.sun_elevation_deg, -10.0, 90.0),
             ("sun_strength", self.sun_strength, 0.0, 3.0),
             ("ambient", self.ambient, 0.0, 3.0),
@@ -300,8 +307,9 @@ def sample_appearance(
 ) -> SceneAppearance:
     """Draw a varied, plausible appearance (weather, light, surface, paint, camera artefacts).
 
-    ``detailed``: also draw a :class:`TurbineStyle` (:func:`sample_style`) and, for half the scenes, feathered
-    blades (pitch 80-90 deg), after every other draw, so the rest of the appearance is the same as without it for
+    ``detailed``: also draw a :class:`TurbineStyle` (:func:`sample_style`), for half the scenes feathered
+    blades (pitch 80-90 deg), a 1.4-2x stronger sun with auto-exposure, and on land (75 %) distant hills of
+    0.3-3 deg over the horizon, after every other draw, so the rest of the appearance is the same as without it for
     the same generator state (the SITL flights' camera uses the classic look: their numbers stay comparable).
     """
     if surface is None:
@@ -395,7 +403,12 @@ def sample_appearance(
         # Inspections are flown with the rotor stopped and, on most sites, the blades feathered (pitched to
         # 80-90 deg, chord along the wind: a parked turbine's state, e.g. the NREL 5-MW's parked load cases at 90 deg).
         pitch = float(rng.uniform(80.0, 90.0)) if rng.random() < 0.5 else app.blade_pitch_deg
-        app = replace(app, style=style, blade_pitch_deg=pitch)
+        # Direct sun is 5-10x the sky's light on a surface facing it: sunlit white paint is far brighter than
+        # the sky, and the camera's auto-exposure then darkens the sky (classic: sun and sky of similar weight).
+        sun = app.sun_strength * float(rng.uniform(1.4, 2.0)) if app.sun_strength > 0.3 else app.sun_strength
+        relief = 0.0 if surface is SurfaceKind.SEA or rng.random() < 0.25 else float(rng.uniform(0.3, 3.0))
+        app = replace(app, style=style, blade_pitch_deg=pitch, sun_strength=min(sun, 3.0), auto_exposure=True,
+                      horizon_relief_deg=relief, horizon_haze=float(rng.uniform(0.35, 0.8)))
     return app
 
 
@@ -491,6 +504,10 @@ def apply_camera_effects(
     if app.motion_blur_px >= 1.0:
         img = cv2.filter2D(img, -1, _motion_kernel(app.motion_blur_px, app.motion_blur_angle_deg))
     gain = 255.0 * app.exposure
+    if app.auto_exposure:
+        # Average metering to a mean of 0.55 (a sky-filled frame keeps a bright sky), within 0.6x..2x.
+        lum = cv2.cvtColor(img[::4, ::4], cv2.COLOR_RGB2GRAY)
+        gain *= float(np.clip(0.55 / max(float(lum.mean()), 1e-3), 0.6, 2.0))
     if app.noise_sigma > 0.0:
         h, w = img.shape[:2]
         noise = _noise(h, w, app.seed)

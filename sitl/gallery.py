@@ -140,6 +140,7 @@ def make_gallery(
     height: int = 240,
     n_random: int = 6,
     columns: int = 6,
+    detailed: bool = False,
 ) -> GalleryResult:
     """Render the contact sheet ``out_dir/gallery.png`` and ``out_dir/gallery.json``.
 
@@ -150,6 +151,7 @@ def make_gallery(
         width, height: size of each view.
         n_random: extra views from :func:`sitl.synth_data.sample_view` after the hand-placed ones.
         columns: tiles per row of the sheet.
+        detailed: the detailed turbine style and its appearance draws (``sample_appearance(detailed=True)``).
     """
     models = example_turbines()
     if turbine not in models:
@@ -173,7 +175,7 @@ def make_gallery(
     render(model, cam, views[0].T_world_cam, sample_appearance(np.random.default_rng(seed), surface))
     for i, view in enumerate(views):
         other = SurfaceKind.LAND if surface is SurfaceKind.SEA else SurfaceKind.SEA
-        app = sample_appearance(rng, other if i % 5 == 4 else surface)
+        app = sample_appearance(rng, other if i % 5 == 4 else surface, detailed=detailed)
         t0 = time.perf_counter()
         res = render(model, cam, view.T_world_cam, app)
         ms = (time.perf_counter() - t0) * 1000.0
@@ -207,6 +209,7 @@ def make_gallery(
     summary = {
         "turbine": model.name,
         "seed": seed,
+        "detailed": detailed,
         "width": width,
         "height": height,
         "n_images": len(records),

@@ -403,6 +403,24 @@ def _cast_shadows(prims: tuple[Primitive, ...], buf: _Buffers, rays: _Rays, R: F
     buf.inten -= buf.direct * shade
 
 
+def _horizon_relief(sky: list[F32], x: F32, y: F32, R: FloatArray, e: F32, fx: float, app: SceneAppearance) -> None:
+    """Distant hills over the horizon: up to ``horizon_relief_deg`` high, hazy ground colour (depth stays sky)."""
+    wx = _lin(x, y, R[0, 0], R[0, 1], R[0, 2])
+    wy = _lin(x, y, R[1, 0], R[1, 1], R[1, 2])
+    az = cv2.phase(wx, wy)  # 0 .. 2 pi, world azimuth of the ray
+    row = noise_tile(app.ground_tile)[37:38]  # one periodic row of 1/f noise: a skyline profile
+    u = _wrap(az * np.float32(3.0 * TILE_SIZE / (2.0 * np.pi)), TILE_SIZE)
+    prof = cv2.remap(row, u, np.zeros_like(u), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    rel = np.sin(np.radians(app.horizon_relief_deg) * (np.float32(0.2) + np.float32(0.8) * prof))
+    m = np.clip((rel - e) * np.float32(0.8 * fx), 0.0, 1.0)  # a soft edge of about a pixel
+    sun_up = max(float(-app.sun_dir_ned[2]), 0.0)
+    light = (app.ambient * 0.8 + app.sun_strength * sun_up) / (0.45 * 0.8 + 0.75 * np.sin(np.radians(40.0)))
+    keep = 1.0 - app.horizon_haze
+    for s, ga, gb, hz in zip(sky, app.ground_rgb_a, app.ground_rgb_b, app.haze_rgb, strict=True):
+        terr = hz + (0.5 * (ga + gb) * light - hz) * keep
+        s += (np.float32(terr) - s) * m
+
+
 def _background(
     rays: _Rays, R: FloatArray, c: FloatArray, ground_z: float, fx: float, app: SceneAppearance
 ) -> tuple[list[F32], F32]:
@@ -467,6 +485,8 @@ def _background(
                 cl -= s
                 cl *= dens
                 s += cl
+        if app.horizon_relief_deg > 0.0:
+            _horizon_relief(sky, x, y, R, e, fx, app)
         for ch, s in zip(chans, sky, strict=True):
             ch[sl] = s
 

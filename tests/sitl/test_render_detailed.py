@@ -27,13 +27,17 @@ def onshore() -> TurbineModel:
 
 
 def test_detailed_appearance_keeps_the_classic_draws() -> None:
-    """The flights' camera draws the classic look; the detailed draw only adds a style (and maybe feathering)."""
+    """The flights' camera draws the classic look; the detailed draw only adds to it (style, feathering, sun, hills)."""
     for seed in range(5):
         a = sample_appearance(np.random.default_rng(seed))
         b = sample_appearance(np.random.default_rng(seed), detailed=True)
         assert a.style is None and b.style is not None
-        assert replace(b, style=None, blade_pitch_deg=a.blade_pitch_deg) == a
+        same = replace(b, style=None, blade_pitch_deg=a.blade_pitch_deg, sun_strength=a.sun_strength,
+                       auto_exposure=False, horizon_relief_deg=0.0, horizon_haze=a.horizon_haze)
+        assert same == a
         assert b.blade_pitch_deg == a.blade_pitch_deg or 80.0 <= b.blade_pitch_deg <= 90.0
+        assert a.sun_strength <= b.sun_strength <= max(2.0 * a.sun_strength, a.sun_strength)
+        assert b.auto_exposure and not a.auto_exposure and a.horizon_relief_deg == 0.0
 
 
 @pytest.mark.parametrize("shape", list(NacelleShape))
@@ -107,3 +111,27 @@ def test_close_detailed_data_set_reads_back(tmp_path: Path) -> None:
     assert all(it.has_turbine for it in ds.items)
     doc = ann.read_text(encoding="utf-8")
     assert '"view": "close"' in doc and '"detailed": true' in doc
+
+
+def test_real_photo_sheet_pairs_each_photo_with_a_synthetic_view(tmp_path: Path) -> None:
+    import cv2
+
+    from sitl.gallery_real import real_pairs, write_real_sheet
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rows = ["saved_name\tview\tviewpoint\tbackground"]
+    for k, (view, vp, bg) in enumerate([("whole, offshore farm", "sea level", "sea, clouds"),
+                                        ("partial: hub+blades close", "drone close", "fields, low sun")]):
+        cv2.imwrite(str(photos / f"p{k}.jpg"), np.full((300, 500, 3), 90 + 60 * k, np.uint8))
+        rows.append(f"p{k}.jpg\t{view}\t{vp}\t{bg}")
+    (photos / "VIEWS.tsv").write_text("\n".join(rows) + "\n", encoding="utf-8")
+    pairs = real_pairs(photos, width=160, height=120)
+    assert [p.name for p in pairs] == ["p0.jpg", "p1.jpg"]
+    for p in pairs:
+        assert p.photo_rgb.shape == p.synthetic_rgb.shape == (120, 160, 3)
+        assert p.synthetic_rgb.std() > 5.0  # a rendered scene, not a blank
+    sheet, syn = write_real_sheet(pairs, tmp_path / "out")
+    img = cv2.imread(str(sheet))
+    assert img is not None and img.shape == (120, 4 * 160, 3)
+    assert cv2.imread(str(syn)).shape == (120, 4 * 160, 3)
