@@ -37,12 +37,14 @@ a pose that does not contain what it sent:
   half second of positions is searched for a step first (a jump beyond ``reset_min_step_m`` and 10x the
   samples' other residuals), and only if none is there the next position is taken as the step.
 - **GNSS jumps** (a multipath step or a satellite gained or lost near the tower shifts the receiver's
-  solution by 0.5-3 m within one epoch): each fix's offset is checked against the offset predicted from the
-  accepted fixes (its last value, carried on with its rate over the last 2 s: the autopilot fusing a
-  correction moves it smoothly). A fix beyond ``gnss_gate_m`` or 3x the median of the last 50 innovations
-  (of the fixes taken and of scattered held ones; from the 11th fix on), whichever is larger, is held out
-  and the offset kept (the position then dead-reckons on the autopilot's motion); if the held fixes stay at
-  one new level for ``gnss_confirm_s`` the level is taken, as one step (counted in ``resets``, like an
+  solution by 0.5-3 m within one epoch; its Doppler velocity does not step): each fix is checked against the
+  last accepted fix carried on with the autopilot's *velocity* integrated (LOCAL_POSITION_NED ``vx, vy, vz``:
+  GNSS velocity and IMU in EKF2, and what EV position fusion hardly touches), not against its fused position,
+  which moves whenever it fuses the app's corrections. A fix beyond ``gnss_gate_m`` or 3x the median of the
+  last 50 innovations (of the fixes taken and of scattered held ones; from the 11th fix on), whichever is
+  larger, is held out and replaced by that prediction (so the position dead-reckons on the velocity from
+  the last good fix, and what the autopilot fuses meanwhile is still removed); if the held fixes stay at one
+  new level for ``gnss_confirm_s`` the level is taken, as one step (counted in ``resets``, like an
   autopilot reset: a discontinuity of the anchored pose), and until then :attr:`AnchorState.held_m` says
   how far GNSS disagrees (for a consumer to inflate a prior by).
 
@@ -56,6 +58,7 @@ and the gyro streams turns a 6 deg/s turn into a 1.2 deg heading error; between 
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from collections import deque
@@ -154,13 +157,13 @@ class GnssAnchor:
         self._counter: int | None = None
         self._reset_pending = False
         self._step_since_fix = False  # a reset step was added after the last fix (cleared by the next fix)
-        # GNSS jump gate: the last accepted fix (t, offset), the offset's rate, |innovation| history, held fixes
-        self._fix_prev: tuple[int, FloatArray] | None = None
+        # GNSS jump gate: the velocity integrated (t, sum of v dt), the last accepted fix as (t, g - that sum),
+        # |innovation| history, the held fixes as (t, g - sum, g - prediction)
+        self._vint: deque[tuple[int, FloatArray, FloatArray]] = deque()  # (t, integral, v)
+        self._good: tuple[int, FloatArray] | None = None
         self._last_seen_fix: int | None = None  # the last fix of any kind, held or accepted
-        self._offset_rate = np.zeros(3)
-        self._accepted: deque[tuple[int, FloatArray]] = deque()
         self._innov: deque[float] = deque(maxlen=50)
-        self._held: list[tuple[int, FloatArray]] = []
+        self._held: list[tuple[int, FloatArray, FloatArray]] = []
         self.fixes = 0
         self.gyro_samples = 0
         self.resets = 0
@@ -189,7 +192,7 @@ class GnssAnchor:
     @property
     def state(self) -> AnchorState:
         o = self._offset - (self._ref if self._ref is not None else self._offset)
-        held = float(np.linalg.norm(self._held[-1][1] - self._offset)) if self._held else 0.0
+        held = float(np.linalg.norm(self._held[-1][2])) if self._held else 0.0
         return AnchorState((float(o[0]), float(o[1]), float(o[2])), self._heading_offset, self.fixes,
                            self.gyro_samples, self.resets, held, self.gnss_held, self.gnss_steps)
 
@@ -203,6 +206,13 @@ class GnssAnchor:
             self._add_step(p - (p0 + 0.5 * (v0 + v) * max(0.0, (time_usec - t0) * 1e-6)))
         self._reset_pending = False
         self._pos_hist.append((time_usec, p, v))
+        if self._vint and time_usec > self._vint[-1][0]:
+            t0, d0, v0 = self._vint[-1]
+            self._vint.append((time_usec, d0 + 0.5 * (v0 + v) * (time_usec - t0) * 1e-6, v))
+        elif not self._vint:
+            self._vint.append((time_usec, np.zeros(3), v))
+        while len(self._vint) > 2 and self._vint[0][0] < time_usec - 15_000_000:
+            self._vint.popleft()
         while self._pos_hist and self._pos_hist[0][0] < time_usec - self._history_usec:
             self._pos_hist.popleft()
         if self.config.position != "gnss" or self._ref is None:
@@ -226,9 +236,7 @@ class GnssAnchor:
         p = self._autopilot_position_at(time_usec)
         if p is None:
             return
-        if not self._gate(time_usec, p - g):
-            return
-        self._offset = p - g
+        self._offset = p - self._gate(time_usec, g)
         self._step_since_fix = False
         if self._ref is None:
             self._pre.append((time_usec, self._offset.copy()))
@@ -292,9 +300,6 @@ class GnssAnchor:
             self._offset = self._offset + step
             self._pre.clear()
             self._step_since_fix = True
-            if self._fix_prev is not None:  # the gate predicts from the stepped offset
-                self._fix_prev = (self._fix_prev[0], self._fix_prev[1] + step)
-            self._held = [(t, o + step) for t, o in self._held]
         log.info("autopilot reset: position step (%.2f, %.2f, %.2f) m not taken as motion", *step)
 
     def _received_step(self) -> FloatArray | None:
@@ -322,57 +327,61 @@ class GnssAnchor:
             return np.zeros(3)
         return res[k][1]
 
-    def _gate(self, time_usec: int, offset: FloatArray) -> bool:
-        """The GNSS jump gate (module docstring): whether this fix's ``offset`` is taken."""
+    def _gate(self, time_usec: int, g: FloatArray) -> FloatArray:
+        """The GNSS jump gate (module docstring): the fix to use, ``g`` or its prediction when ``g`` is held."""
         cfg = self.config
-        prev = self._fix_prev
         seen, self._last_seen_fix = self._last_seen_fix, time_usec  # held fixes count: a hold is not a gap
         self._gap_logged = False
-        if cfg.gnss_gate_m <= 0 or prev is None or seen is None or time_usec <= prev[0] \
-                or time_usec - seen > cfg.max_fix_gap_s * 1e6:  # first fix, or after a gap: nothing to predict
-            self._held = []
-            self._accept(time_usec, offset, None if prev is None or seen is None else prev)
-            return True
-        dt = (time_usec - prev[0]) * 1e-6
-        innov = float(np.linalg.norm(offset - (prev[1] + self._offset_rate * dt)))
+        dv = self._velocity_integral_at(time_usec)
+        if dv is None:
+            return g
+        d = g - dv  # constant while GNSS moves as the velocity says
+        good = self._good
+        if cfg.gnss_gate_m <= 0 or good is None or seen is None or time_usec <= good[0] \
+                or time_usec - seen > cfg.max_fix_gap_s * 1e6 or self._velocity_integral_at(good[0]) is None:
+            self._good, self._held = (time_usec, d), []  # first fix, after a gap, or beyond the velocity history
+            return g
+        miss = d - good[1]
+        innov = float(np.linalg.norm(miss))
         gate = max(cfg.gnss_gate_m, 3.0 * float(np.median(self._innov))) if len(self._innov) >= 10 else math.inf
         if innov <= gate:  # (the first 10 fixes teach the scale)
             self._innov.append(innov)
-            self._accept(time_usec, offset, prev)
+            self._good = (time_usec, d)
             if self._held:
-                log.info("GNSS back within %.2f m of the anchor's offset after %d held fixes", gate, len(self._held))
+                log.info("GNSS back within %.2f m of the velocity's prediction after %d held fixes", gate,
+                         len(self._held))
                 self._held = []
-            return True
-        if self._held and float(np.linalg.norm(offset - np.mean([o for _, o in self._held], axis=0))) > gate:
+            return g
+        if self._held and float(np.linalg.norm(d - np.mean([h[1] for h in self._held], axis=0))) > gate:
             self._held = []  # not one level but scatter: start over, and let the scale learn it
             self._innov.append(innov)
-        self._held.append((time_usec, offset.copy()))
+        self._held.append((time_usec, d.copy(), miss))
         self.gnss_held += 1
         if len(self._held) == 1:
-            log.warning("GNSS fix %.2f m off the autopilot's motion (gate %.2f m): held, the position dead-reckons",
-                        innov, gate)
+            log.warning("GNSS fix %.2f m off the autopilot's velocity (gate %.2f m): held, the position "
+                        "dead-reckons on the velocity", innov, gate)
         if (time_usec - self._held[0][0]) * 1e-6 >= cfg.gnss_confirm_s:
-            level = np.mean([o for _, o in self._held], axis=0)
             log.warning("GNSS stayed %.2f m off for %.1f s: taken as a step of its solution",
-                        float(np.linalg.norm(level - self._offset)), (time_usec - self._held[0][0]) * 1e-6)
+                        float(np.linalg.norm(np.mean([h[2] for h in self._held], axis=0))),
+                        (time_usec - self._held[0][0]) * 1e-6)
             self._held = []
             self.gnss_steps += 1
             self.resets += 1
-            self._fix_prev = None  # the rate is not carried across the step
-            self._offset_rate = np.zeros(3)
-            self._accept(time_usec, offset, None)
-            return True
-        return False
+            self._good = (time_usec, d)
+            return g
+        return g - miss  # the last good fix carried on with the velocity
 
-    def _accept(self, time_usec: int, offset: FloatArray, prev: tuple[int, FloatArray] | None) -> None:
-        if prev is None:
-            self._accepted.clear()
-        self._accepted.append((time_usec, offset.copy()))
-        while self._accepted[0][0] < time_usec - 2_000_000:  # the rate over the last 2 s of accepted fixes
-            self._accepted.popleft()
-        t0, o0 = self._accepted[0]
-        self._offset_rate = (offset - o0) / ((time_usec - t0) * 1e-6) if time_usec > t0 + 500_000 else np.zeros(3)
-        self._fix_prev = (time_usec, offset.copy())
+    def _velocity_integral_at(self, t: int) -> FloatArray | None:
+        h = self._vint
+        if not h or t < h[0][0]:
+            return None
+        if t >= h[-1][0]:  # a fix newer than the last position: carry on with its velocity (< 1 period)
+            t1, d1, v1 = h[-1]
+            return d1 + v1 * (t - t1) * 1e-6 if t - t1 <= 200_000 else None
+        i = bisect.bisect_right(h, t, key=lambda e: e[0])  # h[i-1][0] <= t < h[i][0]
+        t0, d0, _ = h[i - 1]
+        t1, d1, _ = h[i]
+        return d0 + (t - t0) / (t1 - t0) * (d1 - d0)
 
     # ---- internals --------------------------------------------------------------------------------
     def _autopilot_position_at(self, t: int) -> FloatArray | None:

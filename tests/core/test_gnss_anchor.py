@@ -206,3 +206,24 @@ def test_noisy_fixes_are_not_held_for_their_noise() -> None:
     """A receiver with 0.5 m of epoch-to-epoch noise per axis: the gate widens with the innovations' scale."""
     a, _, _ = _gnss_flight(np.zeros(3), 0.0, 0.0, seconds=60.0, noise_m=0.5)
     assert a.state.gnss_held <= 0.02 * a.state.fixes and a.state.gnss_steps == 0
+
+
+def test_what_the_autopilot_fuses_is_not_mistaken_for_a_gnss_jump() -> None:
+    """Profile C: the autopilot's position moves onto the app's estimate (1.5 m within 0.3 s) while its velocity,
+    GNSS's and the IMU's, does not: the gate, on the velocity, holds no fix, and the correction is removed."""
+    rng = np.random.default_rng(5)
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    err = []
+    for k in range(600):
+        t = k / 30.0
+        if k == 30:
+            a.start()
+        fused = np.array([1.5, 0.0, 0.0]) * min(1.0, max(0.0, (t - 8.0) / 0.3))
+        out = a.position(int(t * 1e6), nav_pos(t) + fused, vel)
+        err.append(float(np.linalg.norm(out - nav_pos(t))))
+        if k % 6 == 0:
+            a.gnss(int(t * 1e6), nav_pos(t) + 0.03 * rng.standard_normal(3))
+    e = np.array(err)
+    assert a.state.gnss_held == 0
+    assert np.max(e[270:]) < 0.15  # from the fix after the move on (9 s): the fused 1.5 m is gone
