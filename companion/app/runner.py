@@ -53,6 +53,7 @@ from companion.io.frame_source import (
     TcpFrameSource,
     monotonic_usec,
 )
+from companion.io.sd_notify import SystemdNotifier
 from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
 
 log = logging.getLogger(__name__)
@@ -152,6 +153,7 @@ class CompanionApp:
         self._gps_count = 0
         self._last_sent_usec: int | None = None  # time stamps sent increase strictly
         self._active: bool | None = None  # what our HEARTBEAT's system_status says (None: MAVSDK's UNINIT)
+        self.notifier = SystemdNotifier()  # Type=notify: READY=1, WATCHDOG=1 from the publish loop (no-op outside)
 
     # ---- set-up ---------------------------------------------------------------------------------
     def _open_recorder(self):  # type: ignore[no-untyped-def]
@@ -220,6 +222,7 @@ class CompanionApp:
         except* _ShutdownRequestError:
             pass
         finally:
+            self.notifier.stopping()
             if opencv_source is not None:
                 opencv_source.stop()
             await self.link.close()
@@ -254,7 +257,10 @@ class CompanionApp:
     def _on_link(self, c: Any) -> None:
         self._connected = bool(c.connected)
         self._disconnected_at = None if c.connected else c.time_usec
-        log.warning("autopilot link %s", "up" if c.connected else "lost")
+        if c.connected:
+            log.info("autopilot link up")
+        else:
+            log.warning("autopilot link lost")
 
     def _on_home(self, h: Any) -> None:
         if self._home != (h.lat_deg, h.lon_deg, h.alt_m):
@@ -363,10 +369,13 @@ class CompanionApp:
 
     async def _after_health(self, status: HealthStatus) -> None:
         for ev in status.events:
-            log.warning("health: %s -> %s (%s)", ev.previous.name, ev.state.name, ev.reason)
+            # once per change, at the level of its STATUSTEXT severity (TRACKING: INFO, DEGRADED: WARNING, LOST: ERROR)
+            log.log(_LOG_LEVEL.get(int(ev.severity), logging.INFO), "health: %s -> %s (%s)", ev.previous.name,
+                    ev.state.name, ev.reason)
             if ev.state is HealthState.WAITING_FOR_AUTOPILOT and ev.previous in (HealthState.TRACKING,
                                                                                  HealthState.DEGRADED):
                 self._blip = (self.anchor.resets, self.intake.gate.reanchored)
+            self.notifier.status(f"{ev.state.name}: {ev.reason}")
             if self.recorder is not None:
                 self.recorder.log_health(ev.time_usec, ev.state, status.quality_percent, ev.reason)
             if self.config.output.status_text:
@@ -389,6 +398,8 @@ class CompanionApp:
                 await asyncio.sleep(delay)
             else:
                 next_t = time.monotonic()  # fell behind: do not burst
+            self.notifier.ready("publishing loop running")  # once: connected, tasks started, first tick
+            self.notifier.watchdog()  # only from here: a stalled publish loop stops the pings (WatchdogSec)
             now = monotonic_usec()
             status = self.publisher.tick(self._health_inputs(now))
             await self._after_health(status)
@@ -460,6 +471,11 @@ class CompanionApp:
         if self.recorder is not None:
             self.recorder.log_pose(ls.TOPIC_POSE_PUBLISHED, est.time_usec, est.T_world_body)
             self.recorder.log_estimate_sent(est.time_usec, est.T_world_body.t, est.rpy_rad, cov21, est.reset_counter)
+
+
+#: MAV_SEVERITY (health events' STATUSTEXT severity) -> logging level
+_LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR, 4: logging.WARNING,
+              5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
 
 
 def _ap_time(s: Any) -> int:
