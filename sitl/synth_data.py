@@ -10,7 +10,8 @@ phase are randomised per image (:func:`randomize_turbine`); :func:`random_turbin
 ``DIR/images/*.jpg`` and ``DIR/annotations.json`` in the agreed COCO keypoints format (one annotation
 per image; see the project brief), with the ``turbine_loc`` extension: ``lines_uv`` (the 5 visible,
 near-plane-clipped line parts as polylines, COCO continuous coordinates, or null), ``T_world_cam``
-(4x4) and ``intrinsics`` ``{fx, fy, cx, cy, width, height, dist}``. Keypoint and line coordinates are
+(4x4), ``intrinsics`` ``{fx, fy, cx, cy, width, height, dist}``, ``view`` and ``blade_width_px`` (the widest
+visible blade's apparent chord, :func:`blade_width_px`; null when no blade shows). Keypoint and line coordinates are
 COCO continuous (pixel centre of (i, j) at (i + 0.5, j + 0.5)); ``intrinsics`` are in this package's
 :class:`~companion.core.camera.CameraIntrinsics` convention (pixel centres at integers), so
 ``CameraIntrinsics(width, height, fx, fy, cx, cy, dist)`` rebuilds the camera exactly.
@@ -35,7 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.camera import CameraIntrinsics
+from companion.core.camera import CameraIntrinsics, project_points
 from companion.core.frames import CameraMount, FloatArray, Pose, look_at, so3_exp
 from companion.core.heatmaps import ProjectedSkeleton, project_skeleton
 from companion.core.skeleton import LINES, POINT_NAMES, TurbineAppearance, TurbineModel
@@ -481,7 +482,43 @@ def _make_one(
     image = {"id": index + 1, "file_name": name, "width": width, "height": height}
     ann = coco_annotation(index + 1, sample.turbines[0], sample.cam, sample.view.T_world_cam, res)
     ann["turbine_loc"]["view"] = sample.view.kind.value
+    width = blade_width_px(sample.turbines[0], sample.cam, sample.view.T_world_cam, sample.appearance, res)
+    ann["turbine_loc"]["blade_width_px"] = None if width is None else round(width, 2)
     return image, ann, time.perf_counter() - t0
+
+
+def blade_width_px(
+    model: TurbineModel, cam: CameraIntrinsics, T_world_cam: Pose, appearance: SceneAppearance, result: RenderResult
+) -> float | None:
+    """The widest blade's apparent chord (px) in the image: the median over its visible span, None when none shows.
+
+    Chord from the rendered planform (:func:`sitl.render.blade_chord_m`), times the focal length over the depth;
+    a span point counts when it projects into the image onto a rendered blade pixel.
+    """
+    from sitl.render import blade_chord_m
+
+    sk = model.skeleton()
+    hub = sk.points_ned_m[2]
+    fr = np.linspace(0.05, 0.95, 19)
+    chords = np.array([blade_chord_m(model, f, appearance.style) for f in fr])
+    f_px = 0.5 * (cam.fx_px + cam.fy_px)
+    T_cw = T_world_cam.inverse()
+    best: float | None = None
+    for tip in sk.points_ned_m[3:]:
+        P = hub[None, :] + fr[:, None] * (tip - hub)[None, :]
+        pr = project_points(cam, T_cw, P)
+        z = T_cw.apply(P)[:, 2]
+        ok = pr.in_image & (z > 0.1)
+        if not ok.any():
+            continue
+        uv = np.rint(pr.uv_px[ok]).astype(int)
+        on = result.part_mask[np.clip(uv[:, 1], 0, cam.height_px - 1), np.clip(uv[:, 0], 0, cam.width_px - 1)]
+        sel = on == int(Part.BLADE)
+        if not sel.any():
+            continue
+        w = float(np.median(chords[ok][sel] * f_px / z[ok][sel]))
+        best = w if best is None else max(best, w)
+    return best
 
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")

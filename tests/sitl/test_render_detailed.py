@@ -111,6 +111,18 @@ def test_close_detailed_data_set_reads_back(tmp_path: Path) -> None:
     assert all(it.has_turbine for it in ds.items)
     doc = ann.read_text(encoding="utf-8")
     assert '"view": "close"' in doc and '"detailed": true' in doc
+    from sitl.eval_by_width import _bin, estimated_width, synthetic_widths
+
+    widths = synthetic_widths(ann)
+    assert set(widths) == {it.file_path.name for it in ds.items}
+    seen = [w for w in widths.values() if w is not None]
+    assert seen and max(seen) > 10.0  # close views: blades tens of pixels wide
+    assert {_bin(3.0), _bin(10.0), _bin(45.0), _bin(None)} == {"<10px", "10-30px", ">30px", "no_blade"}
+    it = ds.items[0]
+    uv = np.full((6, 2), np.nan)
+    uv[2], uv[3] = (100.0, 100.0), (100.0, 300.0)  # a 200 px blade in a 320x240 image
+    est = estimated_width(replace(it, points_uv_px=uv, width_px=320, height_px=240), (320, 240))
+    assert est is not None and abs(est - 200.0 * 0.045) < 1e-9
 
 
 def test_real_photo_sheet_pairs_each_photo_with_a_synthetic_view(tmp_path: Path) -> None:
