@@ -350,7 +350,9 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
 
         ap_cfg = replace(ap_cfg, params={**ap_cfg.params, **PX4_PROFILES[profile]})
         fusion = fusion_for_profile(profile)
-    autopilot = MockAutopilot(state_fn, ap_cfg, fusion=fusion)
+    status_at = getattr(errors, "status_at", None)  # the GPS/IMU solution's own EKF resets, in ODOMETRY as PX4 does
+    autopilot = MockAutopilot(state_fn, ap_cfg, fusion=fusion, ekf_resets=None if status_at is None else (
+        lambda _now: status_at(flight_usec()).reset_counter))
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()

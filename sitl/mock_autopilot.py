@@ -296,9 +296,13 @@ class MockAutopilot:
         *,
         fusion: VisionFusion | None = None,
         clock: Callable[[], int] = monotonic_usec,
+        ekf_resets: Callable[[int], int] | None = None,
     ) -> None:
         self.config = config or MockAutopilotConfig()
         self._state_fn = state_fn
+        #: the navigation solution's own EKF resets so far (host time -> count): ``state_fn``'s position and yaw
+        #: steps (a lane switch, GNSS back after an outage), which PX4 counts in ODOMETRY.reset_counter too
+        self._ekf_resets = ekf_resets
         self._clock = clock
         self.fusion = fusion
         self._lock = threading.Lock()
@@ -719,6 +723,8 @@ class MockAutopilot:
         p = self._local_ned(s.pos_ned_m)
         nan21 = [math.nan] * 21
         reset = (self.fusion.reset_counter if self.fusion is not None else 0) + self._origin_resets
+        if self._ekf_resets is not None:  # PX4: the sum of EKF2's quaternion, velocity and position reset counts
+            reset += int(self._ekf_resets(now))
         self._send(self._mav.odometry_encode(
             self._boot_us(now), m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
             [float(x) for x in s.q_wxyz], v_body[0], v_body[1], v_body[2], w[0], w[1], w[2], nan21, nan21,
