@@ -73,6 +73,8 @@ class FlightRecord:
     health_events: list[str] = field(default_factory=list)
     #: estimates the telemetry intake's guard held back (doubted or stale telemetry), offline only
     estimates_guarded: int = 0
+    #: estimates sent (also counted when ``run_offline(keep_poses=False)`` keeps no :attr:`estimates`)
+    estimates_sent: int = 0
     wall_s: float = 0.0
     #: Every keyframe from the first lock on: (flight time us, refused by the app, its correction good), from
     #: :func:`refused_good_correction`.
@@ -150,12 +152,19 @@ def run_offline(
     keep_outputs: bool = False,
     session_path: Path | None = None,
     show_progress: bool = False,
+    on_tick: Callable[[int, PosedSample | None], None] | None = None,
+    keep_poses: bool = True,
+    camera: SimCamera | None = None,
 ) -> tuple[FlightRecord, list[KeyframeOutput]]:
     """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``; with
     ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`);
-    ``show_progress``: a bar of the frames flown, on a terminal (:func:`frame_ticker`)."""
+    ``show_progress``: a bar of the frames flown, on a terminal (:func:`frame_ticker`). ``on_tick(t_usec,
+    estimate or None)`` is called on every publish tick; ``keep_poses=False`` keeps no per-tick pose in the record
+    (ground truth, telemetry, estimates: 3 kB a tick, 0.3 GB an hour), for runs that measure the app's own memory
+    (``sitl soak`` takes what it needs through ``on_tick``); ``camera``: the frames' source (default
+    ``SimCamera(scenario)``; the soak's reuses the frames of its repeated laps)."""
     t_wall = time.perf_counter()
-    camera = SimCamera(scenario)
+    camera = camera if camera is not None else SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
     truth = scenario.scoring_trajectory()  # relative to the surveyed turbine the companion is given
     perception = make_perception(config.perception, config.camera, config.turbine.skeleton())
@@ -204,18 +213,18 @@ def run_offline(
                 refused, good = refused_good_correction(out, verdict.gate.accepted, sent, truth.pose_at(t))
                 rec.keyframe_refusals.append((t, refused, good))
             rec.keyframes += 1
-            rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)
+            latency_ms = (time.perf_counter() - t0) * 1e3
+            rec.keyframe_latency_ms.append(latency_ms)
             reinit |= _after_health(verdict.health, rec)
             if session is not None:
                 session.health(verdict.health)
-                session.keyframe(out, verdict.gate.outcome.value, rec.keyframe_latency_ms[-1])
+                session.keyframe(out, verdict.gate.outcome.value, latency_ms)
             if keep_outputs:
                 outputs.append(out)
         # publish ticks until the next frame
         while next_pub < t + frame_dt and next_pub <= end_usec:
             telemetry.feed(next_pub)
-            gt_p = traj.pose_at(next_pub)
-            raw_p = errors.corrupt(traj.state_at(next_pub)).T_world_body
+            raw_p = errors.corrupt(traj.state_at(next_pub)).T_world_body if keep_poses or session else None
             status = publisher.tick(telemetry.health_inputs(next_pub, visible))
             reinit |= _after_health(status, rec)
             decision = telemetry.intake.guard(next_pub)
@@ -229,18 +238,25 @@ def run_offline(
                     est = None
                 if est is not None and decision.inflation_6x6 is not None:
                     est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
-            if session is not None and tel_p is not None:
+            if session is not None:
                 session.health(status)
-                session.tick(next_pub, raw_p, tel_p, est)
+                if tel_p is not None and raw_p is not None:
+                    session.tick(next_pub, raw_p, tel_p, est)
             rec.publish_ticks += 1
-            rec.groundtruth.append(PosedSample(next_pub, gt_p))
-            rec.telemetry.append(PosedSample(next_pub, raw_p))
-            if tel_p is not None:
-                rec.telemetry_smoothed.append(PosedSample(next_pub, tel_p))
-            if est is not None:
+            sent_sample = None if est is None else PosedSample(est.time_usec, est.T_world_body, est.covariance_6x6)
+            if keep_poses:
+                rec.groundtruth.append(PosedSample(next_pub, traj.pose_at(next_pub)))
+                rec.telemetry.append(PosedSample(next_pub, raw_p))  # type: ignore[arg-type]
+                if tel_p is not None:
+                    rec.telemetry_smoothed.append(PosedSample(next_pub, tel_p))
+            if est is not None and sent_sample is not None:
                 last_sent = est.time_usec
-                rec.estimates.append(PosedSample(est.time_usec, est.T_world_body, est.covariance_6x6))
-                rec.reset_counters.append(est.reset_counter)
+                rec.estimates_sent += 1
+                if keep_poses:
+                    rec.estimates.append(sent_sample)
+                    rec.reset_counters.append(est.reset_counter)
+            if on_tick is not None:
+                on_tick(next_pub, sent_sample)
             next_pub += pub_dt
         t += frame_dt
         seq += 1

@@ -54,3 +54,41 @@ def test_a_correction_is_good_only_when_clearly_nearer_the_truth():
         False,
     )
     assert refused_good_correction(kf(near, None), True, sent, truth) == (False, True)
+
+
+def test_offline_telemetry_takes_the_live_intake_so_a_wild_sample_never_reaches_a_pose():
+    """Offline flights feed the autopilot's streams through the same TelemetryIntake as companion run (gate, then
+    smoother, then buffer), at the mock autopilot's rates: one junk LOCAL_POSITION_NED (issue 20: x 955 m) is
+    rejected and doubted, and no pose built on the buffer carries it."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from companion.core.telemetry_filter import SmootherConfig
+    from companion.core.telemetry_gate import TelemetryGateConfig
+    from sitl.mock_autopilot import circle_state
+    from sitl.offline import _OfflineTelemetry
+
+    circle = circle_state((0.0, 0.0, -30.0), radius_m=15.0, period_s=40.0, t0_usec=0)
+    wild_at = 1_000_000
+
+    class Traj:
+        def state_at(self, t_usec: int):
+            s = circle(t_usec)
+            return replace(s, pos_ned_m=np.array([955.0, 0.0, -30.0])) if t_usec == wild_at else s
+
+    class Errors:
+        def corrupt(self, s):
+            return s
+
+    config = SimpleNamespace(smoother=SmootherConfig(), telemetry=TelemetryGateConfig(),
+                             output=SimpleNamespace(max_telemetry_age_s=0.3))
+    tel = _OfflineTelemetry(Traj(), Errors(), config)  # type: ignore[arg-type]
+    tel.feed(2 * S)
+    assert tel.intake.rejected == 1
+    # 0-2 s at 30 Hz (less the junk) and 50 Hz
+    assert len(tel.intake.buffer._pos) == 60 and len(tel.intake.buffer._att) == 101
+    for t in range(0, 2 * S, 10_000):
+        look = tel.intake.buffer.pose_at(t)
+        assert look.T_world_body is not None and np.linalg.norm(look.T_world_body.t - circle(t).pos_ned_m) < 0.2
+    assert tel.intake.guard(wild_at + 100_000).inflation_6x6 is not None  # doubted: the covariance grows
+    assert tel.health_inputs(2 * S, 0.5).telemetry_age_s == 0.0
