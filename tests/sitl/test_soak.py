@@ -1,0 +1,66 @@
+"""sitl soak: the error model stays what the scenario specifies over a long soak, and the soak measures the app, not
+the harness's flight record."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from sitl.scenario import load_scenario
+from sitl.soak import _report, _Segments, format_soak, soak_scenario
+
+
+def _max_position_error_m(scenario, until_s: float, n: int = 80) -> float:
+    traj, errors = scenario.trajectory(), scenario.error_model()
+    worst = 0.0
+    for t in np.linspace(0.0, until_s, n):
+        s = traj.state_at(int(t * 1e6))
+        worst = max(worst, float(np.linalg.norm(errors.corrupt(s).pos_ned_m - s.pos_ned_m)))
+    return worst
+
+
+def test_a_soak_keeps_the_scenarios_telemetry_error_for_the_whole_hour() -> None:
+    """The benign drift is an integrated random walk scaled to 2.5 m at the scenario's 90 s: flown forth and back
+    for longer it reached ~10 m by 240 s, and an earlier soak lost tracking for good ~3.5 min in (the telemetry
+    was 4x worse than the companion is configured to expect). The soak scales it to its own duration."""
+    base = load_scenario("onshore_default")
+    drift, noise = base.errors.position_drift_m, base.errors.gps_noise_m
+    bound = drift + 4.0 * noise * np.sqrt(3.0)  # the drift's magnitude plus the white noise's 4 sigma (3 axes)
+    soak = soak_scenario("onshore_default", 3600.0)
+    assert soak.errors.drift_reach_s == 3600.0 and soak.trajectory().duration_usec == 3_600_000_000
+    assert _max_position_error_m(soak, 3600.0) <= bound
+    # what the unscaled model did over the same forth-and-back flight (why the soak scales it)
+    unscaled = replace(soak, errors=base.errors)
+    unscaled.__dict__["_trajectory"] = soak.trajectory()
+    assert _max_position_error_m(unscaled, 300.0, 40) > 2.0 * bound
+
+
+def test_the_soak_report_is_written_from_segments_and_samples(tmp_path: Path) -> None:
+    truth = load_scenario("onshore_default").trajectory()
+    segs = _Segments(truth, 4.0, 4, error_every=1)
+    from sitl.offline import FlightRecord, PosedSample
+
+    for k in range(120):  # 30 Hz over 4 s; estimates from 1 s on, 0.5 m north of the truth
+        t = int(k * 1e6 / 30)
+        p = truth.pose_at(t)
+        est = None if t < 1_000_000 else PosedSample(t, type(p)(p.R, p.t + np.array([0.5, 0.0, 0.0])))
+        segs(t, est)
+    rec = FlightRecord(frames=60, keyframes=12, publish_ticks=120, estimates_sent=90,
+                       keyframe_latency_ms=[10.0] * 6 + [12.0] * 6, health_events=["  1.00s A -> LOST: x"])
+    samples: list[dict[str, float | None]] = [
+        {"wall_s": float(i), "sim_s": i * 0.4, "rss_mb": 200.0 + i, "python_heap_mb": 50.0} for i in range(11)]
+    r = _report({"scenario": "s", "simulated_s": 4.0, "perception": "oracle", "segments": 2,
+                 "python_heap_traced": True}, samples, segs, rec, 10.0)
+    json.dumps(r)  # soak.json is plain JSON
+    assert r["complete"] and r["sent_fraction"] == 0.75 and len(r["lost_events"]) == 1
+    assert [s["sent_fraction"] for s in r["segments_by_sim_time"]] == [0.0, 1.0, 1.0, 1.0]
+    assert all(abs(s["translation_rmse_m"] - 0.5) < 1e-9 for s in r["segments_by_sim_time"][1:])
+    assert abs(r["rss_mb"]["slope_second_half_mb_per_h"] - 3600.0) < 1e-6  # 1 MB per wall second
+    assert abs(r["rss_mb"]["python_heap_slope_second_half_mb_per_sim_h"]) < 1e-6
+    assert r["latency_p50_last_over_first"] == 1.2
+    assert "LOST 1x" in format_soak(r)
+    partial = _report({"simulated_s": 4.0}, samples[:3], segs, None, None)
+    assert not partial["complete"] and partial["rss_mb"]["last"] == 202.0
