@@ -168,20 +168,23 @@ class LocalisationPipeline:
         keyframe's pose.
         """
         log.info("pipeline re-initialised after %d keyframes (%s)", self.n_keyframes, "seeded" if seed else "GPS/IMU")
-        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths, seed)
+        # the turbine has not turned: the new graph starts from the nacelle yaw the old one had found
+        self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, self.graph_config, self.body_widths, seed,
+                                           nacelle_prior=self.estimator.nacelle_yaw)
         self.selector.reset()
         self._reinit_pending = True
         self._refusals.clear()
 
     def prior_visible_fraction(self, T_world_body: Pose) -> float:
-        proj = project_skeleton(self.cam_hm, T_world_body @ self.T_body_cam, self.skeleton)
+        proj = project_skeleton(self.cam_hm, self.estimator.model_pose(T_world_body) @ self.T_body_cam, self.skeleton)
         return proj.visible_fraction()
 
     def fit_rms_px(self, c: Correspondences, T_world_body: Pose) -> float:
-        """RMS re-projection residual of ``c`` at ``T_world_body`` (see :attr:`KeyframeOutput.fit_rms_px`)."""
+        """RMS re-projection residual of ``c`` at ``T_world_body`` (see :attr:`KeyframeOutput.fit_rms_px`), the
+        turbine description's rotor turned by the graph's nacelle yaw estimate (``KeyframeEstimator.model_pose``)."""
         if c.n_points + c.n_lines == 0:
             return float("nan")
-        T_cam_world = (T_world_body @ self.T_body_cam).inverse()
+        T_cam_world = (self.estimator.model_pose(T_world_body) @ self.T_body_cam).inverse()
         res: list[np.ndarray] = []
         if c.n_points:
             pr = project_points(self.cam_hm, T_cam_world, c.point_world_ned_m)
@@ -213,7 +216,8 @@ class LocalisationPipeline:
                 f"{self.cam.width_px}x{self.cam.height_px} RGB uint8 (check camera.stream and the calibration file)"
             )
         T_pred = self.predict(T_world_body_telemetry)
-        proj = project_skeleton(self.cam_hm, T_pred @ self.T_body_cam, self.skeleton)
+        # the description as the turbine is seen: its rotor turned by the graph's nacelle yaw estimate
+        proj = project_skeleton(self.cam_hm, self.estimator.model_pose(T_pred) @ self.T_body_cam, self.skeleton)
         visible = proj.visible_fraction()
         w, h = self.cam_hm.width_px, self.cam_hm.height_px
         gray = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)

@@ -433,11 +433,12 @@ class ImageKernel:
         self._D[:, :, 3:] = -self._M[:, None, :]
 
     def errors(
-        self, R: FloatArray, t: FloatArray, jacobian: bool
+        self, R: FloatArray, t: FloatArray, jacobian: bool, world_ned_m: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray | None, NDArray[np.bool_]]:
         """Whitened 2D errors (K, 2), their Jacobians (K, 2, 6) or None, validity (K,): see
-        reprojection_errors."""
-        p_b = (self._P - t) @ R  # rows: R^T (P - t)
+        reprojection_errors. ``world_ned_m``: the model points to use instead of the measurements' own (K, 3)."""
+        P = self._P if world_ned_m is None else world_ned_m
+        p_b = (P - t) @ R  # rows: R^T (P - t)
         p_c = p_b @ self._MT - self._c
         Z = p_c[:, 2]
         valid = self._zmin < Z
@@ -456,9 +457,24 @@ class ImageKernel:
         np.multiply((self._fs[:, 1] * iz)[:, None], D[1] - xy[:, 1:2] * D[2], out=J[:, 1, :])
         return e, J, valid
 
-    def residual(self, R: FloatArray, t: FloatArray, jacobian: bool = True) -> tuple[FloatArray, FloatArray | None]:
-        """Robust residual (dim,) and Jacobian (dim, 6): 2D rows first, then the 1D point-to-line rows."""
-        e, J, _ = self.errors(R, t, jacobian)
+    def residual(
+        self,
+        R: FloatArray,
+        t: FloatArray,
+        jacobian: bool = True,
+        world_ned_m: FloatArray | None = None,
+        dP_dtheta: FloatArray | None = None,
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """Robust residual (dim,) and Jacobian (dim, 6): 2D rows first, then the 1D point-to-line rows.
+
+        ``world_ned_m`` (K, 3): model points to use instead of the measurements' own, when they depend on further
+        parameters ``theta`` (m of them) with ``dP_dtheta`` (K, 3, m): the Jacobian then has ``6 + m`` columns,
+        the pose's then theta's (``d e / d P = -J_v R^T``, ``J_v`` the columns of the pose's translation).
+        """
+        e, J, _ = self.errors(R, t, jacobian, world_ned_m)
+        if J is not None and dP_dtheta is not None:
+            dP_body = np.einsum("ij,kjm->kim", R.T, dP_dtheta)  # R^T dP/dtheta, (K, 3, m)
+            J = np.concatenate([J, -np.einsum("kab,kbm->kam", J[:, :, 3:], dP_body)], axis=2)
         two, one = self._two, self._one
         e2 = e if self._all_two else e[two]
         e1 = e[one]
@@ -487,7 +503,7 @@ class ImageKernel:
         r = np.concatenate([e2.ravel(), r1])
         if J2 is None or J1 is None:
             return r, None
-        return r, np.concatenate([J2.reshape(-1, 6), J1])
+        return r, np.concatenate([J2.reshape(-1, J2.shape[-1]), J1])
 
 
 def reprojection_errors(

@@ -550,11 +550,13 @@ def test_body_off_axis_sigma_scales_with_the_turbine_and_shrinks_with_depth() ->
 
 
 def test_nacelle_yaw_uncertainty_weighs_the_rotor_by_its_distance_from_the_tower() -> None:
-    """A nacelle yaw known to 3 deg: a rotor sample r metres from the tower's axis gains f * r * sigma / z pixels
-    of sigma; the tower's own samples (on the axis) none."""
+    """Without the nacelle yaw state, a nacelle yaw known to 3 deg: a rotor sample r metres from the tower's axis
+    gains f * r * sigma / z pixels of sigma; the tower's own samples (on the axis) none. (With the state, the
+    default, that error is the state's, not each sample's: tests/core/test_graph_nacelle.py.)"""
     T = _arc_path(1)[0]
     corr = _exact_measure(T)(T)
-    cfg = replace(GraphConfig(line_effective_samples=None), point_sigma_px=1.0, line_sigma_px=1.0)
+    cfg = replace(GraphConfig(line_effective_samples=None, nacelle_yaw_state=False), point_sigma_px=1.0,
+                  line_sigma_px=1.0)
     plain = BodyWidths(3.4, 3.6, 3.2, 3.2)
     axis = (TURBINE.base_ned_m[0], TURBINE.base_ned_m[1])
     ms = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg, plain).measurements(corr, T)

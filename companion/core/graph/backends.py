@@ -12,6 +12,7 @@ import numpy as np
 
 from companion.core.frames import FloatArray
 from companion.core.graph.config import GraphConfig
+from companion.core.graph.nacelle import NACELLE_KEY_CHAR, NACELLE_RELINEARIZE_RAD
 from companion.core.graph.wiring import _KEY_CHAR
 from companion.errors import ValidationError
 
@@ -22,6 +23,12 @@ log = logging.getLogger(__name__)
 
 
 # ---- backends -------------------------------------------------------------------------------------
+def _is_pose_key(key: int) -> bool:
+    import gtsam
+
+    return bool(gtsam.Symbol(int(key)).chr() == ord(_KEY_CHAR))
+
+
 class _Backend:
     def update(
         self,
@@ -36,6 +43,11 @@ class _Backend:
         raise NotImplementedError
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
+        """The keyframes' poses (not the other states)."""
+        raise NotImplementedError
+
+    def vector(self, key: int) -> FloatArray:
+        """The estimate of a vector state (the nacelle yaw)."""
         raise NotImplementedError
 
     def marginal(self, key: int) -> FloatArray:
@@ -60,6 +72,7 @@ def _isam2_params(config: GraphConfig) -> gtsam.ISAM2Params:
     p = gtsam.ISAM2Params()
     thr = gtsam.ISAM2ThresholdMap()
     thr.insert((_KEY_CHAR, np.array([config.relinearize_threshold_rad] * 3 + [config.relinearize_threshold_m] * 3)))
+    thr.insert((NACELLE_KEY_CHAR, np.array([NACELLE_RELINEARIZE_RAD])))  # every variable's letter needs one
     p.setRelinearizeThreshold(thr)
     p.relinearizeSkip = config.relinearize_skip
     p.findUnusedFactorSlots = False  # keep factor indices stable (they identify image factors to replace)
@@ -130,7 +143,8 @@ class _Isam2Backend(_Backend):
         self._next_id += factors.size()
         for j, i in enumerate(ids):
             self._store[i] = factors.at(j)
-        self._keys.extend(int(k) for k in values.keys())  # noqa: SIM118 (gtsam.Values)
+        # the keyframes, in order (the nacelle yaw, seen by all of them, keeps being relinearised)
+        self._keys.extend(int(k) for k in values.keys() if _is_pose_key(k))  # noqa: SIM118 (gtsam.Values)
         if self._window is not None:
             while self._n_frozen < len(self._keys) - self._window:
                 self._frozen.push_back(self._keys[self._n_frozen])
@@ -181,7 +195,10 @@ class _Isam2Backend(_Backend):
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._isam.calculateEstimate()
-        return {int(k): v.atPose3(k) for k in v.keys()}  # noqa: SIM118 (gtsam.Values)
+        return {int(k): v.atPose3(k) for k in v.keys() if _is_pose_key(k)}  # noqa: SIM118 (gtsam.Values)
+
+    def vector(self, key: int) -> FloatArray:
+        return np.asarray(self._isam.calculateEstimateVector(key), dtype=np.float64).reshape(-1)
 
     def marginal(self, key: int) -> FloatArray:
         return np.asarray(self._isam.marginalCovariance(key))
@@ -230,7 +247,7 @@ class _FixedLagBackend(_Backend):
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._smoother.calculateEstimate()
-        return {int(k): v.atPose3(k) for k in v.keys()}  # noqa: SIM118 (gtsam.Values)
+        return {int(k): v.atPose3(k) for k in v.keys() if _is_pose_key(k)}  # noqa: SIM118 (gtsam.Values)
 
     def marginal(self, key: int) -> FloatArray:
         return np.asarray(self._smoother.marginalCovariance(key))
@@ -289,7 +306,10 @@ class _BatchBackend(_Backend):
         return self._values.atPose3(key)
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
-        return {int(k): self._values.atPose3(k) for k in self._values.keys()}  # noqa: SIM118
+        return {int(k): self._values.atPose3(k) for k in self._values.keys() if _is_pose_key(k)}  # noqa: SIM118
+
+    def vector(self, key: int) -> FloatArray:
+        return np.asarray(self._values.atVector(key), dtype=np.float64).reshape(-1)
 
     def marginal(self, key: int) -> FloatArray:
         import gtsam

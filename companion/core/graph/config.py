@@ -126,6 +126,14 @@ class GraphConfig:
     #: from the tower's axis, are then r * sigma off (a blade tip at 45 m: 2.4 m for 3 deg), while the round
     #: tower is not. Needs the tower's position (``BodyWidths.tower_axis_ne_m``; the pipeline gives it).
     nacelle_yaw_sigma_deg: float | None = 3.0
+    #: Estimate the nacelle yaw (:mod:`companion.core.graph.nacelle`): one state shared by every keyframe, with
+    #: ``nacelle_yaw_sigma_deg`` as its prior, instead of each rotor sample weighted by ``r * sigma``. That error
+    #: is the same in every keyframe, so the per-sample weighting let the keyframes average it away: on the
+    #: ``realistic`` profile (a 2 deg survey) the estimate's yaw followed the surveyed rotor (2.5-3.0 deg off on
+    #: the three flights whose survey was 2.8-3.0 deg off) with a yaw NEES of 9-15. Needs the tower's position
+    #: (``BodyWidths.tower_axis_ne_m``) and the full iSAM2 or the batch solver (a fixed-lag smoother would
+    #: marginalise the state: it falls back to the per-sample weighting).
+    nacelle_yaw_state: bool = True
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).
     robust_k: float | None = None
@@ -342,7 +350,7 @@ class KeyframeResult:
     (factor building, updates, covariance), ``measure()`` excluded; ``measure_time_s``: time spent in
     ``measure()``. ``T_world_body_refused``: when ``image_rejected`` by the innovation gate, the pose this
     keyframe's image alone asked for (its local fit; for diagnostics and scoring: how long good corrections
-    were refused), else None.
+    were refused), else None. ``nacelle_yaw_*``: see below.
     """
 
     index: int
@@ -361,3 +369,7 @@ class KeyframeResult:
     measure_time_s: float
     associations: int
     T_world_body_refused: Pose | None = None
+    #: The nacelle yaw state after this keyframe (rad: the turn of the rotor from the turbine description's,
+    #: and its 1 sigma; ``GraphConfig.nacelle_yaw_state``), None without that state.
+    nacelle_yaw_rad: float | None = None
+    nacelle_yaw_sigma_rad: float | None = None

@@ -39,6 +39,7 @@ from companion.core.graph.backends import (
     _SolverFailureError,
 )
 from companion.core.graph.config import BodyWidths, GraphConfig, GraphSeed, KeyframeResult
+from companion.core.graph.nacelle import NacelleYaw, moves_with_nacelle, nacelle_image_factor, nacelle_key
 from companion.core.graph.wiring import (
     _UNCONSTRAINED,
     MeasureFn,
@@ -60,6 +61,16 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+def _measured_as_turned(measure: MeasureFn, nacelle: NacelleYaw) -> MeasureFn:
+    """``measure`` of the turbine description as it is seen: at the pose from which the description looks as
+    the turbine, its rotor turned by the nacelle yaw estimate, looks from ``T_world_body``."""
+
+    def turned(T_world_body: Pose) -> Correspondences:
+        return measure(nacelle.model_pose(T_world_body))
+
+    return turned
+
+
 # ---- the estimator ------------------------------------------------------------------------------------
 class _PoseGraphEstimator:
     """Front end shared by the incremental and batch estimators (same factors, same association loop)."""
@@ -72,6 +83,7 @@ class _PoseGraphEstimator:
         backend: _Backend,
         body_widths: BodyWidths | None = None,
         seed: GraphSeed | None = None,
+        nacelle_prior: tuple[float, float] | None = None,
     ) -> None:
         self.cam = cam
         self.T_body_cam = T_body_cam
@@ -105,10 +117,45 @@ class _PoseGraphEstimator:
         self.prediction_covariance: FloatArray | None = None
         #: The local fit the innovation gate last refused while adding the current keyframe (None: none).
         self._refused_fit: Pose | None = None
+        #: The nacelle yaw state (``GraphConfig.nacelle_yaw_state``; None: off, or no tower position, or fixed
+        #: lag). ``nacelle_prior``: (rad, 1 sigma rad) instead of the survey's (0, ``nacelle_yaw_sigma_deg``), a
+        #: previous graph's estimate carried over a restart.
+        self._nacelle: NacelleYaw | None = None
+        axis = self.body_widths.tower_axis_ne_m
+        yaw_sigma_deg = config.nacelle_yaw_sigma_deg
+        if config.nacelle_yaw_state and yaw_sigma_deg is not None and axis is not None and not config.fixed_lag:
+            mean, sigma = nacelle_prior or (0.0, float(np.radians(yaw_sigma_deg)))
+            self._nacelle = NacelleYaw((float(axis[0]), float(axis[1])), float(mean), float(sigma))
+        self._nacelle_key = nacelle_key() if self._nacelle is not None else 0
 
     @property
     def n_keyframes(self) -> int:
         return self._n
+
+    @property
+    def nacelle_yaw(self) -> tuple[float, float] | None:
+        """The nacelle yaw state (rad, 1 sigma rad: the rotor's turn from the turbine description's), None
+        without one (:mod:`companion.core.graph.nacelle`)."""
+        n = self._nacelle
+        return None if n is None else (n.estimate_rad, n.sigma_rad)
+
+    def model_pose(self, T_world_body: Pose) -> Pose:
+        """Where a body at ``T_world_body`` sees the turbine description as it sees the turbine, its rotor turned
+        by the estimated nacelle yaw (:func:`companion.core.graph.nacelle.model_pose`; the pose itself without
+        that state): what the description is projected at, for priors and residuals."""
+        return T_world_body if self._nacelle is None else self._nacelle.model_pose(T_world_body)
+
+    def _refresh_nacelle(self, sigma: bool = False) -> None:
+        n = self._nacelle
+        if n is None or not n.inserted:
+            return
+        n.estimate_rad = float(self._backend.vector(self._nacelle_key)[0])
+        if sigma:
+            n.sigma_rad = float(np.sqrt(max(float(self._backend.marginal(self._nacelle_key).reshape(-1)[0]), 0.0)))
+
+    def _as_seen(self, meas: ImageMeasurements) -> ImageMeasurements:
+        """``meas`` with its landmarks where the turbine is (the nacelle yaw estimate applied)."""
+        return meas if self._nacelle is None else self._nacelle.rotated(meas)
 
     # ---- measurements ---------------------------------------------------------------------------
     def measurements(
@@ -173,8 +220,9 @@ class _PoseGraphEstimator:
             [np.full(meas.n_points, self._point_body_sigma_m), self._line_body_sigma_m[line_index]]
         )
         axis = self.body_widths.tower_axis_ne_m
-        if cfg.nacelle_yaw_sigma_deg is not None and axis is not None:
-            # The rotor turns with the nacelle about the tower's axis: a sample r metres from it is r * sigma off.
+        if self._nacelle is None and cfg.nacelle_yaw_sigma_deg is not None and axis is not None:
+            # Without the nacelle yaw state (which holds this error once for all keyframes): the rotor turns
+            # with the nacelle about the tower's axis, so a sample r metres from it is r * sigma off.
             r = np.hypot(meas.world_ned_m[:, 0] - axis[0], meas.world_ned_m[:, 1] - axis[1])
             body_m = np.hypot(body_m, r * np.radians(cfg.nacelle_yaw_sigma_deg))
         if not np.any(body_m > 0.0):
@@ -190,7 +238,11 @@ class _PoseGraphEstimator:
 
         g = gtsam.NonlinearFactorGraph()
         if meas.n >= self.config.min_correspondences:
-            g.add(image_factor(key, meas, self.config.robust_loss, self.config.robust_threshold))
+            n, loss, k = self._nacelle, self.config.robust_loss, self.config.robust_threshold
+            if n is not None and moves_with_nacelle(meas, n.axis_ne_m):
+                g.add(nacelle_image_factor(key, self._nacelle_key, meas, n.axis_ne_m, loss, k))
+            else:
+                g.add(image_factor(key, self._as_seen(meas), loss, k))
         return g
 
     def image_condition(self, meas: ImageMeasurements, T_world_body: Pose) -> float:
@@ -244,6 +296,8 @@ class _PoseGraphEstimator:
             init = gtsam.Values()
             for i, pose in enumerate(self._online):
                 init.insert(keyframe_key(i), to_gtsam_pose(pose))
+            if self._nacelle is not None and self._nacelle.inserted:
+                init.insert(self._nacelle_key, np.array([self._nacelle.estimate_rad]))
             if not init.exists(key):
                 init.insert(key, to_gtsam_pose(current))
             self._backend.rebuild(init, exclude)
@@ -322,6 +376,8 @@ class _PoseGraphEstimator:
         """(initial value for the keyframe, chi2) when the measurements pass the gate, else (None, chi2)."""
         if meas.n < self.config.min_correspondences:
             return None, 0.0
+        if self._nacelle is not None:  # this keyframe alone: the yaw estimate so far, and its uncertainty
+            meas = self._nacelle.corrected(meas, start, 0.5 * (self.cam.fx_px + self.cam.fy_px))
         fit, chi2 = self.local_fit(meas, start, predicted, P_pred)
         gate = self.config.innovation_gate_chi2
         dt, dr = fit.distance_to(predicted)
@@ -366,6 +422,7 @@ class _PoseGraphEstimator:
         key = keyframe_key(k)
         factors = gtsam.NonlinearFactorGraph()
         predicted, rel = self._prediction(T_world_body_gps)
+        values = gtsam.Values()
         if rel is None:
             factors.add(pose_prior_factor(key, predicted, *self._first_prior_sigmas()))
         else:
@@ -374,6 +431,13 @@ class _PoseGraphEstimator:
                     keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
                 )
             )
+        nac = self._nacelle
+        if nac is not None:
+            if not nac.inserted:
+                factors.add(nac.prior_factor(self._nacelle_key))
+                values.insert(self._nacelle_key, np.array([nac.prior_rad]))
+                nac.inserted = True
+            measure = _measured_as_turned(measure, nac)
         step = None
         if rel is not None and self._last_gps is not None and self._last_time_usec is not None:
             step = (T_world_body_gps.t - self._last_gps.t, (time_usec - self._last_time_usec) * 1e-6)
@@ -437,7 +501,6 @@ class _PoseGraphEstimator:
             meas, start, chi2 = new_meas, fit, chi2_new
         img = self._image_graph(key, meas) if start is not None else gtsam.NonlinearFactorGraph()
         factors.push_back(img)
-        values = gtsam.Values()
         values.insert(key, to_gtsam_pose(start if start is not None else predicted))
         failures_before = self._solver_failures
         init_pose = start if start is not None else predicted
@@ -451,6 +514,7 @@ class _PoseGraphEstimator:
         self._last_step = step
         self._times.append(time_usec)
         estimate = from_gtsam_pose(self._backend.estimate(key))
+        self._refresh_nacelle()
         for _ in range(cfg.reassociation_iterations):
             new_meas, dt = self._reassociate(measure, estimate)
             measure_time += dt
@@ -477,8 +541,9 @@ class _PoseGraphEstimator:
                 image_idx = [i for i in idx if i is not None]
                 used = new_meas if image_idx else None
             estimate = from_gtsam_pose(self._backend.estimate(key))
+            self._refresh_nacelle()
         if used is not None and cfg.max_fit_rms_px is not None:
-            rms = fit_rms_px(used, estimate)
+            rms = fit_rms_px(self._as_seen(used), estimate)
             if not rms <= cfg.max_fit_rms_px:
                 # The skeleton cannot explain what the network saw near the prediction: not this pose's image.
                 log.debug("keyframe %d: image factor dropped, fit RMS %.1f px", k, rms)
@@ -489,7 +554,8 @@ class _PoseGraphEstimator:
         self._online.append(estimate)
         marginal = self._backend.marginal(key)
         self._last_marginal = marginal
-        condition = self.image_condition(used, estimate) if used is not None else float("inf")
+        self._refresh_nacelle(sigma=True)
+        condition = self.image_condition(self._as_seen(used), estimate) if used is not None else float("inf")
         degenerate = used is None or condition > cfg.max_image_condition
         solve_time = time.perf_counter() - t_start - measure_time
         return KeyframeResult(
@@ -509,6 +575,8 @@ class _PoseGraphEstimator:
             measure_time_s=measure_time,
             associations=associations,
             T_world_body_refused=self._refused_fit if rejected else None,
+            nacelle_yaw_rad=None if nac is None else nac.estimate_rad,
+            nacelle_yaw_sigma_rad=None if nac is None else nac.sigma_rad,
         )
 
     def predict(self, T_world_body_gps: Pose) -> Pose:
@@ -561,7 +629,9 @@ class _PoseGraphEstimator:
             )
             prev = cur
             if change <= tol:
+                self._refresh_nacelle(sigma=True)
                 return it
+        self._refresh_nacelle(sigma=True)
         return max_iterations
 
 
@@ -576,10 +646,11 @@ class KeyframeEstimator(_PoseGraphEstimator):
         config: GraphConfig | None = None,
         body_widths: BodyWidths | None = None,
         seed: GraphSeed | None = None,
+        nacelle_prior: tuple[float, float] | None = None,
     ) -> None:
         cfg = config or GraphConfig()
         backend = _FixedLagBackend(cfg) if cfg.fixed_lag else _Isam2Backend(cfg)
-        super().__init__(cam, T_body_cam, cfg, backend, body_widths, seed)
+        super().__init__(cam, T_body_cam, cfg, backend, body_widths, seed, nacelle_prior)
 
 
 class BatchGaussNewton(_PoseGraphEstimator):
@@ -592,9 +663,10 @@ class BatchGaussNewton(_PoseGraphEstimator):
         config: GraphConfig | None = None,
         body_widths: BodyWidths | None = None,
         seed: GraphSeed | None = None,
+        nacelle_prior: tuple[float, float] | None = None,
     ) -> None:
         cfg = config or GraphConfig()
-        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg), body_widths, seed)
+        super().__init__(cam, T_body_cam, cfg, _BatchBackend(cfg), body_widths, seed, nacelle_prior)
 
     @classmethod
     def from_estimator(cls, est: KeyframeEstimator) -> BatchGaussNewton:
@@ -617,4 +689,6 @@ class BatchGaussNewton(_PoseGraphEstimator):
         out._last_estimate, out._times = est._last_estimate, list(est._times)
         out._last_marginal = est._last_marginal
         out._online = list(est._online)
+        if est._nacelle is not None and out._nacelle is not None:
+            out._nacelle = replace(est._nacelle)
         return out
