@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from companion.core.skeleton import TurbineModel
-from sitl.gps_imu_error import RECEIVERS
+from sitl.gps_imu_error import RECEIVERS, SURVEYS
 from sitl.scenario import Scenario
 
 
@@ -88,6 +88,13 @@ RECEIVER_PRIOR_SIGMAS: dict[str, dict[str, float]] = {
 assert set(RECEIVER_PRIOR_SIGMAS) == set(RECEIVERS)
 
 
+#: ``[graph] nacelle_yaw_sigma_deg`` per survey class (``[errors] survey``), as a user knows how the turbine
+#: description was made: ``exact``, the description is the turbine (the ``benign`` world): "none"; ``standard``,
+#: the nacelle's yaw from SCADA or a survey, which turns with the wind: 3 deg (the companion's default).
+SURVEY_NACELLE_YAW_SIGMA: dict[str, object] = {"exact": "none", "standard": 3.0}
+assert set(SURVEY_NACELLE_YAW_SIGMA) == set(SURVEYS)
+
+
 def telemetry_prior_sigmas(receiver: str) -> dict[str, float]:
     """The graph's per-keyframe GPS/IMU prior (``[graph] telemetry_sigma_*``) for a receiver class.
 
@@ -132,7 +139,10 @@ def companion_config_text(
         },
         "perception": {"mode": perception_mode},
         "log": {"enabled": log_path is not None},
-        "graph": dict[str, object](telemetry_prior_sigmas(scenario.errors.receiver)),
+        "graph": {
+            **telemetry_prior_sigmas(scenario.errors.receiver),
+            "nacelle_yaw_sigma_deg": SURVEY_NACELLE_YAW_SIGMA[scenario.errors.survey],
+        },
     }
     if perception_mode == "oracle":
         sections["graph"].update(ORACLE_MEASUREMENT_MODEL)

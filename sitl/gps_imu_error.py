@@ -62,6 +62,10 @@ The parts of a real GNSS/INS (all off by default; the figures they stand for are
   true one. The rotor phase is still given exactly (an unknown phase is left to a later issue).
 - ``receiver`` (``standard`` | ``rtk``): the receiver class a user knows from the hardware; the only thing
   ``sitl`` tells the companion about the telemetry's accuracy (``sitl.companion_config``).
+- ``survey`` (``exact`` | ``standard``): how the turbine description was made, as its user knows: ``exact`` (the
+  ``benign`` world: the description is the turbine) or ``standard`` (a GNSS survey or a coordinate list, the
+  nacelle's yaw from SCADA); the only thing ``sitl`` tells the companion about the survey's accuracy
+  (``[graph] nacelle_yaw_sigma_deg``, ``sitl.companion_config``).
 
 Beyond the grid's horizon (``horizon_s``, default twice ``drift_reach_s`` plus a minute) the processes hold
 their last value and the white noises repeat from the start of the grid.
@@ -89,6 +93,8 @@ _USEC = 1_000_000
 EKF_GNSS_LAG_S = 2.0
 #: The receiver classes a scenario may declare (``sitl.companion_config`` maps each to datasheet sigmas).
 RECEIVERS = ("standard", "rtk")
+#: The turbine survey classes a scenario may declare (``sitl.companion_config`` maps each to a nacelle yaw sigma).
+SURVEYS = ("exact", "standard")
 
 
 @dataclass(frozen=True)
@@ -114,6 +120,7 @@ class ErrorConfig:
     horizon_s: float | None = None
     # ---- a real GNSS/INS (off in benign) ----
     receiver: str = "standard"
+    survey: str = "exact"
     raw_gnss_noise_m: float = 0.0
     origin_offset_h_m: float = 0.0
     origin_offset_v_m: float = 0.0
@@ -141,7 +148,7 @@ class ErrorConfig:
     survey_yaw_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        names = [f.name for f in fields(self) if f.name not in ("horizon_s", "receiver")]
+        names = [f.name for f in fields(self) if f.name not in ("horizon_s", "receiver", "survey")]
         require_finite("error model", [getattr(self, n) for n in names])
         checks = [
             ("position_drift_m", 0.0, 1000.0),
@@ -192,6 +199,8 @@ class ErrorConfig:
             )
         if self.receiver not in RECEIVERS:
             raise ValidationError(f"error model receiver must be one of {', '.join(RECEIVERS)}, got {self.receiver!r}")
+        if self.survey not in SURVEYS:
+            raise ValidationError(f"error model survey must be one of {', '.join(SURVEYS)}, got {self.survey!r}")
         if self.horizon_s is not None:
             require_finite("error model horizon_s", self.horizon_s)
             if not self.drift_reach_s <= self.horizon_s <= 7 * 86400.0:
@@ -236,6 +245,7 @@ _REAL_GNSS_INS: dict[str, object] = {
     "outage_rate_per_min": 0.3,
     "outage_s": 3.0,
     "outage_drift_m_s2": 0.05,
+    "survey": "standard",
     "survey_h_m": 1.0,
     "survey_v_m": 1.0,
     "survey_yaw_deg": 2.0,

@@ -97,3 +97,14 @@ def test_companion_set_overrides_reach_the_loaded_config(tmp_path: Path) -> None
                                  camera_url="tcp://127.0.0.1:5600", extra=parse_companion_set(["graph.no_such_key=1"]))
     with pytest.raises(ConfigError, match="no_such_key"):
         load_config(bad)
+
+
+def test_survey_class_sets_only_the_nacelle_yaw_sigma(tmp_path: Path) -> None:
+    """benign's description is the turbine (exact: no nacelle yaw uncertainty); the other profiles' turbine is
+    surveyed (a nacelle yaw known to a few degrees): the class, never the simulated survey error's size."""
+    got = {}
+    for profile in ("benign", "realistic", "harsh", "rtk"):
+        path = write_companion_config(tmp_path / f"{profile}.toml", load_scenario("onshore_default", errors=profile),
+                                      mavlink_url="udpin://0.0.0.0:14550", camera_url="tcp://127.0.0.1:5600")
+        got[profile] = load_config(path).graph.nacelle_yaw_sigma_deg
+    assert got == {"benign": None, "realistic": 3.0, "harsh": 3.0, "rtk": 3.0}
