@@ -62,7 +62,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.core.frames import (
     GeodeticPoint,
     euler_rpy_from_rotation,
-    geodetic_to_ned,
     ned_to_geodetic,
     quat_wxyz_from_rotation,
     rotation_from_euler_rpy,
@@ -77,6 +76,7 @@ from sitl.mavlink_records import (
     ReceivedStatusText,
     VehicleState,
 )
+from sitl.mock_origin import MockOrigin, OriginMove
 
 if TYPE_CHECKING:
     from sitl.ekf_fusion import VisionFusion
@@ -163,18 +163,6 @@ WRONG_PARAMS: dict[str, tuple[float, bool]] = {
     "EKF2_EV_POS_X": (0.12, False),
     "EKF2_EV_DELAY": (250.0, False),
 }
-
-
-@dataclass(frozen=True)
-class OriginMove:
-    """A scheduled change of the mock's EKF origin, ``at_s`` after start: to ``origin`` in flight (an EKF origin
-    reset), or with ``reboot_s`` > 0 a reboot: silent for that long, then a new boot whose origin ``origin`` is set
-    ``origin_delay_s`` after it (None: the config's home)."""
-
-    at_s: float
-    origin: GeodeticPoint | None = None
-    reboot_s: float = 0.0
-    origin_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -326,15 +314,7 @@ class MockAutopilot:
         self._last_nav: VehicleState | None = None  # before fusion: what the GNSS receiver reports
         self._published: list[tuple[int, VehicleState]] = []  # with fusion: every state sent (mock clock)
         self._ping_seq = 0
-        # the EKF origin: None until set (origin_delay_s after boot); what the GPS_GLOBAL_ORIGIN stream last sent
-        self._origin: GeodeticPoint | None = None
-        self._origin_set_boot_us = 0
-        self._origin_announced: GeodeticPoint | None = None
-        self._origin_due_usec: int | None = None  # when the origin of this boot gets set
-        self._next_origin: GeodeticPoint | None = None
-        self._origin_resets = 0  # origin resets, added to ODOMETRY's reset_counter
-        self._silent_until_usec = 0  # rebooting: nothing sent or answered before
-        self._moves = sorted(self.config.origin_moves, key=lambda m: m.at_s)
+        self._origin = MockOrigin(self.config.home, clock, self.config.origin_moves)  # the EKF origin
         self.error: BaseException | None = None
         self._streams = self._make_streams()
 
@@ -356,8 +336,7 @@ class MockAutopilot:
         mav.robust_parsing = True
         self._mav = mav
         self._boot_usec = self._clock()
-        self._schedule_origin(self.config.origin, self.config.origin_delay_s)
-        self._start_usec = self._boot_usec
+        self._origin.start(self.config.origin, self.config.origin_delay_s)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"mock-autopilot:{self.config.port}", daemon=True)
         self._thread.start()
@@ -453,69 +432,29 @@ class MockAutopilot:
     @property
     def origin(self) -> GeodeticPoint | None:
         """The EKF origin now (None: not set yet, or rebooting)."""
-        with self._lock:
-            return self._origin
+        return self._origin.origin
 
     def set_origin(self, origin: GeodeticPoint) -> None:
         """An EKF origin reset in flight: the local frame is about ``origin`` from now on, ODOMETRY's
         ``reset_counter`` steps and GPS_GLOBAL_ORIGIN announces it on the stream's next tick (PX4: 1 Hz)."""
-        with self._lock:
-            if self._origin is not None:
-                self._origin_resets += 1
-            self._origin = origin
-            self._origin_set_boot_us = self._boot_us(self._clock())
-            self._origin_due_usec = None
-        logger.info("mock autopilot: EKF origin now %.7f %.7f %.1f", origin.lat_deg, origin.lon_deg, origin.alt_m)
+        self._origin.set(origin, self._boot_us(self._clock()))
 
     def reboot(self, down_s: float, origin: GeodeticPoint | None = None, origin_delay_s: float = 0.0) -> None:
         """Go silent for ``down_s`` (MAVSDK declares the link lost after 3 s), then boot again: the boot clock
         restarts, TIMESYNC is redone and the origin (``origin``, None: home) is set ``origin_delay_s`` later."""
-        now = self._clock()
-        with self._lock:
-            self._silent_until_usec = now + int(down_s * 1e6)
-            self._origin = None
-            self._origin_announced = None
-        logger.info("mock autopilot: rebooting (%.1f s silent)", down_s)
-        self._reboot_origin = (origin, origin_delay_s)
-
-    def _schedule_origin(self, origin: GeodeticPoint | None, delay_s: float) -> None:
-        with self._lock:
-            self._next_origin = origin if origin is not None else self.config.home
-            self._origin_due_usec = self._clock() + int(delay_s * 1e6)
+        self._origin.reboot(down_s, origin, origin_delay_s)
 
     def _origin_tick(self, now: int) -> None:
-        """Scheduled moves, the end of a reboot, an origin due to be set."""
-        while self._moves and now - self._start_usec >= self._moves[0].at_s * 1e6:
-            mv = self._moves.pop(0)
-            if mv.reboot_s > 0:
-                self.reboot(mv.reboot_s, mv.origin, mv.origin_delay_s)
-            else:
-                self.set_origin(mv.origin if mv.origin is not None else self.config.home)
-        with self._lock:
-            rebooted = self._silent_until_usec and now >= self._silent_until_usec
-        if rebooted:
+        if self._origin.tick(now, lambda: self._boot_us(self._clock())):  # booted again
             with self._lock:
-                self._silent_until_usec = 0
                 self._boot_usec = now
                 self._timesync = _TimesyncEstimator()
-            origin, delay = getattr(self, "_reboot_origin", (None, 0.0))
-            self._schedule_origin(origin, delay)
-            logger.info("mock autopilot: booted again")
-        with self._lock:
-            due = self._origin_due_usec is not None and now >= self._origin_due_usec and not self._silent_until_usec
-            nxt = self._next_origin
-        if due and nxt is not None:
-            self.set_origin(nxt)
 
     def _silent(self, now: int) -> bool:
-        return bool(self._silent_until_usec) and now < self._silent_until_usec
+        return self._origin.silent(now)
 
     def _local_ned(self, pos_home_ned_m: FloatArray) -> FloatArray:
-        """A position of the state (NED about ``config.home``) in the local frame about the EKF origin."""
-        o = self._origin
-        if o is None or o == self.config.home:
-            return np.asarray(pos_home_ned_m, dtype=np.float64)
-        return geodetic_to_ned(ned_to_geodetic(pos_home_ned_m, self.config.home), o)
+        return self._origin.local_ned(pos_home_ned_m)
 
     def inject_reset(self, d_pos_ned_m: ArrayLike, d_yaw_rad: float = 0.0) -> None:
         """An EKF reset of the autopilot's own: a step in what it publishes and a new ODOMETRY ``reset_counter``
@@ -722,7 +661,7 @@ class MockAutopilot:
         w = s.ang_vel_frd_rad_s
         p = self._local_ned(s.pos_ned_m)
         nan21 = [math.nan] * 21
-        reset = (self.fusion.reset_counter if self.fusion is not None else 0) + self._origin_resets
+        reset = (self.fusion.reset_counter if self.fusion is not None else 0) + self._origin.resets
         if self._ekf_resets is not None:  # PX4: the sum of EKF2's quaternion, velocity and position reset counts
             reset += int(self._ekf_resets(now))
         self._send(self._mav.odometry_encode(
@@ -747,25 +686,20 @@ class MockAutopilot:
             int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
             float(x), float(y), float(z), (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self._boot_us(now)))
 
-    def _send_gps_origin(self, now: int) -> bool:
+    def _send_gps_origin(self, now: int, force: bool = True) -> bool:
         """GPS_GLOBAL_ORIGIN of the current origin (``time_usec``: the boot time it was set, PX4's
-        ``ref_timestamp``); False while none is set."""
-        with self._lock:
-            o, t_set = self._origin, self._origin_set_boot_us
+        ``ref_timestamp``); without ``force`` only if set or changed since last sent. False: nothing sent."""
+        o = self._origin.to_announce(force)
         if o is None:
             return False
         self._send(self._mav.gps_global_origin_encode(
-            int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000)), t_set))
-        with self._lock:
-            self._origin_announced = o
+            int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000)),
+            self._origin.set_at_boot_us))
         return True
 
     def _stream_gps_origin(self, now: int, s: VehicleState) -> None:
         """PX4's GPS_GLOBAL_ORIGIN stream: sends only when the origin was set or changed since it last did."""
-        with self._lock:
-            changed = self._origin is not None and self._origin != self._origin_announced
-        if changed:
-            self._send_gps_origin(now)
+        self._send_gps_origin(now, force=False)
 
     def _send_extended_sys_state(self, now: int, s: VehicleState) -> None:
         m = mavlink2

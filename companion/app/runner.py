@@ -4,6 +4,8 @@ One supervised task per stream under a :class:`asyncio.TaskGroup`::
 
     MAVSDK attitude / position (autopilot component only) --> gate --> TelemetryBuffer (position smoothed)
     MAVSDK connection / home / flight state                 --> log
+    GPS_GLOBAL_ORIGIN (EKF origin), link losses, EKF resets --> OriginWatch: the turbine placed about the origin;
+                   nothing sent without one; a new origin re-initialises (companion.app.origin_watch)
     frame source (SITL stream or OpenCV thread)                   --> LatestFrame (newest only)
     keyframe loop: newest frame + telemetry at its capture time --> pipeline (worker thread: prior, CNN,
                    search, iSAM2) --> publisher.on_keyframe (gate, health)
@@ -34,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.app.origin_watch import OriginEvent, OriginWatch
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
@@ -42,6 +45,7 @@ from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import GeodeticPoint, Pose, geodetic_to_ned
 from companion.core.gnss_anchor import GnssAnchor
 from companion.core.health import HealthInputs, HealthState, HealthStatus
+from companion.core.origin import EkfOrigin, TurbineSite
 from companion.core.telemetry_filter import PositionSmoother
 from companion.errors import TurbineLocError, ValidationError
 from companion.io import log_schema as ls
@@ -71,6 +75,8 @@ class RunStats:
     #: estimates not sent because the telemetry was doubted or too old (TelemetryIntake.guard), by reason
     estimates_guarded: dict[str, int] = field(default_factory=dict)
     estimates_inflated: int = 0
+    #: keyframes computed while the EKF origin changed (their frame is gone), dropped
+    keyframes_dropped_origin: int = 0
     send_errors: int = 0
     task_restarts: dict[str, int] = field(default_factory=dict)
     keyframe_latency_ms: list[float] = field(default_factory=list)
@@ -153,6 +159,11 @@ class CompanionApp:
         self._gps_count = 0
         self._last_sent_usec: int | None = None  # time stamps sent increase strictly
         self._active: bool | None = None  # what our HEARTBEAT's system_status says (None: MAVSDK's UNINIT)
+        site = config.site or TurbineSite(base_ned_m=config.turbine.base_ned_m, reference=config.home)
+        self.origin = OriginWatch(config.origin, site, config.home)
+        self._epoch_applied = 0  # the OriginWatch epoch the estimator's state belongs to
+        self._ap_boot_usec: int | None = None  # the autopilot's boot time in its newest ATTITUDE_QUATERNION
+        self._texts: list[tuple[int, str]] = []  # STATUSTEXTs raised in stream handlers, sent by the publish loop
         self.notifier = SystemdNotifier()  # Type=notify: READY=1, WATCHDOG=1 from the publish loop (no-op outside)
 
     # ---- set-up ---------------------------------------------------------------------------------
@@ -198,6 +209,7 @@ class CompanionApp:
                 tg.create_task(supervise("position", lambda: self._pump(self.link.position(), self._on_position), s))
                 tg.create_task(supervise("connection", lambda: self._pump(self.link.connection(), self._on_link), s))
                 tg.create_task(supervise("home", lambda: self._pump(self.link.home(), self._on_home), s))
+                tg.create_task(supervise("origin", lambda: self._pump(self.link.origin(), self._on_origin), s))
                 tg.create_task(supervise("gps", lambda: self._pump(self.link.gps(), self._on_gps), s))
                 tg.create_task(supervise("imu", lambda: self._pump(self.link.imu(), self._on_imu), s))
                 tg.create_task(supervise("resets", lambda: self._pump(self.link.reset_counter(), self._on_reset), s))
@@ -240,6 +252,11 @@ class CompanionApp:
 
     # ---- telemetry ------------------------------------------------------------------------------
     def _on_attitude(self, s: AttitudeSample) -> None:
+        t_ap = s.autopilot_time_usec
+        if t_ap is not None:  # its boot clock jumped back: it rebooted (and sets a new origin at its first fix)
+            if self._ap_boot_usec is not None and t_ap < self._ap_boot_usec - 1_000_000:
+                self._origin_events(self.origin.doubt(s.time_usec, "autopilot rebooted"))
+            self._ap_boot_usec = t_ap
         self.intake.on_attitude(s)  # gated, then anchored: an implausible sample never reaches the buffer
 
     def _on_position(self, s: PositionSample) -> None:
@@ -257,6 +274,7 @@ class CompanionApp:
     def _on_link(self, c: Any) -> None:
         self._connected = bool(c.connected)
         self._disconnected_at = None if c.connected else c.time_usec
+        self._origin_events(self.origin.on_link(int(c.time_usec), bool(c.connected)))
         if c.connected:
             log.info("autopilot link up")
         else:
@@ -278,13 +296,54 @@ class CompanionApp:
         self.anchor.reset_counter(*r)
         if self.anchor.resets != resets:  # the autopilot's estimate steps now: not a fault for the telemetry gate
             self.intake.expect_step()
+            self._origin_events(self.origin.on_reset(r[0]))  # PX4 also steps it when it resets its origin
+
+    # ---- the EKF origin -------------------------------------------------------------------------
+    def _on_origin(self, o: EkfOrigin) -> None:
+        self._origin_events(self.origin.on_origin(o))
+        p = o.point
+        self._diagnostics(o.time_usec, "origin", {"lat_deg": p.lat_deg, "lon_deg": p.lon_deg, "alt_m": p.alt_m,
+                                                  "epoch": self.origin.epoch})
+
+    def _origin_events(self, events: list[OriginEvent]) -> None:
+        for ev in events:
+            log.log(logging.WARNING if ev.severity <= 4 else logging.INFO, "origin: %s", ev.text)
+            self._texts.append((ev.severity, ev.text))
+        if self.origin.epoch != self._epoch_applied:
+            self._apply_origin()
+
+    def _apply_origin(self) -> None:
+        """A new frame (the first origin, or a changed one): place the turbine about it and start the estimator
+        afresh; nothing measured or corrected in the old frame survives (keyframes in flight are dropped)."""
+        base = self.origin.turbine_base_ned_m()
+        assert base is not None
+        turbine = replace(self.config.turbine, base_ned_m=(float(base[0]), float(base[1]), float(base[2])))
+        cfg = replace(self.config, turbine=turbine)
+        self.pipeline = LocalisationPipeline.from_config(cfg, self.pipeline.perception)
+        counter = self.publisher.reset_counter + (1 if self._epoch_applied else 0)  # the autopilot's frame changed
+        self.publisher = EstimatePublisher(cfg.filter, cfg.health)
+        self.publisher.reset_counter = counter
+        self.buffer = TelemetryBuffer()
+        self.smoother = PositionSmoother(cfg.smoother)
+        self.anchor = GnssAnchor(cfg.anchor)
+        self.intake = TelemetryIntake(self.buffer, self.smoother, cfg.telemetry, cfg.output.max_telemetry_age_s,
+                                      attitude_transform=self._anchored_attitude,
+                                      position_transform=self._anchored_position)
+        self._reinit_requested = False
+        self._blip = None
+        self._visible = 0.0
+        self._epoch_applied = self.origin.epoch
+        log.info("turbine base at %.1f %.1f %.1f m NED about the EKF origin (frame %d)", *base, self._epoch_applied)
+        if self.recorder is not None:
+            self.recorder.log_scene(ls.TOPIC_SCENE_TURBINE, monotonic_usec(), self.pipeline.skeleton.points_ned_m)
 
     def _on_gps(self, g: Any) -> None:
         self._gps_count += 1
         # the anchor's GNSS fixes: within EKF2_REQ_EPH (3 m), the accuracy PX4 itself asks of a fix it uses
-        if self._home is not None and math.isfinite(g.h_acc_m) and g.h_acc_m <= 3.0 and (g.lat_deg or g.lon_deg):
+        origin = self.origin.origin if self.origin.send_allowed else None  # the local frame is about the EKF origin
+        if origin is not None and math.isfinite(g.h_acc_m) and g.h_acc_m <= 3.0 and (g.lat_deg or g.lon_deg):
             try:
-                fix = geodetic_to_ned(GeodeticPoint(g.lat_deg, g.lon_deg, g.alt_amsl_m), GeodeticPoint(*self._home))
+                fix = geodetic_to_ned(GeodeticPoint(g.lat_deg, g.lon_deg, g.alt_amsl_m), origin)
             except TurbineLocError:
                 fix = None
             if fix is not None:
@@ -315,6 +374,9 @@ class CompanionApp:
             if frame is None:
                 continue
             self.stats.frames += 1
+            if self.origin.origin is None:  # the turbine cannot be placed yet
+                continue
+            epoch = self._epoch_applied
             lookup = self.buffer.pose_at(frame.time_usec)
             if lookup.T_world_body is None:
                 log.debug("frame %d: no telemetry pose (%s)", frame.seq, lookup.status.value)
@@ -334,6 +396,9 @@ class CompanionApp:
                 self.stats.frames_rejected += 1
                 if self.stats.frames_rejected == 1 or self.stats.frames_rejected % 100 == 0:
                     log.error("frame rejected (%d so far): %s", self.stats.frames_rejected, exc)
+                continue
+            if epoch != self._epoch_applied:  # the EKF origin changed meanwhile: measured in the old frame
+                self.stats.keyframes_dropped_origin += 1
                 continue
             rec = self.recorder
             if rec is not None:
@@ -401,11 +466,19 @@ class CompanionApp:
             self.notifier.ready("publishing loop running")  # once: connected, tasks started, first tick
             self.notifier.watchdog()  # only from here: a stalled publish loop stops the pings (WatchdogSec)
             now = monotonic_usec()
+            if self.origin.request_due(now):  # PX4 announces an origin change once: ask again now and then
+                self.origin.requested(now)
+                try:
+                    self.link.request_origin()
+                except TurbineLocError as exc:
+                    log.debug("origin request not sent: %s", exc)
+            texts, self._texts = tuple(self._texts), []
+            await self._status_texts(texts)
             status = self.publisher.tick(self._health_inputs(now))
             await self._after_health(status)
             decision = self.intake.guard(now, self.link.trust())
             await self._status_texts(decision.texts)
-            active = status.send_allowed and decision.send
+            active = status.send_allowed and decision.send and self.origin.send_allowed
             if active != self._active:  # our HEARTBEAT: MAV_STATE_ACTIVE while estimates go out, else STANDBY
                 self._active = active
                 self.link.set_system_status(4 if active else 3)
@@ -424,6 +497,9 @@ class CompanionApp:
             if not decision.send:
                 key = decision.reason.split(" ")[0]
                 self.stats.estimates_guarded[key] = self.stats.estimates_guarded.get(key, 0) + 1
+                continue
+            if not self.origin.send_allowed or self.origin.epoch != self._epoch_applied:  # frame unknown or stale
+                self.stats.estimates_guarded["origin"] = self.stats.estimates_guarded.get("origin", 0) + 1
                 continue
             if decision.inflation_6x6 is not None:  # doubtful inputs: the covariance grows (TelemetryIntake)
                 est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
