@@ -30,9 +30,12 @@ Which peer (the URL of ``[connection] url``):
   ``--serialN udpclient:`` do. Until then nothing is sent. If the peer is silent for ``peer_timeout_s`` the lock
   is released and the next autopilot HEARTBEAT locks again (an autopilot that restarts on another port).
 
-A serial line (``serial://``) has one peer by nature: MAVSDK's own serial connection is used, unless signing is on
-(PX4 signs every link once it holds a key, TELEM2 included); then the gate owns the line (termios, raw mode, the
-URL's baud rate; ``serial_flowcontrol`` sets RTS/CTS). TCP (``tcpout``: one connection) goes to MAVSDK as it is.
+A serial line (``serial://``) has one peer by nature, and the gate owns it too (termios, raw mode, the URL's baud
+rate; ``serial_flowcontrol`` sets RTS/CTS): for signing (PX4 signs every link once it holds a key, TELEM2 included),
+for the system-id filter, for ODOMETRY's LOCAL_NED label and for our HEARTBEAT's ``system_status`` (MAVSDK's own
+serial connection sent MAV_STATE_UNINIT there, as it does everywhere). Every byte of a line is parsed (pymavlink,
+CRC-checked): a serial read holds no whole frames. TCP (``tcpout``: one connection) goes to MAVSDK as it is, and
+its HEARTBEAT says UNINIT (:meth:`companion.io.mavsdk_link.MavsdkLink.set_system_status` returns False).
 """
 
 from __future__ import annotations
@@ -102,8 +105,8 @@ def _holds_odometry(data: bytes, msgid: int = _MAVLINK_MSG_ID_ODOMETRY) -> bool:
 class GateConfig:
     """``[connection.gate]``: the app's own UDP socket to the autopilot (see the module docstring).
 
-    - ``enabled``: route ``udpin``/``udpout`` URLs through the gate (``false`` gives MAVSDK the URL itself, which
-      sends to every peer that writes to it: only for a link that nothing else can reach).
+    - ``enabled``: route ``udpin``/``udpout``/``serial`` URLs through the gate (``false`` gives MAVSDK the URL itself,
+      which sends to every peer that writes to it: only for a link that nothing else can reach).
     - ``signing_key_file``: MAVLink 2 signing key, 32 bytes as 64 hex digits (what ``MAV_CMD`` SETUP_SIGNING
       installs in PX4/ArduPilot); ``"none"`` signs nothing and accepts unsigned messages.
     - ``signing_link_id``: the link id of our signatures (0..255).
@@ -141,12 +144,12 @@ class GateStats:
 
 
 def gate_applies(url: str, config: GateConfig) -> bool:
-    """Whether the gate handles ``url``: UDP (``udpin``, ``udpout`` and the deprecated ``udp``) always; a serial
-    line only with signing (one peer by nature; MAVSDK's own serial connection is used otherwise)."""
+    """Whether the gate handles ``url`` (``[connection.gate] enabled``): UDP (``udpin``, ``udpout`` and the deprecated
+    ``udp``) and serial lines; not TCP."""
     scheme = url.partition("://")[0]
     if not config.enabled:
         return False
-    return scheme in ("udpin", "udpout", "udp") or (scheme.startswith("serial") and config.signing_key_file is not None)
+    return scheme in ("udpin", "udpout", "udp") or scheme.startswith("serial")
 
 
 def parse_udp_url(url: str) -> tuple[str, str, int]:

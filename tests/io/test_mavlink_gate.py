@@ -19,7 +19,7 @@ import pytest
 from companion.core.frames import GeodeticPoint
 from companion.errors import ConfigError, LinkError
 from companion.io.clock import monotonic_usec
-from companion.io.mavlink_gate import GateConfig, binds_all_interfaces, read_signing_key
+from companion.io.mavlink_gate import GateConfig, binds_all_interfaces, gate_applies, read_signing_key
 from companion.io.mavsdk_link import LinkConfig, MavsdkLink, StatusSeverity
 from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig, circle_state, free_udp_port
 
@@ -51,6 +51,7 @@ class Peer:
             self.mav.signing.sign_outgoing = True
             self.mav.signing.timestamp = signing_timestamp_now()
         self.rx: Counter[str] = Counter()
+        self.heartbeat_status: dict[tuple[int, int], int] = {}  # the newest HEARTBEAT's system_status, by sender
         self.rx_bytes = 0
         self.signed = 0
         self.stop = threading.Event()
@@ -87,6 +88,8 @@ class Peer:
             self.rx_bytes += len(data)
             for msg in self.mav.parse_buffer(data) or []:
                 self.rx[msg.get_type()] += 1
+                if msg.get_type() == "HEARTBEAT":
+                    self.heartbeat_status[(msg.get_srcSystem(), msg.get_srcComponent())] = msg.system_status
                 self.signed += int(msg.get_type() != "BAD_DATA" and msg.get_signed())
 
     def __enter__(self) -> Peer:
@@ -337,6 +340,32 @@ def test_signing_over_a_serial_line(tmp_path: Path) -> None:
     assert stats.autopilot_system_id == 1 and stats.dropped_bad_signature == 0
     with PtyPeer(1, 1, key=WRONG_KEY) as ap, pytest.raises(LinkError, match="no autopilot"):
         asyncio.run(asyncio.wait_for(main(ap.slave_path), 30.0))
+
+
+def test_our_heartbeat_reports_active_or_standby_over_a_serial_line() -> None:
+    """Over serial the gate owns the line too (no key needed), so our HEARTBEAT says what the app is doing instead of
+    MAVSDK's MAV_STATE_UNINIT (issue 20: fixed on UDP only before)."""
+
+    async def main(path: str, ap: PtyPeer) -> list[int]:
+        cfg = LinkConfig(url=f"serial://{path}:921600", connect_timeout_s=6.0, latency_usec=0,
+                         set_rates_on_connect=False, timesync=False)
+        ours = (1, 195)  # MAVSDK's companion-computer component on the autopilot's system
+        async with MavsdkLink(cfg) as link:
+            assert link.gate is not None and link.gate.stats.peer == ("serial", 0)
+            seen = []
+            for state in (4, 3):  # ACTIVE, STANDBY
+                assert link.set_system_status(state)
+                deadline = time.monotonic() + 4.0
+                while ap.heartbeat_status.get(ours) != state and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                seen.append(ap.heartbeat_status.get(ours, -1))
+            return seen
+
+    with PtyPeer(1, 1) as ap:
+        assert asyncio.run(asyncio.wait_for(main(ap.slave_path, ap), 30.0)) == [4, 3]
+    assert gate_applies("serial:///dev/ttyUSB0:921600", GateConfig())
+    assert not gate_applies("tcpout://127.0.0.1:5760", GateConfig())
+    assert not gate_applies("serial:///dev/ttyUSB0:921600", GateConfig(enabled=False))
 
 
 def test_frames_are_split_by_their_headers() -> None:
