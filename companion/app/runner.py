@@ -226,6 +226,7 @@ class CompanionApp:
                         st.latency_usec,
                         (self.config.camera.width_px, self.config.camera.height_px),
                     )
+                    _check_capture_size(opencv_source, self.config)
                     opencv_source.start()
                 tg.create_task(supervise("keyframes", self._keyframe_loop, s))
                 tg.create_task(supervise("publish", self._publish_loop, s))
@@ -552,6 +553,19 @@ class CompanionApp:
 #: MAV_SEVERITY (health events' STATUSTEXT severity) -> logging level
 _LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR, 4: logging.WARNING,
               5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
+
+
+def _check_capture_size(src: OpenCvFrameSource, config: AppConfig) -> None:
+    """The source was asked for the calibration's size; say at once (not at every frame) if it opened at another."""
+    if src.kind is SourceKind.FILE:
+        return
+    import cv2
+
+    got = (int(src.cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(src.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    want = (config.camera.width_px, config.camera.height_px)
+    if got != want and got != (0, 0):
+        log.error("camera %s opened at %dx%d, the calibration is %dx%d: every frame will be refused (set the "
+                  "capture size the driver supports, or calibrate at it; companion check)", src.device, *got, *want)
 
 
 def _ap_time(s: Any) -> int:
