@@ -125,6 +125,7 @@ device = "tcp://127.0.0.1:{cam_port}"
 latency_usec = 0
 [perception]
 mode = "{mode}"
+backend = "torch"
 [log]
 enabled = false
 [turbine]
