@@ -428,3 +428,53 @@ def test_our_heartbeat_reports_active_or_standby(mock: MockAutopilot) -> None:
             return seen
 
     assert run(main()) == [0, 4, 3]
+
+
+class _TimesyncRogue(Rogue):
+    """The rogue, and with each of its messages (100 Hz) a TIMESYNC request with a forged time 1000 s ahead
+    (``tc1`` 0, ``ts1``): ten times the autopilot's own TIMESYNC rate, enough to take over any clock fit fed
+    with them."""
+
+    def write(self, buf: bytes) -> None:
+        super().write(buf)
+        if buf[7:10] != b"\x6f\x00\x00":  # not itself a TIMESYNC (msgid 111)
+            mav = self.m.MAVLink(None, srcSystem=1, srcComponent=99)
+            super().write(mav.timesync_encode(0, time.monotonic_ns() + 10**12).pack(mav))
+
+
+def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot) -> None:
+    """Only the bound autopilot's TIMESYNC sets the time base of what we send (issue 20: a TIMESYNC answer from 1/99
+    once shifted ``usec`` by +1000 s). While a rogue 1/99 streams answers and requests with a clock 1000 s ahead,
+    every estimate we stamp with our clock arrives stamped on the autopilot's own clock, as before the rogue
+    came."""
+
+    async def send_some(link: MavsdkLink, n: int) -> None:
+        for _ in range(n):
+            await link.send_vision_position_estimate(monotonic_usec(), (1.0, 2.0, -3.0), (0.0, 0.0, 0.1))
+            await asyncio.sleep(0.02)
+
+    async def main(rogue: Rogue) -> tuple[int, Any]:
+        async with MavsdkLink(link_config(mock)) as link:
+            # the mapping exists once the autopilot's first TIMESYNC came (the mock asks at 10 Hz)
+            assert await asyncio.to_thread(lambda: _wait(lambda: link.autopilot_time_usec(monotonic_usec())
+                                                         is not None, 5.0))
+            await send_some(link, 20)
+            before = len(mock.estimates())
+            rogue.__enter__()
+            assert await asyncio.to_thread(lambda: _wait(lambda: "1/99 HEARTBEAT" in link.trust().foreign, 3.0))
+            await send_some(link, 60)  # 1.2 s: some 60 of the rogue's answers and requests meanwhile
+            await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= before + 60, 3.0)
+            rogue.__exit__()
+            return before, link.trust()
+
+    rogue = _TimesyncRogue(mock)
+    try:
+        before, trust = run(main(rogue), 40.0)
+    finally:
+        rogue.stop.set()
+    received = mock.estimates()
+    assert before >= 15 and len(received) >= before + 50
+    for e in received:  # usec on the autopilot's boot clock: what it read off the socket, less the loopback delay
+        age_ms = (mock._boot_us(e.arrival_time_usec) - e.time_usec) / 1e3
+        assert -20.0 < age_ms < 200.0, (age_ms, e)
+    assert trust.stranger_timesync_from == (1, 99) and trust.foreign["1/99 TIMESYNC"] >= 4  # it was heard
