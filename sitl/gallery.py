@@ -248,9 +248,9 @@ def benchmark_render(
 ) -> dict[str, Any]:
     """Images/s of :func:`sitl.render.render` on one core, per image size, over sampled scenes.
 
-    ``detailed``: also measure the same scenes with the detailed turbine style (entries ``WxH detailed``, right
-    after the classic ones of the same size: a baseline in the same process). ``close_fraction``: the scenes'
-    share of close-range views (:func:`sitl.synth_data.sample_scene`).
+    ``detailed``: also measure the same scenes with the detailed turbine style (entries ``WxH detailed``), each
+    scene rendered classic then detailed in turn: a baseline in the same process under the same load.
+    ``close_fraction``: the scenes' share of close-range views (:func:`sitl.synth_data.sample_scene`).
 
     Each size renders the same ``n_scenes`` scenes (:func:`sitl.synth_data.sample_scene`: whole and
     close partial views, both example turbines and random sizes, some wind farms and distorted lenses)
@@ -269,40 +269,49 @@ def benchmark_render(
     except ImportError:  # pragma: no cover - torch is a dependency, but the renderer does not need it
         pass
     results: dict[str, Any] = {}
-    variants = [(w, h, d) for w, h in sizes for d in ((False, True) if detailed else (False,))]
-    for w, h, det in variants:
-        scenes = [sample_scene(np.random.default_rng([seed, i]), w, h, close_fraction=close_fraction, detailed=det)
+    variants = (False, True) if detailed else (False,)
+    for w, h in sizes:
+        sets = {
+            det: [sample_scene(np.random.default_rng([seed, i]), w, h, close_fraction=close_fraction, detailed=det)
                   for i in range(n_scenes)]
-        for k in range(warmup):
-            s = scenes[k % n_scenes]
-            render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance)
-        entry: dict[str, Any] = {}
-        for mode, fx in (("full", True), ("render_only", False)):
-            times = []
-            cpu0 = time.process_time()
-            for _ in range(repeats):
-                for s in scenes:
-                    t0 = time.perf_counter()
-                    render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance, camera_effects=fx)
-                    times.append(time.perf_counter() - t0)
-            cpu_ms = (time.process_time() - cpu0) * 1000.0 / len(times)
-            ms = np.array(times) * 1000.0
-            entry[mode] = {
-                "images_per_s": round(1000.0 / float(ms.mean()), 2),
-                "cpu_images_per_s": round(1000.0 / cpu_ms, 2),
-                "cpu_ms": round(cpu_ms, 3),
-                "mean_ms": round(float(ms.mean()), 3),
-                "median_ms": round(float(np.median(ms)), 3),
-                "p90_ms": round(float(np.percentile(ms, 90)), 3),
-                "max_ms": round(float(ms.max()), 3),
-                "n": int(len(ms)),
-            }
-        entry["kinds"] = {
-            k.value: sum(1 for s in scenes if s.view.kind is k) for k in ViewKind
+            for det in variants
         }
-        entry["distorted"] = sum(1 for s in scenes if s.cam.has_distortion)
-        entry["wind_farms"] = sum(1 for s in scenes if len(s.turbines) > 1)
-        results[f"{w}x{h}" + (" detailed" if det else "")] = entry
+        for k in range(warmup):
+            for det in variants:
+                s = sets[det][k % n_scenes]
+                render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance)
+        entries: dict[bool, dict[str, Any]] = {det: {} for det in variants}
+        for mode, fx in (("full", True), ("render_only", False)):
+            times: dict[bool, list[float]] = {det: [] for det in variants}
+            cpu: dict[bool, float] = {det: 0.0 for det in variants}
+            for _ in range(repeats):
+                for i in range(n_scenes):
+                    for det in variants:  # interleaved: both variants see the same machine load
+                        s = sets[det][i]
+                        c0, t0 = time.process_time(), time.perf_counter()
+                        render(list(s.turbines), s.cam, s.view.T_world_cam, s.appearance, camera_effects=fx)
+                        times[det].append(time.perf_counter() - t0)
+                        cpu[det] += time.process_time() - c0
+            for det in variants:
+                cpu_ms = cpu[det] * 1000.0 / len(times[det])
+                ms = np.array(times[det]) * 1000.0
+                entries[det][mode] = {
+                    "images_per_s": round(1000.0 / float(ms.mean()), 2),
+                    "cpu_images_per_s": round(1000.0 / cpu_ms, 2),
+                    "cpu_ms": round(cpu_ms, 3),
+                    "mean_ms": round(float(ms.mean()), 3),
+                    "median_ms": round(float(np.median(ms)), 3),
+                    "p90_ms": round(float(np.percentile(ms, 90)), 3),
+                    "max_ms": round(float(ms.max()), 3),
+                    "n": int(len(ms)),
+                }
+        for det in variants:
+            scenes = sets[det]
+            entry = entries[det]
+            entry["kinds"] = {k.value: sum(1 for s in scenes if s.view.kind is k) for k in ViewKind}
+            entry["distorted"] = sum(1 for s in scenes if s.cam.has_distortion)
+            entry["wind_farms"] = sum(1 for s in scenes if len(s.turbines) > 1)
+            results[f"{w}x{h}" + (" detailed" if det else "")] = entry
     return {
         "benchmark": "sitl.render.render, one core",
         "seed": seed,

@@ -37,12 +37,13 @@ from sitl.appearance import (
     TILE_SIZE,
     SceneAppearance,
     SurfaceKind,
+    TurbineStyle,
     apply_camera_effects,
     default_appearance,
     noise_tile,
 )
 from sitl.render_geometry import Kind, Part, Primitive, blade_chord_m, turbine_primitives
-from sitl.render_shadows import sun_occluded
+from sitl.render_shadows import SHADOW_SAMPLES, footprint_box, shadow_grid
 
 __all__ = ["Part", "Primitive", "RenderResult", "blade_chord_m", "render", "turbine_primitives"]
 
@@ -56,8 +57,6 @@ RENDER_NEAR_M = 0.05
 _MAX_CANVAS_SCALE = 2.5
 #: Largest pixel count of that canvas relative to the output image.
 _MAX_CANVAS_PIXELS = 1.6
-#: Surface points per turbine pass tested for cast shadows (the rest interpolated).
-_SHADOW_SAMPLES = 2500
 
 
 @dataclass(frozen=True)
@@ -284,11 +283,13 @@ def _render_pinhole(
     chans, depth = _background(rays, R, c, ground_z, float(fx), app)
     part = np.zeros((h, w), dtype=np.uint8)
     inst = np.zeros((h, w), dtype=np.uint8)
+    if app.style is not None and app.style.shadows and app.sun_elevation_deg > 0.0 and app.sun_strength > 0.05:
+        _ground_shadows(models, app, rays, R, c, (fx, fy, cx, cy), depth, chans)
     order = sorted(range(len(models)), key=lambda k: -float(np.linalg.norm(models[k].skeleton().points_ned_m[2] - c)))
     for k in order:
         m = models[k]
         pal = app.material_palette(m.appearance.paint_rgb)
-        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, app.style)
+        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, _style_for(m, k, c, app))
         corners = np.stack([p.corners_ned_m for p in prims])  # (P, 8, 3)
         corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
         boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
@@ -383,24 +384,55 @@ def _turbine_pass(
     np.copyto(inst[sl], np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0], where=covered)
 
 
+#: Beyond this distance (m) from the camera, a wind farm's other turbines get the classic primitives: their
+#: details are below a pixel there (a 3 m chord is 2-3 px at 250 m with a 70 deg, 320 px wide camera).
+DETAIL_RANGE_M = 250.0
+
+
+def _style_for(m: TurbineModel, k: int, c: FloatArray, app: SceneAppearance) -> TurbineStyle | None:
+    """The detailed style for the first turbine and any other within :data:`DETAIL_RANGE_M`, else None."""
+    if app.style is None or k == 0:
+        return app.style
+    return app.style if float(np.linalg.norm(m.skeleton().points_ned_m[2] - c)) < DETAIL_RANGE_M else None
+
+
+def _ground_shadows(models: list[TurbineModel], app: SceneAppearance, rays: _Rays, R: FloatArray, c: FloatArray,
+                    pinhole: tuple[float, float, float, float], depth: F32, chans: list[F32]) -> None:
+    """The turbines' shadows on the ground: its sunlit share of the light taken off where they hide the sun.
+
+    Each turbine on the screen box of its own shadow's footprint, with rays in proportion to that box's area.
+    """
+    h, w = depth.shape
+    sun_dir = app.sun_dir_ned
+    sun = app.sun_strength * max(float(-sun_dir[2]), 0.0)
+    share = np.float32(sun / (app.ambient * 0.8 + sun))
+    ground_z = float(models[0].base_ned_m[2])
+    for k, m in enumerate(models):
+        style = _style_for(m, k, c, app)
+        if style is None:
+            continue
+        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, style)
+        box = footprint_box(prims, ground_z, sun_dir, R, c, pinhole, w, h, RENDER_NEAR_M)
+        if box is None or (box[1] - box[0]) * (box[3] - box[2]) < 16:
+            continue
+        sl = (slice(box[2], box[3]), slice(box[0], box[1]))
+        d = depth[sl]
+        n = max(300, int(SHADOW_SAMPLES * d.size / (w * h)))
+        shade = shadow_grid(d, np.isfinite(d), rays.X[sl], rays.Y[sl], R, c, prims, sun_dir, n)
+        if shade is None:
+            continue
+        keep = np.float32(1.0) - shade * share
+        for ch in chans:
+            ch[sl] *= keep
+
+
 def _cast_shadows(prims: tuple[Primitive, ...], buf: _Buffers, rays: _Rays, R: FloatArray, c: FloatArray,
                   app: SceneAppearance) -> None:
     """Take the sun's direct light off the pass's surface points that the turbine's own solids shade."""
     assert buf.direct is not None
-    h, w = buf.depth.shape
-    step = max(1, int(np.ceil(np.sqrt(h * w / _SHADOW_SAMPLES))))
-    hs, ws = (h + step - 1) // step, (w + step - 1) // step
-    d = buf.depth[::step, ::step]
-    ok = (buf.part[::step, ::step] > 0) & np.isfinite(d)
-    if not ok.any():
-        return
-    z = d[ok].astype(np.float64)
-    pc = np.stack([rays.X[::step, ::step][ok] * z, rays.Y[::step, ::step][ok] * z, z], axis=1)
-    shade = np.zeros((hs, ws), np.float32)
-    shade[ok] = sun_occluded(prims, c + pc @ R.T, app.sun_dir_ned)
-    if step > 1:
-        shade = cv2.resize(shade, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
-    buf.inten -= buf.direct * shade
+    shade = shadow_grid(buf.depth, buf.part > 0, rays.X, rays.Y, R, c, prims, app.sun_dir_ned)
+    if shade is not None:
+        buf.inten -= buf.direct * shade
 
 
 def _horizon_relief(sky: list[F32], x: F32, y: F32, R: FloatArray, e: F32, fx: float, app: SceneAppearance) -> None:

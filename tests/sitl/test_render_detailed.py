@@ -69,7 +69,18 @@ def test_cast_shadows_darken_the_tower_under_the_nacelle_and_change_nothing_else
     assert diff.min() >= 0, "a shadow may only take light away"
     darker = diff > 30
     assert np.count_nonzero(darker & (lit.part_mask == Part.TOWER)) > 300  # the nacelle's shadow on the tower
-    assert not np.any(darker & (lit.part_mask == Part.BACKGROUND))
+    assert not np.any(darker & ~np.isfinite(lit.depth_m)), "the sky takes no shadow"
+
+
+def test_the_tower_casts_its_shadow_on_the_ground(onshore: TurbineModel) -> None:
+    base_pt = onshore.skeleton().points_ned_m[0]
+    T = look_at(base_pt + np.array([20.0, 25.0, -15.0]), base_pt + np.array([-10.0, -30.0, 0.0]))
+    app = replace(default_appearance(), sun_azimuth_deg=200.0, sun_elevation_deg=35.0)
+    lit = render(onshore, CAM, T, replace(app, style=TurbineStyle(shadows=False)), camera_effects=False)
+    shaded = render(onshore, CAM, T, replace(app, style=TurbineStyle(shadows=True)), camera_effects=False)
+    diff = lit.image_rgb.astype(int).sum(axis=2) - shaded.image_rgb.astype(int).sum(axis=2)
+    ground = (lit.part_mask == Part.BACKGROUND) & np.isfinite(lit.depth_m)
+    assert np.count_nonzero((diff > 30) & ground) > 200
 
 
 def test_leading_edge_erosion_and_soiling_darken_only_the_paint(onshore: TurbineModel) -> None:
