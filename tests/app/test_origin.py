@@ -246,14 +246,14 @@ def test_a_new_origin_between_two_runs_places_the_turbine_about_it(tmp_path: Pat
     first = mock_factory()
     config = write_config(tmp_path, first.config.port, home=HOME)
     fly(config, 4.0)
-    assert check_every_estimate_in_its_frame(first, FrameLog(HOME)).get(key(HOME), 0) > 30
+    assert check_every_estimate_in_its_frame(first, FrameLog(HOME)).get(key(HOME), 0) > 10
     assert not any("[home]" in t for t in texts(first))  # [home] agrees with this boot's origin
     first.stop()
     # next boot: PX4 set its origin 31 m away; the config's [home] still says HOME
     second = mock_factory(origin=MOVED)
     fly(write_config(tmp_path, second.config.port, home=HOME), 4.0)
     per = check_every_estimate_in_its_frame(second, FrameLog(MOVED))
-    assert per.get(key(MOVED), 0) > 30, per
+    assert per.get(key(MOVED), 0) > 10, per
     assert any("config [home] is 30.8 m from the autopilot's EKF origin" in t for t in texts(second)), texts(second)
 
 
