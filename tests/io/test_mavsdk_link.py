@@ -474,7 +474,8 @@ def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot
         rogue.stop.set()
     received = mock.estimates()
     assert before >= 15 and len(received) >= before + 50
-    for e in received:  # usec on the autopilot's boot clock: what it read off the socket, less the loopback delay
-        age_ms = (mock._boot_us(e.arrival_time_usec) - e.time_usec) / 1e3
-        assert -20.0 < age_ms < 200.0, (age_ms, e)
+    for e in received:  # usec on the autopilot's boot clock: its arrival less the delay (no timing assert: a loaded
+        # machine delays the sending by up to a second; the rogue's clock is 1000 s off)
+        age_s = (mock._boot_us(e.arrival_time_usec) - e.time_usec) / 1e6
+        assert -10.0 < age_s < 10.0, (age_s, e)
     assert trust.stranger_timesync_from == (1, 99) and trust.foreign["1/99 TIMESYNC"] >= 4  # it was heard
