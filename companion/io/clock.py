@@ -95,9 +95,15 @@ class ClockMapper:
         ``mapped = remote + offset(remote) - latency_usec``, capped at ``arrival - latency_usec``
 
     (a sample cannot have been taken after it arrived). While the points span less than ``min_rate_span_usec``
-    the rate is taken as 1 (the minimum offset, as a plain sliding-window minimum). With a rate off by
+    (0.3 s) the rate is taken as 1 (the minimum offset, as a plain sliding-window minimum). With a rate off by
     ``e`` a window minimum is wrong by up to ``e * window`` (250 ms at 2.5 % over 10 s); the line's error is
     the delay jitter of its supporting points.
+
+    The mapping is continuous: from one sample to the next it moves against the autopilot's own time by at most
+    ``MAX_SLEW`` of the interval plus 2 ms, so a new line (the first fitted rate, a rate re-fitted after a
+    burst of delayed samples) is taken over a few samples instead of as a step: the app's telemetry gate
+    refuses a stamp that moves more than 50 ms against the autopilot's (``max_stamp_step_s``), and with a
+    1 s rate-1 phase at 0.95x the first fit moved it 53 ms (a live flight stopped its estimates for it).
 
     Resets (as PX4's ``Timesync`` does when its samples deviate, ``MAX_CONSECUTIVE_HIGH_DEVIATION`` = 5
     beyond ``MAX_DEVIATION_SAMPLE`` = 100 ms):
@@ -116,6 +122,8 @@ class ClockMapper:
 
     #: the fitted rate is kept within [1/1.25, 1/0.8]; beyond that no simulator or crystal runs
     MAX_ABS_SLOPE = 0.2
+    #: how fast the mapping may move against the autopilot's clock (a fraction of the time between samples)
+    MAX_SLEW = 0.25
 
     def __init__(
         self,
@@ -123,7 +131,7 @@ class ClockMapper:
         window_usec: int = 10_000_000,
         *,
         bucket_usec: int = 100_000,
-        min_rate_span_usec: int = 1_000_000,
+        min_rate_span_usec: int = 300_000,
         step_usec: int = 100_000,
         step_samples: int = 5,
         name: str = "autopilot",
@@ -153,6 +161,7 @@ class ClockMapper:
         self._min_offset: int | None = None  # before the first fit
         self._deviant = 0
         self._logged_rate: float | None = None
+        self._last_out: tuple[int, int] | None = None  # (remote, mapped) of the last sample mapped on the line
 
     def reset(self) -> None:
         """Forget the estimate (the next sample starts a new one)."""
@@ -229,8 +238,15 @@ class ClockMapper:
                 self._refit(arrival)
         fit = self._fit
         assert fit is not None
-        est = fit.offset_at(remote)
-        return min(arrival, remote + int(round(est))) - self.latency_usec
+        mapped = remote + int(round(fit.offset_at(remote)))
+        last = self._last_out
+        if last is not None and remote > last[0]:  # continuous: see MAX_SLEW
+            pred = last[1] + (remote - last[0])
+            room = int(self.MAX_SLEW * (remote - last[0])) + 2000
+            mapped = min(max(mapped, pred - room), pred + room)
+        mapped = min(arrival, mapped)
+        self._last_out = (remote, mapped)
+        return mapped - self.latency_usec
 
     def to_remote(self, companion_usec: int) -> int | None:
         """The inverse of :meth:`map`: the autopilot clock's reading (µs since its boot) at ``companion_usec``

@@ -391,7 +391,8 @@ class MavsdkLink:
         self._genuine_ts: int | None = None
         # the autopilot's clock (offset and rate) from its TIMESYNC messages; fed in MAVSDK's callback thread,
         # read at send time on the loop: see the module docstring
-        self._ap_clock = ClockMapper(self.config.latency_usec, name="autopilot (TIMESYNC)")
+        self._ap_clock = ClockMapper(self.config.latency_usec, name="autopilot (TIMESYNC)",
+                                     min_rate_span_usec=1_000_000)  # answered once a second of rate is fitted
         self._ap_clock_lock = threading.Lock()
         self.timesync_answers_sent = 0
 

@@ -178,3 +178,12 @@ def test_to_remote_inverts_the_mapping_with_the_rate(rate: float) -> None:
         truth = (t - boot) * rate
         assert abs(remote - truth) < 3_000, (rate, t, remote - truth)
     assert ClockMapper().to_remote(1_000_000) is None
+
+
+@pytest.mark.parametrize("rate", [0.95, 1.05])
+def test_the_mapping_never_steps_against_the_autopilots_clock(rate: float) -> None:
+    """The app's telemetry gate refuses a stamp moving more than 50 ms against the autopilot's from one sample to
+    the next; with a 1 s rate-1 phase the first fitted rate moved it 53 ms at 0.95x (a live flight stopped)."""
+    _, errors, _ = _simulate(rate)
+    moves = np.abs(np.diff(errors))
+    assert moves.max() < 10_000, (rate, moves.max())
