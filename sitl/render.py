@@ -43,7 +43,7 @@ from sitl.appearance import (
     noise_tile,
 )
 from sitl.render_geometry import Kind, Part, Primitive, blade_chord_m, turbine_primitives
-from sitl.render_shadows import SHADOW_SAMPLES, footprint_box, shadow_grid
+from sitl.render_shadows import ground_shadow_mask, shadow_grid
 
 __all__ = ["Part", "Primitive", "RenderResult", "blade_chord_m", "render", "turbine_primitives"]
 
@@ -284,7 +284,7 @@ def _render_pinhole(
     part = np.zeros((h, w), dtype=np.uint8)
     inst = np.zeros((h, w), dtype=np.uint8)
     if app.style is not None and app.style.shadows and app.sun_elevation_deg > 0.0 and app.sun_strength > 0.05:
-        _ground_shadows(models, app, rays, R, c, (fx, fy, cx, cy), depth, chans)
+        _ground_shadows(models, app, R, c, (fx, fy, cx, cy), depth, chans)
     order = sorted(range(len(models)), key=lambda k: -float(np.linalg.norm(models[k].skeleton().points_ned_m[2] - c)))
     for k in order:
         m = models[k]
@@ -396,34 +396,26 @@ def _style_for(m: TurbineModel, k: int, c: FloatArray, app: SceneAppearance) -> 
     return app.style if float(np.linalg.norm(m.skeleton().points_ned_m[2] - c)) < DETAIL_RANGE_M else None
 
 
-def _ground_shadows(models: list[TurbineModel], app: SceneAppearance, rays: _Rays, R: FloatArray, c: FloatArray,
+def _ground_shadows(models: list[TurbineModel], app: SceneAppearance, R: FloatArray, c: FloatArray,
                     pinhole: tuple[float, float, float, float], depth: F32, chans: list[F32]) -> None:
-    """The turbines' shadows on the ground: its sunlit share of the light taken off where they hide the sun.
-
-    Each turbine on the screen box of its own shadow's footprint, with rays in proportion to that box's area.
-    """
+    """The turbines' shadows on the ground (:func:`sitl.render_shadows.ground_shadow_mask`): the ground's sunlit
+    share of the light taken off under them."""
     h, w = depth.shape
     sun_dir = app.sun_dir_ned
     sun = app.sun_strength * max(float(-sun_dir[2]), 0.0)
     share = np.float32(sun / (app.ambient * 0.8 + sun))
-    ground_z = float(models[0].base_ned_m[2])
-    for k, m in enumerate(models):
-        style = _style_for(m, k, c, app)
-        if style is None:
-            continue
-        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, style)
-        box = footprint_box(prims, ground_z, sun_dir, R, c, pinhole, w, h, RENDER_NEAR_M)
-        if box is None or (box[1] - box[0]) * (box[3] - box[2]) < 16:
-            continue
-        sl = (slice(box[2], box[3]), slice(box[0], box[1]))
-        d = depth[sl]
-        n = max(300, int(SHADOW_SAMPLES * d.size / (w * h)))
-        shade = shadow_grid(d, np.isfinite(d), rays.X[sl], rays.Y[sl], R, c, prims, sun_dir, n)
-        if shade is None:
-            continue
-        keep = np.float32(1.0) - shade * share
-        for ch in chans:
-            ch[sl] *= keep
+    prims = tuple(
+        p
+        for k, m in enumerate(models)
+        for p in turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, _style_for(m, k, c, app))
+    )
+    cov = ground_shadow_mask(prims, float(models[0].base_ned_m[2]), sun_dir, R, c, pinhole, w, h, RENDER_NEAR_M)
+    if cov is None:
+        return
+    cov[~np.isfinite(depth)] = 0.0  # the sky takes no shadow
+    keep = np.float32(1.0) - cov * share
+    for ch in chans:
+        ch *= keep
 
 
 def _cast_shadows(prims: tuple[Primitive, ...], buf: _Buffers, rays: _Rays, R: FloatArray, c: FloatArray,

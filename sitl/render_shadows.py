@@ -3,8 +3,9 @@
 The renderer's turbine pass casts, from a grid of its visible surface points (about 2,000 of them, one every few
 pixels, interpolated between: soft shadow edges of a few pixels), one ray towards the sun against every solid of
 the same turbine (blades onto the tower and nacelle, the nacelle onto the tower, the tower onto a blade behind
-it). The turbines' shadows on the ground are sampled the same way over the screen box of their footprint
-(:func:`footprint_box`); one turbine's shadow on another turbine is not cast.
+it). The turbines' shadows on the ground are drawn as polygons instead (:func:`ground_shadow_mask`): each solid's
+outline projected along the sun onto the ground plane, then into the image (thin far shadows stay whole lines).
+One turbine's shadow on another turbine is not cast.
 """
 
 from __future__ import annotations
@@ -55,38 +56,6 @@ def shadow_grid(
     if step > 1:
         shade = cv2.resize(shade, (ws * step, hs * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
     return shade
-
-
-def footprint_box(
-    prims: tuple[Primitive, ...],
-    ground_z_ned_m: float,
-    sun_dir_ned: FloatArray,
-    R: FloatArray,
-    c: FloatArray,
-    pinhole: tuple[float, float, float, float],
-    w: int,
-    h: int,
-    near_m: float,
-) -> tuple[int, int, int, int] | None:
-    """Pixel box ``(u0, u1, v0, v1)`` holding the solids and their shadows on the ground plane (None: off-image).
-
-    The solids' corners and their projections along the sun onto the ground; the whole image when one of them is
-    behind the camera.
-    """
-    fx, fy, cx, cy = pinhole
-    s = np.asarray(sun_dir_ned, dtype=np.float64)
-    if s[2] >= -1e-6:
-        return None
-    X = np.concatenate([p.corners_ned_m for p in prims])
-    G = X - ((X[:, 2] - ground_z_ned_m) / s[2])[:, None] * s[None, :]
-    Pc = (np.concatenate([X, G]) - c) @ R
-    if np.any(Pc[:, 2] < near_m):
-        return 0, w, 0, h
-    u = fx * Pc[:, 0] / Pc[:, 2] + cx
-    v = fy * Pc[:, 1] / Pc[:, 2] + cy
-    u0, u1 = int(np.clip(np.floor(u.min()), 0, w)), int(np.clip(np.ceil(u.max()) + 1, 0, w))
-    v0, v1 = int(np.clip(np.floor(v.min()), 0, h)), int(np.clip(np.ceil(v.max()) + 1, 0, h))
-    return None if u0 >= u1 or v0 >= v1 else (u0, u1, v0, v1)
 
 
 def sun_occluded(prims: tuple[Primitive, ...], points_ned_m: FloatArray, sun_dir_ned: FloatArray) -> NDArray[np.bool_]:
@@ -152,3 +121,80 @@ def _hits(p: Primitive, O: FloatArray, D: FloatArray) -> NDArray[np.bool_]:
             tn = np.maximum(tn, np.minimum(a, b))
             tf = np.minimum(tf, np.maximum(a, b))
         return (tn <= tf) & (tf > eps)
+
+
+_RING = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+_RING_COS, _RING_SIN = np.cos(_RING)[:, None], np.sin(_RING)[:, None]
+
+
+def _clip_near(P: FloatArray, near: float) -> FloatArray:
+    """Sutherland-Hodgman clip of a polygon (K, 3) in camera coordinates to ``z >= near``."""
+    if P[:, 2].min() >= near:
+        return P
+    out = []
+    for i in range(len(P)):
+        a, b = P[i], P[(i + 1) % len(P)]
+        ina, inb = a[2] >= near, b[2] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+def ground_shadow_mask(
+    prims: tuple[Primitive, ...],
+    ground_z_ned_m: float,
+    sun_dir_ned: FloatArray,
+    R: FloatArray,
+    c: FloatArray,
+    pinhole: tuple[float, float, float, float],
+    w: int,
+    h: int,
+    near_m: float,
+    supersample: int = 2,
+) -> NDArray[np.float32] | None:
+    """Coverage (H, W) in 0..1 of the solids' shadows on the ground plane (None: none in view).
+
+    Each solid's shadow is the convex hull, on the ground, of its bounding corners projected along the sun (for a
+    cone segment: of the two end sections' extreme points across the shadow's direction, so a tower or blade casts
+    its own tapered band), clipped to the camera's near plane, projected and filled at ``supersample`` times the
+    resolution, then averaged down (anti-aliased edges).
+    """
+    s = np.asarray(sun_dir_ned, dtype=np.float64)
+    if s[2] >= -1e-6:
+        return None
+    fx, fy, cx, cy = pinhole
+    k = int(supersample)
+    mask = np.zeros((h * k, w * k), np.uint8)
+    drawn = False
+    for p in prims:
+        if p.kind is Kind.CONE:
+            ez = p.axes[2]
+            p0 = p.origin_ned_m
+            p1 = p0 + ez * p.length
+            r0, r1 = p.r0, p.r0 + p.k * p.length
+            # a cone's silhouette seen from the sun: its end sections' points round the axis
+            ring = _RING_COS * p.axes[0][None, :] + _RING_SIN * (p.axes[1] / p.scale[1])[None, :]
+            X = np.concatenate([p0 + r0 * ring, p1 + r1 * ring])
+        else:
+            X = p.corners_ned_m
+        G = X - ((X[:, 2] - ground_z_ned_m) / s[2])[:, None] * s[None, :]  # along the sun onto the ground
+        hull = cv2.convexHull(G[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
+        if len(hull) < 3:
+            continue
+        poly = np.column_stack([hull, np.full(len(hull), ground_z_ned_m)])
+        Pc = _clip_near((poly - c) @ R, near_m)
+        if len(Pc) < 3:
+            continue
+        uv = np.column_stack([fx * Pc[:, 0] / Pc[:, 2] + cx, fy * Pc[:, 1] / Pc[:, 2] + cy])
+        if uv[:, 0].max() < -0.5 or uv[:, 0].min() > w - 0.5 or uv[:, 1].max() < -0.5 or uv[:, 1].min() > h - 0.5:
+            continue
+        pts = np.clip(np.rint((uv + 0.5) * k - 0.5), -1e6, 1e6).astype(np.int32)
+        cv2.fillConvexPoly(mask, pts, 255)
+        drawn = True
+    if not drawn:
+        return None
+    cov = mask.astype(np.float32) * np.float32(1.0 / 255.0)
+    return cv2.resize(cov, (w, h), interpolation=cv2.INTER_AREA) if k > 1 else cov
