@@ -195,7 +195,7 @@ def measure_ridges(
     cam: CameraIntrinsics,
     threshold: float = 0.3,
     blade: int = 0,
-) -> list[dict[str, float | int]]:
+) -> list[dict[str, float | int | None]]:
     """Per close-up: how many ridges a network's blade channel shows across the blade, and where.
 
     ``heatmaps`` (7, H, W) at ``cam``'s size, one per close-up of :func:`write_closeup_set`. Returns per width:
@@ -203,7 +203,7 @@ def measure_ridges(
     of the strongest ridge from the projected axis (px, signed towards the silhouette's middle) and its median
     absolute value, and the silhouette middle's median offset from the axis.
     """
-    rows: list[dict[str, float | int]] = []
+    rows: list[dict[str, float | int | None]] = []
     for heat, res, T, w in zip(heatmaps, results, poses, widths_px, strict=True):
         prof = axis_profiles(heat[2], res.part_mask, cam, T, model, blade=blade,
                              span_fracs=np.linspace(0.4, 0.6, 9), half_length_px=0.5 * w + 20.0)
@@ -231,5 +231,5 @@ def measure_ridges(
             "strongest_offset_px_median": round(float(np.nanmedian(s * side)), 2) if any_s else None,
             "strongest_abs_offset_px_median": round(float(np.nanmedian(np.abs(s))), 2) if any_s else None,
             "silhouette_middle_px_median": round(float(np.nanmedian(np.abs(middle))), 2),
-        })  # type: ignore[arg-type]
+        })
     return rows

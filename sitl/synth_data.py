@@ -482,8 +482,8 @@ def _make_one(
     image = {"id": index + 1, "file_name": name, "width": width, "height": height}
     ann = coco_annotation(index + 1, sample.turbines[0], sample.cam, sample.view.T_world_cam, res)
     ann["turbine_loc"]["view"] = sample.view.kind.value
-    width = blade_width_px(sample.turbines[0], sample.cam, sample.view.T_world_cam, sample.appearance, res)
-    ann["turbine_loc"]["blade_width_px"] = None if width is None else round(width, 2)
+    bw = blade_width_px(sample.turbines[0], sample.cam, sample.view.T_world_cam, sample.appearance, res)
+    ann["turbine_loc"]["blade_width_px"] = None if bw is None else round(bw, 2)
     return image, ann, time.perf_counter() - t0
 
 
