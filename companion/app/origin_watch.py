@@ -48,6 +48,9 @@ class OriginEvent:
     severity: int
     text: str
     new_epoch: bool = False
+    #: also a STATUSTEXT (else the log only): origin set or moved, a [home] mismatch, a reboot; not the pause and
+    #: confirmation around every EKF reset, which would flood the ground station
+    statustext: bool = True
 
 
 def _fmt(p: GeodeticPoint) -> str:
@@ -68,6 +71,7 @@ class OriginWatch:
         self.changes = 0
         self._last_request_usec: int | None = None
         self._doubt_reason = ""
+        self._doubt_told = True
 
     # ---- what the runner asks --------------------------------------------------------------------------------
     @property
@@ -111,7 +115,8 @@ class OriginWatch:
             events.append(OriginEvent(t, "set", 6, f"EKF origin {_fmt(p)}: turbine placed about it", True))
         elif same_origin(self.origin, p):
             if self.state is OriginState.CONFIRMING:
-                events.append(OriginEvent(t, "confirmed", 6, "EKF origin unchanged: sending may resume"))
+                events.append(OriginEvent(t, "confirmed", 6, "EKF origin unchanged: sending may resume",
+                                          statustext=self._doubt_told))
         else:
             d = origin_distance_m(self.origin, p)
             self.origin = p
@@ -127,17 +132,20 @@ class OriginWatch:
         self.state = OriginState.KNOWN
         return events
 
-    def doubt(self, time_usec: int, reason: str) -> list[OriginEvent]:
-        """The frame may have changed (link lost, EKF reset): stop sending until the origin is reported again."""
+    def doubt(self, time_usec: int, reason: str, tell: bool = True) -> list[OriginEvent]:
+        """The frame may have changed (link lost, reboot, EKF reset): stop sending until the origin is reported
+        again. ``tell``: say so in STATUSTEXT too (and of the confirmation)."""
         if self.state is not OriginState.KNOWN:
             return []
         self.state = OriginState.CONFIRMING
         self._doubt_reason = reason
+        self._doubt_told = tell
         self._last_request_usec = None  # ask at once
-        return [OriginEvent(time_usec, "doubted", 5, f"{reason}: estimates paused until the EKF origin is confirmed")]
+        return [OriginEvent(time_usec, "doubted", 5, f"{reason}: estimates paused until the EKF origin is confirmed",
+                            statustext=tell)]
 
     def on_link(self, time_usec: int, connected: bool) -> list[OriginEvent]:
         return [] if connected else self.doubt(time_usec, "autopilot link lost")
 
     def on_reset(self, time_usec: int) -> list[OriginEvent]:
-        return self.doubt(time_usec, "EKF reset") if self.config.confirm_after_reset else []
+        return self.doubt(time_usec, "EKF reset", tell=False) if self.config.confirm_after_reset else []

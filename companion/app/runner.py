@@ -309,7 +309,8 @@ class CompanionApp:
     def _origin_events(self, events: list[OriginEvent]) -> None:
         for ev in events:
             log.log(logging.WARNING if ev.severity <= 4 else logging.INFO, "origin: %s", ev.text)
-            self._texts.append((ev.severity, ev.text))
+            if ev.statustext:
+                self._texts.append((ev.severity, ev.text))
         if self.origin.epoch != self._epoch_applied:
             self._apply_origin()
 

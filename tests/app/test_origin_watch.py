@@ -34,7 +34,10 @@ def test_a_link_loss_pauses_until_confirmed_and_a_moved_origin_starts_a_new_fram
 def test_an_ekf_reset_pauses_unless_configured_off() -> None:
     w = OriginWatch(OriginConfig(), SITE)
     w.on_origin(EkfOrigin(HOME, 1))
-    assert w.on_reset(2) and not w.send_allowed
+    ev = w.on_reset(2)
+    assert [e.kind for e in ev] == ["doubted"] and not ev[0].statustext and not w.send_allowed  # log only
+    ev = w.on_origin(EkfOrigin(HOME, 3))
+    assert [e.kind for e in ev] == ["confirmed"] and not ev[0].statustext and w.send_allowed
     off = OriginWatch(OriginConfig(confirm_after_reset=False), SITE)
     off.on_origin(EkfOrigin(HOME, 1))
     assert off.on_reset(2) == [] and off.send_allowed
