@@ -158,3 +158,18 @@ def test_real_photo_sheet_pairs_each_photo_with_a_synthetic_view(tmp_path: Path)
     img = cv2.imread(str(sheet))
     assert img is not None and img.shape == (120, 4 * 160, 3)
     assert cv2.imread(str(syn)).shape == (120, 4 * 160, 3)
+
+
+def test_distant_hills_rise_over_the_horizon_in_the_sky_only(onshore: TurbineModel) -> None:
+    base_pt = onshore.skeleton().points_ned_m[0]
+    T = look_at(base_pt + np.array([300.0, 0.0, -20.0]), base_pt + np.array([0.0, 0.0, -20.0]))
+    flat = render(onshore, CAM, T, replace(default_appearance(), style=TurbineStyle()), camera_effects=False)
+    hills = render(onshore, CAM, T, replace(default_appearance(), style=TurbineStyle(), horizon_relief_deg=3.0),
+                   camera_effects=False)
+    assert np.array_equal(flat.depth_m, hills.depth_m) and np.array_equal(flat.part_mask, hills.part_mask)
+    changed = np.any(flat.image_rgb != hills.image_rgb, axis=2)
+    assert np.count_nonzero(changed) > 300
+    ground = np.isfinite(flat.depth_m) & (flat.part_mask == Part.BACKGROUND)
+    assert not np.any(changed & ground), "only sky pixels turn into hills (and turbine edges blended with them)"
+    rows = np.nonzero(changed.any(axis=1))[0]
+    assert rows.max() - rows.min() <= 3.0 * CAM.fy_px * np.radians(3.0) + 2  # within 3 deg over the horizon
