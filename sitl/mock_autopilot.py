@@ -192,6 +192,7 @@ class MockAutopilotConfig:
     nav_history_s: float = 10.0
     #: the boot-time clock (every MAVLink time field) runs at ``clock_rate`` x the host clock, as a lockstep
     #: simulator's does at its real-time factor (Gazebo's is rarely exactly 1; 0.973-0.98 has been measured)
+    #: and its velocities and body rates are per second of that clock (the flight itself runs on host time)
     clock_rate: float = 1.0
     #: the EKF origin (LOCAL_POSITION_NED's 0, 0, 0): None is ``home``; set ``origin_delay_s`` after boot
     origin: GeodeticPoint | None = None
@@ -533,6 +534,10 @@ class MockAutopilot:
                 self._nav_s.popleft()
             fusion = self.fusion
         out = fusion.correct(now, nav) if fusion is not None else nav
+        r = self.config.clock_rate
+        if r != 1.0:  # a lockstep simulator: velocities and body rates are per second of *its* clock
+            out = VehicleState(out.pos_ned_m, out.vel_ned_m_s / r, out.q_wxyz, out.ang_vel_frd_rad_s / r,
+                               out.accel_frd_m_s2, out.armed, out.in_air)
         self._last_state = out
         self._last_nav = nav
         if fusion is not None:
