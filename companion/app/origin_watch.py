@@ -14,6 +14,8 @@ changes and EKF resets, with times, and asks it what to do)::
   keyframe computed in an earlier epoch. A link loss (the autopilot may have rebooted: PX4 sets a new origin at
   the first fix after boot) and an EKF reset (PX4 bumps ODOMETRY's ``reset_counter`` when it resets its origin)
   stop the sending until the autopilot has reported its origin again.
+- A new origin counts once reported twice (the app asks again at once): a single forged or garbled
+  GPS_GLOBAL_ORIGIN on the autopilot's path moves nothing, it only pauses the sending for a round trip.
 - A ``[home]`` in the config farther than ``home_mismatch_warn_m`` from the reported origin gives a warning.
 
 Every event carries a one-line text for STATUSTEXT and the log (:class:`OriginEvent`).
@@ -44,7 +46,7 @@ class OriginEvent:
     """Something to say about the origin: ``severity`` is MAV_SEVERITY (4 warning, 5 notice, 6 info)."""
 
     time_usec: int
-    kind: str  # "set", "changed", "confirmed", "doubted", "home_mismatch"
+    kind: str  # "candidate", "set", "changed", "confirmed", "doubted", "home_mismatch"
     severity: int
     text: str
     new_epoch: bool = False
@@ -72,6 +74,7 @@ class OriginWatch:
         self._last_request_usec: int | None = None
         self._doubt_reason = ""
         self._doubt_told = True
+        self._candidate: GeodeticPoint | None = None  # a new point reported once, to be confirmed
 
     # ---- what the runner asks --------------------------------------------------------------------------------
     @property
@@ -105,26 +108,39 @@ class OriginWatch:
 
     # ---- what the runner tells -------------------------------------------------------------------------------
     def on_origin(self, o: EkfOrigin) -> list[OriginEvent]:
-        """A GPS_GLOBAL_ORIGIN from the autopilot."""
+        """A GPS_GLOBAL_ORIGIN from the autopilot. A point other than the current origin counts only once it has been
+        reported twice (the second time in answer to the request it triggers at once): one forged or garbled message
+        on the autopilot's path must not move the turbine; meanwhile nothing is sent."""
         p, t = o.point, o.time_usec
+        if self.origin is not None and same_origin(self.origin, p):
+            self._candidate = None
+            if self.state is OriginState.CONFIRMING:
+                self.state = OriginState.KNOWN
+                return [OriginEvent(t, "confirmed", 6, "EKF origin unchanged: sending may resume",
+                                    statustext=self._doubt_told)]
+            self.state = OriginState.KNOWN
+            return []
+        if self._candidate is None or not same_origin(self._candidate, p):
+            self._candidate = p
+            self._last_request_usec = None  # ask again at once: it counts when reported twice
+            if self.state is OriginState.KNOWN:
+                self.state = OriginState.CONFIRMING
+                self._doubt_reason, self._doubt_told = "a new EKF origin reported", False
+            return [OriginEvent(t, "candidate", 6, f"EKF origin {_fmt(p)} reported; asking again to confirm it",
+                                statustext=False)]
+        self._candidate = None
         events: list[OriginEvent] = []
         if self.origin is None:
-            self.origin = p
             self.first_origin = p
-            self.epoch += 1
             events.append(OriginEvent(t, "set", 6, f"EKF origin {_fmt(p)}: turbine placed about it", True))
-        elif same_origin(self.origin, p):
-            if self.state is OriginState.CONFIRMING:
-                events.append(OriginEvent(t, "confirmed", 6, "EKF origin unchanged: sending may resume",
-                                          statustext=self._doubt_told))
         else:
             d = origin_distance_m(self.origin, p)
-            self.origin = p
-            self.epoch += 1
             self.changes += 1
             events.append(OriginEvent(t, "changed", 4, f"EKF origin moved {d:.1f} m: re-initialised, turbine "
                                                        f"placed about {_fmt(p)}", True))
-        if events and events[0].new_epoch and self.home is not None:
+        self.origin = p
+        self.epoch += 1
+        if self.home is not None:
             d_home = origin_distance_m(self.home, p)
             if d_home > self.config.home_mismatch_warn_m:
                 events.append(OriginEvent(t, "home_mismatch", 4, f"config [home] is {d_home:.1f} m from the "

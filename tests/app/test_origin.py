@@ -264,3 +264,35 @@ def test_without_an_origin_nothing_is_sent(tmp_path: Path, mock_factory) -> None
     assert mock.estimates() == []
     assert stats.keyframes == 0  # frames came, but the turbine cannot be placed
     assert stats.frames > 0
+
+
+def test_one_forged_origin_on_the_autopilots_path_moves_nothing(tmp_path: Path, mock_factory) -> None:
+    """A GPS_GLOBAL_ORIGIN with the autopilot's own ids (a relay's garbage, a forger on its link) is asked about
+    again; the autopilot's answer keeps the frame: the estimates pause for that round trip and stay right."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mock = mock_factory()
+    far = ned_to_geodetic((400.0, 300.0, 0.0), HOME)
+
+    class Forger:
+        def __init__(self) -> None:
+            self.mav = mavlink2.MAVLink(self, srcSystem=1, srcComponent=1)
+
+        def write(self, buf: bytes) -> None:
+            assert mock._sock is not None  # noqa: SLF001 - the autopilot's own address, as a relay would forward
+            mock._sock.sendto(buf, (mock.config.host, mock.config.port))  # noqa: SLF001
+
+    forger, sent = Forger(), []
+
+    def during(el: float) -> None:
+        if el > 3.0 and not sent:
+            sent.append(el)
+            forger.mav.send(forger.mav.gps_global_origin_encode(int(far.lat_deg * 1e7), int(far.lon_deg * 1e7),
+                                                                5000, 0))
+
+    stats = fly(write_config(tmp_path, mock.config.port), 6.0, during)
+    assert sent
+    per = check_every_estimate_in_its_frame(mock, FrameLog(HOME))  # the one frame, before and after
+    assert per.get(key(HOME), 0) > 10 and set(per) == {key(HOME)}, per
+    assert not any("moved" in t for t in texts(mock))
+    assert stats.keyframes > 10
