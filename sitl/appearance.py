@@ -35,7 +35,8 @@ MAT_NACELLE = 1
 MAT_TIP_BAND = 2
 MAT_BASE_BAND = 3
 MAT_DOOR = 4
-N_MATERIALS = 5
+MAT_LOGO = 5
+N_MATERIALS = 6
 
 
 class NacelleShape(Enum):
@@ -64,7 +65,8 @@ class TurbineStyle:
     Wear: ``erosion`` darkens the leading edge over the outer 35 % of the span (rain erosion, worst at the tip);
     ``soiling`` adds streaky dirt to the paint (0: clean, 1: heavily soiled). ``flanges``: bolted tower section
     joints (towers are 3-5 sections of 20-30 m); ``door``: the tower door at the base, facing ``door_azimuth_deg``.
-    ``shadows``: the turbine's cast shadows on itself.
+    ``shadows``: the turbine's cast shadows on itself and on the ground. ``logo``: a logo panel on a box nacelle's
+    sides.
     """
 
     nacelle: NacelleShape = NacelleShape.BOX
@@ -80,6 +82,9 @@ class TurbineStyle:
     door_azimuth_deg: float = 0.0
     #: Cast shadows of the turbine on itself (blades on the tower and nacelle; :mod:`sitl.render_shadows`).
     shadows: bool = True
+    #: A maker's logo panel on each side of a box nacelle, in ``logo_rgb``.
+    logo: bool = False
+    logo_rgb: tuple[float, float, float] = (0.05, 0.25, 0.55)
 
     def __post_init__(self) -> None:
         require_finite(
@@ -98,6 +103,9 @@ class TurbineStyle:
         for name, v, lo, hi in checks:
             if not lo <= v <= hi:
                 raise ValidationError(f"turbine style {name} must be within [{lo}, {hi}], got {v}")
+        require_finite("turbine style logo_rgb", self.logo_rgb)
+        if len(self.logo_rgb) != 3 or not all(0.0 <= v <= 1.0 for v in self.logo_rgb):
+            raise ValidationError(f"turbine style logo_rgb must be 3 values within 0..1, got {self.logo_rgb}")
         if not 0 <= self.flanges <= 8:
             raise ValidationError(f"turbine style flanges must be within [0, 8], got {self.flanges}")
 
@@ -107,7 +115,8 @@ def sample_style(rng: np.random.Generator) -> TurbineStyle:
 
     Nacelle box 60 %, round 25 %, egg 15 %; cone spinner 40 %; root cylinder 0.7-0.92 of the largest chord at
     0.18-0.28 of the span; twist 10-16 deg; pitch axis 0.25-0.38 of the chord; erosion 0 (40 %) or up to 1;
-    soiling 0-0.8; 2-4 flanges; a door on 85 % of towers, facing anywhere.
+    soiling 0-0.8; 2-4 flanges; a door on 85 % of towers, facing anywhere; a logo on 60 % of nacelles (dark blue,
+    teal, green, red or dark grey).
     """
     nac = [NacelleShape.BOX, NacelleShape.ROUND, NacelleShape.EGG][int(rng.choice(3, p=[0.6, 0.25, 0.15]))]
     return TurbineStyle(
@@ -122,7 +131,15 @@ def sample_style(rng: np.random.Generator) -> TurbineStyle:
         flanges=int(rng.integers(2, 5)),
         door=bool(rng.random() < 0.85),
         door_azimuth_deg=float(rng.uniform(0.0, 360.0)),
+        logo=bool(rng.random() < 0.6),
+        logo_rgb=_LOGO_COLOURS[int(rng.integers(len(_LOGO_COLOURS)))],
     )
+
+
+#: Logo colours seen on nacelles (dark blue, teal, green, red, dark grey).
+_LOGO_COLOURS: tuple[tuple[float, float, float], ...] = (
+    (0.05, 0.25, 0.55), (0.0, 0.5, 0.55), (0.15, 0.5, 0.25), (0.65, 0.1, 0.1), (0.2, 0.2, 0.22),
+)
 
 
 class SurfaceKind(Enum):
@@ -274,6 +291,7 @@ class SceneAppearance:
         pal[MAT_TIP_BAND] = self.tip_band_rgb
         pal[MAT_BASE_BAND] = self.base_band_rgb
         pal[MAT_DOOR] = self.door_rgb
+        pal[MAT_LOGO] = self.style.logo_rgb if self.style is not None else self.door_rgb
         return pal
 
 

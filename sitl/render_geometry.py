@@ -28,7 +28,16 @@ import numpy as np
 
 from companion.core.frames import FloatArray
 from companion.core.skeleton import TurbineModel
-from sitl.appearance import MAT_BASE_BAND, MAT_DOOR, MAT_NACELLE, MAT_PAINT, MAT_TIP_BAND, NacelleShape, TurbineStyle
+from sitl.appearance import (
+    MAT_BASE_BAND,
+    MAT_DOOR,
+    MAT_LOGO,
+    MAT_NACELLE,
+    MAT_PAINT,
+    MAT_TIP_BAND,
+    NacelleShape,
+    TurbineStyle,
+)
 
 
 class Part(IntEnum):
@@ -351,6 +360,10 @@ def detailed_primitives(
     centre = top + a_h * (front - L / 2.0) + up * (Hn / 2.0)
     if style.nacelle is NacelleShape.BOX:
         prims.append(_box(Part.NACELLE, MAT_NACELLE, centre, n_axes, np.array([L / 2.0, Wn / 2.0, Hn / 2.0])))
+        if style.logo:  # a thin panel on each side, towards the rear
+            for sgn in (-1.0, 1.0):
+                at = centre - a * (0.12 * L) + side_n * (sgn * (Wn / 2.0 + 0.02)) + up_n * (0.1 * Hn)
+                prims.append(_box(Part.NACELLE, MAT_LOGO, at, n_axes, np.array([0.22 * L, 0.02, 0.11 * Hn])))
     elif style.nacelle is NacelleShape.ROUND:
         rear = centre - a * (L / 2.0 - 0.15 * L)
         fr = centre + a * (L / 2.0)

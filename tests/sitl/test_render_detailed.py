@@ -173,3 +173,18 @@ def test_distant_hills_rise_over_the_horizon_in_the_sky_only(onshore: TurbineMod
     assert not np.any(changed & ground), "only sky pixels turn into hills (and turbine edges blended with them)"
     rows = np.nonzero(changed.any(axis=1))[0]
     assert rows.max() - rows.min() <= 3.0 * CAM.fy_px * np.radians(3.0) + 2  # within 3 deg over the horizon
+
+
+def test_a_box_nacelle_carries_its_logo_panel(onshore: TurbineModel) -> None:
+    sk = onshore.skeleton().points_ned_m
+    T = look_at(sk[1] + np.array([-8.0, 25.0, -6.0]), sk[1] + np.array([-2.0, 0.0, -2.0]))
+    res = {
+        logo: render(onshore, CAM, T, replace(default_appearance(), style=TurbineStyle(logo=logo)),
+                     camera_effects=False)
+        for logo in (False, True)
+    }
+    img = res[True].image_rgb.astype(int)
+    blue = (img[..., 2] - img[..., 0] > 40) & (res[True].part_mask == Part.NACELLE)
+    assert np.count_nonzero(blue) > 30
+    assert np.array_equal(res[False].part_mask, res[True].part_mask) or np.count_nonzero(
+        res[False].part_mask != res[True].part_mask) < 10
