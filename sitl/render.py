@@ -42,10 +42,11 @@ from sitl.appearance import (
     default_appearance,
     noise_tile,
 )
-from sitl.render_geometry import Kind, Part, Primitive, blade_chord_m, turbine_primitives
+from sitl.render_geometry import Kind, Part, Primitive, blade_apparent_width_m, blade_chord_m, turbine_primitives
 from sitl.render_shadows import ground_shadow_mask, shadow_grid
 
-__all__ = ["Part", "Primitive", "RenderResult", "blade_chord_m", "render", "turbine_primitives"]
+__all__ = ["Part", "Primitive", "RenderResult", "blade_apparent_width_m", "blade_chord_m", "render",
+           "turbine_primitives"]
 
 log = logging.getLogger(__name__)
 

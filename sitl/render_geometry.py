@@ -412,3 +412,44 @@ def detailed_primitives(
                       erosion_from_m=erosion_from, soil=soil, outer_only=True)
             )
     return tuple(prims)
+
+
+def blade_apparent_width_m(
+    model: TurbineModel,
+    blade: int,
+    span_frac: float,
+    view_dir_ned: FloatArray,
+    blade_pitch_deg: float,
+    style: TurbineStyle | None = None,
+) -> float:
+    """Width (m) of the rendered blade's silhouette at ``span_frac``, seen along ``view_dir_ned`` (unit vector).
+
+    The elliptic section (chord along the pitched and, detailed, twisted chord direction; thickness its segment's
+    share of the chord) projected across the blade's axis and the line of sight: face-on it is the chord, edge-on
+    (a feathered blade seen from the front) the thickness.
+    """
+    f = float(np.clip(span_frac, 0.0, 1.0))
+    sk = model.skeleton()
+    hub, tip = sk.points_ned_m[2], sk.points_ned_m[3 + blade]
+    b = _unit(tip - hub)
+    a = model.rotor_axis_ned
+    c0 = _unit(np.cross(a, b))
+    if style is None:
+        th = np.radians(blade_pitch_deg)
+        chord_dir = np.cos(th) * c0 + np.sin(th) * a
+        i = min(int(np.searchsorted(_BLADE_SPLITS, f, side="right")) - 1, len(_BLADE_THICKNESS) - 1)
+        ratio = _BLADE_THICKNESS[max(i, 0)]
+    else:
+        th = np.radians(blade_pitch_deg + _detailed_twist_deg(style, f))
+        chord_dir = np.cos(th) * c0 - np.sin(th) * a
+        nodes = _detailed_nodes(style)
+        i = min(int(np.searchsorted(nodes, f, side="right")) - 1, len(_DETAILED_THICKNESS) - 1)
+        ratio = _DETAILED_THICKNESS[max(i, 0)]
+    chord = blade_chord_m(model, f, style)
+    thick_dir = np.cross(b, chord_dir)
+    m = np.cross(b, np.asarray(view_dir_ned, dtype=np.float64))
+    n = float(np.linalg.norm(m))
+    if n < 1e-9:  # looking along the blade
+        return chord
+    m /= n
+    return 2.0 * float(np.hypot(0.5 * chord * float(m @ chord_dir), 0.5 * chord * ratio * float(m @ thick_dir)))

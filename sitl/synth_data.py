@@ -11,7 +11,7 @@ phase are randomised per image (:func:`randomize_turbine`); :func:`random_turbin
 per image; see the project brief), with the ``turbine_loc`` extension: ``lines_uv`` (the 5 visible,
 near-plane-clipped line parts as polylines, COCO continuous coordinates, or null), ``T_world_cam``
 (4x4), ``intrinsics`` ``{fx, fy, cx, cy, width, height, dist}``, ``view`` and ``blade_width_px`` (the widest
-visible blade's apparent chord, :func:`blade_width_px`; null when no blade shows). Keypoint and line coordinates are
+visible blade's apparent width, :func:`blade_width_px`; null when no blade shows). Keypoint and line coordinates are
 COCO continuous (pixel centre of (i, j) at (i + 0.5, j + 0.5)); ``intrinsics`` are in this package's
 :class:`~companion.core.camera.CameraIntrinsics` convention (pixel centres at integers), so
 ``CameraIntrinsics(width, height, fx, fy, cx, cy, dist)`` rebuilds the camera exactly.
@@ -490,21 +490,21 @@ def _make_one(
 def blade_width_px(
     model: TurbineModel, cam: CameraIntrinsics, T_world_cam: Pose, appearance: SceneAppearance, result: RenderResult
 ) -> float | None:
-    """The widest blade's apparent chord (px) in the image: the median over its visible span, None when none shows.
+    """The widest blade's apparent width (px) in the image: the median over its visible span, None when none shows.
 
-    Chord from the rendered planform (:func:`sitl.render.blade_chord_m`), times the focal length over the depth;
-    a span point counts when it projects into the image onto a rendered blade pixel.
+    The rendered section's silhouette width across the line of sight (:func:`sitl.render.blade_apparent_width_m`:
+    the chord face-on, the thickness edge-on), times the focal length over the depth; a span point counts when it
+    projects into the image onto a rendered blade pixel.
     """
-    from sitl.render import blade_chord_m
+    from sitl.render import blade_apparent_width_m
 
     sk = model.skeleton()
     hub = sk.points_ned_m[2]
     fr = np.linspace(0.05, 0.95, 19)
-    chords = np.array([blade_chord_m(model, f, appearance.style) for f in fr])
     f_px = 0.5 * (cam.fx_px + cam.fy_px)
     T_cw = T_world_cam.inverse()
     best: float | None = None
-    for tip in sk.points_ned_m[3:]:
+    for k, tip in enumerate(sk.points_ned_m[3:]):
         P = hub[None, :] + fr[:, None] * (tip - hub)[None, :]
         pr = project_points(cam, T_cw, P)
         z = T_cw.apply(P)[:, 2]
@@ -513,10 +513,16 @@ def blade_width_px(
             continue
         uv = np.rint(pr.uv_px[ok]).astype(int)
         on = result.part_mask[np.clip(uv[:, 1], 0, cam.height_px - 1), np.clip(uv[:, 0], 0, cam.width_px - 1)]
-        sel = on == int(Part.BLADE)
-        if not sel.any():
+        sel = np.flatnonzero(ok)[on == int(Part.BLADE)]
+        if len(sel) == 0:
             continue
-        w = float(np.median(chords[ok][sel] * f_px / z[ok][sel]))
+        widths = []
+        for j in sel:
+            d = P[j] - T_world_cam.t
+            wm = blade_apparent_width_m(model, k, float(fr[j]), d / np.linalg.norm(d), appearance.blade_pitch_deg,
+                                        appearance.style)
+            widths.append(wm * f_px / z[j])
+        w = float(np.median(widths))
         best = w if best is None else max(best, w)
     return best
 

@@ -188,3 +188,22 @@ def test_a_box_nacelle_carries_its_logo_panel(onshore: TurbineModel) -> None:
     assert np.count_nonzero(blue) > 30
     assert np.array_equal(res[False].part_mask, res[True].part_mask) or np.count_nonzero(
         res[False].part_mask != res[True].part_mask) < 10
+
+
+@pytest.mark.parametrize("detailed", [False, True])
+def test_blade_width_label_matches_the_rendered_silhouette_face_on_swung_and_feathered(detailed: bool) -> None:
+    from sitl.closeup import axis_profiles, blade_closeup_pose
+    from sitl.synth_data import blade_width_px
+
+    model = replace(example_turbines()["onshore"], rotor_phase_deg=20.0)
+    style = TurbineStyle() if detailed else None
+    for pitch in (4.0, 85.0):
+        for side in (0.0, 50.0):
+            app = replace(default_appearance(), style=style, blade_pitch_deg=pitch)
+            T = blade_closeup_pose(model, CAM, 40.0, detailed=style or False, side_deg=side)
+            res = render(model, CAM, T, app, camera_effects=False)
+            prof = axis_profiles(res.part_mask.astype(np.float32), res.part_mask, CAM, T, model,
+                                 span_fracs=np.linspace(0.45, 0.55, 5), half_length_px=60.0)
+            seen = float(np.nanmedian(prof.silhouette()[0]))
+            w = blade_width_px(model, CAM, T, app, res)
+            assert w is not None and abs(w - seen) <= 0.15 * seen + 1.5, f"pitch {pitch}, side {side}: {w} vs {seen}"
