@@ -446,7 +446,7 @@ def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot
     """Only the bound autopilot's TIMESYNC sets the time base of what we send (issue 20: a TIMESYNC answer from 1/99
     once shifted ``usec`` by +1000 s). While a rogue 1/99 streams answers and requests with a clock 1000 s ahead,
     every estimate we stamp with our clock arrives stamped on the autopilot's own clock, as before the rogue
-    came."""
+    came, and the autopilot's TIMESYNC offset (from our answers to its requests) does not move."""
 
     async def send_some(link: MavsdkLink, n: int) -> None:
         for _ in range(n):
@@ -460,14 +460,19 @@ def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot
                                                          is not None, 5.0))
             await send_some(link, 20)
             before = len(mock.estimates())
+            # the mock's own TIMESYNC offset, from our answers to its requests (PX4 maps our usec through it)
+            assert await asyncio.to_thread(mock.wait_for, lambda m: m.timesync_offset_usec is not None, 5.0)
+            offsets.append(mock.timesync_offset_usec)
             rogue.__enter__()
             assert await asyncio.to_thread(lambda: _wait(lambda: "1/99 HEARTBEAT" in link.trust().foreign, 3.0))
             await send_some(link, 60)  # 1.2 s: some 60 of the rogue's answers and requests meanwhile
             await asyncio.to_thread(mock.wait_for, lambda m: len(m.estimates()) >= before + 60, 3.0)
+            offsets.append(mock.timesync_offset_usec)
             rogue.__exit__()
             return before, link.trust()
 
     rogue = _TimesyncRogue(mock)
+    offsets: list[float | None] = []
     try:
         before, trust = run(main(rogue), 40.0)
     finally:
@@ -478,4 +483,7 @@ def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot
         # machine delays the sending by up to a second; the rogue's clock is 1000 s off)
         age_s = (mock._boot_us(e.arrival_time_usec) - e.time_usec) / 1e6
         assert -10.0 < age_s < 10.0, (age_s, e)
+    # our answers to the autopilot's TIMESYNC requests stayed on its clock too (a corrupted answer once moved the
+    # mock's offset by ~1000 s, and PX4 places every estimate through it)
+    assert offsets[0] is not None and offsets[1] is not None and abs(offsets[1] - offsets[0]) < 1e6, offsets
     assert trust.stranger_timesync_from == (1, 99) and trust.foreign["1/99 TIMESYNC"] >= 4  # it was heard
