@@ -27,6 +27,14 @@ def _home(text: str) -> GeodeticPoint:
     return GeodeticPoint(lat, lon, alt)
 
 
+def _move(text: str) -> tuple[float, float, float]:
+    try:
+        at_s, north_m, east_m = (float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--origin-move must be AT_S,NORTH_M,EAST_M, got {text!r}") from exc
+    return at_s, north_m, east_m
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="companion address to send to (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=14540, help="companion UDP port (default 14540)")
@@ -38,13 +46,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: run on)")
     parser.add_argument("--fusion", action="store_true", help="fuse received vision estimates (emulated EKF2)")
     parser.add_argument("--px4-rates", action="store_true", help="PX4's onboard-mode stream rates (heavier)")
+    parser.add_argument("--wrong-params", action="store_true",
+                        help="mis-configured EKF2 parameters (EKF2_EV_POS_X 0.12 m, EKF2_EV_DELAY 250 ms): "
+                             "what companion check must refuse")
+    parser.add_argument("--origin-delay-s", type=float, default=0.0,
+                        help="set the EKF origin this long after start (PX4: the first GNSS fix); inf: never")
+    parser.add_argument("--origin-move", type=_move, action="append", default=[], metavar="AT_S,NORTH_M,EAST_M",
+                        help="move the EKF origin AT_S s after start by NORTH_M, EAST_M from home (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from companion.core.frames import ned_to_geodetic
     from sitl.ekf_fusion import FusionConfig, VisionFusion
     from sitl.mock_autopilot import (
+        DEFAULT_PARAMS,
+        WRONG_PARAMS,
         MockAutopilot,
         MockAutopilotConfig,
+        OriginMove,
         StreamRates,
         VehicleState,
         circle_state,
@@ -54,8 +73,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.altitude > 0 or not math.isfinite(args.altitude):
         raise ConfigError(f"--altitude must be > 0, got {args.altitude}")
     kw = {"home": args.home} if args.home is not None else {}
+    home = args.home or MockAutopilotConfig().home
+    moves = tuple(OriginMove(at, ned_to_geodetic((n, e, 0.0), home)) for at, n, e in args.origin_move)
+    delay = args.origin_delay_s if math.isfinite(args.origin_delay_s) else 1e9
     config = MockAutopilotConfig(host=args.host, port=args.port,
-                                 rates=StreamRates.px4_onboard() if args.px4_rates else StreamRates(), **kw)
+                                 rates=StreamRates.px4_onboard() if args.px4_rates else StreamRates(),
+                                 params=dict(WRONG_PARAMS if args.wrong_params else DEFAULT_PARAMS),
+                                 origin_delay_s=max(0.0, delay), origin_moves=moves, **kw)
     if args.pattern == "circle":
         if not (args.radius > 0 and args.period > 0):
             raise ConfigError("--radius and --period must be > 0")
