@@ -49,6 +49,10 @@ from companion.errors import ValidationError
 _USEC = 1e-6
 
 
+#: how far the autopilot's clock rate may be off the app's: the mapping (companion.io.clock) follows +-5 %, with margin
+MAX_CLOCK_RATE_ERROR = 0.1
+
+
 @dataclass(frozen=True)
 class TelemetryGateConfig:
     """Airframe limits and tolerances of the telemetry gate (``[telemetry]``; see the module docstring).
@@ -201,7 +205,11 @@ class TelemetryGate:
         if a.autopilot_usec is None or b.autopilot_usec is None:
             return None
         d = (b.time_usec - a.time_usec) - (b.autopilot_usec - a.autopilot_usec)
-        if abs(d) * _USEC > self.config.max_stamp_step_s:
+        # the autopilot's clock may run off the app's (a lockstep simulator's real-time factor, up to +-5 %, which
+        # the clock mapping learns): over a gap of seconds between two samples that alone moves the stamp by 5 %
+        # of the gap (a live flight at 0.95x stopped on +53 ms after a 1 s stall), so that much more is allowed
+        allowed = self.config.max_stamp_step_s + MAX_CLOCK_RATE_ERROR * abs(b.autopilot_usec - a.autopilot_usec) * _USEC
+        if abs(d) * _USEC > allowed:
             return "time_boot_ms", f"stamp moved {d / 1e3:+.0f} ms against the autopilot's clock"
         return None
 
