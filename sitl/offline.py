@@ -155,6 +155,7 @@ def run_offline(
     on_tick: Callable[[int, PosedSample | None], None] | None = None,
     keep_poses: bool = True,
     camera: SimCamera | None = None,
+    record: FlightRecord | None = None,
 ) -> tuple[FlightRecord, list[KeyframeOutput]]:
     """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``; with
     ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`);
@@ -162,7 +163,8 @@ def run_offline(
     estimate or None)`` is called on every publish tick; ``keep_poses=False`` keeps no per-tick pose in the record
     (ground truth, telemetry, estimates: 3 kB a tick, 0.3 GB an hour), for runs that measure the app's own memory
     (``sitl soak`` takes what it needs through ``on_tick``); ``camera``: the frames' source (default
-    ``SimCamera(scenario)``; the soak's reuses the frames of its repeated laps)."""
+    ``SimCamera(scenario)``; the soak's reuses the frames of its repeated laps); ``record``: the record to fill (a
+    caller reads it while the flight runs, and keeps it if ``on_tick`` raises to end the flight early)."""
     t_wall = time.perf_counter()
     camera = camera if camera is not None else SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
@@ -176,7 +178,7 @@ def run_offline(
     end_usec = traj.duration_usec if duration_s is None else min(traj.duration_usec, int(duration_s * 1e6))
     frame_dt = int(1e6 / scenario.camera.fps)
     pub_dt = int(1e6 / config.output.rate_hz)
-    rec = FlightRecord()
+    rec = record if record is not None else FlightRecord()
     outputs: list[KeyframeOutput] = []
     next_pub = 0
     visible = 0.0

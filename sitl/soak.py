@@ -25,8 +25,8 @@ earlier soak (the telemetry, not the app). So the soak sets ``drift_reach_s`` to
 reaches the scenario's magnitude at the soak's end, and every profile's processes (the realistic ones are
 stationary Gauss-Markov) are drawn over the whole soak instead of held beyond a horizon.
 
-Writes ``OUT/soak.json`` at every RSS sample (``complete`` false until the run ends), so a soak stopped early
-still leaves its measurements.
+Writes ``OUT/soak.json`` at every RSS sample (``complete`` false until the run ends), so a soak killed still leaves
+its measurements; SIGINT/SIGTERM end it at the next publish tick with the full report (``stopped_early``).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import signal
 import threading
 import time
 import tracemalloc
@@ -47,7 +48,7 @@ import numpy as np
 from companion.perception import SHIPPED_MODEL
 from sitl.companion_config import write_companion_config
 from sitl.flight import TrajectorySamples
-from sitl.offline import PosedSample, run_offline
+from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import load_scenario
 from sitl.sim_camera import SimCamera, SimFrame
 
@@ -173,6 +174,10 @@ class _Sampler(threading.Thread):
         self.sample()
 
 
+class _SoakStoppedError(Exception):
+    """Raised from the publish tick to end a soak early (SIGINT/SIGTERM): the report covers what was flown."""
+
+
 class _Segments:
     """Per segment of simulated time: publish ticks, estimates sent, and their error against the scoring truth
     (every ``error_every``-th estimate, to keep the cost small)."""
@@ -187,8 +192,12 @@ class _Segments:
         self._errs = [0] * self._n
         self._every = error_every
         self.now_usec = 0
+        #: set (by SIGINT/SIGTERM) to end the soak at the next publish tick, with its report
+        self.stop = threading.Event()
 
     def __call__(self, t_usec: int, est: PosedSample | None) -> None:
+        if self.stop.is_set():
+            raise _SoakStoppedError
         self.now_usec = t_usec
         i = min(self._n - 1, t_usec // self._len_usec)
         self.ticks[i] += 1
@@ -256,40 +265,50 @@ def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perc
     path = out_dir / "soak.json"
     if trace_python and not tracemalloc.is_tracing():
         tracemalloc.start(1)
-    state: dict[str, Any] = {"rec": None, "wall": None}
+    rec = FlightRecord()  # filled as the flight runs: the reports written meanwhile read it
+    t0 = time.perf_counter()
 
-    def write() -> None:
-        report = _report(head, sampler.samples, segs, state["rec"], state["wall"])
+    def write(complete: bool = False) -> None:
+        report = _report(head, sampler.samples, segs, rec, time.perf_counter() - t0, complete)
         path.write_text(json.dumps(report, indent=2))
 
+    def stop(signum: int, _frame: object) -> None:
+        log.warning("soak: signal %d: ending at the next publish tick, with the report", signum)
+        segs.stop.set()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     sampler = _Sampler(sample_s, lambda: segs.now_usec / 1e6, trace_python, write)
     sampler.start()
-    t0 = time.perf_counter()
     try:
         camera = _LapCamera(stretched, soak_lap_usec(stretched), out_dir / "frames")
-        rec, _ = run_offline(stretched, config, duration_s, show_progress=show_progress, on_tick=segs,
-                             keep_poses=False, camera=camera)
+        run_offline(stretched, config, duration_s, show_progress=show_progress, on_tick=segs, keep_poses=False,
+                    camera=camera, record=rec)
+        head["stopped_early"] = False
+    except _SoakStoppedError:
+        head["stopped_early"] = True
     finally:
         sampler.stop()
-    state["rec"], state["wall"] = rec, time.perf_counter() - t0
-    report = _report(head, sampler.samples, segs, rec, state["wall"])
+        for s, h in previous.items():
+            signal.signal(s, h)
+    report = _report(head, sampler.samples, segs, rec, time.perf_counter() - t0, True)
     path.write_text(json.dumps(report, indent=2))
     return report
 
 
 def _report(head: dict[str, Any], rss: list[dict[str, float | None]], segs: _Segments, rec: Any,
-            wall: float | None) -> dict[str, Any]:
-    """soak.json: complete once ``rec`` (the run's record) is given; before, what the samples show so far."""
+            wall: float | None, complete: bool = True) -> dict[str, Any]:
+    """soak.json: ``complete`` at the end of the run (or of a soak stopped early, ``stopped_early``); before,
+    what the samples and the record (``rec``, filled as the flight runs) show so far."""
     rss = list(rss)
-    out: dict[str, Any] = {**head, "complete": rec is not None, "wall_s": wall,
+    out: dict[str, Any] = {**head, "complete": bool(complete and rec is not None), "wall_s": wall,
                            "simulated_s_reached": segs.now_usec / 1e6}
     if rec is not None:
-        lat = np.asarray(rec.keyframe_latency_ms, dtype=np.float64)
+        lat = np.asarray(list(rec.keyframe_latency_ms), dtype=np.float64)
         n = int(head.get("segments", 10))
         groups = [g for g in np.array_split(lat, max(1, min(n, lat.size))) if g.size] if lat.size else []
         seg = [{"keyframes": int(g.size), "p50_ms": float(np.percentile(g, 50)),
                 "p99_ms": float(np.percentile(g, 99))} for g in groups]
-        lost = [e for e in rec.health_events if "-> LOST" in e]
+        lost = [e for e in list(rec.health_events) if "-> LOST" in e]
         out.update({
             "frames": rec.frames, "keyframes": rec.keyframes, "publish_ticks": rec.publish_ticks,
             "estimates": rec.estimates_sent, "estimates_guarded": rec.estimates_guarded,
@@ -317,7 +336,9 @@ def format_soak(r: dict[str, Any]) -> str:
     m = r["rss_mb"]
     lost = len(r.get("lost_events", []))
     lines = [
-        f"soak: {r['scenario']}, {r['simulated_s']:.0f} s simulated in {f(r['wall_s'], '.0f')} s wall, perception "
+        f"soak: {r['scenario']}, {r['simulated_s_reached']:.0f} s simulated"
+        f"{' (stopped early, of ' + format(r['simulated_s'], '.0f') + ')' if r.get('stopped_early') else ''}"
+        f" in {f(r['wall_s'], '.0f')} s wall, perception "
         f"{r['perception']}: {r.get('frames')} frames, {r.get('keyframes')} keyframes, {r.get('estimates')} estimates "
         f"(sent on {f(100 * (r.get('sent_fraction') or 0.0), '.0f')} % of ticks), LOST {lost}x",
         f"RSS first/last/max {f(m['first'])}/{f(m['last'])}/{f(m['max'])} MB, second-half slope "
