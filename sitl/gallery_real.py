@@ -62,7 +62,10 @@ def _weather(app: SceneAppearance, text: str, rng: np.random.Generator) -> Scene
     if _has(text, "cloud", "storm"):
         return replace(app, cloud_cover=float(rng.uniform(0.5, 0.75)), sun_strength=max(app.sun_strength, 0.6))
     if _has(text, "clear", "blue sky"):
-        return replace(app, cloud_cover=float(rng.uniform(0.0, 0.15)), sun_strength=max(app.sun_strength, 0.7))
+        z = float(rng.uniform(0.8, 1.1))
+        return replace(app, cloud_cover=float(rng.uniform(0.0, 0.15)), sun_strength=max(app.sun_strength, 0.7),
+                       sun_elevation_deg=max(app.sun_elevation_deg, 25.0), sky_zenith_rgb=(0.2 * z, 0.42 * z, 0.85),
+                       sky_horizon_rgb=(0.7, 0.8, 0.93))
     return app
 
 
