@@ -92,6 +92,7 @@ class TelemetryIntake:
         self._newest: dict[str, int] = {}
         self._stopped_for: str | None = None  # what the last STOP text named
         self._rogues_told: set[tuple[int, int]] = set()
+        self._pos_stamps: tuple[int, int] | None = None  # (app, autopilot) stamps of the last position smoothed
 
     # ---- samples ---------------------------------------------------------------------------------
     def expect_step(self) -> None:
@@ -140,14 +141,29 @@ class TelemetryIntake:
             log.warning("telemetry: position stepped %.1f m (%s); position smoother restarted", jump,
                         v.reason or "autopilot reset")
             self.smoother.reset()
+        vel = self._on_app_clock(s)
         try:
-            p = self.smoother.update(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+            p = self.smoother.update(s.time_usec, np.asarray(s.pos_ned_m), vel)
         except TurbineLocError as exc:  # never let one sample end the stream
             self._rejected(GateVerdict(False, False, "LOCAL_POSITION_NED (smoother)", str(exc)))
             return False
         return self.buffer.add_position(
-            PositionSample(s.time_usec, (float(p[0]), float(p[1]), float(p[2])), s.vel_ned_m_s, s.autopilot_time_usec)
+            PositionSample(s.time_usec, (float(p[0]), float(p[1]), float(p[2])), (float(vel[0]), float(vel[1]),
+                           float(vel[2])), s.autopilot_time_usec)
         )
+
+    def _on_app_clock(self, s: PositionSample) -> np.ndarray:
+        """The sample's velocity per second of the app's clock: the autopilot's is per second of its own, which a
+        lockstep simulator runs at its real-time factor (issue 25). The ratio of the two stamps' intervals is the
+        clock mapping's rate (the app stamp is the mapped autopilot stamp); at 1.05x an unconverted velocity made
+        the smoother (tau_s 5 s) lag 5 % x v x tau = 0.75 m at 3 m/s."""
+        v = np.asarray(s.vel_ned_m_s, dtype=np.float64)
+        last, ap = self._pos_stamps, s.autopilot_time_usec
+        self._pos_stamps = None if ap is None else (s.time_usec, ap)
+        if last is None or ap is None or s.time_usec <= last[0] or ap <= last[1]:
+            return v
+        ratio = (ap - last[1]) / (s.time_usec - last[0])
+        return v * ratio if 0.8 <= ratio <= 1.25 else v  # beyond any simulator's rate: a stall or a step
 
     def _older(self, stream: str, time_usec: int) -> bool:
         """Whether a sample is older than the stream's newest one (dropped, not doubted: the clock mapping of the
