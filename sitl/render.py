@@ -37,12 +37,19 @@ from sitl.appearance import (
     TILE_SIZE,
     SceneAppearance,
     SurfaceKind,
-    TurbineStyle,
     apply_camera_effects,
     default_appearance,
     noise_tile,
 )
-from sitl.render_geometry import Kind, Part, Primitive, blade_apparent_width_m, blade_chord_m, turbine_primitives
+from sitl.render_geometry import (
+    Kind,
+    Part,
+    Primitive,
+    blade_apparent_width_m,
+    blade_chord_m,
+    style_for,
+    turbine_primitives,
+)
 from sitl.render_shadows import ground_shadow_mask, shadow_grid
 
 __all__ = ["Part", "Primitive", "RenderResult", "blade_apparent_width_m", "blade_chord_m", "render",
@@ -290,7 +297,7 @@ def _render_pinhole(
     for k in order:
         m = models[k]
         pal = app.material_palette(m.appearance.paint_rgb)
-        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, _style_for(m, k, c, app))
+        prims = turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, style_for(m, k, c, app))
         corners = np.stack([p.corners_ned_m for p in prims])  # (P, 8, 3)
         corners_cam = (corners - c) @ R  # world -> camera: R^T (p - c)
         boxes = _screen_boxes(corners_cam, fx, fy, cx, cy, w, h, RENDER_NEAR_M)
@@ -385,18 +392,6 @@ def _turbine_pass(
     np.copyto(inst[sl], np.take_along_axis(blocks(buf.inst), k, axis=2)[..., 0], where=covered)
 
 
-#: Beyond this distance (m) from the camera, a wind farm's other turbines get the classic primitives: their
-#: details are below a pixel there (a 3 m chord is 2-3 px at 250 m with a 70 deg, 320 px wide camera).
-DETAIL_RANGE_M = 250.0
-
-
-def _style_for(m: TurbineModel, k: int, c: FloatArray, app: SceneAppearance) -> TurbineStyle | None:
-    """The detailed style for the first turbine and any other within :data:`DETAIL_RANGE_M`, else None."""
-    if app.style is None or k == 0:
-        return app.style
-    return app.style if float(np.linalg.norm(m.skeleton().points_ned_m[2] - c)) < DETAIL_RANGE_M else None
-
-
 def _ground_shadows(models: list[TurbineModel], app: SceneAppearance, R: FloatArray, c: FloatArray,
                     pinhole: tuple[float, float, float, float], depth: F32, chans: list[F32]) -> None:
     """The turbines' shadows on the ground (:func:`sitl.render_shadows.ground_shadow_mask`): the ground's sunlit
@@ -408,7 +403,7 @@ def _ground_shadows(models: list[TurbineModel], app: SceneAppearance, R: FloatAr
     prims = tuple(
         p
         for k, m in enumerate(models)
-        for p in turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, _style_for(m, k, c, app))
+        for p in turbine_primitives(m, app.blade_pitch_deg, app.tip_bands, app.base_band, style_for(m, k, c, app))
     )
     cov = ground_shadow_mask(prims, float(models[0].base_ned_m[2]), sun_dir, R, c, pinhole, w, h, RENDER_NEAR_M)
     if cov is None:

@@ -36,6 +36,7 @@ from sitl.appearance import (
     MAT_PAINT,
     MAT_TIP_BAND,
     NacelleShape,
+    SceneAppearance,
     TurbineStyle,
 )
 
@@ -218,6 +219,20 @@ def _turbine_primitives(
                 )
             )
     return tuple(prims)
+
+
+#: Beyond this distance (m) from the camera, a wind farm's other turbines get the classic primitives: their
+#: details are below a pixel there (a 3 m chord is 2-3 px at 250 m with a 70 deg, 320 px wide camera).
+DETAIL_RANGE_M = 250.0
+
+
+def style_for(m: TurbineModel, k: int, c: FloatArray, app: SceneAppearance) -> TurbineStyle | None:
+    """The style turbine ``k`` of a render is drawn with: the appearance's for the first turbine and any other
+    within :data:`DETAIL_RANGE_M` of the camera centre ``c``, else None (classic)."""
+    if app.style is None or k == 0:
+        return app.style
+    return app.style if float(np.linalg.norm(m.skeleton().points_ned_m[2] - c)) < DETAIL_RANGE_M else None
+
 
 
 # ---- detailed geometry ------------------------------------------------------------------------------------
