@@ -67,6 +67,8 @@ class FlightRecord:
     estimates: list[PosedSample] = field(default_factory=list)
     reset_counters: list[int] = field(default_factory=list)
     keyframe_latency_ms: list[float] = field(default_factory=list)
+    #: the same keyframes' CPU time (ms of ``time.process_time``, all threads): what load on the machine cannot inflate
+    keyframe_cpu_ms: list[float] = field(default_factory=list)
     keyframes: int = 0
     frames: int = 0
     publish_ticks: int = 0
@@ -194,7 +196,7 @@ def run_offline(
         look = telemetry.intake.buffer.pose_at(t)
         tel = look.T_world_body
         out: KeyframeOutput | FrameSkipped | None = None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if tel is not None:  # as companion run: a frame without a telemetry pose is not processed
             frame = Frame(t, seq, f.rgb, None,
                           {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
@@ -217,6 +219,7 @@ def run_offline(
             rec.keyframes += 1
             latency_ms = (time.perf_counter() - t0) * 1e3
             rec.keyframe_latency_ms.append(latency_ms)
+            rec.keyframe_cpu_ms.append((time.process_time() - c0) * 1e3)
             reinit |= _after_health(verdict.health, rec)
             if session is not None:
                 session.health(verdict.health)

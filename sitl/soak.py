@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -156,7 +157,7 @@ class _Sampler(threading.Thread):
     def sample(self) -> None:
         traced = tracemalloc.get_traced_memory()[0] / 2**20 if self._trace and tracemalloc.is_tracing() else None
         self.samples.append({"wall_s": time.perf_counter() - self._t0, "sim_s": self._sim_s(), "rss_mb": rss_mb(),
-                             "python_heap_mb": traced})
+                             "python_heap_mb": traced, "load_1m": os.getloadavg()[0]})
 
     def run(self) -> None:
         while not self._halt.is_set():
@@ -304,10 +305,15 @@ def _report(head: dict[str, Any], rss: list[dict[str, float | None]], segs: _Seg
                            "simulated_s_reached": segs.now_usec / 1e6}
     if rec is not None:
         lat = np.asarray(list(rec.keyframe_latency_ms), dtype=np.float64)
+        cpu = np.asarray(list(rec.keyframe_cpu_ms)[:lat.size], dtype=np.float64)
         n = int(head.get("segments", 10))
-        groups = [g for g in np.array_split(lat, max(1, min(n, lat.size))) if g.size] if lat.size else []
+        k = max(1, min(n, lat.size))
+        groups = [g for g in np.array_split(lat, k) if g.size] if lat.size else []
+        cgroups = [g for g in np.array_split(cpu, k) if g.size] if cpu.size == lat.size and lat.size else []
         seg = [{"keyframes": int(g.size), "p50_ms": float(np.percentile(g, 50)),
                 "p99_ms": float(np.percentile(g, 99))} for g in groups]
+        for s, c in zip(seg, cgroups, strict=False):  # CPU time: the latency the machine's load cannot inflate
+            s["cpu_p50_ms"], s["cpu_p99_ms"] = float(np.percentile(c, 50)), float(np.percentile(c, 99))
         lost = [e for e in list(rec.health_events) if "-> LOST" in e]
         out.update({
             "frames": rec.frames, "keyframes": rec.keyframes, "publish_ticks": rec.publish_ticks,
@@ -316,6 +322,8 @@ def _report(head: dict[str, Any], rss: list[dict[str, float | None]], segs: _Seg
             "health_events": len(rec.health_events), "lost_events": lost[:20],
             "keyframe_latency_segments": seg,
             "latency_p50_last_over_first": (seg[-1]["p50_ms"] / seg[0]["p50_ms"]) if len(seg) > 1 else None,
+            "cpu_p50_last_over_first": (seg[-1]["cpu_p50_ms"] / seg[0]["cpu_p50_ms"])
+            if len(seg) > 1 and "cpu_p50_ms" in seg[-1] else None,
         })
     out["rss_mb"] = {
         "first": rss[0]["rss_mb"] if rss else None, "last": rss[-1]["rss_mb"] if rss else None,
@@ -347,7 +355,11 @@ def format_soak(r: dict[str, Any]) -> str:
            if r.get("python_heap_traced") else ""),
         "keyframe latency by segment (p50/p99 ms): "
         + ", ".join(f"{s['p50_ms']:.0f}/{s['p99_ms']:.0f}" for s in r.get("keyframe_latency_segments", [])),
-        f"latency p50 last/first segment: {f(r.get('latency_p50_last_over_first'), '.2f')}",
+        "keyframe CPU time by segment (p50/p99 ms): "
+        + ", ".join(f"{s['cpu_p50_ms']:.0f}/{s['cpu_p99_ms']:.0f}" for s in r.get("keyframe_latency_segments", [])
+                    if "cpu_p50_ms" in s),
+        f"latency p50 last/first segment: {f(r.get('latency_p50_last_over_first'), '.2f')} (CPU time "
+        f"{f(r.get('cpu_p50_last_over_first'), '.2f')})",
         "by simulated time (sent %, translation RMSE m): "
         + ", ".join(f"{100 * (s['sent_fraction'] or 0):.0f}/{f(s['translation_rmse_m'], '.2f')}"
                     for s in r.get("segments_by_sim_time", [])),

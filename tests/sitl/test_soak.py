@@ -49,7 +49,8 @@ def test_the_soak_report_is_written_from_segments_and_samples(tmp_path: Path) ->
         est = None if t < 1_000_000 else PosedSample(t, type(p)(p.R, p.t + np.array([0.5, 0.0, 0.0])))
         segs(t, est)
     rec = FlightRecord(frames=60, keyframes=12, publish_ticks=120, estimates_sent=90,
-                       keyframe_latency_ms=[10.0] * 6 + [12.0] * 6, health_events=["  1.00s A -> LOST: x"])
+                       keyframe_latency_ms=[10.0] * 6 + [12.0] * 6, keyframe_cpu_ms=[8.0] * 6 + [8.0] * 6,
+                       health_events=["  1.00s A -> LOST: x"])
     samples: list[dict[str, float | None]] = [
         {"wall_s": float(i), "sim_s": i * 0.4, "rss_mb": 200.0 + i, "python_heap_mb": 50.0} for i in range(11)]
     r = _report({"scenario": "s", "simulated_s": 4.0, "perception": "oracle", "segments": 2,
@@ -60,7 +61,7 @@ def test_the_soak_report_is_written_from_segments_and_samples(tmp_path: Path) ->
     assert all(abs(s["translation_rmse_m"] - 0.5) < 1e-9 for s in r["segments_by_sim_time"][1:])
     assert abs(r["rss_mb"]["slope_second_half_mb_per_h"] - 3600.0) < 1e-6  # 1 MB per wall second
     assert abs(r["rss_mb"]["python_heap_slope_second_half_mb_per_sim_h"]) < 1e-6
-    assert r["latency_p50_last_over_first"] == 1.2
+    assert r["latency_p50_last_over_first"] == 1.2 and r["cpu_p50_last_over_first"] == 1.0
     assert "LOST 1x" in format_soak(r)
     partial = _report({"simulated_s": 4.0}, samples[:3], segs, None, None)
     assert not partial["complete"] and partial["rss_mb"]["last"] == 202.0
