@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trace-python", action="store_true",
                         help="sample the Python heap too (tracemalloc, ~20 %% slower): Python vs native growth")
     parser.add_argument("--out", type=Path, default=Path("runs/soak"), help="output folder (default %(default)s)")
+    parser.add_argument("--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a key of the generated companion config (repeatable, as sitl fly's), e.g. "
+                        "graph.fixed_lag_s=60")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
@@ -32,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     if not (args.duration > 0 and args.sample > 0 and args.segments >= 1):
         raise TurbineLocError("--duration and --sample must be > 0, --segments >= 1")
     report = run_soak(args.scenario, args.duration, args.perception, args.out, args.sample, args.segments,
-                      errors=args.errors, trace_python=args.trace_python, show_progress=not args.no_progress)
+                      errors=args.errors, trace_python=args.trace_python, show_progress=not args.no_progress,
+                      companion_set=tuple(args.companion_set))
     print(format_soak(report))
     print(f"report: {args.out / 'soak.json'}")
     return 0

@@ -250,19 +250,21 @@ def soak_lap_usec(stretched: Any) -> int:
 def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perception: str = "cnn",
              out_dir: Path = Path("runs/soak"), sample_s: float = 10.0, segments: int = 10,
              model: Path = SHIPPED_MODEL, errors: str | None = None, trace_python: bool = False,
-             show_progress: bool = False) -> dict[str, Any]:
+             show_progress: bool = False, companion_set: tuple[str, ...] = ()) -> dict[str, Any]:
     from companion.io.config import load_config
+    from sitl.companion_config import parse_companion_set
 
+    extra = parse_companion_set(companion_set)
     stretched = soak_scenario(scenario, duration_s, errors)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_companion_config(out_dir / "companion.toml", stretched, mavlink_url="udpin://127.0.0.1:14540",
                                       camera_url="tcp://127.0.0.1:5600", perception_mode=perception,
-                                      model=model.resolve(), log_path=None)
+                                      model=model.resolve(), log_path=None, extra=extra)
     config = load_config(cfg_path)
     segs = _Segments(stretched.scoring_trajectory(), duration_s, segments)
     head = {"scenario": stretched.name, "errors": errors or "the scenario's", "simulated_s": float(duration_s),
             "perception": perception, "segments": segments, "python_heap_traced": trace_python,
-            "drift_reach_s": stretched.errors.drift_reach_s}
+            "drift_reach_s": stretched.errors.drift_reach_s, "companion_set": list(companion_set)}
     path = out_dir / "soak.json"
     if trace_python and not tracemalloc.is_tracing():
         tracemalloc.start(1)
