@@ -78,10 +78,16 @@ class GraphConfig:
     drift_rate_sigma_m_per_s_sqrt_s: float | None = None
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
-    #: The first keyframe's prior around its GPS/IMU pose: the frame offset's prior, as the correction filter's
-    #: (``[filter] prior_sigma_*``: a standard GNSS's origin offset plus the turbine's survey, 3 m; the compass
-    #: and the nacelle's yaw, 3 deg). 1 m (the earlier value) refused a first lock from a realistic offset.
-    prior_sigma_translation_m: float = 3.0
+    #: The first keyframe's prior around its GPS/IMU pose (1 sigma per axis). 1 m: with 3 m (a standard GNSS's
+    #: origin offset plus the survey, the correction filter's ``[filter] prior_sigma_position_m``) a tower-only
+    #: view leaves an axis at 3 m, above health's ``max_position_cov_trace_m2`` (4 m^2), so nothing was sent
+    #: until the rotor was seen: first estimate at 17.6 s on the default flight instead of 1.1 s, 80 % of the
+    #: flight sent instead of 99 %. Measured with the nacelle yaw state (``sitl matrix``, offline, 2026-12-20;
+    #: results/matrix/README.md): onshore_default realistic 0.88 m / 0.93 deg against 1.01 m / 2.03 deg with
+    #: 3 m, position NEES 0.9 against 1.3; hard_drift realistic 0.62 m against 0.63 m; a first lock from 4 m /
+    #: 3 deg and a re-lock after a 2 m step still pass (tests/app/test_pipeline_lock.py: the gate's chi2 of a
+    #: 4 m correction against 1 m is 16, under ``innovation_gate_chi2``, and the windows grow with it).
+    prior_sigma_translation_m: float = 1.0
     prior_sigma_rotation_rad: float = 0.05
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
     point_sigma_px: float = 4.0  # beta^p
