@@ -42,8 +42,9 @@ NACELLE_KEY_CHAR = "n"
 #: iSAM2 relinearises the nacelle yaw when its update exceeds this (rad). Every rotor image factor is then
 #: relinearised, so not at every small change; the linearisation error of 0.01 rad (0.57 deg) is r * 0.01^2 / 2:
 #: 2 mm at a blade tip 45 m out. Cost: the state is in every keyframe's conditional, so each update's
-#: back-substitution reaches every keyframe (synthetic 250-keyframe arc: 21 -> 38 ms median solve, first 50 to
-#: last 50 keyframes, against ~30 ms flat without the state; load average 18); hour-long flights not measured.
+#: back-substitution may reach every keyframe: synthetic 600-keyframe arc, median solve of the first and last 50
+#: keyframes 53 and 52 ms with the state, 27 and 42 ms without (load average 13-18, so noisy); hour-long
+#: flights not measured.
 NACELLE_RELINEARIZE_RAD = 0.01
 #: Landmarks nearer the tower's axis than this (m) do not move with the nacelle (the tower's own: on the axis).
 ON_AXIS_M = 0.5
