@@ -43,7 +43,7 @@ def test_shipped_model_torch_onnx_agree() -> None:
 def test_default_model_is_v4_with_the_prior_fused_at_quarter_resolution() -> None:
     from companion.app.perception import DEFAULT_MODEL
 
-    assert DEFAULT_MODEL == V4.resolve()  # models/skeleton_cnn_v4.pt links to the package data the wheel ships
+    assert V4.resolve() == DEFAULT_MODEL  # models/skeleton_cnn_v4.pt links to the package data the wheel ships
     assert DEFAULT_MODEL.is_relative_to(Path(__file__).resolve().parents[2] / "companion")
     ck = load_checkpoint(V4, expect_use_prior=True)
     assert (ck.config.input_width_px, ck.config.input_height_px) == (320, 240)
