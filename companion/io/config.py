@@ -211,7 +211,7 @@ def load_config(path: str | Path, *, origin_from_autopilot: bool = False) -> App
     out = cfg.output
     if (out.mode is OutputMode.ODOMETRY and out.odometry_frame is OdometryFrame.LOCAL_NED
             and not gate_applies(cfg.connection.url, cfg.connection.gate)):
-        raise ConfigError(f"{p}: output.odometry_frame: \"local_ned\" needs a udpin/udpout/serial connection.url with "
+        raise ConfigError(f"{p}: output.odometry_frame: \"local_ned\" needs a udp, tcp or serial connection.url with "
                           "[connection.gate] enabled (MAVSDK alone cannot label ODOMETRY LOCAL_NED); use "
                           "mode = \"vision_position_estimate\" or odometry_frame = \"local_frd\"")
     unknown = sorted(set(root.keys()) - _SECTIONS)

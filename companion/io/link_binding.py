@@ -189,9 +189,9 @@ class _LinkBinding:
         """The ``system_status`` (MAV_STATE: 3 STANDBY, 4 ACTIVE, ...) our HEARTBEAT reports from now on.
 
         MAVSDK's own HEARTBEAT always says 0 (MAV_STATE_UNINIT) and its API cannot change it; the app's gate
-        (:mod:`companion.io.mavlink_gate`, udpin/udpout/serial URLs), which carries every byte MAVSDK sends, rewrites
-        the field. Without the gate (tcp, or ``[connection.gate] enabled = false``) MAVSDK's 0 goes out: returns False
-        then.
+        (:mod:`companion.io.mavlink_gate`: udpin/udpout, tcpin/tcpout and serial URLs), which carries every byte MAVSDK
+        sends, rewrites the field. Without the gate (``[connection.gate] enabled = false``) MAVSDK's 0 goes out:
+        returns False then.
         """
         if not 0 <= int(mav_state) <= 8:
             raise ValidationError(f"MAV_STATE must be within 0..8, got {mav_state}")

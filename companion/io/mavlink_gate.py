@@ -34,8 +34,11 @@ A serial line (``serial://``) has one peer by nature, and the gate owns it too (
 rate; ``serial_flowcontrol`` sets RTS/CTS): for signing (PX4 signs every link once it holds a key, TELEM2 included),
 for the system-id filter, for ODOMETRY's LOCAL_NED label and for our HEARTBEAT's ``system_status`` (MAVSDK's own
 serial connection sent MAV_STATE_UNINIT there, as it does everywhere). Every byte of a line is parsed (pymavlink,
-CRC-checked): a serial read holds no whole frames. TCP (``tcpout``: one connection) goes to MAVSDK as it is, and
-its HEARTBEAT says UNINIT (:meth:`companion.io.mavsdk_link.MavsdkLink.set_system_status` returns False).
+CRC-checked): a serial read holds no whole frames. TCP is a stream with one peer as well, and the gate owns it the
+same way (MAVSDK's own TCP connection sent UNINIT too): ``tcpout://HOST:PORT`` (and MAVSDK's deprecated
+``tcp://``) connects to the autopilot (ArduPilot SITL's ``tcp:5760``, a mavlink-router TCP server) and connects
+again every ``_TCP_RETRY_S`` when the autopilot closes it, as MAVSDK's TCP client does; ``tcpin://HOST:PORT``
+listens and serves one client at a time (a second one is closed at once while the first is connected).
 """
 
 from __future__ import annotations
@@ -63,6 +66,10 @@ _MAVLINK_MSG_ID_ODOMETRY = 331
 _MAVLINK_MSG_ID_HEARTBEAT = 0
 _MAV_FRAME_LOCAL_NED = 1
 _MAV_FRAME_MOCAP_NED = 14  # deprecated (RESERVED_14 in today's common.xml)
+#: TCP URL schemes the gate owns (``tcp://`` is MAVSDK's deprecated spelling of ``tcpout://``)
+_TCP_SCHEMES = ("tcpin", "tcpout", "tcp")
+#: seconds between attempts to (re)connect a ``tcpout`` link, and the timeout of one attempt
+_TCP_RETRY_S = 0.5
 
 
 def _frames(data: bytes) -> list[tuple[int, int, int]]:
@@ -145,11 +152,11 @@ class GateStats:
 
 def gate_applies(url: str, config: GateConfig) -> bool:
     """Whether the gate handles ``url`` (``[connection.gate] enabled``): UDP (``udpin``, ``udpout`` and the deprecated
-    ``udp``) and serial lines; not TCP."""
+    ``udp``), TCP (``tcpin``, ``tcpout`` and the deprecated ``tcp``) and serial lines."""
     scheme = url.partition("://")[0]
     if not config.enabled:
         return False
-    return scheme in ("udpin", "udpout", "udp") or scheme.startswith("serial")
+    return scheme in ("udpin", "udpout", "udp") or scheme in _TCP_SCHEMES or scheme.startswith("serial")
 
 
 def parse_udp_url(url: str) -> tuple[str, str, int]:
@@ -159,6 +166,16 @@ def parse_udp_url(url: str) -> tuple[str, str, int]:
     if not sep or scheme not in ("udpin", "udpout", "udp") or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError(f"connection url {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
     return ("udpin" if scheme == "udp" else scheme), host or "0.0.0.0", int(port)
+
+
+def parse_tcp_url(url: str) -> tuple[str, str, int]:
+    """``(scheme, host, port)`` of a TCP URL; ``tcp://`` is MAVSDK's deprecated spelling of ``tcpout://``."""
+    scheme, sep, rest = url.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not sep or scheme not in _TCP_SCHEMES or not port.isdigit() or not 0 < int(port) < 65536 or (
+            scheme != "tcpin" and not host):
+        raise ConfigError(f"connection url {url!r}: expected tcpout://HOST:PORT or tcpin://HOST:PORT")
+    return ("tcpout" if scheme == "tcp" else scheme), host or "0.0.0.0", int(port)
 
 
 def binds_all_interfaces(url: str) -> bool:
@@ -216,9 +233,12 @@ class UdpGate:
             self.scheme, _, rest = url.partition("://")
             self.host, _, baud = rest.rpartition(":")
             self.port = int(baud) if baud.isdigit() else 0
+        elif url.partition("://")[0] in _TCP_SCHEMES:
+            self.scheme, self.host, self.port = parse_tcp_url(url)
         else:
             self.scheme, self.host, self.port = parse_udp_url(url)
-        self._is_stream = self.scheme.startswith("serial")
+        self._is_tcp = self.scheme in _TCP_SCHEMES
+        self._is_stream = self.scheme.startswith("serial") or self._is_tcp
         self.stats = GateStats(autopilot_system_id=autopilot_system_id or None)
         self._key = read_signing_key(config.signing_key_file) if config.signing_key_file is not None else None
         self._lock = threading.Lock()
@@ -259,7 +279,8 @@ class UdpGate:
         self._thread.start()
         where = f"{self.host}:{self.port}"
         logger.info("MAVLink gate on %s (%s)%s", where,
-                    "autopilot fixed" if self.scheme == "udpout" else "locks onto the first autopilot heartbeat",
+                    "autopilot fixed" if self.scheme in ("udpout", "tcpout") else
+                    "one client at a time" if self.scheme == "tcpin" else "locks onto the first autopilot heartbeat",
                     ", signing on" if self._key is not None else "")
 
     def close(self) -> None:
@@ -276,10 +297,12 @@ class UdpGate:
                 self._sock = None
 
     def _open_socket(self) -> Any:
-        if self._is_stream:
+        if self._is_stream and not self._is_tcp:
             port = _SerialPort(self.host, self.port, self.scheme == "serial_flowcontrol", self.url)
             self.stats.peer = ("serial", 0)
             return port
+        if self._is_tcp:
+            return _TcpStream(self.scheme, self.host, self.port, self.url, self.stats)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if self.scheme == "udpout":
@@ -556,3 +579,124 @@ class _SerialPort:
 
         with contextlib.suppress(OSError):
             os.close(self.fd)
+
+
+class _TcpStream:
+    """A TCP link to the autopilot with the part of a socket's API the gate uses (see the module docstring):
+    ``tcpout`` connects (and connects again after a loss), ``tcpin`` listens and serves one client at a time.
+    ``stats.peer`` is the connected peer's address, None while there is none (MAVSDK's output is then dropped)."""
+
+    def __init__(self, scheme: str, host: str, port: int, url: str, stats: GateStats) -> None:
+        self.scheme, self.addr, self.url, self.stats = scheme, (host, port), url, stats
+        self.timeout_s = 0.2
+        self._conn: socket.socket | None = None
+        self._listener: socket.socket | None = None
+        self._lock = threading.Lock()  # the gate's thread (re)connects while MAVSDK's thread sends
+        self._next_try = 0.0
+        self._closed = False
+        if scheme == "tcpin":
+            lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                lsock.bind(self.addr)
+                lsock.listen(1)
+            except OSError as exc:
+                lsock.close()
+                raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
+            self._listener = lsock
+        elif not self._connect():  # the first attempt: an error now, as MAVSDK's add_any_connection gives
+            raise LinkError(f"cannot open {url}: connection to {host}:{port} failed")
+
+    def _connect(self) -> bool:
+        self._next_try = time.monotonic() + _TCP_RETRY_S
+        try:
+            conn = socket.create_connection(self.addr, timeout=_TCP_RETRY_S * 4)
+        except OSError:
+            return False
+        self._adopt(conn, self.addr)
+        return True
+
+    def _adopt(self, conn: socket.socket, peer: tuple[str, int]) -> None:
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(2.0)  # recv only after select; a peer that stops reading cannot hold MAVSDK's thread
+        with self._lock:
+            if self._closed:
+                conn.close()
+                return
+            self._conn = conn
+            self.stats.peer = (str(peer[0]), int(peer[1]))
+        logger.info("MAVLink gate: TCP connected to %s:%d (%s)", *peer[:2], self.url)
+
+    def _drop(self, why: str) -> None:
+        with self._lock:
+            conn, self._conn = self._conn, None
+            self.stats.peer = None
+        if conn is not None:
+            conn.close()
+            logger.warning("MAVLink gate: TCP link %s %s", self.url, why)
+
+    def settimeout(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+
+    def recvfrom(self, n: int) -> tuple[bytes, tuple[str, int]]:
+        import select
+
+        conn = self._conn
+        if conn is None:
+            if self._listener is None:  # tcpout: connect again (not more often than every _TCP_RETRY_S)
+                wait_s = self._next_try - time.monotonic()
+                if wait_s > 0:
+                    time.sleep(min(wait_s, self.timeout_s))
+                    raise TimeoutError
+                if not self._connect():
+                    raise TimeoutError
+                conn = self._conn
+            else:
+                ready, _, _ = select.select([self._listener], [], [], self.timeout_s)
+                if not ready:
+                    raise TimeoutError
+                client, peer = self._listener.accept()
+                self._adopt(client, peer)
+                raise TimeoutError
+        assert conn is not None
+        watch: list[socket.socket] = [conn] + ([self._listener] if self._listener is not None else [])
+        ready, _, _ = select.select(watch, [], [], self.timeout_s)
+        if self._listener is not None and self._listener in ready:  # one client at a time: refuse a second one
+            extra, peer = self._listener.accept()
+            extra.close()
+            logger.warning("MAVLink gate: a second TCP client from %s:%d refused (%s serves one)", *peer[:2], self.url)
+        if conn not in ready:
+            raise TimeoutError
+        try:
+            data = conn.recv(n)
+        except OSError as exc:
+            data = b""
+            why = f"failed ({exc.strerror or exc})"
+        else:
+            why = "closed by the peer"
+        if not data:
+            self._drop(why)
+            raise TimeoutError
+        peer = self.stats.peer
+        return data, peer if peer is not None else self.addr
+
+    def send(self, data: bytes) -> int:
+        conn = self._conn
+        if conn is None:
+            raise OSError("TCP link not connected")
+        conn.sendall(data)
+        return len(data)
+
+    def connect(self, _addr: object) -> None:
+        pass
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            conn, self._conn = self._conn, None
+            self.stats.peer = None
+        for s in (conn, self._listener):
+            if s is not None:
+                with contextlib.suppress(OSError):
+                    s.close()
+        self._listener = None

@@ -298,7 +298,7 @@ class MavsdkLink(_LinkStreams):
         if self._mocap is None:
             raise LinkError("autopilot link is not connected")
         if frame is OdometryFrame.LOCAL_NED and self.gate is None:
-            raise LinkError(f"ODOMETRY in MAV_FRAME_LOCAL_NED needs the MAVLink gate (a udpin/udpout url), not "
+            raise LinkError(f"ODOMETRY in MAV_FRAME_LOCAL_NED needs the MAVLink gate (a udp, tcp or serial url), not "
                             f"{self.config.url}: send VISION_POSITION_ESTIMATE or odometry_frame = local_frd")
         if self.gate is not None and frame is not OdometryFrame.LOCAL_FRD:
             self.gate.expect_odometry(frame is OdometryFrame.LOCAL_NED)

@@ -129,9 +129,11 @@ def test_odometry_local_ned_needs_the_gate(tmp_path: Path):
     serial = odo.replace('url = "udpin://127.0.0.1:14540"', 'url = "serial:///dev/ttyUSB0:921600"')
     assert load_config(_write(tmp_path, serial)).output.odometry_frame.value == "local_ned"  # the gate owns the line
     tcp = odo.replace('url = "udpin://127.0.0.1:14540"', 'url = "tcpout://127.0.0.1:5760"')
-    with pytest.raises(ConfigError, match="odometry_frame: \"local_ned\" needs a udpin/udpout/serial"):
-        load_config(_write(tmp_path, tcp))
-    frd = tcp.replace('mode = "odometry"', 'mode = "odometry"\nodometry_frame = "local_frd"')
+    assert load_config(_write(tmp_path, tcp)).output.odometry_frame.value == "local_ned"  # the gate owns TCP too
+    bare = odo.replace("latency_usec = 0\n", "latency_usec = 0\n[connection.gate]\nenabled = false\n", 1)
+    with pytest.raises(ConfigError, match="odometry_frame: \"local_ned\" needs a udp, tcp or serial"):
+        load_config(_write(tmp_path, bare))
+    frd = bare.replace('mode = "odometry"', 'mode = "odometry"\nodometry_frame = "local_frd"')
     assert load_config(_write(tmp_path, frd)).output.odometry_frame.value == "local_frd"
     with pytest.raises(ConfigError, match="mocap_ned"):  # PX4 >= 1.14 drops its position: no longer offered
         load_config(_write(tmp_path, odo.replace('mode = "odometry"',

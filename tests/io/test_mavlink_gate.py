@@ -364,7 +364,7 @@ def test_our_heartbeat_reports_active_or_standby_over_a_serial_line() -> None:
     with PtyPeer(1, 1) as ap:
         assert asyncio.run(asyncio.wait_for(main(ap.slave_path, ap), 30.0)) == [4, 3]
     assert gate_applies("serial:///dev/ttyUSB0:921600", GateConfig())
-    assert not gate_applies("tcpout://127.0.0.1:5760", GateConfig())
+    assert gate_applies("tcpout://127.0.0.1:5760", GateConfig()) and gate_applies("tcpin://:5760", GateConfig())
     assert not gate_applies("serial:///dev/ttyUSB0:921600", GateConfig(enabled=False))
 
 
