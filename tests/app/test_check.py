@@ -23,9 +23,6 @@ from sitl.mavlink_records import Px4FlightMode, VehicleState
 from sitl.mock_autopilot import (
     DEFAULT_PARAMS,
     WRONG_PARAMS,
-    MockAutopilot,
-    MockAutopilotConfig,
-    constant_state,
     free_udp_port,
 )
 
@@ -84,22 +81,6 @@ def camera_factory() -> Iterator[Callable[[tuple[int, int]], Camera]]:
     yield make
     for c in cams:
         c.close()
-
-
-@pytest.fixture
-def mock_factory() -> Iterator[Callable[..., MockAutopilot]]:
-    mocks: list[MockAutopilot] = []
-
-    def make(**kw: object) -> MockAutopilot:
-        ap = MockAutopilot(constant_state(STATE), MockAutopilotConfig(port=free_udp_port(), home=HOME, **kw))  # type: ignore[arg-type]
-        ap.start()
-        mocks.append(ap)
-        return ap
-
-    yield make
-    for ap in mocks:
-        ap.stop()
-        assert ap.error is None
 
 
 def write_config(tmp: Path, ap_port: int, cam_port: int, mode: str = "oracle") -> Path:

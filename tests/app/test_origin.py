@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,7 @@ from companion.io.clock import monotonic_usec
 from companion.io.config import load_config
 from companion.io.frame_source import Frame
 from sitl.mavlink_records import Px4FlightMode, VehicleState
-from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig, constant_state, free_udp_port
+from sitl.mock_autopilot import MockAutopilot, free_udp_port
 
 HOME = GeodeticPoint(53.5506, 8.5867, 5.0)
 TURBINE_HOME_NED = np.array([60.0, 20.0, 0.0])  # the tower base, about HOME (the simulator's world)
@@ -183,22 +183,6 @@ def check_every_estimate_in_its_frame(mock: MockAutopilot, frames: FrameLog) -> 
         key = f"{options[k].lat_deg:.6f},{options[k].lon_deg:.6f}"
         per[key] = per.get(key, 0) + 1
     return per
-
-
-@pytest.fixture
-def mock_factory() -> Iterator[Callable[..., MockAutopilot]]:
-    mocks: list[MockAutopilot] = []
-
-    def make(**kw: object) -> MockAutopilot:
-        ap = MockAutopilot(constant_state(STATE), MockAutopilotConfig(port=free_udp_port(), home=HOME, **kw))  # type: ignore[arg-type]
-        ap.start()
-        mocks.append(ap)
-        return ap
-
-    yield make
-    for ap in mocks:
-        ap.stop()
-        assert ap.error is None
 
 
 def texts(mock: MockAutopilot) -> list[str]:
