@@ -2,31 +2,43 @@
 
 The same pipeline and publisher as :mod:`sitl.offline`, with the autopilot in the loop: the emulated EKF2
 (:class:`sitl.ekf_fusion.VisionFusion`) fuses every estimate sent, and what the app then receives as telemetry
-is the fused state, as from the mock autopilot live. The app's telemetry chain is :class:`AppTelemetry`: the
-fusion-independent anchor (:class:`companion.core.gnss_anchor.GnssAnchor`, ``[anchor]``) and the position
-smoother, fed like ``companion run`` feeds them from MAVSDK (ODOMETRY reset counter, GPS_RAW_INT at 5 Hz,
-HIGHRES_IMU gyro, attitude, position).
+is the fused state, as from the mock autopilot live. The app's telemetry takes ``companion run``'s path
+(:class:`companion.app.runner.CompanionApp`): the autopilot's streams at the mock's rates
+(:class:`sitl.mock_autopilot.StreamRates`: ATTITUDE_QUATERNION and HIGHRES_IMU 50 Hz, LOCAL_POSITION_NED and
+ODOMETRY 30 Hz, GPS_RAW_INT 5 Hz), each sample stamped with its own time, through the
+:class:`~companion.app.telemetry_intake.TelemetryIntake` (the plausibility gate first, then the
+fusion-independent anchor, :class:`companion.core.gnss_anchor.GnssAnchor`, as the intake's transforms, then the
+position smoother and the buffer); the ODOMETRY ``reset_counter`` and the gyro go to the anchor, a counter change
+also to the gate (``expect_step``); each frame takes its pose from the buffer at its capture time, and each
+publish tick asks the intake's guard and its ``pose_to_publish``. What the live path has and this one has not:
+the link (no latency, no loss, one clock).
+
+:class:`AppTelemetry` is the chain without the intake (anchor, then smoother, fed once per call), for the
+stand-in loop of ``tests/sitl/test_closed_loop.py``.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from companion.app.perception import make_perception
-from companion.app.pipeline import FrameSkipped, LocalisationPipeline
+from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
+from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import Pose
 from companion.core.gnss_anchor import AnchorConfig, GnssAnchor
 from companion.core.health import HealthInputs
 from companion.core.telemetry_filter import PositionSmoother, SmootherConfig
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
+from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
 from sitl.ekf_fusion import PX4_PROFILES, FusionConfig, VisionFusion
-from sitl.mock_autopilot import EstimateMessage, ReceivedEstimate, VehicleState
+from sitl.mock_autopilot import EstimateMessage, ReceivedEstimate, StreamRates, VehicleState
 from sitl.offline import FlightRecord, PosedSample, _after_health, frame_ticker
 from sitl.scenario import Scenario
 from sitl.sim_camera import SimCamera
@@ -94,6 +106,104 @@ class ClosedLoopRecord:
     yaw_resets: int = 0
 
 
+class _ClosedLoopTelemetry:
+    """The fused autopilot's streams on simulated time into ``companion run``'s telemetry chain (module docstring).
+
+    Samples are produced in time order; at one instant in the order ODOMETRY (the reset counter), HIGHRES_IMU,
+    ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GPS_RAW_INT, so that the anchor has the gyro at the attitude's time
+    and the position at the fix's. The autopilot's state at an instant is computed once (the emulated EKF2 runs
+    its horizon then), GNSS fixes reach the EKF at the GPS_RAW_INT times, as the mock sends them.
+    """
+
+    def __init__(self, scenario_traj: object, errors: object, config: AppConfig, fusion: VisionFusion,
+                 rates: StreamRates | None = None) -> None:
+        r = rates or StreamRates()
+        self._traj, self._errors, self.fusion = scenario_traj, errors, fusion
+        self._gnss_at = getattr(errors, "gnss_at", None)  # the error model's raw GNSS, where it has one
+        self._status_at = getattr(errors, "status_at", None)  # ... and its EKF's own resets
+        self._hz = {"odo": r.odometry_hz, "imu": r.highres_imu_hz, "att": r.attitude_quaternion_hz,
+                    "pos": r.local_position_ned_hz, "gps": r.gps_raw_int_hz}
+        self._k = dict.fromkeys(self._hz, 0)
+        self._now = 0
+        self._state: tuple[int, VehicleState, VehicleState] | None = None  # (t, nav, fused) of the last instant
+        anchor_cfg: AnchorConfig = getattr(config, "anchor", AnchorConfig())
+        self.anchor = GnssAnchor(anchor_cfg)
+        self.intake = TelemetryIntake(TelemetryBuffer(), PositionSmoother(config.smoother), config.telemetry,
+                                      config.output.max_telemetry_age_s, clock=lambda: self._now,
+                                      attitude_transform=self._anchored_attitude,
+                                      position_transform=self._anchored_position)
+
+    def _anchored_attitude(self, s: AttitudeSample) -> AttitudeSample:
+        q = self.anchor.attitude(s.time_usec, np.asarray(s.q_wxyz))
+        return replace(s, q_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+    def _anchored_position(self, s: PositionSample) -> PositionSample:
+        p = self.anchor.position(s.time_usec, np.asarray(s.pos_ned_m), np.asarray(s.vel_ned_m_s))
+        return replace(s, pos_ned_m=(float(p[0]), float(p[1]), float(p[2])))
+
+    def _t(self, name: str) -> int:
+        hz = self._hz[name]
+        return int(round(self._k[name] * 1e6 / hz)) if hz > 0 else 2**62
+
+    def state(self, t_usec: int) -> tuple[VehicleState, VehicleState]:
+        """(the GPS/IMU solution, what the autopilot publishes) at ``t_usec`` (non-decreasing)."""
+        if self._state is None or self._state[0] != t_usec:
+            s = self._errors.corrupt(self._traj.state_at(t_usec))  # type: ignore[attr-defined]
+            nav = VehicleState(s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.ang_vel_frd_rad_s, s.accel_frd_m_s2, True,
+                               True)
+            if self._t("gps") == t_usec:  # GPS_RAW_INT goes out now: the EKF takes the same fix
+                self.fusion.on_gps(t_usec)
+            self._state = (t_usec, nav, self.fusion.correct(t_usec, nav))
+        return self._state[1], self._state[2]
+
+    def feed(self, until_usec: int) -> None:
+        """Every sample of every stream up to ``until_usec``, in time order (class docstring)."""
+        while True:
+            t = min(self._t(n) for n in self._hz)
+            if t > until_usec:
+                break
+            self._now = t
+            nav, ap = self.state(t)
+            if self._t("odo") == t:
+                counter = self.fusion.reset_counter
+                if self._status_at is not None:
+                    counter += self._status_at(t).reset_counter
+                resets = self.anchor.resets
+                self.anchor.reset_counter(t, counter % 256)
+                if self.anchor.resets != resets:  # as companion run: an announced step is no fault for the gate
+                    self.intake.expect_step()
+                self._k["odo"] += 1
+            if self._t("imu") == t:
+                self.anchor.gyro(t, np.asarray(nav.ang_vel_frd_rad_s))
+                self._k["imu"] += 1
+            if self._t("att") == t:
+                q = ap.q_wxyz
+                self.intake.on_attitude(AttitudeSample(t, (float(q[0]), float(q[1]), float(q[2]), float(q[3])), t))
+                self._k["att"] += 1
+            if self._t("pos") == t:
+                p, v = ap.pos_ned_m, ap.vel_ned_m_s
+                self.intake.on_position(PositionSample(t, (float(p[0]), float(p[1]), float(p[2])),
+                                                       (float(v[0]), float(v[1]), float(v[2])), t))
+                self._k["pos"] += 1
+            if self._t("gps") == t:
+                self.anchor.gnss(t, self._gnss(t, nav))
+                self._k["gps"] += 1
+        self._now = until_usec
+
+    def _gnss(self, t_usec: int, nav: VehicleState) -> np.ndarray:
+        """The GPS_RAW_INT fix at ``t_usec``: the error model's raw GNSS (NaN without a fix), else the GPS/IMU
+        solution (as the mock sends it)."""
+        if self._gnss_at is None:
+            return np.asarray(nav.pos_ned_m, dtype=np.float64)
+        g = self._gnss_at(self._traj.state_at(t_usec))  # type: ignore[attr-defined]
+        return np.asarray(g.pos_ned_m, dtype=np.float64) if g.fix else np.full(3, np.nan)
+
+    def health_inputs(self, t_usec: int, visible: float) -> HealthInputs:
+        """Health's inputs at ``t_usec``: the link is always heard; the telemetry's age as the buffer has it."""
+        age = self.intake.telemetry_age_s(t_usec)
+        return HealthInputs(t_usec, 0.0, age if math.isfinite(age) else 0.0, visible)
+
+
 def run_closed_loop(
     scenario: Scenario,
     config: AppConfig,
@@ -110,69 +220,63 @@ def run_closed_loop(
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
     fusion = fusion_for_profile(profile)
-    anchor_cfg: AnchorConfig | None = getattr(config, "anchor", AnchorConfig())
-    app_tel = AppTelemetry(anchor_cfg, config.smoother)
-    gnss_at = getattr(errors, "gnss_at", None)  # the error model's raw GNSS, where it has one
-    status_at = getattr(errors, "status_at", None)  # ... and its EKF's own resets
-    memo: dict[str, object] = {"t": None, "next_fix": 0}
-
-    def autopilot(t_usec: int) -> tuple[VehicleState, Pose]:
-        """(what the autopilot publishes, the app's telemetry pose) at ``t_usec`` (non-decreasing)."""
-        if memo["t"] == t_usec:
-            return memo["out"]  # type: ignore[return-value]
-        truth = traj.state_at(t_usec)
-        s = errors.corrupt(truth)
-        nav = VehicleState(s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.ang_vel_frd_rad_s, s.accel_frd_m_s2, True, True)
-        if t_usec >= memo["next_fix"]:  # type: ignore[operator]
-            fusion.on_gps(t_usec)
-        out = fusion.correct(t_usec, nav)
-        g = gnss_at(truth) if gnss_at is not None else None
-        gnss = np.asarray(g.pos_ned_m) if g is not None and g.fix else (np.asarray(s.pos_ned_m) if g is None
-                                                                          else np.full(3, np.nan))
-        counter = fusion.reset_counter + (status_at(t_usec).reset_counter if status_at is not None else 0)
-        result = (out, app_tel.feed(t_usec, out, gnss, np.asarray(s.ang_vel_frd_rad_s), counter % 256))
-        memo.update(t=t_usec, out=result)
-        if t_usec >= memo["next_fix"]:  # type: ignore[operator]
-            memo["next_fix"] = t_usec + GNSS_PERIOD_USEC
-        return result
+    tel_chain = _ClosedLoopTelemetry(traj, errors, config, fusion)
+    intake = tel_chain.intake
 
     end_usec = traj.duration_usec if duration_s is None else min(traj.duration_usec, int(duration_s * 1e6))
     frame_dt = int(1e6 / scenario.camera.fps)
     pub_dt = int(1e6 / config.output.rate_hz)
     rec, loop = FlightRecord(), ClosedLoopRecord()
     next_pub, visible, reinit, t, seq = 0, 0.0, False, 0, 0
+    last_sent: int | None = None
     tick, close_bar = frame_ticker(end_usec, frame_dt, f"fly (offline, fusion {profile})", show_progress)
     while t <= end_usec:
+        tel_chain.feed(t)
         f = camera.frame_at(t)
-        frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
         rec.frames += 1
+        tel = intake.buffer.pose_at(t).T_world_body
+        out: KeyframeOutput | FrameSkipped | None = None
         t0 = time.perf_counter()
-        _, tel = autopilot(t)
-        if reinit:
-            reinit = False
-            pipeline.reinitialise(publisher.reinit_seed(t, tel))
-        out = pipeline.process(frame, tel)
+        if tel is not None:  # as companion run: a frame without a telemetry pose is not processed
+            frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
+            if reinit:
+                reinit = False
+                pipeline.reinitialise(publisher.reinit_seed(t, tel))
+            out = pipeline.process(frame, tel)
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
-        else:
+        elif out is not None:
             visible = pipeline.prior_visible_fraction(out.T_world_body)
-            verdict = publisher.on_keyframe(out, HealthInputs(t, 0.0, 0.0, visible))
+            verdict = publisher.on_keyframe(out, tel_chain.health_inputs(t, visible))
             rec.keyframes += 1
             rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)
             reinit |= _after_health(verdict.health, rec)
         while next_pub < t + frame_dt and next_pub <= end_usec:
-            ap, tel_p = autopilot(next_pub)
-            status = publisher.tick(HealthInputs(next_pub, 0.0, 0.0, visible))
+            tel_chain.feed(next_pub)
+            _, ap = tel_chain.state(next_pub)
+            status = publisher.tick(tel_chain.health_inputs(next_pub, visible))
             reinit |= _after_health(status, rec)
-            est = publisher.estimate(next_pub, tel_p)
+            decision = intake.guard(next_pub)
+            lookup = intake.pose_to_publish(next_pub, last_sent)
+            est = None
+            if lookup is not None and lookup.T_world_body is not None:
+                est = publisher.estimate(lookup.time_usec, lookup.T_world_body)
+                if est is not None and not decision.send:
+                    rec.estimates_guarded += 1
+                    est = None
+                if est is not None and decision.inflation_6x6 is not None:
+                    est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
+                rec.telemetry_smoothed.append(PosedSample(next_pub, lookup.T_world_body))
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, traj.pose_at(next_pub)))
             rec.telemetry.append(PosedSample(next_pub, errors.corrupt(traj.state_at(next_pub)).T_world_body))
             loop.autopilot.append(PosedSample(next_pub, Pose.from_quat_wxyz(ap.q_wxyz, ap.pos_ned_m)))
             if est is not None:
                 fusion.on_estimate(received(est, next_pub))
-                app_tel.sent(next_pub)
-                rec.estimates.append(PosedSample(next_pub, est.T_world_body, est.covariance_6x6))
+                tel_chain.anchor.start()
+                last_sent = est.time_usec
+                rec.estimates_sent += 1
+                rec.estimates.append(PosedSample(est.time_usec, est.T_world_body, est.covariance_6x6))
                 rec.reset_counters.append(est.reset_counter)
             next_pub += pub_dt
         t += frame_dt
