@@ -44,12 +44,14 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("position_nees", "NEES p", ".2f"),
     ("yaw_nees", "NEES y", ".2f"),
     ("position_beyond_95", ">95%", ".2f"),
+    ("beyond_3sigma", ">3sig", "d"),  # estimates sent beyond 3 sigma of the truth (issue 25: 0)
     ("refused_max_s", "refused s", ".1f"),
+    ("autopilot_m", "AP m", ".3f"),  # closed loop: the autopilot's fused pose, APE RMSE (against tel m)
     ("autopilot_h_max_m", "AP h max", ".2f"),  # closed loop: the autopilot's largest horizontal error after 10 s
 )
 
 ARITHMETIC = frozenset({"sent_fraction", "position_beyond_95"})
-WORST = frozenset({"refused_max_s", "autopilot_h_max_m"})
+WORST = frozenset({"refused_max_s", "autopilot_h_max_m", "beyond_3sigma"})
 
 
 @dataclass(frozen=True)
@@ -241,7 +243,7 @@ def _summary_of(key: str, values: list[Any]) -> float | None:
 
 def summarise(flights: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Every column summarised per profile and over all flights (``"all"``): geometric means, except the
-    fractions (arithmetic means) and the refusal time (the worst flight's)."""
+    fractions (arithmetic means) and the refusal time, the 3-sigma count and AP h max (the worst flight's)."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for f in flights:
         groups.setdefault(f["profile"], []).append(f)
@@ -313,7 +315,7 @@ def format_matrix(flights: list[dict[str, Any]], summary: dict[str, dict[str, An
     """The table: one row per flight, then the geometric means per profile and overall."""
 
     def cell(v: Any, spec: str) -> str:
-        return "n/a" if v is None else format(v, spec)
+        return "n/a" if v is None else format(int(v) if spec == "d" else v, spec)
 
     ws = 2 + max([len("scenario"), len("mean"), *(len(str(r["scenario"])) for r in flights)])
     wp = 2 + max([len("profile"), *(len(str(r["profile"])) for r in flights), *(len(k) for k in summary)])
@@ -331,9 +333,10 @@ def format_matrix(flights: list[dict[str, Any]], summary: dict[str, dict[str, An
         lines.append(lead + "".join(f"{cell(s.get(k), f):>10s}" for k, _, f in COLUMNS))
     lines.append(
         "tel/est: APE RMSE of telemetry and estimate; x: improvement; sent: fraction of the flight with estimates; "
-        "NEES p (3 if honest), y (1); >95%: estimates beyond their 95 % bound; refused s: longest time good "
-        "corrections were refused after the first lock. mean: geometric, except sent and >95% (arithmetic) and "
-        "refused s (the worst flight)"
+        "NEES p (3 if honest), y (1); >95%: estimates beyond their 95 % bound; >3sig: estimates beyond 3 sigma; "
+        "refused s: longest time good corrections were refused after the first lock; closed loop (profile +B, +C): "
+        "AP m the autopilot's fused pose (APE RMSE), AP h max its largest horizontal error after 10 s. mean: "
+        "geometric, except sent and >95% (arithmetic) and >3sig, refused s, AP h max (the worst flight)"
     )
     return "\n".join(lines)
 

@@ -198,7 +198,7 @@ def test_a_short_offline_flight_in_profile_c_keeps_the_autopilot_on_the_truth(tm
 
 def test_the_matrix_flies_each_flight_open_and_closed_loop() -> None:
     from companion.errors import TurbineLocError
-    from sitl.matrix import MatrixOptions, plan_jobs, summarise_report
+    from sitl.matrix import MatrixOptions, format_matrix, plan_jobs, summarise, summarise_report
 
     jobs = plan_jobs(MatrixOptions(scenarios=("onshore_default",), profiles=("benign",), fusions=(None, "B", "C")))
     assert [j.row_profile for j in jobs] == ["benign", "benign+B", "benign+C"]
@@ -208,5 +208,13 @@ def test_the_matrix_flies_each_flight_open_and_closed_loop() -> None:
                             "covariance_consistency": {"beyond_3sigma": 0},
                             "autopilot_fused": {"horizontal_max_after_10s_m": 0.3, "ape_translation_rmse_m": 0.25}})
     assert (row["autopilot_h_max_m"], row["autopilot_m"], row["beyond_3sigma"]) == (0.3, 0.25, 0)
+    # the table shows the closed loop's goals: the 3-sigma count and the autopilot's pose (worst flight's AP h max)
+    flights = [{"scenario": "onshore_default", "profile": "benign+C", "seed": 1, **row},
+               {"scenario": "onshore_default", "profile": "benign+C", "seed": 2, **row, "autopilot_h_max_m": 0.7,
+                "beyond_3sigma": 2}]
+    means = summarise(flights)["benign+C"]
+    assert (means["autopilot_h_max_m"], means["beyond_3sigma"]) == (0.7, 2)
+    table = format_matrix(flights, summarise(flights))
+    assert ">3sig" in table and "AP m" in table and "AP h max" in table and "0.250" in table
     with pytest.raises(TurbineLocError, match="--fusion"):
         MatrixOptions(fusions=("D",))
