@@ -9,7 +9,9 @@ follow from the last accepted sample by a motion the airframe can make in the ti
 - velocity: ``|v1 - v0| <= max_velocity_step_m_s + max_accel dt``, and ``|v1| <= max_speed``;
 - attitude: the body-frame rotation from the last accepted attitude, per axis (roll, pitch, yaw),
   ``<= max_attitude_step_deg + max_rate dt``;
-- time: the interval on the app's clock agrees with the autopilot's own (``max_stamp_step_s``).
+- time: the interval on the app's clock agrees with the autopilot's own (``max_stamp_step_s``), once the
+  stream's clock mapping has settled (``STAMP_SETTLE_S`` after its first sample; before that a stamp that moved
+  back re-bases the reference instead of being rejected, see :data:`STAMP_SETTLE_S`).
 
 The limits are a multirotor inspection drone's, from PX4's multicopter defaults (cite your own airframe's
 values if they differ): ``MPC_XY_VEL_MAX`` may be set up to 20 m/s (its documented maximum), so no
@@ -51,6 +53,18 @@ _USEC = 1e-6
 
 #: how far the autopilot's clock rate may be off the app's: the mapping (companion.io.clock) follows +-5 %, with margin
 MAX_CLOCK_RATE_ERROR = 0.1
+
+#: Autopilot seconds from a stream's first sample (or a reference the autopilot announced a step for) during which
+#: the stamp-step rule re-bases instead of rejecting a stamp that moved *back* against the autopilot's clock. The
+#: clock mapping (:class:`companion.io.clock.ClockMapper`) starts from the first sample's own delay and lowers it
+#: as less delayed samples arrive, and a sample is never stamped after its arrival: on a loaded companion the
+#: first sample comes 60-300 ms late, the next one on time, so the second stamp moves back by that delay. That
+#: step is the mapping *correcting* a late first stamp; rejecting it kept the late first sample as the reference,
+#: and every later (right) stamp differed from it by the same step until the 1 s re-anchor: 51 of the autopilot's
+#: own samples rejected in 2 s, the buffer starved, sending stopped (issue 20). 1 s: the mapping has ~50 samples'
+#: minimum delay by then and fits its rate from 0.3 s; after it a step is a re-learning after a stall or a forged
+#: stamp, and is rejected as before (and a stamp that moved on, later, always is).
+STAMP_SETTLE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -155,6 +169,11 @@ class TelemetryGate:
         self.config = config or TelemetryGateConfig()
         self._pos: _PosRef | None = None
         self._att: _AttRef | None = None
+        # the first sample of each stream (or after expect_step): its stamps settle within STAMP_SETTLE_S of it
+        self._pos_first: _PosRef | None = None
+        self._att_first: _AttRef | None = None
+        #: stamp steps taken as the settling mapping's (STAMP_SETTLE_S), not rejected
+        self.rebased = 0
         # candidate references built from rejected samples that follow each other plausibly: (first time, ref)
         self._pos_cand: tuple[int, int, _PosRef] | None = None
         self._att_cand: tuple[int, int, _AttRef] | None = None
@@ -167,6 +186,7 @@ class TelemetryGate:
         rejected for the jump."""
         self._pos = self._att = None
         self._pos_cand = self._att_cand = None
+        self._pos_first = self._att_first = None
 
     # ---- position ---------------------------------------------------------------------------------
     def check_position(
@@ -188,9 +208,12 @@ class TelemetryGate:
             return self._reject(name, "vx/vy/vz", f"speed {speed:.1f} m/s beyond {self.config.max_speed_m_s:g} m/s")
         ref = _PosRef(int(time_usec), p, v, None if autopilot_usec is None else int(autopilot_usec))
         if self._pos is None:
-            self._pos = ref
+            self._pos = self._pos_first = ref
             return _OK
-        cand, why = self._pos_cand, self._position_step(self._pos, ref)
+        settling = self._settling(self._pos_first, self._pos, ref)
+        cand, why = self._pos_cand, self._position_step(self._pos, ref, stamps=not settling)
+        if settling and why is None and self._stamp_step(self._pos, ref) is not None:
+            self.rebased += 1
         # A sample that fits both the last accepted one and a run of rejected ones that fit each other belongs to
         # that run (the autopilot's estimate stepped and the old reference has grown stale, which widens its
         # limits); a single rejected sample never captures the stream.
@@ -200,6 +223,19 @@ class TelemetryGate:
         if why is None:
             why = ("x/y/z", "follows the samples rejected before it")
         return self._candidate_position(ref, *why)
+
+    @staticmethod
+    def _settling(first: _PosRef | _AttRef | None, a: _PosRef | _AttRef, b: _PosRef | _AttRef) -> bool:
+        """Whether a stamp step from ``a`` to ``b`` is the settling mapping's (:data:`STAMP_SETTLE_S`): ``b`` within
+        that long of its stream's first sample (autopilot time when both have it: that clock does not step), and
+        its app stamp moved *back* against the autopilot's (a stamp that moved on by more than the autopilot's
+        clock is a later, more delayed mapping: refused as ever)."""
+        if first is None or a.autopilot_usec is None or b.autopilot_usec is None:
+            return False
+        if (b.time_usec - a.time_usec) - (b.autopilot_usec - a.autopilot_usec) >= 0:
+            return False
+        age_usec = b.autopilot_usec - (first.autopilot_usec if first.autopilot_usec is not None else b.autopilot_usec)
+        return 0 <= age_usec * _USEC < STAMP_SETTLE_S
 
     def _stamp_step(self, a: _PosRef | _AttRef, b: _PosRef | _AttRef) -> tuple[str, str] | None:
         if a.autopilot_usec is None or b.autopilot_usec is None:
@@ -213,8 +249,8 @@ class TelemetryGate:
             return "time_boot_ms", f"stamp moved {d / 1e3:+.0f} ms against the autopilot's clock"
         return None
 
-    def _position_step(self, a: _PosRef, b: _PosRef) -> tuple[str, str] | None:
-        stamp = self._stamp_step(a, b)
+    def _position_step(self, a: _PosRef, b: _PosRef, stamps: bool = True) -> tuple[str, str] | None:
+        stamp = self._stamp_step(a, b) if stamps else None
         if stamp is not None:
             return stamp
         c = self.config
@@ -260,9 +296,12 @@ class TelemetryGate:
         ref = _AttRef(int(time_usec), rotation_from_quat_wxyz(quat_wxyz_normalized(q)),
                       None if autopilot_usec is None else int(autopilot_usec))
         if self._att is None:
-            self._att = ref
+            self._att = self._att_first = ref
             return _OK
-        cand, why = self._att_cand, self._attitude_step(self._att, ref)
+        settling = self._settling(self._att_first, self._att, ref)
+        cand, why = self._att_cand, self._attitude_step(self._att, ref, stamps=not settling)
+        if settling and why is None and self._stamp_step(self._att, ref) is not None:
+            self.rebased += 1
         if why is None and not (cand is not None and cand[1] >= 2 and self._attitude_step(cand[2], ref) is None):
             self._att, self._att_cand = ref, None
             return _OK
@@ -279,8 +318,8 @@ class TelemetryGate:
             self._att_cand = (ref.time_usec, 1, ref)
         return self._reject(name, *why)
 
-    def _attitude_step(self, a: _AttRef, b: _AttRef) -> tuple[str, str] | None:
-        stamp = self._stamp_step(a, b)
+    def _attitude_step(self, a: _AttRef, b: _AttRef, stamps: bool = True) -> tuple[str, str] | None:
+        stamp = self._stamp_step(a, b) if stamps else None
         if stamp is not None:
             return stamp
         c = self.config

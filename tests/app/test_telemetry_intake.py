@@ -121,10 +121,9 @@ def test_a_rogue_component_never_reaches_the_buffer_and_is_counted(mock: MockAut
         rogue.close()
     assert trust.foreign["1/99 LOCAL_POSITION_NED"] > 50 and trust.foreign["1/99 ATTITUDE_QUATERNION"] > 50
     # they never reached the gate: the link dropped (and counted) them; a leak would have the gate reject every
-    # one of the ~2 x 100 Hz wild samples. Not == 0: in one full-suite run the gate rejected 51 of the autopilot's
-    # own samples during these 2 s (cause open, see the stop-19 note), a timing effect this test is not about
-    foreign = trust.foreign["1/99 LOCAL_POSITION_NED"] + trust.foreign["1/99 ATTITUDE_QUATERNION"]
-    assert it.rejected < 0.5 * foreign
+    # one of the ~2 x 100 Hz wild samples. And none of the autopilot's own: once 51 were, in a full-suite run (a
+    # late first sample at start-up, whose stamp the clock mapping then corrected; the gate's STAMP_SETTLE_S)
+    assert it.rejected == 0, it.gate.rejected
     # 0.3 m: the stamps' error on a loaded machine; one wild sample smoothed in would be metres off
     assert check_buffer_is_the_autopilots(it, 0.3) > 50
 
