@@ -18,6 +18,10 @@ world NED), its residual is the change of that rate, ``((t_c - t_b) - d_bc) / dt
 dt_ab`` (m/s, 3-D), with sigma ``s sqrt((dt_ab + dt_bc) / 2)``: a random walk of the drift's velocity, ``s`` in
 m/s per sqrt(s).
 
+**Telemetry Gauss-Markov factor** (a ``gtsam.CustomFactor`` on two consecutive keyframes): the GPS/IMU
+position error ``e = p_gps - t`` as the first-order Gauss-Markov process a GNSS/INS error is (an offset that
+wanders with a time constant, bounded), see :func:`telemetry_gauss_markov_factor`.
+
 **Image factor** (one ``gtsam.CustomFactor`` per keyframe, holding all its point and line correspondences).
 For a correspondence with model point ``P`` (world) and measurement ``m`` (pixels)::
 
@@ -202,6 +206,54 @@ def drift_rate_factor(
                 J = np.zeros((3, 6))
                 J[:, 3:] = w * P.rotation().matrix()
                 H[i] = J
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), list(keys), error_func)
+
+
+def telemetry_gauss_markov_factor(
+    keys: tuple[int, int],
+    gps_a_ned_m: FloatArray,
+    gps_b_ned_m: FloatArray,
+    dt_s: float,
+    sigma_m: float,
+    tau_s: float,
+    jitter_m: float,
+) -> gtsam.CustomFactor:
+    """Gauss-Markov factor of the GPS/IMU position error between two consecutive keyframes ``keys = (a, b)``.
+
+    The error ``e = p_gps - t`` (world NED) is a stationary first-order Gauss-Markov process of ``sigma_m``
+    per axis and time constant ``tau_s``: ``e_b = phi e_a + w``, ``phi = exp(-dt_s / tau_s)``, ``w ~ N(0,
+    sigma_m^2 (1 - phi^2))``. Residual ``(p_gps_b - t_b) - phi (p_gps_a - t_a)`` (m, 3-D), with that sigma
+    plus the output's white jitter ``jitter_m`` on both ends (``(1 + phi^2) jitter_m^2``). With the first
+    keyframe's ``N(0, sigma_m^2)`` on ``e`` it is the process's exact prior: the chain may wander from the
+    GPS/IMU displacement by no more than the GNSS error itself changes (an RTK receiver's centimetres; a
+    standard one's metres over its time constant), and the mean reversion pulls it back to the telemetry as
+    much as ``sigma_m`` says, no more.
+    """
+    import gtsam
+
+    g_a = np.asarray(gps_a_ned_m, dtype=np.float64).reshape(3)
+    g_b = np.asarray(gps_b_ned_m, dtype=np.float64).reshape(3)
+    require_finite("Gauss-Markov telemetry positions", np.concatenate([g_a, g_b]))
+    require_finite("Gauss-Markov telemetry parameters", [dt_s, sigma_m, tau_s, jitter_m])
+    if not (dt_s > 0.0 and sigma_m > 0.0 and tau_s > 0.0 and jitter_m >= 0.0):
+        raise ValidationError(
+            f"Gauss-Markov telemetry factor needs positive dt, sigma, tau (and jitter >= 0), "
+            f"got {dt_s}, {sigma_m}, {tau_s}, {jitter_m}"
+        )
+    phi = float(np.exp(-dt_s / tau_s))
+    sigma = float(np.sqrt(sigma_m**2 * (1.0 - phi * phi) + (1.0 + phi * phi) * jitter_m**2))
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: Any) -> FloatArray:
+        ka, kb = this.keys()
+        A, B = values.atPose3(ka), values.atPose3(kb)
+        e: FloatArray = (g_b - B.translation()) - phi * (g_a - A.translation())
+        if H is not None:
+            Ja, Jb = np.zeros((3, 6)), np.zeros((3, 6))
+            Ja[:, 3:] = phi * A.rotation().matrix()
+            Jb[:, 3:] = -B.rotation().matrix()
+            H[0], H[1] = Ja, Jb
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), list(keys), error_func)

@@ -113,6 +113,21 @@ class GraphConfig:
     #: pin the pose to the telemetry ten times tighter than its error, and the weakly seen directions (the tower
     #: alone: along it and around it) keep the GPS/IMU offset with a covariance that denies it.
     telemetry_correlation_s: float | None = 60.0
+    #: Take the GPS/IMU *position* error as the first-order Gauss-Markov process it is (stationary sigma
+    #: ``telemetry_sigma_translation_m``, time constant ``telemetry_correlation_s``;
+    #: :func:`companion.core.factors.telemetry_gauss_markov_factor`): a factor between consecutive keyframes
+    #: and ``N(0, sigma^2)`` on the first, instead of each keyframe's prior inflated by ``sqrt(tau / dt)``. The
+    #: inflated priors hold the chain's *mean* offset but leave it free to wander between keyframes by the
+    #: relative motion's 3 cm a step, whatever the receiver: on ``rtk`` (0.05 m) the estimate wandered with the
+    #: network's view-dependent errors, 0.09-0.35 m against the telemetry's 0.02-0.13 m (results/matrix). The
+    #: process bounds that wander by the receiver's own accuracy, and for a standard receiver (2.5 m: 0.2 m a
+    #: step) changes little. The rotation keeps the inflated prior. False: the inflated priors.
+    telemetry_gauss_markov: bool = False
+    #: White jitter (m, per axis) of the autopilot's position output between keyframes, on top of the
+    #: Gauss-Markov process: the EKF output predictor integrates the IMU between GNSS fusions, so its
+    #: high-frequency noise is millimetres (PX4 EKF2's output complementary filter; ``sitl``'s profiles put
+    #: 5 mm (rtk) to 2 cm on it).
+    telemetry_jitter_m: float = 0.005
     #: A line with n matched samples counts as at most this many independent ones: each sample's sigma is
     #: scaled by sqrt(n / line_effective_samples) when n is larger (None: every sample independent, the paper).
     line_effective_samples: float | None = 4.0
@@ -240,6 +255,8 @@ class GraphConfig:
         ):
             if opt is not None and not (np.isfinite(opt) and opt > 0.0):
                 raise ConfigError(f"graph config {name} must be positive and finite, got {opt}")
+        if not (np.isfinite(self.telemetry_jitter_m) and self.telemetry_jitter_m >= 0.0):
+            raise ConfigError(f"graph config telemetry_jitter_m must be >= 0 and finite, got {self.telemetry_jitter_m}")
         if self.robust_k is not None and not (np.isfinite(self.robust_k) and self.robust_k > 0.0):
             raise ConfigError(f"graph config robust_k must be positive, got {self.robust_k}")
         if not 0 <= self.reassociation_iterations <= 20:

@@ -27,6 +27,7 @@ from companion.core.factors import (
     pose_sigmas,
     prepare_measurements,
     relative_motion_factor,
+    telemetry_gauss_markov_factor,
     tilt_factor,
     to_gtsam_pose,
 )
@@ -458,14 +459,35 @@ class _PoseGraphEstimator:
                 )
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
-        if rel is not None and (cfg.telemetry_sigma_translation_m or cfg.telemetry_sigma_rotation_rad):
+        gm_sigma, gm_tau = cfg.telemetry_sigma_translation_m, cfg.telemetry_correlation_s
+        gauss_markov = cfg.telemetry_gauss_markov and gm_sigma is not None and gm_tau is not None
+        if gauss_markov and gm_sigma is not None and gm_tau is not None:
+            # The GPS/IMU position error as a Gauss-Markov process: its stationary N(0, sigma^2) on a graph's
+            # first keyframe, then one transition per step (GraphConfig.telemetry_gauss_markov).
+            if rel is None:
+                factors.add(pose_prior_factor(key, T_world_body_gps, gm_sigma, _UNCONSTRAINED))
+            elif step is not None and self._last_gps is not None:
+                factors.add(
+                    telemetry_gauss_markov_factor(
+                        (keyframe_key(k - 1), key),
+                        self._last_gps.t,
+                        T_world_body_gps.t,
+                        max(step[1], 1e-3),
+                        gm_sigma,
+                        gm_tau,
+                        cfg.telemetry_jitter_m,
+                    )
+                )
+        st_on = cfg.telemetry_sigma_translation_m is not None and not gauss_markov
+        if rel is not None and (st_on or cfg.telemetry_sigma_rotation_rad):
             # The GPS/IMU error persists over its correlation time: the keyframes within it share one error,
             # so together they may hold the pose no tighter than one prior of these sigmas.
             dt_s = max(step[1], 1e-3) if step is not None else 1.0
             inflate = float(np.sqrt(max(1.0, (cfg.telemetry_correlation_s or 0.0) / dt_s)))
-            st, sr = cfg.telemetry_sigma_translation_m, cfg.telemetry_sigma_rotation_rad
-            st, sr = st * inflate if st else _UNCONSTRAINED, sr * inflate if sr else _UNCONSTRAINED
-            factors.add(pose_prior_factor(key, T_world_body_gps, st, sr))
+            st = cfg.telemetry_sigma_translation_m if st_on else None
+            sr = cfg.telemetry_sigma_rotation_rad
+            st_i, sr_i = st * inflate if st else _UNCONSTRAINED, sr * inflate if sr else _UNCONSTRAINED
+            factors.add(pose_prior_factor(key, T_world_body_gps, st_i, sr_i))
         P_pred = self.predicted_covariance(rel)
         self.prediction_covariance = P_pred
         self._refused_fit = None

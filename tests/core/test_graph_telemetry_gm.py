@@ -1,0 +1,109 @@
+"""The GPS/IMU position error as a Gauss-Markov process in the pose graph (``GraphConfig.telemetry_gauss_markov``):
+the factor's residual and Jacobians, an RTK chain held to the telemetry against a network whose error wanders,
+and a telemetry error that is not a Gauss-Markov process (a step, then an integrated random walk)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.core.factors import telemetry_gauss_markov_factor, to_gtsam_pose
+from companion.core.frames import Pose, so3_exp
+from companion.core.graph import GraphConfig, KeyframeEstimator
+from companion.errors import ValidationError
+from tests.core.test_graph import CAM, MOUNT, _arc_path, _exact_measure, _run
+
+
+def test_factor_residual_is_the_error_transition_and_its_jacobians_match_numerical_ones() -> None:
+    import gtsam
+
+    rng = np.random.default_rng(3)
+    A = Pose(so3_exp(rng.normal(0, 0.3, 3)), rng.normal(0, 5, 3))
+    B = Pose(so3_exp(rng.normal(0, 0.3, 3)), rng.normal(0, 5, 3))
+    g_a, g_b = A.t + [0.3, -0.2, 0.1], B.t + [0.25, -0.1, 0.3]
+    dt, tau, sigma, jitter = 0.5, 60.0, 2.5, 0.01
+    f = telemetry_gauss_markov_factor((1, 2), g_a, g_b, dt, sigma, tau, jitter)
+    v = gtsam.Values()
+    v.insert(1, to_gtsam_pose(A))
+    v.insert(2, to_gtsam_pose(B))
+    phi = np.exp(-dt / tau)
+    e_expect = (g_b - B.t) - phi * (g_a - A.t)
+    s = np.sqrt(sigma**2 * (1 - phi**2) + (1 + phi**2) * jitter**2)
+    assert f.error(v) == pytest.approx(0.5 * float(e_expect @ e_expect) / s**2, rel=1e-9)
+    lin = f.linearize(v)
+    Hs, b = lin.jacobian()
+    # numerical Jacobians of the whitened residual with respect to each pose's tangent
+    for col, (key, P) in enumerate(((1, A), (2, B))):
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = 1e-6
+            vp = gtsam.Values(v)
+            vp.update(key, to_gtsam_pose(P).retract(d))
+            Pa, Pb = (vp.atPose3(1), vp.atPose3(2))
+            e_p = (g_b - Pb.translation()) - phi * (g_a - Pa.translation())
+            num = (e_p - e_expect) / 1e-6 / s
+            np.testing.assert_allclose(Hs[:, 6 * col + j], num, atol=1e-5)
+    np.testing.assert_allclose(-b, e_expect / s, atol=1e-9)
+    with pytest.raises(ValidationError, match="Gauss-Markov"):
+        telemetry_gauss_markov_factor((1, 2), g_a, g_b, 0.0, sigma, tau, jitter)
+
+
+def _wandering_network(T_gt: Pose, bias_ned_m: np.ndarray):
+    """Exact correspondences of the pose ``bias_ned_m`` away from the truth: a network whose position error
+    changes with the view (here slowly, keyframe by keyframe), as the shipped CNN's does."""
+    return _exact_measure(Pose(T_gt.R, T_gt.t + bias_ned_m))
+
+
+def _rms_m(res, truth) -> float:  # type: ignore[no-untyped-def]
+    return float(np.sqrt(np.mean([r.T_world_body.distance_to(g)[0] ** 2 for r, g in zip(res, truth, strict=True)])))
+
+
+RTK = GraphConfig(
+    telemetry_sigma_translation_m=0.05,
+    telemetry_sigma_rotation_rad=np.radians(3.0),
+    nacelle_yaw_sigma_deg=None,
+    prior_sigma_translation_m=1.0,
+    telemetry_gauss_markov=True,
+)
+
+
+def test_rtk_chain_stays_with_the_telemetry_where_the_network_wanders() -> None:
+    """RTK telemetry (2 cm here) and a network whose position error wanders by +-0.6 m:
+    as a Gauss-Markov process the chain keeps to the telemetry; with the inflated priors it wandered with the
+    network (``rtk`` flights: 0.09-0.35 m against the telemetry's 0.02-0.13 m)."""
+    n = 40
+    gt = _arc_path(n, radius_m=20.0)
+    rng = np.random.default_rng(5)
+    gps = [Pose(T.R, T.t + rng.normal(0.0, 0.02, 3)) for T in gt]
+    bias = 0.6 * np.sin(np.arange(n) / 4.0)[:, None] * [0.6, 0.8, 0.0]
+    measures = [_wandering_network(T, b) for T, b in zip(gt, bias, strict=True)]
+    gm = _rms_m(_run(KeyframeEstimator(CAM, MOUNT.T_body_cam, RTK), gt, gps, measures), gt)
+    inflated = _run(
+        KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(RTK, telemetry_gauss_markov=False)), gt, gps, measures
+    )
+    telemetry = float(np.sqrt(np.mean([(g.t - T.t) @ (g.t - T.t) for g, T in zip(gps, gt, strict=True)])))
+    assert gm < 2.0 * telemetry + 0.02, (gm, telemetry)
+    assert gm < 0.5 * _rms_m(inflated, gt), (gm, _rms_m(inflated, gt))
+
+
+def test_a_telemetry_error_that_is_no_gauss_markov_process_is_still_corrected_by_the_images() -> None:
+    """A standard receiver (2.5 m) whose error is not the process the factor assumes: a constant 2.3 m offset
+    and an integrated random walk on it (the ``benign`` model's shape). The images pull the chain to the truth
+    as they did with the inflated priors (the process is a weak prior there, not a model the images must fit)."""
+    n = 40
+    gt = _arc_path(n)
+    rng = np.random.default_rng(9)
+    walk = np.cumsum(np.cumsum(rng.normal(0.0, 0.01, (n, 3)), axis=0), axis=0)
+    gps = [Pose(T.R, T.t + [2.0, -1.0, 0.5] + w) for T, w in zip(gt, walk, strict=True)]
+    measures = [_exact_measure(T, jitter_px=0.5, seed=i) for i, T in enumerate(gt)]
+    std = replace(RTK, telemetry_sigma_translation_m=2.5)
+    gm = _run(KeyframeEstimator(CAM, MOUNT.T_body_cam, std), gt, gps, measures)
+    inflated = _run(
+        KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(std, telemetry_gauss_markov=False)), gt, gps, measures
+    )
+    late = float(np.mean([r.T_world_body.distance_to(g)[0] for r, g in zip(gm[-8:], gt[-8:], strict=True)]))
+    first = gps[0].distance_to(gt[0])[0]
+    assert late < 0.15 * first, (late, first)
+    assert _rms_m(gm, gt) < 1.1 * _rms_m(inflated, gt) + 0.02, (_rms_m(gm, gt), _rms_m(inflated, gt))
