@@ -25,6 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--companion-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="override a key of the generated companion config (repeatable, as sitl fly's), e.g. "
                         "graph.fixed_lag_s=60")
+    parser.add_argument("--start", type=float, default=0.0, metavar="S",
+                        help="begin the flight at S simulated seconds (a fresh app meeting the soak's flight under "
+                        "way): what happens at a time of a long soak without flying up to it")
+    parser.add_argument("--keyframe-log-from", type=float, default=None, metavar="S",
+                        help="from S simulated seconds on, one line per keyframe in OUT/keyframes.tsv (why it was "
+                        "good or not, the health state, its errors against the truth)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (none either off a terminal)")
 
 
@@ -34,9 +40,12 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.duration > 0 and args.sample > 0 and args.segments >= 1):
         raise TurbineLocError("--duration and --sample must be > 0, --segments >= 1")
+    if not 0.0 <= args.start < args.duration:
+        raise TurbineLocError(f"--start must be within [0, --duration), got {args.start}")
     report = run_soak(args.scenario, args.duration, args.perception, args.out, args.sample, args.segments,
                       errors=args.errors, trace_python=args.trace_python, show_progress=not args.no_progress,
-                      companion_set=tuple(args.companion_set))
+                      companion_set=tuple(args.companion_set), start_s=args.start,
+                      keyframe_log_from_s=args.keyframe_log_from)
     print(format_soak(report))
     print(f"report: {args.out / 'soak.json'}")
     return 0

@@ -29,7 +29,7 @@ import numpy as np
 
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
-from companion.app.publisher import EstimatePublisher
+from companion.app.publisher import EstimatePublisher, KeyframeVerdict
 from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import FloatArray, Pose
 from companion.core.health import HealthInputs, HealthStatus
@@ -44,6 +44,10 @@ from sitl.session_record import OfflineSession
 from sitl.sim_camera import SimCamera
 
 log = logging.getLogger(__name__)
+
+#: With ``run_offline(start_s=)`` the telemetry streams this long before the first frame: the position smoother
+#: (``tau_s`` 5 s) has settled, as an app started mid-flight would have it after 10 s of listening.
+TELEMETRY_WARMUP_USEC = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -158,6 +162,8 @@ def run_offline(
     keep_poses: bool = True,
     camera: SimCamera | None = None,
     record: FlightRecord | None = None,
+    start_s: float | None = None,
+    on_keyframe: Callable[[KeyframeOutput, KeyframeVerdict], None] | None = None,
 ) -> tuple[FlightRecord, list[KeyframeOutput]]:
     """Fly ``scenario`` on simulated time with the companion pipeline configured by ``config``; with
     ``session_path``, record the session MCAP there (:class:`sitl.session_record.OfflineSession`);
@@ -166,7 +172,10 @@ def run_offline(
     (ground truth, telemetry, estimates: 3 kB a tick, 0.3 GB an hour), for runs that measure the app's own memory
     (``sitl soak`` takes what it needs through ``on_tick``); ``camera``: the frames' source (default
     ``SimCamera(scenario)``; the soak's reuses the frames of its repeated laps); ``record``: the record to fill (a
-    caller reads it while the flight runs, and keeps it if ``on_tick`` raises to end the flight early)."""
+    caller reads it while the flight runs, and keeps it if ``on_tick`` raises to end the flight early); ``start_s``:
+    begin the flight there (at a camera frame), the telemetry streaming ``TELEMETRY_WARMUP_USEC`` (10 s) earlier (a
+    fresh app meeting a flight under way: what happens at a time of a long flight without flying up to it);
+    ``on_keyframe(output, verdict)`` after each keyframe the publisher took (diagnostics)."""
     t_wall = time.perf_counter()
     camera = camera if camera is not None else SimCamera(scenario)
     traj, errors = camera.trajectory, scenario.error_model()
@@ -175,20 +184,21 @@ def run_offline(
     pipeline = LocalisationPipeline.from_config(config, perception)
     publisher = EstimatePublisher(config.filter, config.health)
     session = None if session_path is None else OfflineSession(session_path, config, pipeline, scenario)
-    telemetry = _OfflineTelemetry(traj, errors, config)
 
     end_usec = traj.duration_usec if duration_s is None else min(traj.duration_usec, int(duration_s * 1e6))
     frame_dt = int(1e6 / scenario.camera.fps)
     pub_dt = int(1e6 / config.output.rate_hz)
+    start_usec = 0 if not start_s else min(end_usec, max(0, int(start_s * 1e6)) // frame_dt * frame_dt)
+    telemetry = _OfflineTelemetry(traj, errors, config, start_usec=max(0, start_usec - TELEMETRY_WARMUP_USEC))
     rec = record if record is not None else FlightRecord()
     outputs: list[KeyframeOutput] = []
-    next_pub = 0
+    next_pub = start_usec
     visible = 0.0
     reinit = False
     last_sent: int | None = None
-    t = 0
-    seq = 0
-    tick, close_bar = frame_ticker(end_usec, frame_dt, "fly (offline)", show_progress)
+    t = start_usec
+    seq = start_usec // frame_dt
+    tick, close_bar = frame_ticker(end_usec - start_usec, frame_dt, "fly (offline)", show_progress)
     while t <= end_usec:
         telemetry.feed(t)
         f = camera.frame_at(t)
@@ -224,6 +234,8 @@ def run_offline(
             if session is not None:
                 session.health(verdict.health)
                 session.keyframe(out, verdict.gate.outcome.value, latency_ms)
+            if on_keyframe is not None:
+                on_keyframe(out, verdict)
             if keep_outputs:
                 outputs.append(out)
         # publish ticks until the next frame
@@ -277,12 +289,14 @@ class _OfflineTelemetry:
     """The autopilot's attitude and local position streams on simulated time, into a
     :class:`~companion.app.telemetry_intake.TelemetryIntake` whose clock is that time (module docstring)."""
 
-    def __init__(self, traj: object, errors: object, config: AppConfig, rates: StreamRates | None = None) -> None:
+    def __init__(self, traj: object, errors: object, config: AppConfig, rates: StreamRates | None = None,
+                 start_usec: int = 0) -> None:
         r = rates or StreamRates()
         self._traj, self._errors = traj, errors
         self._att_hz, self._pos_hz = r.attitude_quaternion_hz, r.local_position_ned_hz
-        self._att_k = self._pos_k = 0
-        self._now = 0
+        self._att_k = math.ceil(start_usec * self._att_hz / 1e6)  # the streams' first samples at or after it
+        self._pos_k = math.ceil(start_usec * self._pos_hz / 1e6)
+        self._now = start_usec
         self.intake = TelemetryIntake(TelemetryBuffer(), PositionSmoother(config.smoother), config.telemetry,
                                       config.output.max_telemetry_age_s, clock=lambda: self._now)
 

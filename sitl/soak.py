@@ -175,6 +175,42 @@ class _Sampler(threading.Thread):
         self.sample()
 
 
+class _KeyframeLog:
+    """One tab-separated line per keyframe from ``from_s`` of simulated time: why it was good or not for health
+    (correspondences, position covariance trace, fit, the graph's and the correction filter's gates), the state
+    health went to, and its errors against the scoring truth (optimised pose, GPS/IMU pose): the cheap way to see
+    what a long flight does at one time (``sitl soak --keyframe-log-from``)."""
+
+    COLUMNS = ("t_s", "lap_t_s", "points", "lines", "trace_m2", "fit_px", "image_rejected", "gate", "d2", "health",
+               "reason", "err_opt_m", "err_telemetry_m")
+
+    def __init__(self, path: Path, from_s: float, truth: Any, lap_usec: int) -> None:
+        self._f = path.open("w")
+        self._f.write("\t".join(self.COLUMNS) + "\n")
+        self._from_usec = int(from_s * 1e6)
+        self._truth = truth
+        self._lap = int(lap_usec)
+
+    def __call__(self, out: Any, verdict: Any) -> None:
+        t = int(out.time_usec)
+        if t < self._from_usec:
+            return
+        lap, rem = divmod(t, self._lap)
+        T = self._truth.pose_at(t)
+        e_opt = float(np.linalg.norm(out.T_world_body.t - T.t))
+        e_tel = float(np.linalg.norm(out.T_world_body_telemetry.t - T.t))
+        h = verdict.health
+        row = (f"{t / 1e6:.3f}", f"{(self._lap - rem if lap % 2 else rem) / 1e6:.3f}", str(out.n_points),
+               str(out.n_lines), f"{float(np.trace(out.covariance_6x6[:3, :3])):.3f}", f"{out.fit_rms_px:.2f}",
+               str(int(out.image_rejected)), verdict.gate.outcome.value, f"{verdict.gate.mahalanobis_sq:.1f}",
+               h.state.name, h.reason, f"{e_opt:.2f}", f"{e_tel:.2f}")
+        self._f.write("\t".join(row) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class _SoakStoppedError(Exception):
     """Raised from the publish tick to end a soak early (SIGINT/SIGTERM): the report covers what was flown."""
 
@@ -250,7 +286,11 @@ def soak_lap_usec(stretched: Any) -> int:
 def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perception: str = "cnn",
              out_dir: Path = Path("runs/soak"), sample_s: float = 10.0, segments: int = 10,
              model: Path = SHIPPED_MODEL, errors: str | None = None, trace_python: bool = False,
-             show_progress: bool = False, companion_set: tuple[str, ...] = ()) -> dict[str, Any]:
+             show_progress: bool = False, companion_set: tuple[str, ...] = (), start_s: float = 0.0,
+             keyframe_log_from_s: float | None = None) -> dict[str, Any]:
+    """The soak (module docstring). ``start_s``: begin the flight there, a fresh app meeting the soak's flight under
+    way (:func:`sitl.offline.run_offline`'s ``start_s``: what a time of the soak looks like without flying up to it);
+    ``keyframe_log_from_s``: from then on one line per keyframe in ``OUT/keyframes.tsv`` (:class:`_KeyframeLog`)."""
     from companion.io.config import load_config
     from sitl.companion_config import parse_companion_set
 
@@ -263,6 +303,7 @@ def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perc
     config = load_config(cfg_path)
     segs = _Segments(stretched.scoring_trajectory(), duration_s, segments)
     head = {"scenario": stretched.name, "errors": errors or "the scenario's", "simulated_s": float(duration_s),
+            "start_s": float(start_s),
             "perception": perception, "segments": segments, "python_heap_traced": trace_python,
             "drift_reach_s": stretched.errors.drift_reach_s, "companion_set": list(companion_set)}
     path = out_dir / "soak.json"
@@ -282,15 +323,19 @@ def run_soak(scenario: str = "onshore_default", duration_s: float = 3600.0, perc
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     sampler = _Sampler(sample_s, lambda: segs.now_usec / 1e6, trace_python, write)
     sampler.start()
+    kf_log = None if keyframe_log_from_s is None else _KeyframeLog(
+        out_dir / "keyframes.tsv", keyframe_log_from_s, stretched.scoring_trajectory(), soak_lap_usec(stretched))
     try:
         camera = _LapCamera(stretched, soak_lap_usec(stretched), out_dir / "frames")
         run_offline(stretched, config, duration_s, show_progress=show_progress, on_tick=segs, keep_poses=False,
-                    camera=camera, record=rec)
+                    camera=camera, record=rec, start_s=start_s or None, on_keyframe=kf_log)
         head["stopped_early"] = False
     except _SoakStoppedError:
         head["stopped_early"] = True
     finally:
         sampler.stop()
+        if kf_log is not None:
+            kf_log.close()
         for s, h in previous.items():
             signal.signal(s, h)
     report = _report(head, sampler.samples, segs, rec, time.perf_counter() - t0, True)

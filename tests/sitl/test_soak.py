@@ -65,3 +65,21 @@ def test_the_soak_report_is_written_from_segments_and_samples(tmp_path: Path) ->
     assert "LOST 1x" in format_soak(r)
     partial = _report({"simulated_s": 4.0}, samples[:3], segs, None, None)
     assert not partial["complete"] and partial["rss_mb"]["last"] == 202.0
+
+
+def test_a_soak_can_start_late_and_log_each_keyframe(tmp_path: Path) -> None:
+    """``sitl soak --start S --keyframe-log-from S``: a fresh app meets the soak's flight under way at S (the
+    telemetry streaming 10 s before it), so a time of a long soak is looked at without flying up to it, and every
+    keyframe from then on says why it was good or not (issue 20: a LOST at 1,626 s of a 41 min soak)."""
+    from sitl.soak import _KeyframeLog, run_soak
+
+    r = run_soak("onshore_default", 32.0, "oracle", tmp_path, sample_s=60.0, segments=1, start_s=30.0,
+                 keyframe_log_from_s=31.0)
+    fps = load_scenario("onshore_default").camera.fps
+    assert r["start_s"] == 30.0 and r["frames"] == round(2 * fps) + 1  # 30.0 .. 32.0 s, not 0 .. 32 s
+    assert r["keyframes"] >= 1 and r["estimates"] >= 1  # the fresh app locked on mid-flight
+    rows = [line.split("\t") for line in (tmp_path / "keyframes.tsv").read_text().splitlines()]
+    assert tuple(rows[0]) == _KeyframeLog.COLUMNS and len(rows) >= 2
+    t = [float(row[0]) for row in rows[1:]]
+    assert min(t) >= 31.0 and all(row[9] in ("TRACKING", "DEGRADED", "WAITING_FOR_TURBINE", "LOST") for row in rows[1:])
+    assert all(float(row[11]) < 1.0 for row in rows[1:] if row[7] == "accepted")  # oracle keyframes near the truth
