@@ -268,14 +268,43 @@ def _slope_mb_per_h(samples: list[dict[str, float | None]], key: str = "rss_mb",
 
 def soak_scenario(scenario: str, duration_s: float, errors: str | None = None) -> Any:
     """The scenario flown forth and back for ``duration_s``, its error model's processes drawn over the whole soak
-    and its drift scaled to reach the scenario's magnitude at the soak's end (module docstring)."""
+    and its drifts scaled so that their *largest* magnitude over the soak is the scenario's (module docstring)."""
     base = load_scenario(scenario, errors)
-    stretched = replace(base, errors=replace(base.errors, drift_reach_s=float(duration_s)))
+    e = replace(base.errors, drift_reach_s=float(duration_s))
+    stretched = replace(base, errors=replace(e, **_peak_scaled_drifts(replace(base, errors=e), duration_s)))
     inner = base.trajectory()
     frame_dt = int(1e6 / base.camera.fps)  # run_offline's frame period
     lap = (inner.duration_usec // frame_dt) * frame_dt
     stretched.__dict__["_trajectory"] = PingPongTrajectory(inner, int(duration_s * 1e6), lap)  # the cached property
     return stretched
+
+
+def _peak_scaled_drifts(stretched: Any, duration_s: float) -> dict[str, float]:
+    """The drift magnitudes that make each drift's peak over the soak the scenario's magnitude.
+
+    The error model scales an integrated random walk so that its magnitude *at* ``drift_reach_s`` is the configured
+    one; between 0 and then it is free, and over an hour it wanders further than at its end: the default scenario's
+    heading drift, 2.5 deg at 3,600 s, was 8.1 deg at 1,600 s and 12.7 deg at 2,500 s, beyond the correction
+    filter's plausibility bound (``max_correction_rotation_deg`` 8): from 1,590 s on every keyframe was refused as
+    implausible though its pose was 0.1 m from the truth, and a soak went LOST at 1,626 s and never reacquired (a
+    harness defect: a 90 s flight's walk peaks at its end, and the scenario's figure is its largest error). The
+    processes are linear in their magnitude, so each is rescaled by magnitude / peak (never up)."""
+    c = stretched.errors
+    model = stretched.error_model()
+    t_usec = np.arange(0.0, duration_s + 0.5, 0.5) * 1e6
+    err = model.errors_at(t_usec)
+    att = model._att(t_usec / 1e6)[0]  # the attitude drift as a world rotation vector (north, east, down = yaw)
+    peaks = {
+        "position_drift_m": float(np.max(np.linalg.norm(err.drift_ned_m, axis=1))),
+        "heading_drift_deg": float(np.degrees(np.max(np.abs(err.heading_drift_rad)))),
+        "tilt_drift_deg": float(np.degrees(np.max(np.linalg.norm(att[:, :2], axis=1)))),
+    }
+    out = {}
+    for name, peak in peaks.items():
+        magnitude = float(getattr(c, name))
+        if magnitude > 0.0 and peak > magnitude:
+            out[name] = magnitude * magnitude / peak
+    return out
 
 
 def soak_lap_usec(stretched: Any) -> int:

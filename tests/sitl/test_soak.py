@@ -38,6 +38,22 @@ def test_a_soak_keeps_the_scenarios_telemetry_error_for_the_whole_hour() -> None
     assert _max_position_error_m(unscaled, 300.0, 40) > 2.0 * bound
 
 
+def test_a_soaks_heading_drift_never_exceeds_the_scenarios() -> None:
+    """The drift is scaled to its magnitude *at* drift_reach_s; over an hour the default scenario's heading walk
+    peaked at 12.7 deg (8.1 deg at 1,600 s) for 2.5 deg at 3,600 s, beyond the correction filter's 8 deg
+    plausibility bound: every keyframe from 1,590 s on was refused and a 41 min soak went LOST at 1,626 s for good.
+    The soak scales each drift so that its peak is the scenario's figure."""
+    base = load_scenario("onshore_default")
+    soak = soak_scenario("onshore_default", 3600.0)
+    t = np.arange(0.0, 3600.0, 1.0) * 1e6
+    err = soak.error_model().errors_at(t)
+    assert np.degrees(np.max(np.abs(err.heading_drift_rad))) <= base.errors.heading_drift_deg + 1e-6
+    assert np.max(np.linalg.norm(err.drift_ned_m, axis=1)) <= base.errors.position_drift_m + 1e-6
+    unscaled = replace(soak.errors, heading_drift_deg=base.errors.heading_drift_deg)  # the earlier soak's
+    peak = np.degrees(np.max(np.abs(replace(soak, errors=unscaled).error_model().errors_at(t).heading_drift_rad)))
+    assert peak > 8.0  # what made the keyframes implausible
+
+
 def test_the_soak_report_is_written_from_segments_and_samples(tmp_path: Path) -> None:
     truth = load_scenario("onshore_default").trajectory()
     segs = _Segments(truth, 4.0, 4, error_every=1)
