@@ -271,7 +271,8 @@ def soak_scenario(scenario: str, duration_s: float, errors: str | None = None) -
     and its drifts scaled so that their *largest* magnitude over the soak is the scenario's (module docstring)."""
     base = load_scenario(scenario, errors)
     e = replace(base.errors, drift_reach_s=float(duration_s))
-    stretched = replace(base, errors=replace(e, **_peak_scaled_drifts(replace(base, errors=e), duration_s)))
+    peaks: dict[str, Any] = _peak_scaled_drifts(replace(base, errors=e), duration_s)
+    stretched = replace(base, errors=replace(e, **peaks))
     inner = base.trajectory()
     frame_dt = int(1e6 / base.camera.fps)  # run_offline's frame period
     lap = (inner.duration_usec // frame_dt) * frame_dt
