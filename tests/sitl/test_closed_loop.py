@@ -179,21 +179,37 @@ def test_fused_corrections_are_not_counted_twice(profile: str) -> None:
 SCENARIO_CI = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 
 
-def test_a_short_offline_flight_in_profile_c_keeps_the_autopilot_on_the_truth(tmp_path: Path) -> None:
-    """The real pipeline (oracle heatmaps), publisher and anchor on simulated time, the emulated EKF2 fusing
-    every estimate with GNSS lon/lat off: the autopilot's horizontal position then comes from the app alone."""
+@pytest.mark.parametrize("profile", ["B", "C"])
+def test_a_short_offline_flight_keeps_the_estimate_and_the_autopilot_right(tmp_path: Path, profile: str) -> None:
+    """The real pipeline (oracle heatmaps), publisher, telemetry intake and anchor on simulated time, the emulated
+    EKF2 fusing every estimate. B: GNSS lon/lat fused too, the EV bias estimator absorbs the app's corrections,
+    so the autopilot stays GNSS-anchored (no worse than without fusion). C: GNSS lon/lat off, so the
+    autopilot's horizontal position comes from the app alone and stays on the truth."""
     sc = load_scenario(SCENARIO_CI)
     cfg = load_config(write_companion_config(tmp_path / "c.toml", sc, mavlink_url="udpin://127.0.0.1:14540",
                                              camera_url="tcp://127.0.0.1:5600", perception_mode="oracle"))
-    rec, loop = run_closed_loop(sc, cfg, "C", 12.0)
+    rec, loop = run_closed_loop(sc, cfg, profile, 12.0)
     ap = autopilot_accuracy(sc.trajectory(), make_trajectory(
         "autopilot", [s.t_usec for s in loop.autopilot], [s.T_world_body for s in loop.autopilot]))
     est = make_trajectory("estimate", [s.t_usec for s in rec.estimates], [s.T_world_body for s in rec.estimates])
+    tel = make_trajectory("telemetry", [s.t_usec for s in rec.telemetry], [s.T_world_body for s in rec.telemetry])
     t_rmse, r_rmse = ape_series(sc.trajectory(), est).rmse()
-    print("estimate", t_rmse, r_rmse, "autopilot", ap, "sent", len(rec.estimates) / rec.publish_ticks)
-    assert loop.position_resets >= 1 and loop.fusion_stats["position_accepted"] > 100
+    tel_rmse, _ = ape_series(sc.trajectory(), tel).rmse()
+    print(profile, "estimate", t_rmse, r_rmse, "autopilot", ap, "telemetry", tel_rmse, "sent",
+          len(rec.estimates) / rec.publish_ticks)
+    assert loop.fusion_stats["position_accepted"] > 100 and loop.fusion_stats["position_rejected"] == 0
+    assert rec.estimates_guarded == 0  # the intake's guard never doubted the fused telemetry
     assert t_rmse is not None and t_rmse < 0.3 and r_rmse is not None and r_rmse < 0.5
-    assert ap["horizontal_max_after_10s_m"] is not None and ap["horizontal_max_after_10s_m"] < 0.5
+    assert ap["ape_translation_rmse_m"] is not None and tel_rmse is not None
+    # the autopilot's fused pose no worse than without fusion: in B the bias estimator leaves it on GNSS, within
+    # 3 % of the GPS/IMU pose (0.703 against 0.686 m here, where the CI scenario's GPS/IMU error is mostly
+    # fast noise the EKF's slow correction cannot follow; 1.340 against 1.398 m over the default 90 s flight)
+    assert ap["ape_translation_rmse_m"] <= (1.05 if profile == "B" else 1.0) * tel_rmse
+    if profile == "C":
+        assert loop.position_resets >= 1
+        assert ap["horizontal_max_after_10s_m"] is not None and ap["horizontal_max_after_10s_m"] < 0.5
+    else:
+        assert loop.position_resets == 0  # the bias estimator takes the start of fusion, not a reset
 
 
 def test_the_matrix_flies_each_flight_open_and_closed_loop() -> None:
