@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from companion.core.camera import CameraIntrinsics, project_points
+from companion.core.correction_filter import correction_from_poses
 from companion.core.edges import (
     REFINED_LINES,
     EdgeConfig,
@@ -143,8 +144,8 @@ class LocalisationPipeline:
         self.estimator = KeyframeEstimator(self.cam_hm, self.T_body_cam, graph, self.body_widths)
         self.n_keyframes = 0
         self._reinit_pending = False
-        #: Consecutive keyframes whose images the graph's gate refused: (refused fit, prediction).
-        self._refusals: list[tuple[Pose | None, Pose]] = []
+        #: Consecutive keyframes whose images the graph's gate refused: (refused fit, prediction, telemetry).
+        self._refusals: list[tuple[Pose | None, Pose, Pose]] = []
         self.relocks = 0
 
     @classmethod
@@ -313,10 +314,12 @@ class LocalisationPipeline:
             T_world_body_refused=result.T_world_body_refused,
         )
         self.n_keyframes += 1
-        self._check_relock(result.image_rejected, result.T_world_body_refused, T_pred)
+        self._check_relock(result.image_rejected, result.T_world_body_refused, T_pred, T_world_body_telemetry)
         return out
 
-    def _check_relock(self, image_rejected: bool, refused: Pose | None, predicted: Pose) -> None:
+    def _check_relock(
+        self, image_rejected: bool, refused: Pose | None, predicted: Pose, telemetry: Pose | None = None
+    ) -> None:
         """Restart the graph when it keeps refusing this many images in a row (``GraphConfig.relock_after_refusals``)
         unless the corrections they asked for disagree with each other (outliers do; a GNSS step does not). The
         next keyframe starts a new graph at the GPS/IMU pose, which its images place again."""
@@ -324,11 +327,11 @@ class LocalisationPipeline:
         if not image_rejected or n is None:
             self._refusals.clear()
             return
-        self._refusals.append((refused, predicted))
+        self._refusals.append((refused, predicted, predicted if telemetry is None else telemetry))
         if len(self._refusals) < n:
             return
         last = self._refusals[-n:]
-        fits = [(f, p) for f, p in last if f is not None]
+        fits = [(f, p) for f, p, _ in last if f is not None]
         if len(fits) >= 2:
             d_t = np.array([f.t - p.t for f, p in fits])
             d_r = np.array([so3_log(f.R @ p.R.T) for f, p in fits])
@@ -338,6 +341,16 @@ class LocalisationPipeline:
             spread_r = float(np.max(np.linalg.norm(d_r - d_r.mean(axis=0), axis=1)))
             if spread_t > tol_m or spread_r > np.radians(1.0):
                 return  # different corrections each time: outliers, rightly refused
-        log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it from the GPS/IMU pose", n)
         self.relocks += 1
+        cfg = self.graph_config
+        newest = next(((f, t) for f, _, t in reversed(last) if f is not None), None)
+        if cfg.relock_from_images and newest is not None and telemetry is not None:
+            # What the images asked for (GraphConfig.relock_from_images): the newest refused fit's correction of
+            # its GPS/IMU pose, with the first keyframe's prior sigmas; keeps the origin offset and the survey
+            # error the old graph had found, where the bare GPS/IMU pose has them all again.
+            log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it at their fit", n)
+            correction = correction_from_poses(newest[0], newest[1])
+            self.reinitialise(GraphSeed(correction, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad))
+            return
+        log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it from the GPS/IMU pose", n)
         self.reinitialise()

@@ -148,12 +148,25 @@ def pose_sigmas(sigma_translation_m: float, sigma_rotation_rad: float) -> FloatA
 
 
 def relative_motion_factor(
-    key_prev: int, key: int, T_prev_cur: Pose, sigma_translation_m: float, sigma_rotation_rad: float
+    key_prev: int,
+    key: int,
+    T_prev_cur: Pose,
+    sigma_translation_m: float,
+    sigma_rotation_rad: float,
+    cauchy_k: float | None = None,
 ) -> gtsam.NonlinearFactor:
-    """Between factor on ``T_prev^-1 T_cur`` measured by the GPS/IMU (paper eq. 2-3)."""
+    """Between factor on ``T_prev^-1 T_cur`` measured by the GPS/IMU (paper eq. 2-3); ``cauchy_k`` (sigmas of
+    the whitened 6-D residual; None: Gaussian): a Cauchy loss, so that a step of the GPS/IMU output (a GNSS
+    jump, an EKF reset: metres, tens of sigmas) that the images contradict breaks the chain there instead of
+    dragging the whole history along (``GraphConfig.odom_cauchy_k``)."""
     import gtsam
 
     noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas(sigma_translation_m, sigma_rotation_rad))
+    if cauchy_k is not None:
+        require_finite("relative motion Cauchy k", [cauchy_k])
+        if cauchy_k <= 0.0:
+            raise ValidationError(f"relative motion Cauchy k must be positive, got {cauchy_k}")
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(float(cauchy_k)), noise)
     return gtsam.BetweenFactorPose3(key_prev, key, to_gtsam_pose(T_prev_cur), noise)
 
 

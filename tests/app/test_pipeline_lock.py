@@ -28,11 +28,15 @@ OFFSET = Pose(so3_exp([0.0, 0.0, np.radians(3.0)]), [2.5, -2.5, 2.0])
 T0_US, FPS = 26_000_000, 10
 
 
-def _setup(tmp_path: Path) -> tuple[LocalisationPipeline, EstimatePublisher, SimCamera]:
+def _setup(tmp_path: Path, **graph: object) -> tuple[LocalisationPipeline, EstimatePublisher, SimCamera]:
     sc = load_scenario("onshore_default")
     cfg = load_config(
         write_companion_config(
-            tmp_path / "c.toml", sc, mavlink_url="udpin://127.0.0.1:14540", camera_url="tcp://127.0.0.1:5600"
+            tmp_path / "c.toml",
+            sc,
+            mavlink_url="udpin://127.0.0.1:14540",
+            camera_url="tcp://127.0.0.1:5600",
+            extra={"graph": dict(graph)} if graph else None,
         )
     )
     sk = cfg.turbine.skeleton(cfg.search.s_tower, cfg.search.s_hub, cfg.search.s_blade)
@@ -79,7 +83,8 @@ def test_first_lock_from_4_m_and_3_deg(tmp_path: Path):
 
 
 @pytest.mark.slow
-def test_relock_after_a_2_m_step(tmp_path: Path):
+@pytest.mark.parametrize("from_images", [False, True])
+def test_relock_after_a_2_m_step(tmp_path: Path, from_images: bool):
     """A 2 m vertical step of the GPS/IMU position (satellites lost or gained) while tracking: the chain carries
     it, the graph's gate then refuses the images that disagree with it, the pipeline restarts the graph
     (``relock_after_refusals``) and the images place it again, within 3 s; nothing sent meanwhile claims more
@@ -87,12 +92,30 @@ def test_relock_after_a_2_m_step(tmp_path: Path):
     small = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 0.2])
     stepped = Pose(small.R, small.t + np.array([0.0, 0.0, 2.0]))
     t_step = T0_US + 4_000_000
-    pipe, pub, cam = _setup(tmp_path)
+    pipe, pub, cam = _setup(tmp_path, relock_from_images=from_images)
     rows = _fly(pipe, pub, cam, lambda t: small if t < t_step else stepped, 7.5)
     before = [r for r in rows if r[0] < t_step and r[1] is not None]
     assert before and before[-1][1] < 0.3
     assert pipe.relocks == 1
     after = [r for r in rows if r[0] >= t_step + 3_000_000]
     assert after and all(r[1] is not None and r[1] < 0.3 for r in after), after
+    sent = [r for r in rows if r[1] is not None]
+    assert all(r[1] < 3.0 * np.sqrt(3.0) * r[3] for r in sent), [r for r in sent if r[1] >= 3 * np.sqrt(3) * r[3]]
+
+
+@pytest.mark.slow
+def test_a_step_the_gate_accepts_breaks_the_chain_with_the_cauchy_relative_motion(tmp_path: Path):
+    """A 2 m horizontal step (an EKF position reset) on a 2 m vertical first-fix offset: the gate accepts the
+    images (the correction is within the prediction's covariance), so there is no re-lock; with a Gaussian
+    relative motion the chain carried the step and the estimate stayed 1.3-2.5 m and ~1 deg off for 3 s
+    with a 0.2-0.4 m sigma (confidently wrong). With ``odom_cauchy_k`` the images break the chain at the
+    step: within 0.4 m 3 s after it, and never beyond 3 sigma per axis."""
+    base = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 2.0])
+    stepped = Pose(base.R, base.t + np.array([1.4, 1.4, 0.0]))
+    t_step = T0_US + 4_000_000
+    pipe, pub, cam = _setup(tmp_path, odom_cauchy_k=2.0)
+    rows = _fly(pipe, pub, cam, lambda t: base if t < t_step else stepped, 7.5)
+    after = [r for r in rows if r[0] >= t_step + 3_000_000]
+    assert after and all(r[1] is not None and r[1] < 0.4 for r in after), after
     sent = [r for r in rows if r[1] is not None]
     assert all(r[1] < 3.0 * np.sqrt(3.0) * r[3] for r in sent), [r for r in sent if r[1] >= 3 * np.sqrt(3) * r[3]]

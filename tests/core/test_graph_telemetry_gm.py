@@ -107,3 +107,24 @@ def test_a_telemetry_error_that_is_no_gauss_markov_process_is_still_corrected_by
     first = gps[0].distance_to(gt[0])[0]
     assert late < 0.15 * first, (late, first)
     assert _rms_m(gm, gt) < 1.1 * _rms_m(inflated, gt) + 0.02, (_rms_m(gm, gt), _rms_m(inflated, gt))
+
+
+def test_cauchy_relative_motion_gives_way_to_a_step_and_is_validated() -> None:
+    """``odom_cauchy_k``: within a few sigmas the relative motion is the Gaussian factor, a step of tens of
+    sigmas weighs almost nothing (an EKF reset the images contradict breaks the chain there)."""
+    import gtsam
+
+    from companion.core.factors import relative_motion_factor
+    from companion.errors import ConfigError
+
+    rel = Pose(np.eye(3), np.array([1.0, 0.0, 0.0]))
+    v = gtsam.Values()
+    v.insert(1, to_gtsam_pose(Pose(np.eye(3), np.zeros(3))))
+    for dx, ratio_lo, ratio_hi in ((0.03, 0.7, 1.0), (2.0, 0.0, 0.02)):  # 1 sigma; a 2 m step (67 sigma)
+        v2 = gtsam.Values(v)
+        v2.insert(2, to_gtsam_pose(Pose(np.eye(3), np.array([1.0 + dx, 0.0, 0.0]))))
+        gauss = relative_motion_factor(1, 2, rel, 0.03, 0.002).error(v2)
+        cauchy = relative_motion_factor(1, 2, rel, 0.03, 0.002, cauchy_k=2.0).error(v2)
+        assert ratio_lo <= cauchy / gauss <= ratio_hi, (dx, cauchy, gauss)
+    with pytest.raises(ConfigError, match="odom_cauchy_k"):
+        GraphConfig(odom_cauchy_k=0.0)

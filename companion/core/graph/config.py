@@ -64,6 +64,13 @@ class GraphConfig:
     #: few seconds (a weakly seen stretch of the inspection) dragged the chain along with it.
     odom_sigma_translation_m: float = 0.03  # beta^t, per keyframe step
     odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
+    #: A Cauchy loss on the relative motion, in sigmas of its whitened 6-D residual (None: Gaussian). A GNSS
+    #: step or an EKF position/yaw reset (0.5-3 m, 2-4 deg: tens of sigmas of one step) is carried into the
+    #: chain as motion; with a Gaussian factor the images that contradict it could only pull the whole
+    #: history, and the estimate settled in between, metres and a degree off with a confident covariance
+    #: (``harsh``; tests/app/test_pipeline_lock.py). With the loss a step the images keep contradicting
+    #: breaks the chain there; within a few sigmas it is the Gaussian factor.
+    odom_cauchy_k: float | None = None
     #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
     #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
     #: seen over the last keyframes carries on (:func:`companion.core.factors.drift_rate_factor`): where the
@@ -195,6 +202,12 @@ class GraphConfig:
     #: keyframes: about 1 s at the default rate, well within the carried correction's trust (``[health]``).
     relock_after_refusals: int | None = 4
     relock_consistency_m: float = 0.3
+    #: Where a re-lock restarts the graph: True, at the correction the newest refused image asked for (its
+    #: local fit against the GPS/IMU pose; the refused fits agree, or there is no re-lock), with the first
+    #: keyframe's prior sigmas; False, at the bare GPS/IMU pose. From the bare pose a new graph has the whole
+    #: GNSS origin offset and the survey error to find again through a 1 m prior (``harsh``: 3.4 m off after a
+    #: 2 m EKF reset, and it locked 2-3 m off); the fit keeps what the old graph had found and moves by the step.
+    relock_from_images: bool = False
     #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
     max_correction_m: float = 20.0
     max_correction_rad: float = 0.6
@@ -249,6 +262,7 @@ class GraphConfig:
             ("telemetry_correlation_s", self.telemetry_correlation_s),
             ("nacelle_yaw_sigma_deg", self.nacelle_yaw_sigma_deg),
             ("line_effective_samples", self.line_effective_samples),
+            ("odom_cauchy_k", self.odom_cauchy_k),
             ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
             ("max_fit_rms_px", self.max_fit_rms_px),
             ("prediction_sigma_px", self.prediction_sigma_px),

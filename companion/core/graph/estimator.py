@@ -429,7 +429,12 @@ class _PoseGraphEstimator:
         else:
             factors.add(
                 relative_motion_factor(
-                    keyframe_key(k - 1), key, rel, cfg.odom_sigma_translation_m, cfg.odom_sigma_rotation_rad
+                    keyframe_key(k - 1),
+                    key,
+                    rel,
+                    cfg.odom_sigma_translation_m,
+                    cfg.odom_sigma_rotation_rad,
+                    cfg.odom_cauchy_k,
                 )
             )
         nac = self._nacelle
