@@ -160,6 +160,7 @@ class _NavSample:
     t_usec: int
     base_ned_m: np.ndarray  # the base position (navigation solution, or its velocity integrated)
     yaw_rad: float
+    vel_ned_m_s: np.ndarray | None = None  # the navigation velocity (to re-integrate the base, profile C)
 
 
 class VisionFusion:
@@ -268,6 +269,8 @@ class VisionFusion:
             while self._queue and self._queue[0][0] <= horizon:
                 t_m, _, est = self._queue.pop(0)
                 self._fuse(t_m, est)
+            if not c.fuse_gps and self._base_h is not None:  # (re-based when fusion started)
+                base[:2] = self._base_h
             self._predict(horizon)
             self._advance_output(t_usec)
             d = self._out.copy()
@@ -296,9 +299,34 @@ class VisionFusion:
                 self._base_h = self._base_h + 0.5 * (last.vel_ned_m_s[:2] + nav.vel_ned_m_s[:2]) * dt
             base[:2] = self._base_h
         if not self._hist or t_usec > self._hist[-1].t_usec:
-            self._hist.append(_NavSample(t_usec, base.copy(), _yaw(nav.q_wxyz)))
+            self._hist.append(_NavSample(t_usec, base.copy(), _yaw(nav.q_wxyz),
+                                         np.asarray(nav.vel_ned_m_s, dtype=np.float64)))
             self._last_nav = nav
         return base
+
+    def _rebase_horizontal(self, t_usec: int) -> None:
+        """Profile C at the start of fusion: from the sample at ``t_usec`` (the estimate's, on the horizon) on, the
+        horizontal base is that sample's carried with the navigation velocity, as :meth:`_record` carries it
+        from now on; until then it was the navigation position of each sample, whose epoch-to-epoch noise
+        (GNSS-like, 0.3 m in 0.1 s in the default scenario) between the horizon and now would otherwise stay in
+        the published position as a step past the estimate (0.54 m seen; PX4's position before EV in this
+        profile is dead-reckoned on GNSS velocity and has no such noise to carry into the reset)."""
+        h = list(self._hist)
+        k = next((i for i, s in enumerate(h) if s.t_usec >= t_usec), None)
+        if k is None:
+            return
+        base = h[k].base_ned_m.copy()
+        for i in range(k + 1, len(h)):
+            a, b = h[i - 1], h[i]
+            va = a.vel_ned_m_s if a.vel_ned_m_s is not None else np.zeros(3)
+            vb = b.vel_ned_m_s if b.vel_ned_m_s is not None else va
+            base = base.copy()
+            base[:2] += 0.5 * (va[:2] + vb[:2]) * (b.t_usec - a.t_usec) * 1e-6
+            nb = b.base_ned_m.copy()
+            nb[:2] = base[:2]
+            h[i] = replace(b, base_ned_m=nb)
+        self._hist = deque(h, maxlen=self._hist.maxlen)
+        self._base_h = h[-1].base_ned_m[:2].copy()
 
     def _nav_at(self, t_usec: int) -> _NavSample | None:
         best: _NavSample | None = None
@@ -377,6 +405,8 @@ class VisionFusion:
         reset = self._reset_counter is None or est.reset_counter != self._reset_counter
         if self._reset_counter is not None and reset:
             stats = replace(stats, resets=stats.resets + 1)
+        if self._reset_counter is None and not c.fuse_gps:  # the start of fusion: integrate the base from here
+            self._rebase_horizontal(nav.t_usec)
         self._reset_counter = est.reset_counter
         pos = np.asarray(est.pos_m, dtype=np.float64)
         cov = np.asarray(est.covariance_21, dtype=np.float64)

@@ -150,3 +150,33 @@ def test_an_injected_ekf_reset_steps_the_output_and_its_counter() -> None:
     assert after.pos_ned_m[0] - before.pos_ned_m[0] == pytest.approx(1.5)
     assert math.degrees(yaw_of(after) - yaw_of(before)) == pytest.approx(3.0)
     assert fusion.reset_counter == 2
+
+
+def test_profile_c_starts_on_the_estimate_whatever_the_navigation_position_noise() -> None:
+    """Profile C's reset at the start of fusion is taken on the horizon (110 ms back) and the position then
+    carried on the navigation velocity: the navigation position's epoch-to-epoch noise between the horizon and
+    now must not step the published position past the estimate (0.54 m once in the default scenario)."""
+    fusion = fusion_for_profile("C")
+    rng = np.random.default_rng(5)
+    vel = np.array([2.0, 1.0, 0.0])
+
+    def truth(t: int) -> np.ndarray:
+        return TRUTH_POS + vel * t * 1e-6
+
+    def nav(t: int) -> VehicleState:  # 3 m off, with 0.3 m per-axis noise on each sample, velocity exact
+        p = truth(t) + np.array([3.0, -2.0, 1.0]) + np.append(rng.normal(0.0, 0.3, 2), 0.0)
+        return VehicleState(p, vel, quat_wxyz_from_rotation(rotation_from_euler_rpy(0.0, 0.0, TRUTH_YAW)),
+                            np.zeros(3), armed=True, in_air=True)
+
+    worst = 0.0
+    for k in range(60):  # 2 s at 30 Hz; estimates of the truth from 0.5 s on
+        t = 1_000_000 + k * 33_333
+        if k % 6 == 0:
+            fusion.on_gps(t)
+        if k >= 15:
+            fusion.on_estimate(estimate(t, truth(t), TRUTH_YAW))
+        out = fusion.correct(t, nav(t))
+        if fusion.position_reset_count:
+            worst = max(worst, float(np.linalg.norm(out.pos_ned_m[:2] - truth(t)[:2])))
+    assert fusion.position_reset_count == 1
+    assert worst < 0.05, worst  # on the estimate from the reset on (0.57 m when the noise was carried in)
