@@ -81,6 +81,8 @@ class FlyOptions:
     companion_set: tuple[str, ...] = ()
     #: progress bars on a terminal (the offline flight's frames, the live pre-render; `sitl fly --no-progress`)
     show_progress: bool = False
+    #: draw ``flight.png`` (matplotlib: about 1-2 s a flight, several at load; tests that read no plot skip it)
+    plot: bool = True
 
 
 def _free_port(kind: int) -> int:
@@ -124,9 +126,10 @@ def _span(samples: list[PosedSample]) -> tuple[int, int]:
 
 
 def write_outputs(
-    scenario: Scenario, rec: FlightRecord, out_dir: Path, configured_rate_hz: float, extra: dict[str, Any]
+    scenario: Scenario, rec: FlightRecord, out_dir: Path, configured_rate_hz: float, extra: dict[str, Any],
+    plot: bool = True,
 ) -> dict[str, Any]:
-    """Score, write report.json + TUM files + plot, and return the report."""
+    """Score, write report.json + TUM files + plot (``plot``), and return the report."""
 
     def traj(name: str, samples: list[PosedSample]):  # type: ignore[no-untyped-def]
         return make_trajectory(name, [s.t_usec for s in samples], [s.T_world_body for s in samples])
@@ -158,7 +161,8 @@ def write_outputs(
         [s.covariance_6x6 for s in rec.estimates],
     )
     gaps = [(g.start_s, g.end_s) for g in scenario.view_gaps]
-    plot_flight(out_dir / "flight.png", flight, tel, est, title=f"{scenario.name}", gaps_s=gaps)
+    if plot:
+        plot_flight(out_dir / "flight.png", flight, tel, est, title=f"{scenario.name}", gaps_s=gaps)
     report: dict[str, Any] = {
         "scenario": scenario.name,
         "seed": scenario.seed,
@@ -265,6 +269,7 @@ def fly_offline(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         config.output.rate_hz,
         {"mode": "offline", "perception": opts.perception, **rec.refused_good_corrections(),
          "session_log": None if session is None else str(session), **closed},
+        opts.plot,
     )
 
 
@@ -368,7 +373,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
             workers = max(1, min(4, os.cpu_count() or 1))
             frames: list[RenderedFrame] = await asyncio.get_running_loop().run_in_executor(
                 None, prerender, scenario, min(duration_usec, int(opts.prerender_max_s * 1e6)), workers,
-                opts.show_progress,
+                opts.show_progress, True,  # reuse: frames of an earlier flight of this scenario in this process
             )
             dt_s = time.perf_counter() - t_render
             log.info("%d camera frames rendered in %.1f s (%d processes)", len(frames), dt_s, workers)
@@ -473,7 +478,7 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         from sitl.fault_report import fault_summary
 
         extra["faults"] = fault_summary(relay, autopilot, start, traj.pose_at, duration_usec, out)
-    return write_outputs(scenario, rec, out, 30.0, extra)
+    return write_outputs(scenario, rec, out, 30.0, extra, opts.plot)
 
 
 def fly(opts: FlyOptions) -> dict[str, Any]:

@@ -111,20 +111,42 @@ def frame_times_usec(fps: float, duration_usec: int) -> list[int]:
 
 
 def prerender(
-    scenario: Scenario, duration_usec: int, workers: int = 2, show_progress: bool = True
+    scenario: Scenario, duration_usec: int, workers: int = 2, show_progress: bool = True, reuse: bool = False
 ) -> list[RenderedFrame]:
     """Every frame of the first ``duration_usec`` of the flight, rendered by ``workers`` processes.
 
-    ``show_progress``: a bar of the frames rendered when stderr is a terminal (never into a log or a pipe)."""
+    ``show_progress``: a bar of the frames rendered when stderr is a terminal (never into a log or a pipe).
+    ``reuse``: take the frames this process last rendered with ``reuse`` for an equal scenario and render only those
+    past them (see ``_RENDERED``), in this process when they are few."""
     times = frame_times_usec(scenario.camera.fps, duration_usec)
+    have = _RENDERED[1] if reuse and _RENDERED is not None and _RENDERED[0] == scenario else []
+    todo = times[len(have):]
     desc = "camera pre-render"
-    if workers <= 1:
+    if workers <= 1 or (reuse and len(todo) <= _IN_PROCESS_MAX_FRAMES):  # a few: cheaper than starting processes
         camera = SimCamera(scenario)
-        return [render_frame(camera, t) for t in progress(times, len(times), desc, show_progress)]
-    ctx = mp.get_context("spawn")  # no fork of a process with an event loop and threads
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_prerender_init, initargs=(scenario,)) as pool:
-        frames = pool.map(_prerender_one, times, chunksize=16)
-        return list(progress(frames, len(times), desc, show_progress))
+        new = [render_frame(camera, t) for t in progress(todo, len(todo), desc, show_progress)]
+    else:
+        ctx = mp.get_context("spawn")  # no fork of a process with an event loop and threads
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_prerender_init, initargs=(scenario,)) as pool:
+            new = list(progress(pool.map(_prerender_one, todo, chunksize=16), len(todo), desc, show_progress))
+    frames = have + new
+    if reuse:
+        _remember(scenario, frames)
+    return frames[:len(times)]
+
+
+#: the frames last pre-rendered in this process and their scenario: a later flight of an equal scenario (its fields)
+#: takes them and renders only the frames past them (the test suite flies tests/fixtures/scenario_ci.toml live six
+#: times; frames depend on the scenario and the time alone). One scenario is kept (~15-55 kB a frame).
+_RENDERED: tuple[Scenario, list[RenderedFrame]] | None = None
+#: with ``reuse``, up to this many frames to render are rendered in this process (starting workers takes seconds)
+_IN_PROCESS_MAX_FRAMES = 24
+
+
+def _remember(scenario: Scenario, frames: list[RenderedFrame]) -> None:
+    global _RENDERED
+    if _RENDERED is None or _RENDERED[0] != scenario or len(frames) > len(_RENDERED[1]):
+        _RENDERED = (scenario, frames)
 
 
 class CameraServer:

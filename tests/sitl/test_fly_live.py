@@ -17,7 +17,7 @@ SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("fly_live")
-    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=8.0))
+    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=8.0, plot=False))
     return out
 
 

@@ -16,7 +16,7 @@ SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 @pytest.mark.slow
 def test_live_closed_loop_in_profile_c(tmp_path: Path) -> None:
     fly(FlyOptions(scenario=str(SCENARIO), out_dir=tmp_path, perception="oracle", duration_s=15.0, fusion="C",
-                   record=False))
+                   record=False, plot=False))
     r = json.loads((tmp_path / "report.json").read_text())
     ap = r["autopilot_fused"]
     print("estimate", r["ape_translation_rmse_m"], r["ape_rotation_rmse_deg"], "autopilot", ap)
