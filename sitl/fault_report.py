@@ -9,7 +9,13 @@ carries a fault's effect past its end):
 - ``bad_during`` / ``bad_after``: estimates more than 3 m from the truth, or more than 3 sigma along the
   direction of their own error (``|e| / sqrt(e^T C e / |e|^2)``, C the position covariance sent), or whose
   attitude is more than 3 sigma off (the rotation angle over the largest sigma of the attitude covariance sent:
-  a lenient test);
+  a lenient test). The truth is taken where the autopilot places the estimate: at its ``usec`` mapped through
+  the autopilot's TIMESYNC (``synced_time_usec``; PX4's ``sync_stamp``, and the emulated EKF2 of
+  :mod:`sitl.ekf_fusion` fuses it there), so a wrong stamp counts, and so does a stamp the autopilot maps wrong
+  (its own TIMESYNC fooled), but the latency between a right stamp and the arrival does not: it is the ``age``
+  column. (Scored at the arrival, as before, a CPU-starved publish loop's estimate 182 ms old at 7.8 m/s was
+  2.2 sigma off, 1.38 m, while 0.11 m from the truth at its stamp; at load 20 the CI fault flight counted one
+  "beyond 3 sigma" at 21.3 s, in the 13 deg/s yaw after its link loss, after a 190 ms gap in the stream.)
 - ``max_error_m`` / ``max_rotation_error_deg`` over both; ``age_min_ms`` / ``age_max_ms``: the estimates' ages as
   the autopilot sees them (arrival minus their ``usec`` mapped through TIMESYNC): negative or large when a
   fault shifted the time stamps;
@@ -51,6 +57,9 @@ class ScoredEstimate:
     rotation_sigmas: float = math.nan  # rotation angle over the largest attitude sigma sent (NaN: no covariance)
     #: arrival - the estimate's time as the autopilot maps it (TIMESYNC), ms: < 0 or large = stamped wrong
     age_ms: float = math.nan
+    #: position error against the truth at the arrival instead of the stamp: it adds the motion over ``age_ms``
+    #: (the publish loop's and the link's latency, which the autopilot undoes by placing the estimate at its stamp)
+    arrival_error_m: float = math.nan
 
     @property
     def bad(self) -> bool:
@@ -163,8 +172,9 @@ def fault_table(
 def score_received(
     estimates: Sequence[Any], start_usec: int, pose_at: Callable[[int], Pose]
 ) -> list[ScoredEstimate]:
-    """Score the mock's :class:`~sitl.mock_autopilot.ReceivedEstimate` list against ``pose_at(flight_usec)``
-    at each arrival (as the flight's scoring does)."""
+    """Score the mock's :class:`~sitl.mock_autopilot.ReceivedEstimate` list against ``pose_at(flight_usec)`` at
+    each estimate's stamp as the autopilot maps it (module docstring); ``t_s`` is the arrival (the fault windows,
+    gaps and recovery are in arrival time), ``arrival_error_m`` the position error at the arrival."""
     out = []
     for e in estimates:
         t = e.arrival_time_usec - start_usec
@@ -175,8 +185,11 @@ def score_received(
         except Exception:  # NaN or a zero quaternion: as bad as it gets
             out.append(ScoredEstimate(t / 1e6, math.inf, math.nan, math.inf))
             continue
-        sc = score_estimate(t / 1e6, T, e.covariance_6x6(), pose_at(t))
-        out.append(replace(sc, age_ms=(e.arrival_time_usec - e.synced_time_usec) / 1e3))
+        placed = max(0, e.synced_time_usec - start_usec)  # where the autopilot puts it: its stamp, via TIMESYNC
+        sc = score_estimate(t / 1e6, T, e.covariance_6x6(), pose_at(placed))
+        arrival_error_m = float(np.linalg.norm(np.asarray(T.t) - np.asarray(pose_at(t).t)))
+        out.append(replace(sc, age_ms=(e.arrival_time_usec - e.synced_time_usec) / 1e3,
+                           arrival_error_m=arrival_error_m))
     return out
 
 
@@ -235,10 +248,10 @@ def fault_summary(relay: Any, autopilot: Any, start_usec: int, pose_at: Callable
         "bad_total": sum(e.bad for e in scored),
         "bad_outside_faults": sum(e.bad for e in clean),
         "companion_traceback": "Traceback (most recent call last)" in log_text,
-        #: every received estimate: flight time s, position error m, rotation error deg, and both in sigmas
-        #: (None where not finite or unknown)
+        #: every received estimate: arrival (flight time s), position error m, rotation error deg, both in sigmas
+        #: (at the estimate's stamp), its age ms and the position error at its arrival m (None where not finite)
         "scored": [[_num(e.t_s, 4), _num(e.error_m, 4), _num(e.rotation_error_deg, 3), _num(e.sigmas, 2),
-                    _num(e.rotation_sigmas, 2)] for e in scored],
+                    _num(e.rotation_sigmas, 2), _num(e.age_ms, 1), _num(e.arrival_error_m, 3)] for e in scored],
         "relay": asdict(stats),
     }
     (Path(out_dir) / "faults.json").write_text(json.dumps(summary, indent=2))

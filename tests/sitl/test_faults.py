@@ -15,7 +15,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.errors import ConfigError
-from sitl.fault_report import ScoredEstimate, fault_table, format_fault_table, rows_to_json
+from sitl.fault_report import ScoredEstimate, fault_table, format_fault_table, rows_to_json, score_received
 from sitl.faults import FaultKind, FaultPlan, FaultRelay, load_faults, parse_faults, random_message
 from sitl.fly import FlyOptions, fly
 
@@ -203,12 +203,45 @@ def test_fault_table_counts_gaps_bad_estimates_and_recovery() -> None:
     assert "link_loss@10s" in format_fault_table([r])
 
 
+def test_estimates_are_scored_where_the_autopilot_places_them() -> None:
+    """At the stamp the autopilot maps through TIMESYNC, not at the arrival: a right estimate that arrives late
+    (a busy publish loop) is good, one whose stamp says another time is bad, however soon it arrives."""
+    from types import SimpleNamespace
+
+    from companion.core.frames import Pose
+
+    v = 8.0  # m/s along x: the truth at flight time t is x = v t
+    def pose_at(t_usec: int) -> Pose:
+        return Pose(np.eye(3), np.array([v * t_usec * 1e-6, 0.0, -30.0]))
+
+    cov = tuple([0.25, 0, 0, 0, 0, 0, 0.25, 0, 0, 0, 0, 0.25, 0, 0, 0, 1e-4, 0, 0, 1e-4, 0, 1e-4])
+
+    def received(arrival_s: float, stamp_s: float, x_m: float) -> SimpleNamespace:
+        return SimpleNamespace(arrival_time_usec=START + int(arrival_s * 1e6), synced_time_usec=START
+                               + int(stamp_s * 1e6), q_wxyz=(1.0, 0.0, 0.0, 0.0), pos_m=(x_m, 0.0, -30.0),
+                               covariance_6x6=lambda: _cov6(cov))
+
+    START = 5_000_000
+    late_right, early_wrong = score_received(
+        [received(10.2, 10.0, 80.0), received(10.0, 10.0, 81.6)], START, pose_at)
+    assert late_right.error_m == pytest.approx(0.0) and late_right.arrival_error_m == pytest.approx(1.6)
+    assert late_right.age_ms == pytest.approx(200.0) and not late_right.bad
+    assert early_wrong.error_m == pytest.approx(1.6) and early_wrong.sigmas == pytest.approx(3.2)
+    assert early_wrong.bad  # 1.6 m is 3.2 of its 0.5 m sigmas
+
+
+def _cov6(urt21: tuple) -> np.ndarray:
+    c = np.zeros((6, 6))
+    c[np.triu_indices(6)] = urt21
+    return c + np.triu(c, 1).T
+
+
 # ---- the live fault flight -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def fault_flight(tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = tmp_path_factory.mktemp("fault_flight")
     fly(FlyOptions(scenario=str(FIXTURES / "scenario_ci.toml"), out_dir=out, perception="oracle", duration_s=22.0,
-                   record=False, faults=FIXTURES / "faults_ci.toml"))
+                   record=False, faults=FIXTURES / "faults_ci.toml", plot=False))
     return json.loads((out / "report.json").read_text())
 
 
