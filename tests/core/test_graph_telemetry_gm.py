@@ -66,6 +66,7 @@ RTK = GraphConfig(
     nacelle_yaw_sigma_deg=None,
     prior_sigma_translation_m=1.0,
     telemetry_gauss_markov=True,
+    image_position_floor_m=None,  # the chain itself; the pass-through has its own test
 )
 
 
@@ -128,3 +129,27 @@ def test_cauchy_relative_motion_gives_way_to_a_step_and_is_validated() -> None:
         assert ratio_lo <= cauchy / gauss <= ratio_hi, (dx, cauchy, gauss)
     with pytest.raises(ConfigError, match="odom_cauchy_k"):
         GraphConfig(odom_cauchy_k=0.0)
+
+
+def test_rtk_telemetry_position_is_passed_through_with_the_graphs_attitude_and_checked() -> None:
+    """A receiver better than the images (``image_position_floor_m``): the keyframe's position is the
+    telemetry's with its sigma, the attitude the graph's (the images', not the compass's 1 deg off). A graph
+    position the telemetry's disagrees with (an RTK solution dropped to float: 0.8 m) is sent instead, the
+    disagreement added to its covariance."""
+    n = 12
+    gt = _arc_path(n, radius_m=20.0)
+    rng = np.random.default_rng(2)
+    yaw_off = so3_exp([0.0, 0.0, np.radians(1.0)])
+    gps = [Pose(yaw_off @ T.R, T.t + rng.normal(0.0, 0.02, 3)) for T in gt]
+    measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
+    est = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(RTK, image_position_floor_m=0.15))
+    res = _run(est, gt, gps, measures)
+    for r, g, T in zip(res, gps, gt, strict=True):
+        np.testing.assert_allclose(r.T_world_body.t, g.t)
+        np.testing.assert_allclose(np.diag(r.covariance_6x6)[:3], 0.05**2)
+        assert np.degrees(r.T_world_body.distance_to(T)[1]) < 0.5
+    graph = Pose(gt[-1].R, gt[-1].t)
+    floated = Pose(gps[-1].R, gt[-1].t + [0.8, 0.0, 0.0])
+    cov = np.diag([0.05**2] * 3 + [1e-4] * 3)
+    sent, sent_cov = est._pass_through(graph, cov, floated)
+    assert sent is graph and sent_cov[0, 0] > 0.8**2

@@ -130,6 +130,15 @@ class GraphConfig:
     #: process bounds that wander by the receiver's own accuracy, and for a standard receiver (2.5 m: 0.2 m a
     #: step) changes little. The rotation keeps the inflated prior. False: the inflated priors.
     telemetry_gauss_markov: bool = False
+    #: How well the images fix the position at best (m, 1 sigma per axis; None: no floor): the shipped CNN's
+    #: errors change with the view and do not average away over keyframes (``rtk`` flights, where the
+    #: telemetry is 2-13 cm: the estimate's position error was 8-35 cm, 8-17 cm with the Gauss-Markov chain,
+    #: results/matrix). Where the receiver's ``telemetry_sigma_translation_m`` is below it (RTK), a keyframe's
+    #: position is the telemetry's, with that sigma, and the graph's position is its check: when the two
+    #: disagree beyond chi2 11.34 (3 DoF, 99 %) against both sigmas, the graph's estimate is sent with the
+    #: disagreement added to its covariance (the RTK solution may have dropped to float). The attitude is
+    #: always the graph's (the compass heading is no better with RTK).
+    image_position_floor_m: float | None = 0.15
     #: White jitter (m, per axis) of the autopilot's position output between keyframes, on top of the
     #: Gauss-Markov process: the EKF output predictor integrates the IMU between GNSS fusions, so its
     #: high-frequency noise is millimetres (PX4 EKF2's output complementary filter; ``sitl``'s profiles put
@@ -263,6 +272,7 @@ class GraphConfig:
             ("nacelle_yaw_sigma_deg", self.nacelle_yaw_sigma_deg),
             ("line_effective_samples", self.line_effective_samples),
             ("odom_cauchy_k", self.odom_cauchy_k),
+            ("image_position_floor_m", self.image_position_floor_m),
             ("ambiguous_line_sigma_px", self.ambiguous_line_sigma_px),
             ("max_fit_rms_px", self.max_fit_rms_px),
             ("prediction_sigma_px", self.prediction_sigma_px),

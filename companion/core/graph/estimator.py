@@ -61,6 +61,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+#: chi2 99 % quantile, 3 DoF: the images' check of a passed-through telemetry position.
+_PASS_THROUGH_CHI2 = 11.345
+
 
 def _measured_as_turned(measure: MeasureFn, nacelle: NacelleYaw) -> MeasureFn:
     """``measure`` of the turbine description as it is seen: at the pose from which the description looks as
@@ -584,13 +587,14 @@ class _PoseGraphEstimator:
         self._refresh_nacelle(sigma=True)
         condition = self.image_condition(self._as_seen(used), estimate) if used is not None else float("inf")
         degenerate = used is None or condition > cfg.max_image_condition
+        sent, covariance = self._pass_through(estimate, px4_pose_covariance(estimate, marginal), T_world_body_gps)
         solve_time = time.perf_counter() - t_start - measure_time
         return KeyframeResult(
             index=k,
             time_usec=time_usec,
-            T_world_body=estimate,
+            T_world_body=sent,
             T_world_body_predicted=predicted,
-            covariance_6x6=px4_pose_covariance(estimate, marginal),
+            covariance_6x6=covariance,
             n_points=used.n_points if used is not None else 0,
             n_lines=used.n_lines if used is not None else 0,
             degenerate=degenerate,
@@ -605,6 +609,27 @@ class _PoseGraphEstimator:
             nacelle_yaw_rad=None if nac is None else nac.estimate_rad,
             nacelle_yaw_sigma_rad=None if nac is None else nac.sigma_rad,
         )
+
+    def _pass_through(self, estimate: Pose, cov: FloatArray, T_world_body_gps: Pose) -> tuple[Pose, FloatArray]:
+        """What a keyframe reports: the graph's estimate, or, for a receiver better than the images
+        (``GraphConfig.image_position_floor_m``), the telemetry's position with the graph's attitude, checked
+        against the graph's position."""
+        floor, st = self.config.image_position_floor_m, self.config.telemetry_sigma_translation_m
+        if floor is None or st is None or not st < floor:
+            return estimate, cov
+        d = estimate.t - T_world_body_gps.t
+        S = cov[:3, :3] + (floor**2 + st**2) * np.eye(3)
+        chi2 = float(d @ np.linalg.solve(S, d))
+        out = cov.copy()
+        if not chi2 <= _PASS_THROUGH_CHI2:
+            n = float(np.linalg.norm(d))
+            log.info("keyframe %d: the images disagree with the telemetry by %.2f m (chi2 %.1f)", self._n - 1, n, chi2)
+            out[:3, :3] += np.outer(d, d)
+            return estimate, out
+        out[:3, :3] = st**2 * np.eye(3)
+        out[:3, 3:] = 0.0
+        out[3:, :3] = 0.0
+        return Pose(estimate.R, T_world_body_gps.t.copy()), out
 
     def predict(self, T_world_body_gps: Pose) -> Pose:
         """Where the next keyframe, at this GPS/IMU pose, is predicted (what ``add_keyframe`` first associates
