@@ -8,6 +8,7 @@ import os
 import pickle
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,15 +52,38 @@ def _case(tmp: Path, name: str) -> tuple[Path, list[str]]:
     raise AssertionError(name)
 
 
-@pytest.mark.parametrize("name", ["config_random_bytes", "calibration_rows_2_holding_9", "turbine_random_bytes",
-                                  "model_malicious_pickle", "log_dir_is_a_file"])
-def test_bad_file_gives_one_line_and_exit_1(tmp_path: Path, name: str) -> None:
-    cfg, words = _case(tmp_path, name)
+CASES = ("config_random_bytes", "calibration_rows_2_holding_9", "turbine_random_bytes", "model_malicious_pickle",
+         "log_dir_is_a_file")
+
+
+Runs = dict[str, tuple["subprocess.Popen[str]", Path, list[str]]]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
+    """Every case's ``companion run`` started at once, each in a folder of its own (the five interpreters start
+    side by side on the machine's cores instead of one after the other): name -> (process, folder, words)."""
     exe = Path(sys.executable).with_name("companion")
-    r = subprocess.run([str(exe), "run", "--config", str(cfg)], capture_output=True, text=True, timeout=120,
-                       cwd=tmp_path)
-    assert r.returncode == 1, r.stderr
-    assert r.stderr.count("\n") == 1 and r.stderr.startswith("companion run: error: "), r.stderr
+    out: Runs = {}
+    for name in CASES:
+        tmp = tmp_path_factory.mktemp(name)
+        cfg, words = _case(tmp, name)
+        proc = subprocess.Popen([str(exe), "run", "--config", str(cfg)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=tmp)
+        out[name] = (proc, tmp, words)
+    yield out
+    for proc, _, _ in out.values():
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_bad_file_gives_one_line_and_exit_1(runs: Runs, name: str) -> None:
+    proc, tmp_path, words = runs[name]
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1, stderr
+    assert stderr.count("\n") == 1 and stderr.startswith("companion run: error: "), stderr
     for w in words:
-        assert w in r.stderr, r.stderr
+        assert w in stderr, stderr
     assert not (tmp_path / "pwned").exists()
