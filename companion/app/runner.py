@@ -162,6 +162,7 @@ class CompanionApp:
         site = config.site or TurbineSite(base_ned_m=config.turbine.base_ned_m, reference=config.home)
         self.origin = OriginWatch(config.origin, site, config.home)
         self._epoch_applied = 0  # the OriginWatch epoch the estimator's state belongs to
+        self._telemetry_carried_usec: int | None = None  # the newest telemetry when a new frame emptied the buffer
         self._ap_boot_usec: int | None = None  # the autopilot's boot time in its newest ATTITUDE_QUATERNION
         self._texts: list[tuple[int, str]] = []  # STATUSTEXTs raised in stream handlers, sent by the publish loop
         self.notifier = SystemdNotifier()  # Type=notify: READY=1, WATCHDOG=1 from the publish loop (no-op outside)
@@ -322,9 +323,15 @@ class CompanionApp:
         turbine = replace(self.config.turbine, base_ned_m=(float(base[0]), float(base[1]), float(base[2])))
         cfg = replace(self.config, turbine=turbine)
         self.pipeline = LocalisationPipeline.from_config(cfg, self.pipeline.perception)
-        counter = self.publisher.reset_counter + (1 if self._epoch_applied else 0)  # the autopilot's frame changed
-        self.publisher = EstimatePublisher(cfg.filter, cfg.health)
-        self.publisher.reset_counter = counter
+        if self._epoch_applied:  # the autopilot's frame changed: its correction and health start afresh
+            counter = self.publisher.reset_counter + 1
+            self.publisher = EstimatePublisher(cfg.filter, cfg.health)
+            self.publisher.reset_counter = counter
+        # The first origin keeps the publisher: no keyframe reaches it before an origin (the keyframe loop waits
+        # for one), so it holds health alone, already past WAITING_FOR_AUTOPILOT (a new one said it again).
+        # The link did not stop with the frame change: health's telemetry age carries on from the old buffer's
+        # newest sample until the new buffer has one (else one tick said "telemetry stale").
+        self._telemetry_carried_usec = self.buffer.latest_time_usec()
         self.buffer = TelemetryBuffer()
         self.smoother = PositionSmoother(cfg.smoother)
         self.anchor = GnssAnchor(cfg.anchor)
@@ -431,6 +438,8 @@ class CompanionApp:
         heard = self.link.trust().last_heard_usec
         hb_age = math.inf if heard is None else max(0.0, (now - heard) / 1e6)
         latest = self.buffer.latest_time_usec()
+        if latest is None:
+            latest = self._telemetry_carried_usec
         tel_age = math.inf if latest is None else max(0.0, (now - latest) / 1e6)
         return HealthInputs(now, hb_age, tel_age, self._visible)
 

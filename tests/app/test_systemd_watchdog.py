@@ -126,3 +126,7 @@ def test_ready_and_watchdog_only_while_the_publish_loop_lives(
     logged = [r for r in caplog.records if "WAITING_FOR_TURBINE" in r.getMessage()]
     assert events and len(logged) == len(events), ([m for m in events], [r.getMessage() for r in logged])
     assert all(r.name == "companion.app.runner" and r.levelno == logging.INFO for r in logged)
+    # the start-up change once, though the first EKF origin re-creates the estimator (it once said it twice)
+    startup = [r for r in logged if "WAITING_FOR_AUTOPILOT -> WAITING_FOR_TURBINE" in r.getMessage()]
+    assert len(startup) == 1, [r.getMessage() for r in logged]
+    assert any("turbine placed about it" in r.getMessage() for r in caplog.records)  # the origin was applied
