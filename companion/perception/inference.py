@@ -35,8 +35,9 @@ class SkeletonNet:
     """The skeleton CNN ready to run.
 
     Args:
-        model_path: a checkpoint (``.pt``) or, for :attr:`Backend.ONNX`, a ``.pt`` (exported in memory) or
-            an ``.onnx`` written by ``companion export-onnx``.
+        model_path: a checkpoint (``.pt``) or, for :attr:`Backend.ONNX`, a ``.pt`` (exported at its first use and
+            cached by its hash, ``onnx_backend.export_bytes_cached``) or an ``.onnx`` written by
+            ``companion export-onnx``.
         backend: :class:`Backend`.
         threads: intra-op threads of the runtime (>= 1).
     Raises:
@@ -63,14 +64,12 @@ class SkeletonNet:
             self._torch_model = ck.model.eval()
             self.config: SkeletonCNNConfig = ck.config
         elif backend is Backend.ONNX:
-            from companion.perception.onnx_backend import OnnxSkeletonModel, export_bytes
+            from companion.perception.onnx_backend import OnnxSkeletonModel, export_bytes_cached
 
             if path.suffix == ".onnx":
                 self._onnx = OnnxSkeletonModel(path, self.threads)
-            else:
-                from companion.perception.checkpoint import load_checkpoint
-
-                self._onnx = OnnxSkeletonModel(export_bytes(load_checkpoint(path)), self.threads)
+            else:  # exported once per checkpoint, then read from the user's cache (onnx_backend.cache_dir)
+                self._onnx = OnnxSkeletonModel(export_bytes_cached(path), self.threads)
             self.config = self._onnx.config
         else:  # pragma: no cover - enum exhausted
             raise ValidationError(f"unknown backend {backend!r}")

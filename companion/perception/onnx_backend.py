@@ -7,9 +7,11 @@ the checkpoint's metadata (architecture config, input size, channel order) is co
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
+import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -24,10 +26,13 @@ from companion.perception.model import SkeletonCNNConfig
 log = logging.getLogger(__name__)
 
 OPSET = 17
+#: exported graphs kept in the cache (the newest)
+CACHE_KEEP = 16
 
 
-def export_bytes(ck: Checkpoint) -> bytes:
-    """The checkpoint's model as a serialized ONNX graph (batch 1, the model's input size)."""
+def export_bytes(ck: Checkpoint, export_key: str | None = None) -> bytes:
+    """The checkpoint's model as a serialized ONNX graph (batch 1, the model's input size); ``export_key`` (the
+    cache's, :func:`export_bytes_cached`) goes into its metadata."""
     import onnx
     import torch
 
@@ -54,6 +59,8 @@ def export_bytes(ck: Checkpoint) -> bytes:
         "checkpoint_metadata": json.dumps(ck.metadata),
         "source_checkpoint": str(ck.path),
     }
+    if export_key is not None:
+        meta["export_key"] = export_key
     for k, v in meta.items():
         p = proto.metadata_props.add()
         p.key, p.value = k, v
@@ -68,6 +75,80 @@ def export_onnx(model_path: Path | str, out_path: Path | str) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(data)
     return out
+
+
+def cache_dir() -> Path:
+    """Where exported graphs are kept: ``$TURBINE_LOC_CACHE_DIR``, else ``$XDG_CACHE_HOME/turbine-loc/onnx``, else
+    ``~/.cache/turbine-loc/onnx`` (the systemd unit's HOME is its StateDirectory, which it may write)."""
+    env = os.environ.get("TURBINE_LOC_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "turbine-loc" / "onnx"
+
+
+def _export_key(model_path: Path) -> str:
+    """The checkpoint's SHA-256 with what else shapes the exported graph (opset, exporter versions)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    h = hashlib.sha256(model_path.read_bytes())
+    for pkg in ("torch", "onnx"):
+        try:
+            h.update(f"{pkg}={version(pkg)};".encode())
+        except PackageNotFoundError:  # pragma: no cover - both are dependencies of the export
+            h.update(f"{pkg}=?;".encode())
+    h.update(f"opset={OPSET}".encode())
+    return h.hexdigest()[:32]
+
+
+def export_bytes_cached(model_path: Path | str, directory: Path | None = None) -> bytes:
+    """:func:`export_bytes` of a checkpoint, kept in :func:`cache_dir` keyed by the checkpoint's hash: the export
+    (torch's tracer, 12-15 s on 2 busy cores) runs once per checkpoint and exporter version, not at every start.
+    A cached graph is used only if it parses and names this checkpoint's hash; anything else (no cache, an
+    unwritable directory, a damaged file) falls back to exporting, so the result is always the export's bytes."""
+    path = Path(model_path)
+    try:
+        key = _export_key(path)
+    except OSError:  # unreadable: let the checkpoint loader say why
+        return export_bytes(load_checkpoint(path))
+    d = cache_dir() if directory is None else directory
+    cached = d / f"{path.stem}-{key}.onnx"
+    try:
+        data = cached.read_bytes()
+        if _names_key(data, key):
+            log.debug("ONNX graph of %s from the cache %s", path, cached)
+            return data
+        log.info("ONNX cache %s does not match %s: exporting again", cached, path)
+    except OSError:
+        pass
+    data = export_bytes(load_checkpoint(path), export_key=key)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = cached.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(data)
+        os.replace(tmp, cached)  # atomic: a concurrent start reads the old file or the whole new one
+        log.info("ONNX graph of %s exported and cached in %s", path, cached)
+        _prune(d, keep=CACHE_KEEP)
+    except OSError as exc:
+        log.info("ONNX graph of %s exported (not cached: %s)", path, exc)
+    return data
+
+
+def _prune(directory: Path, keep: int) -> None:
+    """Only the ``keep`` newest graphs stay (each checkpoint trained or tested adds one)."""
+    files = sorted(directory.glob("*.onnx"), key=lambda f: f.stat().st_mtime, reverse=True)
+    for f in files[keep:]:
+        f.unlink(missing_ok=True)
+
+
+def _names_key(data: bytes, key: str) -> bool:
+    import onnx
+
+    try:
+        proto = onnx.load_from_string(data)
+    except Exception:  # a truncated or foreign file: export again
+        return False
+    return any(p.key == "export_key" and p.value == key for p in proto.metadata_props)
 
 
 class OnnxSkeletonModel:
