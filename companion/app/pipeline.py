@@ -66,6 +66,11 @@ class KeyframeTimings:
     cnn_ms: float
     graph_ms: float
     total_ms: float
+    #: the part of ``graph_ms`` spent measuring (association, occlusion, edge refinement) at each linearisation
+    search_ms: float = float("nan")
+    #: CPU time of the calling thread over the keyframe (``time.thread_time``; ONNX Runtime's other intra-op
+    #: thread not included): unlike the wall times, it does not grow while other threads or processes hold the cores
+    cpu_ms: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -206,6 +211,7 @@ class LocalisationPipeline:
                 wrong poses silently), or it is not RGB uint8.
         """
         t_start = time.perf_counter()
+        cpu_start = time.thread_time()
         h_img, w_img = frame.rgb.shape[:2]
         if (
             (w_img, h_img) != (self.cam.width_px, self.cam.height_px)
@@ -238,8 +244,10 @@ class LocalisationPipeline:
         gray_full = prepare_gray(frame.rgb, self.edges) if self.edges.enabled else None
 
         first = [True]
+        search_s = [0.0]
 
         def measure(T_world_body: Pose) -> Correspondences:
+            t_measure = time.perf_counter()
             T_world_cam = T_world_body @ self.T_body_cam
             search = self.search
             if first[0]:  # at the prediction: windows sized from its covariance (a first lock, a re-lock)
@@ -282,6 +290,7 @@ class LocalisationPipeline:
                 # only, as the nacelle (which meets every blade at the hub) has its own wide body sigma.
                 c = replace(c, line_ambiguous=ambiguous & np.isin(c.line_index, REFINED_LINES))
             last[0] = c
+            search_s[0] += time.perf_counter() - t_measure
             return c
 
         result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
@@ -308,6 +317,8 @@ class LocalisationPipeline:
                 (t_cnn - t_prior) * 1e3,
                 (t_graph - t_cnn) * 1e3,
                 (t_graph - t_start) * 1e3,
+                search_s[0] * 1e3,
+                (time.thread_time() - cpu_start) * 1e3,
             ),
             n_lines_occluded=occluded[0],
             image_rejected=result.image_rejected,
