@@ -43,7 +43,14 @@ a pose that does not contain what it sent:
   which moves whenever it fuses the app's corrections. A fix beyond ``gnss_gate_m`` or 3x the median of the
   last 50 innovations (of the fixes taken and of scattered held ones; from the 11th fix on), whichever is
   larger, is held out and replaced by that prediction (so the position dead-reckons on the velocity from
-  the last good fix, and what the autopilot fuses meanwhile is still removed); if the held fixes stay at one
+  the last good fix, and what the autopilot fuses meanwhile is still removed), unless the autopilot's
+  position moved with it: a fix whose offset ``p_autopilot - p_gnss`` changed by no more than
+  ``gnss_gate_m`` or 3x the median of the last 50 such changes is taken whatever the velocity says, as
+  the autopilot's EKF fused that fix itself (EKF2 with GNSS lon/lat, profile B, within its own
+  ``EKF2_GPS_P_GATE``), and the app's telemetry then follows the autopilot as it would without the anchor
+  (held, it dead-reckoned from a fix that GNSS and the autopilot had both left: 2.6 m off the truth for
+  0.2 s in the default scenario, seed 12, where the benign GNSS error moves 2.4 m within 0.2 s and the
+  autopilot with it; our corrections move the offset by centimetres a fix); if the held fixes stay at one
   new level for ``gnss_confirm_s`` the level is taken, as one step (counted in ``resets``, like an
   autopilot reset: a discontinuity of the anchored pose), and until then :attr:`AnchorState.held_m` says
   how far GNSS disagrees (for a consumer to inflate a prior by).
@@ -163,6 +170,7 @@ class GnssAnchor:
         self._good: tuple[int, FloatArray] | None = None
         self._last_seen_fix: int | None = None  # the last fix of any kind, held or accepted
         self._innov: deque[float] = deque(maxlen=50)
+        self._steps: deque[float] = deque(maxlen=50)  # |change of the autopilot's offset from GNSS| per fix
         self._held: list[tuple[int, FloatArray, FloatArray]] = []
         self.fixes = 0
         self.gyro_samples = 0
@@ -236,7 +244,7 @@ class GnssAnchor:
         p = self._autopilot_position_at(time_usec)
         if p is None:
             return
-        self._offset = p - self._gate(time_usec, g)
+        self._offset = p - self._gate(time_usec, g, p)
         self._step_since_fix = False
         if self._ref is None:
             self._pre.append((time_usec, self._offset.copy()))
@@ -327,9 +335,12 @@ class GnssAnchor:
             return np.zeros(3)
         return res[k][1]
 
-    def _gate(self, time_usec: int, g: FloatArray) -> FloatArray:
-        """The GNSS jump gate (module docstring): the fix to use, ``g`` or its prediction when ``g`` is held."""
+    def _gate(self, time_usec: int, g: FloatArray, p: FloatArray) -> FloatArray:
+        """The GNSS jump gate (module docstring): the fix to use, ``g`` or its prediction when ``g`` is held;
+        ``p``: the autopilot's position at the fix's time."""
         cfg = self.config
+        # how far the anchored position would move with this fix: the change of the autopilot's offset from GNSS
+        step = float(np.linalg.norm((p - g) - self._offset)) if self._last_seen_fix is not None else 0.0
         seen, self._last_seen_fix = self._last_seen_fix, time_usec  # held fixes count: a hold is not a gap
         self._gap_logged = False
         dv = self._velocity_integral_at(time_usec)
@@ -344,8 +355,14 @@ class GnssAnchor:
         miss = d - good[1]
         innov = float(np.linalg.norm(miss))
         gate = max(cfg.gnss_gate_m, 3.0 * float(np.median(self._innov))) if len(self._innov) >= 10 else math.inf
-        if innov <= gate:  # (the first 10 fixes teach the scale)
-            self._innov.append(innov)
+        step_gate = (max(cfg.gnss_gate_m, 3.0 * float(np.median(self._steps))) if len(self._steps) >= 10
+                     else math.inf)
+        if not self._held:
+            self._steps.append(step)
+        if innov <= gate or step <= step_gate:  # (the first 10 fixes teach the scales)
+            # within the velocity's prediction, or the autopilot moved with GNSS (its EKF fused the fix, as
+            # EKF2 does with GNSS lon/lat): the anchored position follows the autopilot, as without the anchor
+            self._innov.append(min(innov, gate))
             self._good = (time_usec, d)
             if self._held:
                 log.info("GNSS back within %.2f m of the velocity's prediction after %d held fixes", gate,
@@ -358,8 +375,8 @@ class GnssAnchor:
         self._held.append((time_usec, d.copy(), miss))
         self.gnss_held += 1
         if len(self._held) == 1:
-            log.warning("GNSS fix %.2f m off the autopilot's velocity (gate %.2f m): held, the position "
-                        "dead-reckons on the velocity", innov, gate)
+            log.warning("GNSS fix %.2f m off the autopilot's velocity (gate %.2f m), %.2f m off its position: "
+                        "held, the position dead-reckons on the velocity", innov, gate, step)
         if (time_usec - self._held[0][0]) * 1e-6 >= cfg.gnss_confirm_s:
             log.warning("GNSS stayed %.2f m off for %.1f s: taken as a step of its solution",
                         float(np.linalg.norm(np.mean([h[2] for h in self._held], axis=0))),

@@ -227,3 +227,28 @@ def test_what_the_autopilot_fuses_is_not_mistaken_for_a_gnss_jump() -> None:
     e = np.array(err)
     assert a.state.gnss_held == 0
     assert np.max(e[270:]) < 0.15  # from the fix after the move on (9 s): the fused 1.5 m is gone
+
+
+def test_a_gnss_jump_the_autopilot_follows_is_not_held() -> None:
+    """Profile B: EKF2 fuses GNSS lon/lat, so a fast move of the GNSS solution (2.4 m within 0.2 s, as the
+    default scenario's benign errors have one) moves the autopilot's position too, while its velocity does
+    not show it. The anchor then follows the autopilot, as without it: holding the fix dead-reckoned from a
+    position both had left (2.6 m off once)."""
+    rng = np.random.default_rng(3)
+    a = GnssAnchor()
+    vel = np.array([2.0, 1.0, 0.0])
+    worst = 0.0
+    for k in range(600):
+        t = k / 30.0
+        t_usec = int(t * 1e6)
+        if k == 30:
+            a.start()
+        jump = np.array([2.4, 0.0, 0.0]) if 10.0 <= t < 10.4 else np.zeros(3)
+        gnss_err = jump + 0.03 * rng.standard_normal(3)
+        ap = nav_pos(t) + jump  # the autopilot moves with the fix it fused (a little behind: within 0.05 m)
+        out = a.position(t_usec, ap, vel)
+        worst = max(worst, float(np.linalg.norm(out - ap)))
+        if k % 6 == 0:
+            a.gnss(t_usec, nav_pos(t) + gnss_err)
+    assert a.state.gnss_held == 0
+    assert worst < 0.15  # the anchored position stays on the autopilot's (2.4 m off it when the fix was held)
