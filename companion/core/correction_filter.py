@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from companion.core.frames import FloatArray, Pose, so3_exp, so3_log
 from companion.errors import ValidationError, require_finite
@@ -261,6 +260,10 @@ class CorrectionFilter:
     random walk plus a Gauss-Markov wander (see module doc)."""
 
     def __init__(self, config: CorrectionFilterConfig | None = None) -> None:
+        # filterpy imports scipy.stats (1.7-3.3 s at load 18-25): imported here, not at module level, so that
+        # loading a config or the graph (which import this module's dataclasses) does not pay for it
+        from filterpy.kalman import KalmanFilter
+
         self.config = config or CorrectionFilterConfig()
         self._kf = KalmanFilter(dim_x=12, dim_z=6)
         self._kf.F = np.eye(12)
