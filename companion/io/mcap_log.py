@@ -103,8 +103,16 @@ class _Job:
     metadata: dict[str, str] = field(default_factory=dict)
 
 
+#: The writer thread is woken once per this many queued jobs (or a forced one: metadata, stop), else it finds
+#: them within ``_LINGER_S``: a 30 Hz frame's five messages and the 30 Hz publish's pose no longer wake it one by
+#: one (each wake a thread switch and a GIL hand-over on the caller's, the event loop's, time).
+_WAKE_EVERY = 64
+_LINGER_S = 0.05
+
+
 class _JobQueue:
-    """Bounded FIFO (by count and bytes); ``put`` never blocks, it refuses when full."""
+    """Bounded FIFO (by count and bytes); ``put`` never blocks, it refuses when full. The reader is woken in
+    batches (:data:`_WAKE_EVERY`, :data:`_LINGER_S`)."""
 
     def __init__(self, max_items: int, max_bytes: int) -> None:
         self._dq: deque[_Job] = deque()
@@ -119,15 +127,19 @@ class _JobQueue:
                 return False
             self._dq.append(job)
             self._bytes += job.nbytes
-            self._cv.notify()
+            if force or len(self._dq) >= _WAKE_EVERY:
+                self._cv.notify()
             return True
 
     def get(self, timeout_s: float | None) -> _Job | None:
+        """The oldest job, or None when none came within ``timeout_s`` (None: wait for one)."""
         with self._cv:
-            if not self._dq:
-                self._cv.wait(timeout_s)
-                if not self._dq:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not self._dq:
+                wait = _LINGER_S if deadline is None else min(_LINGER_S, deadline - time.monotonic())
+                if wait <= 0.0:
                     return None
+                self._cv.wait(wait)
             job = self._dq.popleft()
             self._bytes -= job.nbytes
             return job
