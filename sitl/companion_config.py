@@ -95,6 +95,16 @@ SURVEY_NACELLE_YAW_SIGMA: dict[str, object] = {"exact": "none", "standard": 3.0}
 assert set(SURVEY_NACELLE_YAW_SIGMA) == set(SURVEYS)
 
 
+#: ``[smoother] tau_s`` per receiver class (None: the companion's default, 5 s): the complementary filter's
+#: crossover, where the position's white noise and the integrated velocity's noise are equal (tau ~ sigma_p /
+#: sigma_v). A standard receiver's 0.5 m epoch noise against 0.05 m/s: the default. RTK (u-blox ZED-F9P: 0.01 m
+#: + 1 ppm CEP, velocity 0.05 m/s) 0.2 s: a 5 s crossover integrates the velocity's noise into an RTK position
+#: that has none to remove (``rtk`` hard_drift: the smoothed telemetry 0.030 m against the autopilot's 0.018 m,
+#: and the estimate, which passes the telemetry's position through, with it).
+RECEIVER_SMOOTHER_TAU_S: dict[str, float | None] = {"standard": None, "rtk": 0.2}
+assert set(RECEIVER_SMOOTHER_TAU_S) == set(RECEIVERS)
+
+
 def telemetry_prior_sigmas(receiver: str) -> dict[str, float]:
     """The graph's per-keyframe GPS/IMU prior (``[graph] telemetry_sigma_*``) for a receiver class.
 
@@ -144,6 +154,9 @@ def companion_config_text(
             "nacelle_yaw_sigma_deg": SURVEY_NACELLE_YAW_SIGMA[scenario.errors.survey],
         },
     }
+    tau = RECEIVER_SMOOTHER_TAU_S[scenario.errors.receiver]
+    if tau is not None:
+        sections["smoother"] = {"tau_s": tau}
     if perception_mode == "oracle":
         sections["graph"].update(ORACLE_MEASUREMENT_MODEL)
         # error-free heatmaps place every point exactly: search all four classes, as the paper does
