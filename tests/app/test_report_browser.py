@@ -46,7 +46,8 @@ def _chromium(*args: str) -> subprocess.CompletedProcess[str]:
 @pytest.fixture(scope="module")
 def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("fly_browser")
-    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, offline=True, perception="oracle", duration_s=5.0))
+    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, offline=True, perception="oracle", duration_s=5.0,
+                   plot=False))
     write_report(out / "session.mcap", out / "report")
     return out / "report"
 

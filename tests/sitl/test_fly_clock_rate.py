@@ -20,7 +20,7 @@ SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 def report(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = tmp_path_factory.mktemp(f"fly_clock_{request.param}")
     fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=8.0, record=False,
-                   clock_rate=request.param))
+                   clock_rate=request.param, plot=False))
     return json.loads((out / "report.json").read_text())
 
 

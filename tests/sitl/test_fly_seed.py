@@ -11,7 +11,8 @@ from sitl.fly import FlyOptions, fly
 
 
 def _offline(tmp: Path, seed: int | None) -> dict:  # type: ignore[type-arg]
-    opts = FlyOptions(offline=True, perception="oracle", duration_s=2.0, record=False, out_dir=tmp, seed=seed)
+    opts = FlyOptions(offline=True, perception="oracle", duration_s=2.0, record=False, out_dir=tmp, seed=seed,
+                      plot=False)
     return fly(opts)
 
 

@@ -31,6 +31,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
     # tower climb's first views leave the height free; engineer F's estimator, surgical edit)
     report = fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, offline=True, duration_s=20.0))
     assert report["session_log"] == str(out / "session.mcap")
+    # FlyOptions.plot (the default) draws the flight plot; the other fly tests skip it, this one checks it
+    assert (out / "flight.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     return out, report
 
 
