@@ -356,8 +356,14 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
         ap_cfg = replace(ap_cfg, params={**ap_cfg.params, **PX4_PROFILES[profile]})
         fusion = fusion_for_profile(profile)
     status_at = getattr(errors, "status_at", None)  # the GPS/IMU solution's own EKF resets, in ODOMETRY as PX4 does
+    gnss_at = getattr(errors, "gnss_at", None)  # the receiver's raw fix for GPS_RAW_INT, as offline (sitl.offline)
+
+    def gnss_fn(_now_usec: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        g = gnss_at(traj.state_at(flight_usec()))  # type: ignore[misc]
+        return g.pos_ned_m, g.vel_ned_m_s, g.fix
+
     autopilot = MockAutopilot(state_fn, ap_cfg, fusion=fusion, ekf_resets=None if status_at is None else (
-        lambda _now: status_at(flight_usec()).reset_counter))
+        lambda _now: status_at(flight_usec()).reset_counter), gnss_fn=None if gnss_at is None else gnss_fn)
     companion_log = (out / "companion.log").open("w")
     cmd = [sys.executable, "-m", "companion.cli.main", "run", "--config", str(cfg_path), "--stats-out", str(stats_path)]
     t_wall = time.perf_counter()

@@ -52,9 +52,14 @@ class _MockStreams:
         fusion: VisionFusion | None = None,
         clock: Callable[[], int] = monotonic_usec,
         ekf_resets: Callable[[int], int] | None = None,
+        gnss_fn: Callable[[int], tuple[np.ndarray, np.ndarray, bool]] | None = None,
     ) -> None:
         self.config = config or MockAutopilotConfig()
         self._state_fn = state_fn
+        #: the receiver's own fix (host time -> local NED position m, NED velocity m/s, fix valid) for
+        #: GPS_RAW_INT: a real receiver's epoch noise and outages, none of the EKF's smoothing or dead reckoning.
+        #: None: GPS_RAW_INT carries the navigation state (the GPS/IMU solution stands for the fix)
+        self._gnss_fn = gnss_fn
         #: the navigation solution's own EKF resets so far (host time -> count): ``state_fn``'s position and yaw
         #: steps (a lane switch, GNSS back after an outage), which PX4 counts in ODOMETRY.reset_counter too
         self._ekf_resets = ekf_resets
@@ -196,15 +201,22 @@ class _MockStreams:
             int(round(v[0])), int(round(v[1])), int(round(v[2])), hdg))
 
     def _send_gps_raw(self, now: int, s: VehicleState) -> None:
-        # GPS_RAW_INT is the receiver's own fix (PX4 streams sensor_gps), not the EKF's output: the navigation
-        # state before vision fusion (the mock's GPS/IMU solution stands for the GNSS fix).
-        s = self._last_nav or s
+        # GPS_RAW_INT is the receiver's own fix (PX4 streams sensor_gps), not the EKF's output: the raw GNSS
+        # solution where the flight gives one (``gnss_fn``), else the navigation state before vision fusion.
         gps = self.config.gps
-        g = ned_to_geodetic(s.pos_ned_m, self.config.home)
-        speed = float(np.linalg.norm(s.vel_ned_m_s[:2]))
-        cog = int(round(math.degrees(math.atan2(s.vel_ned_m_s[1], s.vel_ned_m_s[0])) % 360.0 * 100)) % 36000
+        fix_type = gps.fix_type
+        if self._gnss_fn is not None:
+            pos_ned_m, vel_ned_m_s, valid = self._gnss_fn(now)
+            if not valid:  # a GNSS outage: the receiver reports no fix (PX4 sensor_gps fix_type 0/1)
+                fix_type = mavlink2.GPS_FIX_TYPE_NO_FIX
+        else:
+            nav = self._last_nav or s
+            pos_ned_m, vel_ned_m_s = nav.pos_ned_m, nav.vel_ned_m_s
+        g = ned_to_geodetic(np.asarray(pos_ned_m, dtype=float), self.config.home)
+        speed = float(np.linalg.norm(vel_ned_m_s[:2]))
+        cog = int(round(math.degrees(math.atan2(vel_ned_m_s[1], vel_ned_m_s[0])) % 360.0 * 100)) % 36000
         self._send(self._mav.gps_raw_int_encode(
-            self._boot_us(now), gps.fix_type, int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
+            self._boot_us(now), fix_type, int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
             int(round(g.alt_m * 1000)), int(round(gps.hdop * 100)), int(round(gps.vdop * 100)),
             int(round(speed * 100)), cog if speed > 0.1 else 65535, gps.satellites,
             int(round(g.alt_m * 1000)), int(round(gps.h_acc_m * 1000)), int(round(gps.v_acc_m * 1000)),

@@ -349,9 +349,11 @@ class CompanionApp:
 
     def _on_gps(self, g: Any) -> None:
         self._gps_count += 1
-        # the anchor's GNSS fixes: within EKF2_REQ_EPH (3 m), the accuracy PX4 itself asks of a fix it uses
+        # the anchor's GNSS fixes: a 3D fix within EKF2_REQ_EPH (3 m), the fix PX4 itself asks before it uses one
+        # (without a fix a receiver still reports its last or a zero position: the anchor then holds its offset)
         origin = self.origin.origin if self.origin.send_allowed else None  # the local frame is about the EKF origin
-        if origin is not None and math.isfinite(g.h_acc_m) and g.h_acc_m <= 3.0 and (g.lat_deg or g.lon_deg):
+        if (origin is not None and g.has_3d_fix and math.isfinite(g.h_acc_m) and g.h_acc_m <= 3.0
+                and (g.lat_deg or g.lon_deg)):
             try:
                 fix = geodetic_to_ned(GeodeticPoint(g.lat_deg, g.lon_deg, g.alt_amsl_m), origin)
             except TurbineLocError:

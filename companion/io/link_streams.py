@@ -156,7 +156,8 @@ class _LinkStreams(_LinkBinding):
             ts = int(f.get("time_usec") or 0)
             return GpsSample(self._mapped(mapper, ts, arrival), _f(f, "lat") * 1e-7, _f(f, "lon") * 1e-7,
                              _f(f, "alt") * 1e-3, _u16(f, "eph", 1e-2), _u16(f, "epv", 1e-2), _u16(f, "vel", 1e-2),
-                             _u16(f, "cog", 1e-2), _f(f, "h_acc") * 1e-3, _f(f, "v_acc") * 1e-3, ts or None)
+                             _u16(f, "cog", 1e-2), _f(f, "h_acc") * 1e-3, _f(f, "v_acc") * 1e-3, ts or None,
+                             int(f.get("fix_type") or 0))
 
         return self._stream("gps", sub, unsub, convert)
 

@@ -101,6 +101,14 @@ class GpsSample:
     h_acc_m: float
     v_acc_m: float
     autopilot_time_usec: int | None = None
+    #: GPS_RAW_INT ``fix_type`` (GPS_FIX_TYPE: 0/1 no fix, 2 2D, 3 3D, 4 DGPS, 5/6 RTK float/fixed, 7 static,
+    #: 8 PPP); a receiver without a fix still reports its last or zero position, which must not be used
+    fix_type: int = 3
+
+    @property
+    def has_3d_fix(self) -> bool:
+        """A 3D fix or better (the fix PX4's EKF2 requires before it fuses GNSS)."""
+        return self.fix_type >= 3
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from companion.core.frames import GeodeticPoint, quat_angle_rad
+from companion.core.frames import GeodeticPoint, geodetic_to_ned, quat_angle_rad
 from companion.errors import ConfigError, LinkError, ValidationError
 from companion.io.mavsdk_link import (
     LinkConfig,
@@ -487,3 +487,35 @@ def test_a_strangers_timesync_never_moves_the_stamps_we_send(mock: MockAutopilot
     # mock's offset by ~1000 s, and PX4 places every estimate through it)
     assert offsets[0] is not None and offsets[1] is not None and abs(offsets[1] - offsets[0]) < 1e6, offsets
     assert trust.stranger_timesync_from == (1, 99) and trust.foreign["1/99 TIMESYNC"] >= 4  # it was heard
+
+
+def test_gps_raw_int_carries_the_receivers_fix_and_its_loss() -> None:
+    """GPS_RAW_INT is the receiver's own fix (the mock's ``gnss_fn``), not the EKF's position; without a fix
+    the sample says so (``fix_type`` 0), so the app never anchors to a receiver's stale or zero position."""
+    offset = np.array([1.5, -2.0, 0.5])
+    fix = [True]
+
+    def gnss_fn(now_usec: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        s = STATE_FN(now_usec)
+        return np.asarray(s.pos_ned_m) + offset, np.asarray(s.vel_ned_m_s), fix[0]
+
+    rates = replace(StreamRates(), gps_raw_int_hz=20.0)
+    cfg = MockAutopilotConfig(port=free_udp_port(), home=HOME, rates=rates)
+
+    async def main() -> tuple[list[Any], list[Any]]:
+        async with MavsdkLink(link_config(ap)) as link:
+            with_fix = await take(link.gps(), 10)
+            fix[0] = False
+            await asyncio.sleep(0.2)
+            without = await take(link.gps(), 10)
+            return with_fix, without
+
+    with MockAutopilot(STATE_FN, cfg, gnss_fn=gnss_fn) as ap:
+        with_fix, without = run(main())
+    assert ap.error is None
+    for g in with_fix:
+        assert g.has_3d_fix
+        truth = np.asarray(STATE_FN(g.time_usec).pos_ned_m)
+        ned = geodetic_to_ned(GeodeticPoint(g.lat_deg, g.lon_deg, g.alt_amsl_m), HOME)
+        assert np.linalg.norm(ned[:2] - (truth + offset)[:2]) < 0.3  # the receiver's offset, not the nav state
+    assert any(not g.has_3d_fix for g in without) and not without[-1].has_3d_fix
