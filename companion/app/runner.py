@@ -38,7 +38,7 @@ import numpy as np
 
 from companion.app.origin_watch import OriginEvent, OriginWatch
 from companion.app.perception import make_perception
-from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
+from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
 from companion.app.session_log import attach_log_handler, detach_log_handler, log_frame, log_keyframe, log_reinit
 from companion.app.telemetry_intake import TelemetryIntake
@@ -47,11 +47,10 @@ from companion.core.gnss_anchor import GnssAnchor
 from companion.core.health import HealthInputs, HealthState, HealthStatus
 from companion.core.origin import EkfOrigin, TurbineSite
 from companion.core.telemetry_filter import PositionSmoother
-from companion.errors import LinkError, TurbineLocError, ValidationError
+from companion.errors import TurbineLocError, ValidationError
 from companion.io import log_schema as ls
 from companion.io.config import AppConfig, OutputMode
 from companion.io.frame_source import (
-    Frame,
     LatestFrame,
     OpenCvFrameSource,
     SourceKind,
@@ -403,8 +402,8 @@ class CompanionApp:
                 if self.recorder is not None:
                     log_reinit(self.recorder, frame.time_usec, seed)
             try:
-                out = await loop.run_in_executor(None, self._decode_and_process, frame, T_tel)
-            except (ValidationError, LinkError) as exc:  # a bad frame (or JPEG, decoded here) is skipped, never a pose
+                out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
+            except ValidationError as exc:  # a bad frame is skipped, never turned into a pose
                 self.stats.frames_rejected += 1
                 if self.stats.frames_rejected == 1 or self.stats.frames_rejected % 100 == 0:
                     log.error("frame rejected (%d so far): %s", self.stats.frames_rejected, exc)
@@ -432,12 +431,6 @@ class CompanionApp:
             if rec is not None:
                 gate = verdict.gate.outcome.value
                 log_keyframe(rec, out, self._camera_size, latency_ms, gate, self._path, self.pipeline.cam_hm)
-
-    def _decode_and_process(self, frame: Frame, T_tel: Pose) -> KeyframeOutput | FrameSkipped:
-        """In the worker: the frame's JPEG decoded (``Frame.rgb``, outside the pipeline's timings), then the
-        pipeline. Frames the slot replaced before the worker took them are never decoded."""
-        frame.rgb  # noqa: B018 - decodes; LinkError if undecodable
-        return self.pipeline.process(frame, T_tel)
 
     # ---- health & publishing --------------------------------------------------------------------
     def _health_inputs(self, now: int) -> HealthInputs:

@@ -22,6 +22,7 @@ import struct
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
@@ -38,52 +39,15 @@ MAX_HEADER_BYTES = 64 * 1024
 MAX_FRAME_BYTES = 32 * 1024 * 1024
 
 
+@dataclass(frozen=True)
 class Frame:
-    """One camera frame: ``rgb`` (H, W, 3) uint8, capture ``time_usec`` (monotonic), sequence number, the
-    ``jpeg`` bytes it arrived as (if it arrived compressed) and the source's ``meta``.
+    """One camera frame: ``rgb`` (H, W, 3) uint8, capture ``time_usec`` (monotonic), sequence number."""
 
-    A frame built from ``jpeg`` alone (``rgb=None``) is decoded on the first read of ``rgb``, in the thread that
-    reads it (the pipeline's worker), once: the SITL stream's frames that the newest-only slot replaces before the
-    pipeline takes them (about half of a 30 Hz stream beside the keyframes) are never decoded, and the event loop
-    that receives them decodes none (2.5 ms of CPU each for 640x480). The session log keeps the ``jpeg`` bytes as
-    they arrived. Read-only after construction.
-    """
-
-    __slots__ = ("time_usec", "seq", "jpeg", "meta", "_rgb", "_lock")
-
-    def __init__(
-        self,
-        time_usec: int,
-        seq: int,
-        rgb: np.ndarray | None,
-        jpeg: bytes | None = None,
-        meta: Mapping[str, Any] | None = None,
-    ) -> None:
-        if rgb is None and not jpeg:
-            raise ValueError(f"frame {seq}: neither an image nor JPEG bytes")
-        self.time_usec = time_usec
-        self.seq = seq
-        self.jpeg = jpeg
-        self.meta: Mapping[str, Any] = {} if meta is None else meta
-        self._rgb = rgb
-        self._lock = threading.Lock()
-
-    @property
-    def rgb(self) -> np.ndarray:
-        """The image, RGB uint8 (H, W, 3); decoded from ``jpeg`` on first use. Raises LinkError if undecodable."""
-        if self._rgb is None:
-            with self._lock:
-                if self._rgb is None:
-                    assert self.jpeg is not None
-                    self._rgb = decode_jpeg(self.jpeg, f"frame {self.seq}")
-        return self._rgb
-
-    @property
-    def decoded(self) -> bool:
-        return self._rgb is not None
-
-    def __repr__(self) -> str:
-        return f"Frame(time_usec={self.time_usec}, seq={self.seq}, decoded={self.decoded})"
+    time_usec: int
+    seq: int
+    rgb: np.ndarray
+    jpeg: bytes | None = None
+    meta: Mapping[str, Any] = field(default_factory=dict)
 
 
 class SourceKind(Enum):
@@ -140,39 +104,6 @@ def decode_jpeg(data: bytes, what: str) -> np.ndarray:
     if img is None:
         raise LinkError(f"{what}: frame is not a decodable JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-_SOF_MARKERS = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-
-
-def jpeg_size_px(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's frame header (SOFn) if ``data`` is a whole JPEG (SOI ... EOI) whose marker
-    segments up to the frame header are intact, else None. Reads the headers only, no decoding: the check a frame
-    gets on arrival when its decoding is left to the thread that uses it."""
-    n = len(data)
-    if n < 4 or data[0] != 0xFF or data[1] != 0xD8 or data[-2] != 0xFF or data[-1] != 0xD9:
-        return None
-    i = 2
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        seg = (data[i + 2] << 8) | data[i + 3]
-        if seg < 2 or i + 2 + seg > n:
-            return None
-        if marker in _SOF_MARKERS:
-            if seg < 8:
-                return None
-            h = (data[i + 5] << 8) | data[i + 6]
-            w = (data[i + 7] << 8) | data[i + 8]
-            return (w, h) if w > 0 and h > 0 else None
-        if marker == 0xDA:  # start of scan before any frame header
-            return None
-        i += 2 + seg
-    return None
 
 
 def encode_frame_message(time_usec: int, seq: int, jpeg: bytes, width: int, height: int, meta: dict) -> bytes:
@@ -240,10 +171,8 @@ class TcpFrameSource:
                         raise LinkError(f"{self.url}: frame header of {n} bytes is too large")
                     h = parse_header(await reader.readexactly(n), self.url)
                     jpeg = await reader.readexactly(h["size"])
-                    # headers checked here, decoded by the pipeline's worker if it takes the frame (Frame.rgb)
-                    if jpeg_size_px(jpeg) is None:
-                        raise LinkError(f"{self.url} frame {h['seq']}: frame is not a decodable JPEG")
-                    self.slot.put(Frame(h["time_usec"], h["seq"], None, jpeg, h.get("meta") or {}))
+                    rgb = decode_jpeg(jpeg, f"{self.url} frame {h['seq']}")
+                    self.slot.put(Frame(h["time_usec"], h["seq"], rgb, jpeg, h.get("meta") or {}))
             except asyncio.IncompleteReadError:
                 log.info("frame stream %s closed", self.url)
             except (LinkError, ConnectionError) as exc:
