@@ -3,10 +3,25 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
 from sitl.mock_autopilot import MockAutopilot, MockAutopilotConfig, constant_state, free_udp_port
+
+SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
+
+
+@pytest.fixture(scope="session")
+def live_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``session.mcap`` of one real 6 s live ``sitl fly`` (mock PX4 over MAVLink, `companion run` as a subprocess,
+    oracle perception, no flight plot), shared by test_replay and test_report (one live flight fewer in the
+    suite); its folder (companion.toml beside it) is read, never written, by the tests."""
+    from sitl.fly import FlyOptions, fly
+
+    out = tmp_path_factory.mktemp("fly_live_session")
+    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=6.0, plot=False))
+    return out / "session.mcap"
 
 
 @pytest.fixture

@@ -14,9 +14,6 @@ from companion.cli.main import main
 from companion.errors import LogError
 from companion.io import log_schema as ls
 from companion.io.mcap_read import read_session
-from sitl.fly import FlyOptions, fly
-
-SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 
 #: Measured on the CI scenario: 6e-14 m / 6e-14 deg (inputs round-trip through protobuf doubles).
 KEYFRAME_TOL_M = 1e-9
@@ -24,10 +21,9 @@ KEYFRAME_TOL_DEG = 1e-9
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("fly_replay")
-    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=6.0))
-    return out / "session.mcap"
+def session(live_session: Path) -> Path:
+    """The suite's shared 6 s live session (tests/app/conftest.py)."""
+    return live_session
 
 
 @pytest.fixture(scope="module")

@@ -16,17 +16,14 @@ from companion.errors import LogError
 from companion.io import log_schema as ls
 from companion.io.mcap_log import SessionRecorder
 from companion.reporting import compare_runs, error_series, match_times, write_comparison, write_report
-from sitl.fly import FlyOptions, fly
 
-SCENARIO = Path(__file__).resolve().parents[1] / "fixtures" / "scenario_ci.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("fly_report")
-    fly(FlyOptions(scenario=str(SCENARIO), out_dir=out, perception="oracle", duration_s=5.0))
-    return out / "session.mcap"
+def session(live_session: Path) -> Path:
+    """The suite's shared 6 s live session (tests/app/conftest.py)."""
+    return live_session
 
 
 @pytest.mark.slow
