@@ -69,7 +69,13 @@ class GraphConfig:
     #: chain as motion; with a Gaussian factor the images that contradict it could only pull the whole
     #: history, and the estimate settled in between, metres and a degree off with a confident covariance
     #: (``harsh``; tests/app/test_pipeline_lock.py). With the loss a step the images keep contradicting
-    #: breaks the chain there; within a few sigmas it is the Gaussian factor.
+    #: breaks the chain there; within a few sigmas it is the Gaussian factor. Off by default: 2 sigmas with
+    #: ``telemetry_gauss_markov`` and ``relock_from_images`` was better on six matrix flights (hard_drift, onshore_default x benign, realistic, harsh; results/matrix):
+    #: benign 0.713 -> 0.626 m and 0.375 -> 0.374 m, realistic 0.616 -> 0.578 m and 0.883 -> 0.861 m, harsh
+    #: 1.92 -> 1.33 m and 3.75 -> 1.61 m (position NEES 5.9 -> 3.1 and 18.2 -> 2.6), but with the Gaussian
+    #: Gauss-Markov factor the chain no longer breaks at a 2 m reset the gate accepts (the two factors carry
+    #: the same displacement; 1.0-1.1 m off 3 s after it, tests/app/test_pipeline_lock.py): that factor needs
+    #: the same loss before they become defaults.
     odom_cauchy_k: float | None = None
     #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
     #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
@@ -128,7 +134,8 @@ class GraphConfig:
     #: relative motion's 3 cm a step, whatever the receiver: on ``rtk`` (0.05 m) the estimate wandered with the
     #: network's view-dependent errors, 0.09-0.35 m against the telemetry's 0.02-0.13 m (results/matrix). The
     #: process bounds that wander by the receiver's own accuracy, and for a standard receiver (2.5 m: 0.2 m a
-    #: step) changes little. The rotation keeps the inflated prior. False: the inflated priors.
+    #: step) changes little. The rotation keeps the inflated prior. False: the inflated priors (see
+    #: ``odom_cauchy_k`` for the flights measured with it).
     telemetry_gauss_markov: bool = False
     #: How well the images fix the position at best (m, 1 sigma per axis; None: no floor): the shipped CNN's
     #: errors change with the view and do not average away over keyframes (``rtk`` flights, where the
