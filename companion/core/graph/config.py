@@ -70,7 +70,8 @@ class GraphConfig:
     #: history, and the estimate settled in between, metres and a degree off with a confident covariance
     #: (``harsh``; tests/app/test_pipeline_lock.py). With the loss a step the images keep contradicting
     #: breaks the chain there; within a few sigmas it is the Gaussian factor. Off by default: 2 sigmas with
-    #: ``telemetry_gauss_markov`` and ``relock_from_images`` was better on six matrix flights (hard_drift, onshore_default x benign, realistic, harsh; results/matrix):
+    #: ``telemetry_gauss_markov`` and ``relock_from_images`` was better on six matrix flights (hard_drift,
+    #: onshore_default x benign, realistic, harsh; results/matrix):
     #: benign 0.713 -> 0.626 m and 0.375 -> 0.374 m, realistic 0.616 -> 0.578 m and 0.883 -> 0.861 m, harsh
     #: 1.92 -> 1.33 m and 3.75 -> 1.61 m (position NEES 5.9 -> 3.1 and 18.2 -> 2.6), but with the Gaussian
     #: Gauss-Markov factor the chain no longer breaks at a 2 m reset the gate accepts (the two factors carry
