@@ -75,7 +75,10 @@ class TcpUdpBridge:
                     with contextlib.suppress(OSError):
                         conn.sendall(data)
                 if conn in ready:
-                    data = conn.recv(65535)
+                    try:
+                        data = conn.recv(65535)
+                    except ConnectionResetError:  # the app closed its end (the test is over): the bridge ends too
+                        return
                     if not data:
                         return
                     self.tcp_bytes_in += len(data)
