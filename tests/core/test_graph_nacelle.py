@@ -147,6 +147,28 @@ def test_a_restarted_graph_keeps_the_yaw_it_was_given() -> None:
     _fly(est, gps, measures)
     psi, sigma = est.nacelle_yaw or (np.nan, np.nan)
     assert np.degrees(psi) == pytest.approx(-3.0, abs=0.3) and np.degrees(sigma) <= 0.3
-    # a fixed-lag smoother has no such state (it would marginalise it): the rotor samples are weighted instead
+
+
+def test_a_fixed_lag_smoother_keeps_the_state_past_its_window_and_tracks_full_isam2() -> None:
+    """The fixed-lag smoother re-stamps the nacelle yaw with the newest keyframe's time at every update: 40
+    keyframes through a 10-keyframe window, the old keyframes marginalised but not the state, whose estimate
+    and sigma (the whole flight's information) stay those of the full iSAM2 on the same flight."""
+    import gtsam
+
+    gt, gps, measures = _flight()
+    full = KeyframeEstimator(CAM, MOUNT.T_body_cam, CFG, WIDTHS)
     lag = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(CFG, fixed_lag_keyframes=10), WIDTHS)
-    assert lag.nacelle_yaw is None
+    r_full, r_lag = _fly(full, gps, measures), _fly(lag, gps, measures)
+    assert sorted(lag.estimates()) == list(range(30, 40))  # the window moved on
+    stamps = lag._backend._smoother.timestamps()  # type: ignore[attr-defined]
+    assert stamps[int(gtsam.symbol("n", 0))] == stamps[int(gtsam.symbol("x", 39))]  # still the newest
+    psi_f, sigma_f = full.nacelle_yaw or (np.nan, np.nan)
+    psi_l, sigma_l = lag.nacelle_yaw or (np.nan, np.nan)
+    assert sigma_f < 0.5 * np.radians(SURVEY_ERROR_DEG)  # the flight told the state something
+    assert np.degrees(psi_l) == pytest.approx(np.degrees(psi_f), abs=0.01)
+    assert sigma_l == pytest.approx(sigma_f, rel=0.01)
+    for a, b in zip(r_lag, r_full, strict=True):
+        assert a.T_world_body.distance_to(b.T_world_body)[0] < 0.01
+        assert a.nacelle_yaw_rad is not None and b.nacelle_yaw_rad is not None
+        assert abs(np.degrees(a.nacelle_yaw_rad - b.nacelle_yaw_rad)) < 0.01
+    np.testing.assert_allclose(r_lag[-1].covariance_6x6, r_full[-1].covariance_6x6, rtol=0.02, atol=1e-9)

@@ -223,6 +223,12 @@ class _FixedLagBackend(_Backend):
         self._smoother = gtsam.IncrementalFixedLagSmoother(lag, _isam2_params(config))
         # See _Isam2Backend._set_isam: image-factor callbacks then get this object, not a copy of the window.
         self._theta = self._smoother.getLinearizationPoint()
+        #: The global states (the nacelle yaw: every keyframe's image factor sees it, its error is the same for
+        #: the whole flight). Each update stamps them with the newest keyframe's time again (GTSAM's
+        #: FixedLagSmoother moves a key given again in ``timestamps`` to its new time), so they never fall out
+        #: of the window: they are never marginalised and keep all the information the flight gave them, the
+        #: old keyframes' included (their marginal, a factor on the state and the window's oldest keyframes).
+        self._global: list[int] = []
 
     def update(
         self,
@@ -231,8 +237,9 @@ class _FixedLagBackend(_Backend):
         remove: list[int],
         timestamp: float | None,
     ) -> list[int]:
-        keys = list(values.keys())  # noqa: SIM118 (gtsam.Values)
-        stamps = {int(k): float(timestamp) for k in keys} if timestamp is not None else {}
+        keys = [int(k) for k in values.keys()]  # noqa: SIM118 (gtsam.Values)
+        self._global.extend(k for k in keys if not _is_pose_key(k))
+        stamps = {k: float(timestamp) for k in (*keys, *self._global)} if timestamp is not None else {}
         try:
             self._smoother.update(factors, values, stamps, remove)
         except RuntimeError as exc:
@@ -244,6 +251,9 @@ class _FixedLagBackend(_Backend):
 
     def holds(self, key: int) -> bool:
         return bool(self._theta.exists(key))
+
+    def vector(self, key: int) -> FloatArray:
+        return np.asarray(self._smoother.calculateEstimateVector(key), dtype=np.float64).reshape(-1)
 
     def estimates(self) -> dict[int, gtsam.Pose3]:
         v = self._smoother.calculateEstimate()

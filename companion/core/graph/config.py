@@ -176,8 +176,8 @@ class GraphConfig:
     #: is the same in every keyframe, so the per-sample weighting let the keyframes average it away: on the
     #: ``realistic`` profile (a 2 deg survey) the estimate's yaw followed the surveyed rotor (2.5-3.0 deg off on
     #: the three flights whose survey was 2.8-3.0 deg off) with a yaw NEES of 9-15. Needs the tower's position
-    #: (``BodyWidths.tower_axis_ne_m``) and the full iSAM2 or the batch solver (a fixed-lag smoother would
-    #: marginalise the state: it falls back to the per-sample weighting).
+    #: (``BodyWidths.tower_axis_ne_m``); a fixed-lag smoother keeps it in its window (re-stamped at every
+    #: update, never marginalised: ``backends._FixedLagBackend``).
     nacelle_yaw_state: bool = True
     robust_loss: RobustLoss = RobustLoss.HUBER
     #: Robust threshold in sigmas (None: the usual 95 % efficiency constant of the loss).

@@ -121,13 +121,13 @@ class _PoseGraphEstimator:
         self.prediction_covariance: FloatArray | None = None
         #: The local fit the innovation gate last refused while adding the current keyframe (None: none).
         self._refused_fit: Pose | None = None
-        #: The nacelle yaw state (``GraphConfig.nacelle_yaw_state``; None: off, or no tower position, or fixed
-        #: lag). ``nacelle_prior``: (rad, 1 sigma rad) instead of the survey's (0, ``nacelle_yaw_sigma_deg``), a
-        #: previous graph's estimate carried over a restart.
+        #: The nacelle yaw state (``GraphConfig.nacelle_yaw_state``; None: off, or no tower position; a fixed-lag
+        #: smoother keeps it in its window, ``_FixedLagBackend``). ``nacelle_prior``: (rad, 1 sigma rad) instead
+        #: of the survey's (0, ``nacelle_yaw_sigma_deg``), a previous graph's estimate carried over a restart.
         self._nacelle: NacelleYaw | None = None
         axis = self.body_widths.tower_axis_ne_m
         yaw_sigma_deg = config.nacelle_yaw_sigma_deg
-        if config.nacelle_yaw_state and yaw_sigma_deg is not None and axis is not None and not config.fixed_lag:
+        if config.nacelle_yaw_state and yaw_sigma_deg is not None and axis is not None:
             mean, sigma = nacelle_prior or (0.0, float(np.radians(yaw_sigma_deg)))
             self._nacelle = NacelleYaw((float(axis[0]), float(axis[1])), float(mean), float(sigma))
         self._nacelle_key = nacelle_key() if self._nacelle is not None else 0
