@@ -206,17 +206,6 @@ def load_config(path: str | Path, *, origin_from_autopilot: bool = False) -> App
         site=site,
         origin=parse_dataclass(OriginConfig, root.sub("origin"), base),
     )
-    g = cfg.graph
-    if g.fixed_lag and g.nacelle_yaw_state and g.nacelle_yaw_sigma_deg is not None:
-        # A fixed-lag smoother has no nacelle yaw state (it would marginalise it): the rotor samples are then
-        # weighted by the survey's sigma, an error shared by every keyframe, and the estimate follows the surveyed
-        # rotor with an overconfident covariance (onshore_default realistic, fixed_lag_s = 60: 1,352 of 2,669
-        # estimates beyond 3 sigma, results/soak/README.md). Refused rather than sent.
-        key = "fixed_lag_s" if g.fixed_lag_s is not None else "fixed_lag_keyframes"
-        raise ConfigError(f"{p}: graph.{key}: a fixed-lag graph cannot keep the nacelle yaw state that "
-                          f"graph.nacelle_yaw_sigma_deg = {g.nacelle_yaw_sigma_deg:g} asks for (it would send "
-                          "overconfident poses); leave it unset, or set nacelle_yaw_sigma_deg = \"none\" for an "
-                          "exactly known nacelle yaw")
     if cfg.connection.gate.signing_key_file is not None:  # a missing or malformed key: found now, not in flight
         read_signing_key(cfg.connection.gate.signing_key_file)
     out = cfg.output

@@ -111,16 +111,13 @@ def test_bad_values_name_file_and_key(tmp_path: Path, change: tuple[str, str], m
     assert "\n" not in str(ei.value)
 
 
-def test_a_fixed_lag_graph_refuses_a_surveyed_nacelle_yaw_but_takes_an_exact_one(tmp_path: Path):
-    # fixed lag would drop the nacelle yaw state and send overconfident poses (results/soak/README.md)
+def test_a_fixed_lag_graph_takes_a_surveyed_nacelle_yaw(tmp_path: Path):
+    # the fixed-lag smoother keeps the nacelle yaw state in its window (tests/core/test_graph_nacelle.py)
     lag = GOOD.replace("[graph]\n", "[graph]\nfixed_lag_s = 60.0\n")
-    with pytest.raises(ConfigError, match=r"graph.fixed_lag_s: a fixed-lag graph cannot keep the nacelle yaw") as ei:
-        load_config(_write(tmp_path, lag))
-    assert "\n" not in str(ei.value)
+    g = load_config(_write(tmp_path, lag)).graph
+    assert g.fixed_lag_s == 60.0 and g.nacelle_yaw_state and g.nacelle_yaw_sigma_deg is not None
     exact = lag.replace("[graph]\n", '[graph]\nnacelle_yaw_sigma_deg = "none"\n')
-    assert load_config(_write(tmp_path, exact)).graph.fixed_lag_s == 60.0
-    no_state = lag.replace("[graph]\n", "[graph]\nnacelle_yaw_state = false\n")
-    assert load_config(_write(tmp_path, no_state)).graph.fixed_lag_s == 60.0
+    assert load_config(_write(tmp_path, exact)).graph.nacelle_yaw_sigma_deg is None
 
 
 def test_missing_required_section(tmp_path: Path):
