@@ -20,7 +20,6 @@ stand-in loop of ``tests/sitl/test_closed_loop.py``.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -32,14 +31,13 @@ from companion.app.publisher import Estimate, EstimatePublisher
 from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import Pose
 from companion.core.gnss_anchor import AnchorConfig, GnssAnchor
-from companion.core.health import HealthInputs
 from companion.core.telemetry_filter import PositionSmoother, SmootherConfig
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
 from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
 from sitl.ekf_fusion import PX4_PROFILES, FusionConfig, VisionFusion
 from sitl.mock_autopilot import EstimateMessage, ReceivedEstimate, StreamRates, VehicleState
-from sitl.offline import FlightRecord, PosedSample, _after_health, frame_ticker
+from sitl.offline import FlightRecord, PosedSample, _after_health, frame_ticker, health_inputs, tick_estimate
 from sitl.scenario import Scenario
 from sitl.sim_camera import SimCamera
 
@@ -198,11 +196,6 @@ class _ClosedLoopTelemetry:
         g = self._gnss_at(self._traj.state_at(t_usec))  # type: ignore[attr-defined]
         return np.asarray(g.pos_ned_m, dtype=np.float64) if g.fix else np.full(3, np.nan)
 
-    def health_inputs(self, t_usec: int, visible: float) -> HealthInputs:
-        """Health's inputs at ``t_usec``: the link is always heard; the telemetry's age as the buffer has it."""
-        age = self.intake.telemetry_age_s(t_usec)
-        return HealthInputs(t_usec, 0.0, age if math.isfinite(age) else 0.0, visible)
-
 
 def run_closed_loop(
     scenario: Scenario,
@@ -247,25 +240,17 @@ def run_closed_loop(
             visible = out.prior_visible_fraction
         elif out is not None:
             visible = pipeline.prior_visible_fraction(out.T_world_body)
-            verdict = publisher.on_keyframe(out, tel_chain.health_inputs(t, visible))
+            verdict = publisher.on_keyframe(out, health_inputs(intake, t, visible))
             rec.keyframes += 1
             rec.keyframe_latency_ms.append((time.perf_counter() - t0) * 1e3)
             reinit |= _after_health(verdict.health, rec)
         while next_pub < t + frame_dt and next_pub <= end_usec:
             tel_chain.feed(next_pub)
             _, ap = tel_chain.state(next_pub)
-            status = publisher.tick(tel_chain.health_inputs(next_pub, visible))
+            status = publisher.tick(health_inputs(intake, next_pub, visible))
             reinit |= _after_health(status, rec)
-            decision = intake.guard(next_pub)
-            lookup = intake.pose_to_publish(next_pub, last_sent)
-            est = None
+            est, lookup = tick_estimate(intake, publisher, next_pub, last_sent, rec)
             if lookup is not None and lookup.T_world_body is not None:
-                est = publisher.estimate(lookup.time_usec, lookup.T_world_body)
-                if est is not None and not decision.send:
-                    rec.estimates_guarded += 1
-                    est = None
-                if est is not None and decision.inflation_6x6 is not None:
-                    est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
                 rec.telemetry_smoothed.append(PosedSample(next_pub, lookup.T_world_body))
             rec.publish_ticks += 1
             rec.groundtruth.append(PosedSample(next_pub, traj.pose_at(next_pub)))

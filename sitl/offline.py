@@ -29,14 +29,14 @@ import numpy as np
 
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
-from companion.app.publisher import EstimatePublisher, KeyframeVerdict
+from companion.app.publisher import Estimate, EstimatePublisher, KeyframeVerdict
 from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import FloatArray, Pose
 from companion.core.health import HealthInputs, HealthStatus
 from companion.core.telemetry_filter import PositionSmoother
 from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
-from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
+from companion.io.telemetry import AttitudeSample, PoseLookup, PositionSample, TelemetryBuffer
 from companion.progress import progress
 from sitl.mock_autopilot import StreamRates
 from sitl.scenario import Scenario
@@ -222,7 +222,7 @@ def run_offline(
             visible = pipeline.prior_visible_fraction(out.T_world_body)
             sent = publisher.filter.apply(tel) if publisher.filter.initialised else tel
             locked = publisher.status is not None and publisher.status.send_allowed
-            verdict = publisher.on_keyframe(out, telemetry.health_inputs(t, visible))
+            verdict = publisher.on_keyframe(out, health_inputs(telemetry.intake, t, visible))
             if locked or rec.keyframe_refusals:
                 refused, good = refused_good_correction(out, verdict.gate.accepted, sent, truth.pose_at(t))
                 rec.keyframe_refusals.append((t, refused, good))
@@ -242,19 +242,10 @@ def run_offline(
         while next_pub < t + frame_dt and next_pub <= end_usec:
             telemetry.feed(next_pub)
             raw_p = errors.corrupt(traj.state_at(next_pub)).T_world_body if keep_poses or session else None
-            status = publisher.tick(telemetry.health_inputs(next_pub, visible))
+            status = publisher.tick(health_inputs(telemetry.intake, next_pub, visible))
             reinit |= _after_health(status, rec)
-            decision = telemetry.intake.guard(next_pub)
-            lookup = telemetry.intake.pose_to_publish(next_pub, last_sent)
+            est, lookup = tick_estimate(telemetry.intake, publisher, next_pub, last_sent, rec)
             tel_p = None if lookup is None else lookup.T_world_body
-            est = None
-            if lookup is not None and tel_p is not None:
-                est = publisher.estimate(lookup.time_usec, tel_p)
-                if est is not None and not decision.send:
-                    rec.estimates_guarded += 1
-                    est = None
-                if est is not None and decision.inflation_6x6 is not None:
-                    est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
             if session is not None:
                 session.health(status)
                 if tel_p is not None and raw_p is not None:
@@ -325,10 +316,31 @@ class _OfflineTelemetry:
                 self._pos_k += 1
         self._now = until_usec
 
-    def health_inputs(self, t_usec: int, visible: float) -> HealthInputs:
-        """Health's inputs at ``t_usec``: the link is always heard offline; the telemetry's age as the buffer has it."""
-        age = self.intake.telemetry_age_s(t_usec)
-        return HealthInputs(t_usec, 0.0, age if math.isfinite(age) else 0.0, visible)
+
+def health_inputs(intake: TelemetryIntake, t_usec: int, visible: float) -> HealthInputs:
+    """Health's inputs at ``t_usec``: the link is always heard offline; the telemetry's age as ``intake``'s buffer
+    has it."""
+    age = intake.telemetry_age_s(t_usec)
+    return HealthInputs(t_usec, 0.0, age if math.isfinite(age) else 0.0, visible)
+
+
+def tick_estimate(
+    intake: TelemetryIntake, publisher: EstimatePublisher, t_usec: int, last_sent_usec: int | None, rec: FlightRecord
+) -> tuple[Estimate | None, PoseLookup | None]:
+    """One publish tick as ``companion run`` makes it: the intake's guard and the pose to publish, the publisher's
+    estimate of it, None when the guard stops it (counted in ``rec.estimates_guarded``), else with the doubt's
+    covariance inflation added. Returns (the estimate to send, the telemetry lookup it was made from)."""
+    decision = intake.guard(t_usec)
+    lookup = intake.pose_to_publish(t_usec, last_sent_usec)
+    if lookup is None or lookup.T_world_body is None:
+        return None, lookup
+    est = publisher.estimate(lookup.time_usec, lookup.T_world_body)
+    if est is not None and not decision.send:
+        rec.estimates_guarded += 1
+        return None, lookup
+    if est is not None and decision.inflation_6x6 is not None:
+        est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
+    return est, lookup
 
 
 def _after_health(status: HealthStatus, rec: FlightRecord) -> bool:

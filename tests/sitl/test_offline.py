@@ -66,7 +66,7 @@ def test_offline_telemetry_takes_the_live_intake_so_a_wild_sample_never_reaches_
     from companion.core.telemetry_filter import SmootherConfig
     from companion.core.telemetry_gate import TelemetryGateConfig
     from sitl.mock_autopilot import circle_state
-    from sitl.offline import _OfflineTelemetry
+    from sitl.offline import _OfflineTelemetry, health_inputs
 
     circle = circle_state((0.0, 0.0, -30.0), radius_m=15.0, period_s=40.0, t0_usec=0)
     wild_at = 1_000_000
@@ -91,4 +91,4 @@ def test_offline_telemetry_takes_the_live_intake_so_a_wild_sample_never_reaches_
         look = tel.intake.buffer.pose_at(t)
         assert look.T_world_body is not None and np.linalg.norm(look.T_world_body.t - circle(t).pos_ned_m) < 0.2
     assert tel.intake.guard(wild_at + 100_000).inflation_6x6 is not None  # doubted: the covariance grows
-    assert tel.health_inputs(2 * S, 0.5).telemetry_age_s == 0.0
+    assert health_inputs(tel.intake, 2 * S, 0.5).telemetry_age_s == 0.0

@@ -468,8 +468,9 @@ class _PoseGraphEstimator:
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
         gm_sigma, gm_tau = cfg.telemetry_sigma_translation_m, cfg.telemetry_correlation_s
-        gauss_markov = cfg.telemetry_gauss_markov and gm_sigma is not None and gm_tau is not None
-        if gauss_markov and gm_sigma is not None and gm_tau is not None:
+        gauss_markov = False
+        if cfg.telemetry_gauss_markov and gm_sigma is not None and gm_tau is not None:
+            gauss_markov = True
             # The GPS/IMU position error as a Gauss-Markov process: its stationary N(0, sigma^2) on a graph's
             # first keyframe, then one transition per step (GraphConfig.telemetry_gauss_markov).
             if rel is None:
