@@ -231,7 +231,7 @@ def run_closed_loop(
         out: KeyframeOutput | FrameSkipped | None = None
         t0 = time.perf_counter()
         if tel is not None:  # as companion run: a frame without a telemetry pose is not processed
-            frame = Frame(t, seq, f.rgb, None, {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
+            frame = Frame(t, seq, f.rgb, None, f.meta())
             if reinit:
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))

@@ -208,8 +208,7 @@ def run_offline(
         out: KeyframeOutput | FrameSkipped | None = None
         t0, c0 = time.perf_counter(), time.process_time()
         if tel is not None:  # as companion run: a frame without a telemetry pose is not processed
-            frame = Frame(t, seq, f.rgb, None,
-                          {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "blank": f.blank})
+            frame = Frame(t, seq, f.rgb, None, f.meta())
             if reinit:  # health asked for it since the last frame: before this one, as companion run does
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))

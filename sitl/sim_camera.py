@@ -35,12 +35,28 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SimFrame:
-    """One rendered frame: ``rgb`` (H, W, 3) uint8 at flight time ``t_usec``, ground-truth camera pose."""
+    """One rendered frame: ``rgb`` (H, W, 3) uint8 at flight time ``t_usec``, ground-truth camera pose.
+
+    ``skeleton_cam_m`` (6, 3): the TRUE turbine's skeleton points in this camera's optical frame, what an
+    error-free detector sees (the oracle perception renders it; see :meth:`meta`)."""
 
     t_usec: int
     rgb: np.ndarray
     T_world_cam: Pose
     blank: bool
+    skeleton_cam_m: np.ndarray | None = None
+
+    def meta(self) -> dict:
+        """The frame's SITL metadata: ground truth for scoring and for the oracle perception only.
+
+        ``oracle_skeleton_cam_m`` is the true skeleton in the camera frame, independent of any world frame: with a
+        survey error the companion's (surveyed) skeleton seen through the true ``T_world_cam`` is not what the
+        camera sees, and an oracle that rendered it would tell the graph the camera sits at the true pose relative
+        to the surveyed turbine (onshore_default realistic: 2.44 m, NEES 15)."""
+        m: dict = {"T_world_cam": self.T_world_cam.as_matrix().tolist(), "blank": self.blank}
+        if self.skeleton_cam_m is not None:
+            m["oracle_skeleton_cam_m"] = np.asarray(self.skeleton_cam_m).tolist()
+        return m
 
 
 class SimCamera:
@@ -55,14 +71,20 @@ class SimCamera:
         surface = SurfaceKind.SEA if "offshore" in scenario.name else SurfaceKind.LAND
         self.appearance = sample_appearance(rng, surface)
         self._fog = np.full((self.cam.height_px, self.cam.width_px, 3), 205, np.uint8)
+        self._true_skeleton_ned_m = scenario.turbine.skeleton().points_ned_m  # the rendered (true) turbine
+
+    def skeleton_cam_m(self, T_world_cam: Pose) -> np.ndarray:
+        """The true turbine's skeleton points (6, 3) in the optical frame of a camera at ``T_world_cam``."""
+        return T_world_cam.inverse().apply(self._true_skeleton_ned_m)
 
     def frame_at(self, t_usec: int) -> SimFrame:
         T_world_cam = self.trajectory.pose_at(t_usec) @ self.T_body_cam
         if self.scenario.camera_blank_at(t_usec):
             noise = np.random.default_rng(t_usec).integers(-3, 4, self._fog.shape, dtype=np.int16)
-            return SimFrame(t_usec, np.clip(self._fog + noise, 0, 255).astype(np.uint8), T_world_cam, True)
+            fog = np.clip(self._fog + noise, 0, 255).astype(np.uint8)
+            return SimFrame(t_usec, fog, T_world_cam, True, self.skeleton_cam_m(T_world_cam))
         img = render(self.scenario.turbine, self.cam, T_world_cam, self.appearance, jpeg=False).image_rgb
-        return SimFrame(t_usec, img, T_world_cam, False)
+        return SimFrame(t_usec, img, T_world_cam, False, self.skeleton_cam_m(T_world_cam))
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
@@ -87,7 +109,7 @@ def render_frame(camera: SimCamera, t_usec: int) -> RenderedFrame:
     t_render = time.perf_counter()
     f = camera.frame_at(t_usec)
     jpeg = encode_jpeg(f.rgb)
-    meta = {"T_world_cam": f.T_world_cam.as_matrix().tolist(), "flight_usec": t_usec, "blank": f.blank}
+    meta = {**f.meta(), "flight_usec": t_usec}
     return RenderedFrame(t_usec, jpeg, meta, (time.perf_counter() - t_render) * 1e3)
 
 

@@ -119,7 +119,8 @@ class _LapCamera(SimCamera):
         if path.exists():
             self.hits += 1
             T_world_cam = self.trajectory.pose_at(t_usec) @ self.T_body_cam
-            return SimFrame(t_usec, np.load(path), T_world_cam, self.scenario.camera_blank_at(tau))
+            blank = self.scenario.camera_blank_at(tau)
+            return SimFrame(t_usec, np.load(path), T_world_cam, blank, self.skeleton_cam_m(T_world_cam))
         self.renders += 1
         f = super().frame_at(t_usec)
         tmp = path.with_suffix(".tmp.npy")

@@ -1,8 +1,11 @@
 """Perception: a camera frame plus prior heatmaps -> skeleton heatmaps (7, H, W).
 
-``CNN`` (the default) runs the shipped skeleton network. ``ORACLE`` is for the simulator only: it renders
-error-free heatmaps from the ground-truth camera pose that the SITL frame stream attaches to each frame
-(``meta["T_world_cam"]``); it keeps the estimator testable without a network and is never the default.
+``CNN`` (the default) runs the shipped skeleton network. ``ORACLE`` is for the simulator only: it renders the
+heatmaps an error-free detector would give of the TRUE turbine, from the ground truth the SITL frame stream attaches
+to each frame: ``meta["oracle_skeleton_cam_m"]``, the true skeleton's 6 points in the camera's optical frame. It keeps
+the estimator testable without a network and is never the default. A frame without that key (a test's hand-made
+frame) falls back to the companion's own skeleton seen through ``meta["T_world_cam"]``, which is the true view only
+when the companion's turbine is the true one (no survey error).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from companion.core.camera import CameraIntrinsics
 from companion.core.frames import Pose
 from companion.core.heatmaps import LABEL_SIGMA_PX, project_skeleton, render_heatmaps
 from companion.core.skeleton import Skeleton
-from companion.errors import ConfigError, LinkError
+from companion.errors import ConfigError, LinkError, ValidationError
 from companion.io.frame_source import Frame
 from companion.perception.config import DEFAULT_MODEL, Backend, PerceptionConfig, PerceptionMode
 
@@ -61,7 +64,7 @@ class CnnPerception:
 
 
 class OraclePerception:
-    """Error-free heatmaps from the simulator's ground truth (``frame.meta['T_world_cam']``)."""
+    """Error-free heatmaps of the true turbine from the simulator's ground truth (``frame.meta``, see the module)."""
 
     def __init__(self, config: PerceptionConfig, cam: CameraIntrinsics, skeleton: Skeleton) -> None:
         self.cam = cam.scaled(config.heatmap_width_px, config.heatmap_height_px)
@@ -74,6 +77,13 @@ class OraclePerception:
     def heatmaps(self, frame: Frame, prior: np.ndarray) -> np.ndarray:
         if frame.meta.get("blank"):  # the simulator showed fog: there is nothing to see
             return np.zeros((7, self.cam.height_px, self.cam.width_px), np.float32)
+        pts = frame.meta.get("oracle_skeleton_cam_m")
+        if pts is not None:  # the true turbine in the camera frame: what the camera sees, whatever the survey
+            try:
+                sk = Skeleton(np.asarray(pts, dtype=np.float64))
+            except (ValidationError, ValueError, TypeError) as e:
+                raise LinkError(f"frame {frame.seq}: meta.oracle_skeleton_cam_m: {e}") from None
+            return render_heatmaps(project_skeleton(self.cam, Pose.identity(), sk), LABEL_SIGMA_PX)
         M = frame.meta.get("T_world_cam")
         if M is None:
             raise LinkError(f"frame {frame.seq}: oracle perception needs the SITL ground truth (meta.T_world_cam)")
