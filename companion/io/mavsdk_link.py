@@ -140,9 +140,9 @@ class MavsdkLink(_LinkStreams):
     async def connect(self) -> None:
         """Open the connection and wait for an autopilot; LinkError if none within the timeout."""
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
-        from mavsdk.asyncio.plugins.mocap import MocapAsync
         from mavsdk.asyncio.plugins.server_utility import ServerUtilityAsync
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
+        from mavsdk.plugins.mocap import Mocap
         from mavsdk.plugins.telemetry import Telemetry
 
         cfg = self.config
@@ -181,7 +181,7 @@ class MavsdkLink(_LinkStreams):
                                 f"from component {comp} within {cfg.connect_timeout_s:g} s "
                                 "([connection] autopilot_component_id)")
             self._telemetry = Telemetry(system._system)  # see the module docstring
-            self._mocap = MocapAsync(system)
+            self._mocap = Mocap(system._system)  # synchronous: see send_vision_position_estimate
             self._server_utility = ServerUtilityAsync(system)
             logger.info("autopilot %d/%d connected on %s; telemetry from other components is ignored",
                         *(self._bound or (sysid, 0)), cfg.url)
@@ -244,8 +244,12 @@ class MavsdkLink(_LinkStreams):
             raise LinkError("autopilot link is not connected")
         msg = VisionPositionEstimate(self._outgoing_usec(t), PositionBody(*p), AngleBody(*r), Covariance(cov),
                                      int(reset_counter) % 256)
+        # Called on the event loop, not through an executor as ``MocapAsync`` does: the C call only packs the
+        # message and queues it for MAVSDK's own sender thread (the gate's ``_send_from_mavsdk`` runs there), and
+        # ctypes releases the GIL meanwhile. The executor hop cost a thread wake-up, two GIL hand-overs and a
+        # loop wake-up per estimate at 30 Hz, beside the keyframe (results/latency.md).
         try:
-            await self._mocap.set_vision_position_estimate(msg)
+            self._mocap.set_vision_position_estimate(msg)
         except MocapError as exc:
             raise LinkError(f"VISION_POSITION_ESTIMATE not sent: {exc.result.name}") from exc
 
@@ -310,7 +314,7 @@ class MavsdkLink(_LinkStreams):
             velocity_covariance=Covariance(vc), reset_counter=int(reset_counter) % 256,
             estimator_type=Odometry.MavEstimatorType.VISION, quality_percent=int(quality_percent))
         try:
-            await self._mocap.set_odometry(msg)
+            self._mocap.set_odometry(msg)  # on the loop, as the vision estimate (see there)
         except MocapError as exc:
             raise LinkError(f"ODOMETRY not sent: {exc.result.name}") from exc
 
