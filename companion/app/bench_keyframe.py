@@ -6,8 +6,9 @@ executor (``runner._keyframe_loop``), one at a time. Two pipelines run side by s
 same frames, interleaved frame by frame so that both see the same machine load: the *baseline* (the recorded
 config, or ``--config``) and the *candidate* (the baseline with ``--set SECTION.KEY=VALUE`` overrides; with none,
 the same config twice: the ratios then show the benchmark's own noise). Each stage's p50 / p99 (prior render,
-CNN, search, graph less search, pipeline total) in wall time, the worker thread's CPU time per keyframe (less
-load sensitive than wall time), and candidate / baseline ratios; JSON with ``out``.
+CNN, search, graph less search, pipeline total) in wall time, the worker thread's CPU time per keyframe and the
+whole process's (``proc_cpu``: ONNX Runtime's other intra-op threads included; both far less load sensitive than
+wall time), and candidate / baseline ratios; JSON with ``out``.
 
 What it leaves out of the live loop: the publisher, health and the session recorder (no MCAP is written), the
 MAVLink and camera threads; what the live loop adds on top (frame wait and transport) is the recorded latency
@@ -36,7 +37,7 @@ from companion.io import log_schema as ls
 from companion.io.config import AppConfig
 from companion.io.mcap_read import read_session
 
-STAGES = ("prior", "cnn", "search", "graph", "total", "cpu")
+STAGES = ("prior", "cnn", "search", "graph", "total", "cpu", "proc_cpu")
 
 
 def apply_overrides(cfg: AppConfig, overrides: Sequence[str]) -> AppConfig:
@@ -66,7 +67,11 @@ def apply_overrides(cfg: AppConfig, overrides: Sequence[str]) -> AppConfig:
                 raise ConfigError(f"--set {item!r}: {exc}") from exc
         if old is not None and not isinstance(value, type(old)):
             raise ConfigError(f"--set {item!r}: [{section}] {name} is a {type(old).__name__}, got {value!r}")
-        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(sec, **{name: value})})  # type: ignore[arg-type, type-var]
+        try:  # a key whose default is None has no type to check against: its section's own checks run here
+            new_sec = dataclasses.replace(sec, **{name: value})  # type: ignore[type-var]
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"--set {item!r}: [{section}] {name}: {str(exc).splitlines()[0]}") from exc
+        cfg = dataclasses.replace(cfg, **{section: new_sec})  # type: ignore[arg-type]
     return cfg
 
 
@@ -77,7 +82,7 @@ def _pct(xs: Sequence[float]) -> dict[str, float | None]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
 
 
-def _stages(outs: Sequence[KeyframeOutput]) -> dict[str, dict[str, float | None]]:
+def _stages(outs: Sequence[KeyframeOutput], proc_cpu_ms: Sequence[float]) -> dict[str, dict[str, float | None]]:
     t = [o.timings for o in outs]
     return {
         "prior": _pct([x.prior_ms for x in t]),
@@ -86,6 +91,7 @@ def _stages(outs: Sequence[KeyframeOutput]) -> dict[str, dict[str, float | None]
         "graph": _pct([x.graph_ms - x.search_ms for x in t]),  # the factor graph itself, its search taken out
         "total": _pct([x.total_ms for x in t]),
         "cpu": _pct([x.cpu_ms for x in t]),
+        "proc_cpu": _pct(proc_cpu_ms),
     }
 
 
@@ -100,6 +106,8 @@ def _recorded(log: Path) -> dict[str, Any]:
         "prior_ms": _pct([k.timings_ms.get("prior", np.nan) for k in kfs]),
         "cnn_ms": _pct([k.timings_ms.get("cnn", np.nan) for k in kfs]),
         "graph_ms": _pct([k.timings_ms.get("graph", np.nan) for k in kfs]),
+        "search_ms": _pct([k.timings_ms.get("search", np.nan) for k in kfs]),  # sessions from 2026-12-20 on
+        "cpu_ms": _pct([k.timings_ms.get("cpu", np.nan) for k in kfs]),
         "wait_and_transport_ms": _pct([a - b for a, b in zip(lat, tot, strict=True)]),
     }
 
@@ -120,6 +128,9 @@ def bench_keyframes(
         perception = make_perception(cfg.perception, cfg.camera, cfg.turbine.skeleton())
         pipes[name] = LocalisationPipeline.from_config(cfg, perception)
     outs: dict[str, list[KeyframeOutput]] = {"baseline": [], "candidate": []}
+    #: the process's CPU time per keyframe, every thread (ONNX Runtime's intra-op threads too): nothing else runs
+    #: meanwhile (this thread waits on the result), so unlike ``cpu`` it counts the whole keyframe's CPU
+    proc_cpu: dict[str, list[float]] = {"baseline": [], "candidate": []}
     frames = 0
     t0 = time.perf_counter()
     load = [os.getloadavg()[0]]
@@ -133,9 +144,11 @@ def bench_keyframes(
             T_tel = inputs.frame_telemetry[frame.time_usec]
             order = ("baseline", "candidate") if i % 2 == 0 else ("candidate", "baseline")  # neither always first
             for name in order:
+                c0 = time.process_time()
                 out = pool.submit(pipes[name].process, frame, T_tel).result()
                 if isinstance(out, KeyframeOutput):
                     outs[name].append(out)
+                    proc_cpu[name].append((time.process_time() - c0) * 1e3)
             if frames % 200 == 0:
                 load.append(os.getloadavg()[0])
     load.append(os.getloadavg()[0])
@@ -151,7 +164,8 @@ def bench_keyframes(
     }
     for name, o in outs.items():
         timed = o[warmup_keyframes:]
-        res[name] = {"keyframes": len(o), "timed": len(timed), "ms": _stages(timed)}
+        res[name] = {"keyframes": len(o), "timed": len(timed),
+                     "ms": _stages(timed, proc_cpu[name][warmup_keyframes:])}
     ratios: dict[str, dict[str, float | None]] = {}
     for st in STAGES:
         b, c = res["baseline"]["ms"][st], res["candidate"]["ms"][st]
@@ -177,13 +191,16 @@ def format_report(res: Mapping[str, Any]) -> str:
         def f(v: float | None, w: int = 9, p: int = 1) -> str:
             return f"{'-':>{w}s}" if v is None else f"{v:{w}.{p}f}"
 
-        name = "cpu (thr)" if st == "cpu" else st
+        name = {"cpu": "cpu (thr)", "proc_cpu": "cpu (all)"}.get(st, st)
         lines.append(f"  {name:10s} {f(b['p50'])} {f(b['p99'])} {f(c['p50'])} {f(c['p99'])} "
                      f"{f(r['p50'], 6, 2)} {f(r['p99'], 6, 2)}")
     rec = res["recorded"]
     lines.append(f"  recorded live: latency p50/p99 {rec['latency_ms']['p50']:.0f}/{rec['latency_ms']['p99']:.0f} ms, "
                  f"wait + transport p50 {rec['wait_and_transport_ms']['p50']:.1f} ms "
                  f"(cnn {rec['cnn_ms']['p50']:.1f}, graph {rec['graph_ms']['p50']:.1f} ms p50)")
+    if rec.get("cpu_ms", {}).get("p50") is not None:  # recorded by sessions from 2026-12-20 on
+        lines.append(f"  recorded live: search p50/p99 {rec['search_ms']['p50']:.1f}/{rec['search_ms']['p99']:.1f} ms, "
+                     f"keyframe thread CPU p50/p99 {rec['cpu_ms']['p50']:.1f}/{rec['cpu_ms']['p99']:.1f} ms")
     if not res["candidate_keyframes_equal_baseline"] and not res["overrides"]:
         lines.append("  warning: the two identical pipelines disagreed (a nondeterministic stage?)")
     return "\n".join(lines)

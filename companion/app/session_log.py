@@ -115,6 +115,8 @@ def log_keyframe(
             "prior": out.timings.prior_ms,
             "cnn": out.timings.cnn_ms,
             "graph": out.timings.graph_ms,
+            "search": out.timings.search_ms,  # the part of graph spent measuring (association, edges)
+            "cpu": out.timings.cpu_ms,  # the keyframe thread's CPU time: what the wall times are beside load
             "fit_rms_px": out.fit_rms_px,
         },
     )

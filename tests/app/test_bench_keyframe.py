@@ -29,7 +29,7 @@ def test_breakdown_baseline_against_candidate(session: Path, tmp_path: Path, cap
     r = json.loads(same.read_text())
     assert r["baseline"]["keyframes"] == r["candidate"]["keyframes"] == r["recorded"]["keyframes"] > 3
     assert r["candidate_keyframes_equal_baseline"]  # the same config twice: the same estimates
-    for stage in ("prior", "cnn", "search", "graph", "total", "cpu"):
+    for stage in ("prior", "cnn", "search", "graph", "total", "cpu", "proc_cpu"):
         assert r["baseline"]["ms"][stage]["p50"] >= 0 and r["candidate_over_baseline"][stage]["p50"] is not None
 
     other = tmp_path / "other.json"
