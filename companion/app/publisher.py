@@ -268,7 +268,7 @@ class EstimatePublisher:
 
     def _published_covariance(self, T_tel: Pose, eps: float = 1e-6) -> np.ndarray:
         """Covariance of (position, roll, pitch, yaw) of ``apply_correction(C, T_tel)``: the filter's covariance
-        of C mapped to the vehicle, plus the persistent error (``persistent_sigma_*``) that it cannot show."""
+        of C mapped to the vehicle, plus the persistent error that it cannot show (``persistent_model``)."""
         xi0 = self.filter.xi
         P = self.filter.covariance
 
@@ -284,8 +284,5 @@ class EstimatePublisher:
             dy = f(xi0 + d) - y0
             dy[3:] = wrap_angle_rad(dy[3:])
             J[:, k] = dy / eps
-        c = self.filter.config
-        rp, yaw = math.radians(c.persistent_sigma_roll_pitch_deg), math.radians(c.persistent_sigma_yaw_deg)
-        persistent = np.array([c.persistent_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
-        cov = J @ P @ J.T + np.diag(persistent)
+        cov = J @ P @ J.T + np.diag(self.filter.persistent_variances())
         return 0.5 * (cov + cov.T)

@@ -51,12 +51,19 @@ from enum import Enum
 import numpy as np
 
 from companion.core.frames import FloatArray, Pose, so3_exp, so3_log
+from companion.core.persistent_error import PersistentErrorConfig, PersistentErrorEstimator
 from companion.errors import ValidationError, require_finite
 
 log = logging.getLogger(__name__)
 
 #: chi-square 99 % quantile for 6 degrees of freedom.
 CHI2_6DOF_99 = 16.8119
+#: ``CorrectionFilterConfig.persistent_model`` values.
+PERSISTENT_MODELS = ("constant", "adaptive")
+#: A correction whose position offset is within this of zero (m) comes from a keyframe whose position is the
+#: telemetry's (the graph's pass-through, ``[graph] image_position_floor_m``): exactly zero there, never for an
+#: image position.
+PASS_THROUGH_POSITION_M = 1e-9
 
 
 @dataclass(frozen=True)
@@ -107,6 +114,20 @@ class CorrectionFilterConfig:
     persistent_sigma_position_m: float = 0.6
     persistent_sigma_roll_pitch_deg: float = 0.18
     persistent_sigma_yaw_deg: float = 0.6
+    #: Where that persistent error comes from: ``constant``, the ``persistent_sigma_*`` above in every flight;
+    #: ``adaptive``, estimated in flight from the innovations of the accepted keyframes (covariance matching,
+    #: :mod:`companion.core.persistent_error`: the window, floors and ceilings below), and none on the position
+    #: of a keyframe whose position is the receiver's (the graph's RTK pass-through: the receiver's sigma and
+    #: the graph's check are in its covariance already).
+    persistent_model: str = "constant"
+    persistent_window_s: float = 30.0
+    persistent_min_pairs: int = 10
+    persistent_floor_position_m: float = 0.15
+    persistent_floor_roll_pitch_deg: float = 0.1
+    persistent_floor_yaw_deg: float = 0.15
+    persistent_ceiling_position_m: float = 1.0
+    persistent_ceiling_roll_pitch_deg: float = 0.5
+    persistent_ceiling_yaw_deg: float = 1.5
 
     def __post_init__(self) -> None:
         vals = [
@@ -136,10 +157,29 @@ class CorrectionFilterConfig:
             require_finite(f"correction filter {name}", v)
             if v < 0.0:
                 raise ValidationError(f"correction filter {name} must be >= 0, got {v}")
+        if self.persistent_model not in PERSISTENT_MODELS:
+            raise ValidationError(
+                f"correction filter persistent_model must be one of {', '.join(PERSISTENT_MODELS)}, "
+                f"got {self.persistent_model!r}"
+            )
+        self.persistent_config()  # validates the window, floors and ceilings
         if self.max_consecutive_rejections < 1:
             raise ValidationError(
                 f"correction filter max_consecutive_rejections must be >= 1, got {self.max_consecutive_rejections}"
             )
+
+    def persistent_config(self) -> PersistentErrorConfig:
+        """The adaptive persistent-error estimate's settings (``persistent_model = "adaptive"``)."""
+        return PersistentErrorConfig(
+            window_s=self.persistent_window_s,
+            min_pairs=self.persistent_min_pairs,
+            floor_position_m=self.persistent_floor_position_m,
+            floor_roll_pitch_deg=self.persistent_floor_roll_pitch_deg,
+            floor_yaw_deg=self.persistent_floor_yaw_deg,
+            ceiling_position_m=self.persistent_ceiling_position_m,
+            ceiling_roll_pitch_deg=self.persistent_ceiling_roll_pitch_deg,
+            ceiling_yaw_deg=self.persistent_ceiling_yaw_deg,
+        )
 
 
 class GateOutcome(Enum):
@@ -272,6 +312,12 @@ class CorrectionFilter:
         self._consecutive = 0
         self.rejected_total = 0
         self.reinitialised_total = 0
+        self._time_s = 0.0  # the sum of predict()'s dt: the innovations' clock
+        self._persistent = PersistentErrorEstimator(
+            self.config.persistent_config(), 1.0 if self.config.fuse_keyframes else 2.0
+        )
+        self._chain = False  # the state holds an accepted keyframe (not a reset's prior or measurement)
+        self._position_from_receiver = False  # ... whose position was the telemetry's (pass-through)
 
     # ---- state ------------------------------------------------------------------------------------
     @property
@@ -312,11 +358,27 @@ class CorrectionFilter:
         the vehicle (``apply_correction``), so no vehicle pose is needed."""
         if not self._initialised:
             return math.inf, math.inf
-        c = self.config
         P = self.covariance
-        var_p = float(np.linalg.eigvalsh(P[:3, :3]).max()) + c.persistent_sigma_position_m**2
-        var_y = float(P[5, 5]) + math.radians(c.persistent_sigma_yaw_deg) ** 2
+        extra = self.persistent_variances()
+        var_p = float(np.linalg.eigvalsh(P[:3, :3]).max()) + float(extra[:3].max())
+        var_y = float(P[5, 5]) + float(extra[5])
         return math.sqrt(max(var_p, 0.0)), math.degrees(math.sqrt(max(var_y, 0.0)))
+
+    def persistent_variances(self) -> FloatArray:
+        """The persistent error's variances (x, y, z m^2; roll, pitch, yaw rad^2, at the vehicle) to add to the
+        covariance this filter's correction carries (``persistent_model``)."""
+        c = self.config
+        if c.persistent_model == "constant":
+            rp, yaw = math.radians(c.persistent_sigma_roll_pitch_deg), math.radians(c.persistent_sigma_yaw_deg)
+            return np.array([c.persistent_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
+        s = self._persistent.sigmas()
+        pos = 0.0 if self._position_from_receiver else float(s[0])
+        return np.array([pos, pos, pos, s[1], s[1], s[2]]) ** 2
+
+    @property
+    def persistent_estimator(self) -> PersistentErrorEstimator:
+        """The adaptive estimate (fed whatever ``persistent_model`` says; used only when ``adaptive``)."""
+        return self._persistent
 
     def apply(self, T_world_body_telemetry: Pose) -> Pose:
         """The telemetry pose corrected by the current correction (:func:`apply_correction`)."""
@@ -334,6 +396,8 @@ class CorrectionFilter:
         self._kf.P = P
         self._initialised = True
         self._consecutive = 0
+        self._chain = False
+        self._position_from_receiver = bool(np.max(np.abs(z[:3])) <= PASS_THROUGH_POSITION_M)
 
     def predict(self, dt_s: float) -> None:
         """Prediction over ``dt_s`` seconds: random walk of ``b``, Gauss-Markov decay of ``w`` (no-op before the
@@ -341,6 +405,7 @@ class CorrectionFilter:
         require_finite("dt_s", dt_s)
         if dt_s < 0.0:
             raise ValidationError(f"correction filter dt_s must be >= 0, got {dt_s}")
+        self._time_s += dt_s
         if not self._initialised or dt_s == 0.0:
             return
         c = self.config
@@ -384,9 +449,15 @@ class CorrectionFilter:
                 return GateResult(GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total)
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
+        through = bool(np.max(np.abs(z[:3])) <= PASS_THROUGH_POSITION_M)
+        if self._chain:  # the prediction holds the previous accepted keyframe: an innovation of two keyframes
+            self._persistent.add(self._time_s, y, S, position_measured=not (through or self._position_from_receiver))
         if not self.config.fuse_keyframes:
             self.reset(z, R)
+            self._chain = True
             return self._result(GateOutcome.ACCEPTED, d2)
+        self._chain = True
+        self._position_from_receiver = through
         self._kf.update((x + y).reshape(6, 1), R=R)
         state = np.asarray(self._kf.x, dtype=np.float64).reshape(12)
         total = so3_log(so3_exp(state[3:6] + state[9:12]))  # keep the rotation vector canonical (|r| <= pi)
