@@ -361,7 +361,7 @@ class LocalisationPipeline:
             # error the old graph had found, where the bare GPS/IMU pose has them all again.
             log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it at their fit", n)
             correction = correction_from_poses(newest[0], newest[1])
-            self.reinitialise(GraphSeed(correction, cfg.prior_sigma_translation_m, cfg.prior_sigma_rotation_rad))
+            self.reinitialise(GraphSeed(correction, cfg.first_prior_sigma_translation_m, cfg.prior_sigma_rotation_rad))
             return
         log.warning("re-lock: the graph refused %d keyframes' images in a row: restarting it from the GPS/IMU pose", n)
         self.reinitialise()

@@ -170,6 +170,30 @@ def relative_motion_factor(
     return gtsam.BetweenFactorPose3(key_prev, key, to_gtsam_pose(T_prev_cur), noise)
 
 
+def relative_motion_factors(
+    key_prev: int,
+    key: int,
+    T_prev_cur: Pose,
+    sigma_translation_m: float,
+    sigma_rotation_rad: float,
+    cauchy_k: float | None = None,
+) -> list[gtsam.NonlinearFactor]:
+    """The relative motion as the graph adds it: one Gaussian :func:`relative_motion_factor`, or, with
+    ``cauchy_k``, two, each with its own Cauchy loss on its 3-D whitened residual, one on the translation and one
+    on the rotation. A loss on the whole 6-D residual dropped the rotation with the translation at a position
+    step (a 2 m EKF reset is ~60 sigmas of 3 cm): the step's keyframe was then free in yaw, and took 1.7 deg of
+    it to explain the step sideways (tests/app/test_pipeline_lock.py); a position reset leaves the gyro's
+    rotation as good as ever, and a yaw reset (2-4 deg) the translation."""
+    if cauchy_k is None:
+        return [relative_motion_factor(key_prev, key, T_prev_cur, sigma_translation_m, sigma_rotation_rad)]
+    from companion.core.graph.wiring import _UNCONSTRAINED
+
+    return [
+        relative_motion_factor(key_prev, key, T_prev_cur, sigma_translation_m, _UNCONSTRAINED, cauchy_k),
+        relative_motion_factor(key_prev, key, T_prev_cur, _UNCONSTRAINED, sigma_rotation_rad, cauchy_k),
+    ]
+
+
 def pose_prior_factor(
     key: int, T_world_body: Pose, sigma_translation_m: float, sigma_rotation_rad: float
 ) -> gtsam.NonlinearFactor:
@@ -232,6 +256,7 @@ def telemetry_gauss_markov_factor(
     sigma_m: float,
     tau_s: float,
     jitter_m: float,
+    cauchy_k: float | None = None,
 ) -> gtsam.CustomFactor:
     """Gauss-Markov factor of the GPS/IMU position error between two consecutive keyframes ``keys = (a, b)``.
 
@@ -243,6 +268,12 @@ def telemetry_gauss_markov_factor(
     GPS/IMU displacement by no more than the GNSS error itself changes (an RTK receiver's centimetres; a
     standard one's metres over its time constant), and the mean reversion pulls it back to the telemetry as
     much as ``sigma_m`` says, no more.
+
+    ``cauchy_k`` (sigmas of the whitened 3-D residual; None: Gaussian): a Cauchy loss, as on the relative motion
+    (:func:`relative_motion_factor`). The process has no steps, but the GPS/IMU output does (a GNSS jump, an EKF
+    position reset: 0.5-3 m against the transition's ~0.2 m for a standard receiver a keyframe apart): with a
+    Gaussian loss this factor carries the step into the chain as firmly as a Gaussian relative motion would, and
+    the images that contradict it pull the whole history (``GraphConfig.odom_cauchy_k``).
     """
     import gtsam
 
@@ -255,6 +286,10 @@ def telemetry_gauss_markov_factor(
             f"Gauss-Markov telemetry factor needs positive dt, sigma, tau (and jitter >= 0), "
             f"got {dt_s}, {sigma_m}, {tau_s}, {jitter_m}"
         )
+    if cauchy_k is not None:
+        require_finite("Gauss-Markov telemetry Cauchy k", [cauchy_k])
+        if cauchy_k <= 0.0:
+            raise ValidationError(f"Gauss-Markov telemetry Cauchy k must be positive, got {cauchy_k}")
     phi = float(np.exp(-dt_s / tau_s))
     sigma = float(np.sqrt(sigma_m**2 * (1.0 - phi * phi) + (1.0 + phi * phi) * jitter_m**2))
 
@@ -269,7 +304,10 @@ def telemetry_gauss_markov_factor(
             H[0], H[1] = Ja, Jb
         return e
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), list(keys), error_func)
+    noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    if cauchy_k is not None:
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(float(cauchy_k)), noise)
+    return gtsam.CustomFactor(noise, list(keys), error_func)
 
 
 def tilt_factor(key: int, T_world_body: Pose, sigma_rad: float) -> gtsam.NonlinearFactor:

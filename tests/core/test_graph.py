@@ -675,8 +675,9 @@ def test_telemetry_prior_bounds_what_a_biased_network_does_to_a_weakly_fixed_pos
         return max(r.T_world_body.distance_to(g)[0] for r, g in zip(res, gt, strict=True))
 
     # A loose chain (0.1 m per step): over a long enough stretch, any chain lets a consistent bias through.
-    # The prior taken as white (telemetry_correlation_s None): the GPS/IMU poses here are exact.
-    loose = GraphConfig(odom_sigma_translation_m=0.1, telemetry_correlation_s=None)
+    # The prior taken as white (telemetry_correlation_s None): the GPS/IMU poses here are exact. The first
+    # keyframe's prior is 1 m in both (else it follows the receiver's 3 m: this test is about the others).
+    loose = GraphConfig(odom_sigma_translation_m=0.1, telemetry_correlation_s=None, prior_sigma_translation_m=1.0)
     free = worst_error_m(loose)
     held = worst_error_m(replace(loose, telemetry_sigma_translation_m=3.0, telemetry_sigma_rotation_rad=0.05))
     assert free > 0.4 and held < 0.5 * free, (free, held)

@@ -66,8 +66,14 @@ def _flight(n: int = 40, offset_m: FloatArray = OFFSET_M, heading_err_deg: float
     return gt, gps, measures
 
 
-#: A standard GNSS (the shipped defaults: an offset correlated over a minute, the compass).
-CFG = GraphConfig(telemetry_sigma_translation_m=2.5, telemetry_sigma_rotation_rad=float(np.radians(3.0)))
+#: A standard GNSS (the shipped defaults: an offset correlated over a minute, the compass), with the 1 m first
+#: prior these flights were written for (the default follows the receiver's 2.5 m: on this short synthetic arc
+#: the state's sigma is then 1.6 deg instead of 1.1).
+CFG = GraphConfig(
+    telemetry_sigma_translation_m=2.5,
+    telemetry_sigma_rotation_rad=float(np.radians(3.0)),
+    prior_sigma_translation_m=1.0,
+)
 #: An RTK receiver: the GPS/IMU positions within centimetres, so the trajectory fixes the world's yaw.
 RTK = replace(CFG, telemetry_sigma_translation_m=0.05, telemetry_correlation_s=None, prior_sigma_translation_m=0.05)
 

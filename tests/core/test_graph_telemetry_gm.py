@@ -153,3 +153,59 @@ def test_rtk_telemetry_position_is_passed_through_with_the_graphs_attitude_and_c
     cov = np.diag([0.05**2] * 3 + [1e-4] * 3)
     sent, sent_cov = est._pass_through(graph, cov, floated)
     assert sent is graph and sent_cov[0, 0] > 0.8**2
+
+
+def test_cauchy_gauss_markov_factor_gives_way_to_a_step_and_is_validated() -> None:
+    """``odom_cauchy_k`` on the Gauss-Markov factor too: within a sigma it is the Gaussian factor, a 2 m step
+    (an EKF position reset: ~9 sigmas of a standard receiver's transition 0.25 s apart) costs a sixth of the
+    Gaussian's (its pull: a twentieth). With a Gaussian loss that factor carried the step into the chain
+    (tests/app/test_pipeline_lock.py)."""
+    import gtsam
+
+    dt, tau, sigma, jitter = 0.25, 60.0, 2.5, 0.005
+    phi = np.exp(-dt / tau)
+    s = np.sqrt(sigma**2 * (1 - phi**2) + (1 + phi**2) * jitter**2)
+    v = gtsam.Values()
+    v.insert(1, to_gtsam_pose(Pose(np.eye(3), np.zeros(3))))
+    for dx, ratio_lo, ratio_hi in ((s, 0.7, 1.0), (2.0, 0.0, 0.2)):
+        v2 = gtsam.Values(v)
+        v2.insert(2, to_gtsam_pose(Pose(np.eye(3), np.array([dx, 0.0, 0.0]))))
+        args = ((1, 2), np.zeros(3), np.zeros(3), dt, sigma, tau, jitter)
+        gauss = telemetry_gauss_markov_factor(*args).error(v2)
+        cauchy = telemetry_gauss_markov_factor(*args, cauchy_k=2.0).error(v2)
+        assert ratio_lo <= cauchy / gauss <= ratio_hi, (dx, cauchy, gauss)
+    with pytest.raises(ValidationError, match="Cauchy"):
+        telemetry_gauss_markov_factor((1, 2), np.zeros(3), np.zeros(3), dt, sigma, tau, jitter, cauchy_k=-1.0)
+
+
+def test_cauchy_relative_motion_keeps_the_rotation_at_a_position_step() -> None:
+    """The Cauchy relative motion is two factors, translation and rotation, each with its own loss: at a 2 m
+    position step the gyro's rotation still weighs as a Gaussian factor (one loss on the 6-D residual dropped
+    it with the translation, and the step's keyframe took 1.7 deg of yaw to explain the step sideways)."""
+    import gtsam
+
+    from companion.core.factors import relative_motion_factors
+
+    v = gtsam.Values()
+    v.insert(1, to_gtsam_pose(Pose(np.eye(3), np.zeros(3))))
+    v.insert(2, to_gtsam_pose(Pose(so3_exp([0.0, 0.0, 0.002]), np.array([2.0, 0.0, 0.0]))))  # 67 and 1 sigma
+    ident = Pose(np.eye(3), np.zeros(3))
+    assert len(relative_motion_factors(1, 2, ident, 0.03, 0.002)) == 1  # Gaussian: the paper's one factor
+    trans, rot = relative_motion_factors(1, 2, ident, 0.03, 0.002, cauchy_k=2.0)
+    assert rot.error(v) == pytest.approx(2.0**2 / 2.0 * np.log1p((1.0 / 2.0) ** 2), rel=1e-3)  # Cauchy, 1 sigma
+    assert trans.error(v) < 0.02 * 0.5 * (2.0 / 0.03) ** 2
+
+
+def test_first_prior_follows_the_receiver_and_is_not_counted_twice() -> None:
+    """``prior_sigma_translation_m`` None: the first keyframe's position is as uncertain as the receiver says
+    (2.5 m), also with the Gauss-Markov process's own ``N(0, sigma^2)`` (one prior, not two)."""
+    from tests.core.test_graph import _empty_measure
+
+    std = replace(RTK, telemetry_sigma_translation_m=2.5, prior_sigma_translation_m=None)
+    assert std.first_prior_sigma_translation_m == 2.5
+    assert replace(std, prior_sigma_translation_m=0.7).first_prior_sigma_translation_m == 0.7
+    assert GraphConfig(telemetry_sigma_translation_m=None).first_prior_sigma_translation_m == 1.0
+    gt = _arc_path(2)
+    for cfg in (std, replace(std, telemetry_gauss_markov=False)):
+        r = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg).add_keyframe(1_000_000, gt[0], _empty_measure)
+        np.testing.assert_allclose(np.diag(r.covariance_6x6)[:3], 2.5**2, rtol=1e-3)

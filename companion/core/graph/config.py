@@ -92,16 +92,16 @@ class GraphConfig:
     drift_rate_sigma_m_per_s_sqrt_s: float | None = None
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
-    #: The first keyframe's prior around its GPS/IMU pose (1 sigma per axis). 1 m: with 3 m (a standard GNSS's
-    #: origin offset plus the survey, the correction filter's ``[filter] prior_sigma_position_m``) a tower-only
-    #: view leaves an axis at 3 m, above health's ``max_position_cov_trace_m2`` (4 m^2), so nothing was sent
-    #: until the rotor was seen: first estimate at 17.6 s on the default flight instead of 1.1 s, 80 % of the
-    #: flight sent instead of 99 %. Measured with the nacelle yaw state (``sitl matrix``, offline, 2026-12-20;
-    #: results/matrix/README.md): onshore_default realistic 0.88 m / 0.93 deg against 1.01 m / 2.03 deg with
-    #: 3 m, position NEES 0.9 against 1.3; hard_drift realistic 0.62 m against 0.63 m; a first lock from 4 m /
-    #: 3 deg and a re-lock after a 2 m step still pass (tests/app/test_pipeline_lock.py: the gate's chi2 of a
-    #: 4 m correction against 1 m is 16, under ``innovation_gate_chi2``, and the windows grow with it).
-    prior_sigma_translation_m: float = 1.0
+    #: The first keyframe's prior around its GPS/IMU pose (1 sigma per axis; None: the receiver's
+    #: ``telemetry_sigma_translation_m``, 1 m where that is unset too). The first GPS/IMU position is as far
+    #: off as the receiver's specification says (a standard GNSS: its origin offset, 2.5 m), so a tighter prior
+    #: claims what nobody knows: with the former fixed 1 m, ``harsh`` first locks started 3.6 m off with a
+    #: 1 m sigma, and on the 2 m vertical first-fix offset of tests/app/test_pipeline_lock.py the graph was
+    #: still 0.68 m off after 3.7 s (0.34 m from the receiver's 2.5 m). With ``telemetry_gauss_markov`` the
+    #: process's own ``N(0, sigma^2)`` on the first keyframe is that prior (not counted twice). Before the
+    #: images fix every direction (a tower-only view leaves the height along it) the covariance is then wider
+    #: than health's ``max_position_cov_trace_m2`` and nothing is sent: that is the truth of a 2.5 m receiver.
+    prior_sigma_translation_m: float | None = 1.0
     prior_sigma_rotation_rad: float = 0.05
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
     point_sigma_px: float = 4.0  # beta^p
@@ -250,7 +250,6 @@ class GraphConfig:
         fields = {
             "odom_sigma_translation_m": self.odom_sigma_translation_m,
             "odom_sigma_rotation_rad": self.odom_sigma_rotation_rad,
-            "prior_sigma_translation_m": self.prior_sigma_translation_m,
             "prior_sigma_rotation_rad": self.prior_sigma_rotation_rad,
             "point_sigma_px": self.point_sigma_px,
             "line_sigma_px": self.line_sigma_px,
@@ -272,6 +271,7 @@ class GraphConfig:
             if not (np.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"graph config {name} must be >= 0 and finite, got {v}")
         for name, opt in (
+            ("prior_sigma_translation_m", self.prior_sigma_translation_m),
             ("tilt_sigma_rad", self.tilt_sigma_rad),
             ("drift_rate_sigma_m_per_s_sqrt_s", self.drift_rate_sigma_m_per_s_sqrt_s),
             ("telemetry_sigma_translation_m", self.telemetry_sigma_translation_m),
@@ -332,6 +332,15 @@ class GraphConfig:
             raise ConfigError(f"graph config min_depth_m must be positive, got {self.min_depth_m}")
         if self.batch_max_iterations < 1:
             raise ConfigError("graph config batch_max_iterations must be >= 1")
+
+    @property
+    def first_prior_sigma_translation_m(self) -> float:
+        """The first keyframe's position sigma (m): ``prior_sigma_translation_m``, else the receiver's."""
+        if self.prior_sigma_translation_m is not None:
+            return float(self.prior_sigma_translation_m)
+        if self.telemetry_sigma_translation_m is not None:
+            return float(self.telemetry_sigma_translation_m)
+        return 1.0
 
     @property
     def robust_threshold(self) -> float:

@@ -26,7 +26,7 @@ from companion.core.factors import (
     pose_prior_factor,
     pose_sigmas,
     prepare_measurements,
-    relative_motion_factor,
+    relative_motion_factors,
     telemetry_gauss_markov_factor,
     tilt_factor,
     to_gtsam_pose,
@@ -311,7 +311,7 @@ class _PoseGraphEstimator:
         """(metres, radians) of the first keyframe's prior: the seed's, or ``prior_sigma_*`` around GPS/IMU."""
         if self.seed is not None:
             return self.seed.sigma_translation_m, self.seed.sigma_rotation_rad
-        return self.config.prior_sigma_translation_m, self.config.prior_sigma_rotation_rad
+        return self.config.first_prior_sigma_translation_m, self.config.prior_sigma_rotation_rad
 
     def predicted_covariance(self, rel: Pose | None) -> FloatArray:
         """Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the next keyframe.
@@ -427,19 +427,23 @@ class _PoseGraphEstimator:
         factors = gtsam.NonlinearFactorGraph()
         predicted, rel = self._prediction(T_world_body_gps)
         values = gtsam.Values()
+        gm_sigma, gm_tau = cfg.telemetry_sigma_translation_m, cfg.telemetry_correlation_s
+        gauss_markov = cfg.telemetry_gauss_markov and gm_sigma is not None and gm_tau is not None
         if rel is None:
-            factors.add(pose_prior_factor(key, predicted, *self._first_prior_sigmas()))
+            st0, sr0 = self._first_prior_sigmas()
+            if gauss_markov and self.seed is None and cfg.prior_sigma_translation_m is None:
+                st0 = _UNCONSTRAINED  # the process's own N(0, sigma^2) below is this prior (not counted twice)
+            factors.add(pose_prior_factor(key, predicted, st0, sr0))
         else:
-            factors.add(
-                relative_motion_factor(
-                    keyframe_key(k - 1),
-                    key,
-                    rel,
-                    cfg.odom_sigma_translation_m,
-                    cfg.odom_sigma_rotation_rad,
-                    cfg.odom_cauchy_k,
-                )
-            )
+            for f in relative_motion_factors(
+                keyframe_key(k - 1),
+                key,
+                rel,
+                cfg.odom_sigma_translation_m,
+                cfg.odom_sigma_rotation_rad,
+                cfg.odom_cauchy_k,
+            ):
+                factors.add(f)
         nac = self._nacelle
         if nac is not None:
             if not nac.inserted:
@@ -467,14 +471,15 @@ class _PoseGraphEstimator:
                 )
         if cfg.tilt_sigma_rad is not None:
             factors.add(tilt_factor(key, T_world_body_gps, cfg.tilt_sigma_rad))
-        gm_sigma, gm_tau = cfg.telemetry_sigma_translation_m, cfg.telemetry_correlation_s
-        gauss_markov = False
-        if cfg.telemetry_gauss_markov and gm_sigma is not None and gm_tau is not None:
-            gauss_markov = True
+        if gauss_markov:
+            assert gm_sigma is not None and gm_tau is not None
             # The GPS/IMU position error as a Gauss-Markov process: its stationary N(0, sigma^2) on a graph's
-            # first keyframe, then one transition per step (GraphConfig.telemetry_gauss_markov).
+            # first keyframe, then one transition per step (GraphConfig.telemetry_gauss_markov). Not on a seeded
+            # graph's: the seed's correction was found with it (counted twice, a seed as uncertain as the
+            # receiver would land halfway back to the bare GPS/IMU pose).
             if rel is None:
-                factors.add(pose_prior_factor(key, T_world_body_gps, gm_sigma, _UNCONSTRAINED))
+                if self.seed is None:
+                    factors.add(pose_prior_factor(key, T_world_body_gps, gm_sigma, _UNCONSTRAINED))
             elif step is not None and self._last_gps is not None:
                 factors.add(
                     telemetry_gauss_markov_factor(
@@ -485,6 +490,7 @@ class _PoseGraphEstimator:
                         gm_sigma,
                         gm_tau,
                         cfg.telemetry_jitter_m,
+                        cfg.odom_cauchy_k,
                     )
                 )
         st_on = cfg.telemetry_sigma_translation_m is not None and not gauss_markov
