@@ -118,13 +118,14 @@ class CorrectionFilterConfig:
     #: ``adaptive``, estimated in flight from the innovations of the accepted keyframes (covariance matching,
     #: :mod:`companion.core.persistent_error`: the window, floors and ceilings below), and none on the position
     #: of a keyframe whose position is the receiver's (the graph's RTK pass-through: the receiver's sigma and
-    #: the graph's check are in its covariance already).
+    #: the graph's check are in its covariance already), whose position covariance then does not grow between
+    #: keyframes either (the published position is the receiver's at every instant).
     persistent_model: str = "constant"
     persistent_window_s: float = 30.0
     persistent_min_pairs: int = 10
-    persistent_floor_position_m: float = 0.15
+    persistent_floor_position_m: float = 0.4
     persistent_floor_roll_pitch_deg: float = 0.1
-    persistent_floor_yaw_deg: float = 0.15
+    persistent_floor_yaw_deg: float = 0.4
     persistent_ceiling_position_m: float = 1.0
     persistent_ceiling_roll_pitch_deg: float = 0.5
     persistent_ceiling_yaw_deg: float = 1.5
@@ -421,6 +422,10 @@ class CorrectionFilter:
         F = np.eye(12)
         F[6:, 6:] *= phi
         Q = np.diag(np.concatenate([q * dt_s, s2 * (1.0 - phi * phi)]))
+        if c.persistent_model == "adaptive" and self._position_from_receiver:
+            # The carried position is the receiver's own (pass-through: the correction's position offset is zero):
+            # its error is the receiver's at every instant, the sigma its keyframe brought, and does not grow.
+            Q[[0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8]] = 0.0
         self._kf.predict(F=F, Q=Q)
 
     def update(self, correction_xi: np.ndarray, cov: np.ndarray) -> GateResult:

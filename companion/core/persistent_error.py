@@ -25,11 +25,10 @@ one for yaw), then held between a floor and a ceiling (:class:`PersistentErrorCo
 **What it cannot see.** An error that changes more slowly than the window (a bias of the network that stays for
 the whole flight, or that changes only with the view) is in every keyframe of the window alike, and cancels in
 the innovations. It is invisible to any estimate made from the corrections alone: the telemetry's own error drifts
-over the same time scales and the images are the only reference. The floor is there for it: it is the error the
-images keep at best (``[graph] image_position_floor_m``, 0.15 m, for the position), below which the estimate never
-goes. On the SITL flights of ``results/nees.md`` the image error is strongly correlated (0.97 from one keyframe to
-the next, still ~0.5 after 6 s), so this is not a corner case: the estimate tracks the fast part and the floor
-carries the slow one.
+over the same time scales and the images are the only reference. The floor is there for it, below which the
+estimate never goes. On the SITL flights of ``results/nees.md`` the image error is strongly correlated (0.9-0.98
+from one keyframe to the next, still ~0.5 after 6 s), so this is not a corner case: there the floor carries most
+of the error and the estimate adds the fast part (re-locks, views the network reads inconsistently).
 
 A keyframe whose position is the telemetry's (the graph's RTK pass-through, ``image_position_floor_m``: the
 correction's position offset is then exactly zero) measures no image position error: it is left out of the
@@ -62,12 +61,15 @@ class PersistentErrorConfig:
     window_s: float = 30.0
     #: Before this many innovation pairs in the window, the ceiling is sent (conservative start).
     min_pairs: int = 10
-    #: Floors: the error the images keep at best. Position: ``[graph] image_position_floor_m`` (0.15 m, the shipped
-    #: CNN on ``rtk`` flights); roll/pitch and yaw: a pixel of the 640 px / 90 deg camera is 0.14 deg, and the
-    #: network's offsets are about one pixel (``results/nees.md``).
-    floor_position_m: float = 0.15
+    #: Floors: the part of the image error the innovations cannot show (module doc), a property of the network and
+    #: the camera, not of a flight. Measured with the shipped CNN v4 on the SITL matrix (``results/nees.md``): the
+    #: keyframes' position error is 0.2-0.45 m per axis, 0.9-1.0 correlated from one keyframe to the next, while
+    #: the innovations' spread is below the graph's own marginals; 0.4 m is the lowest floor that adds no estimate
+    #: beyond 3 sigma there. Yaw 0.4 deg on the same flights (3 pixels of the 640 px / 90 deg camera at the
+    #: turbine's extent); roll/pitch 0.1 deg (the gravity vector fixes them).
+    floor_position_m: float = 0.4
     floor_roll_pitch_deg: float = 0.1
-    floor_yaw_deg: float = 0.15
+    floor_yaw_deg: float = 0.4
     #: Ceilings: beyond these the keyframes disagree with each other so much that the images are not the issue
     #: (the telemetry jumped, or a wrong lock): the gate and health deal with that, not the sigma. Below health's
     #: ``max_carried_sigma_*`` (1.5 m, 3 deg) so that the ceiling alone never stops the stream.

@@ -254,7 +254,10 @@ def test_adopting_keyframes_takes_each_accepted_correction_and_its_covariance():
 
 # ---- the persistent error: constant, or adaptive (covariance matching of the innovations) --------------------
 def _adaptive(**kw: object) -> CorrectionFilterConfig:
-    return CorrectionFilterConfig(persistent_model="adaptive", **kw)  # type: ignore[arg-type]
+    """Adaptive, with floors below what the tests put in (the shipped floors carry the flights' slow error)."""
+    floors = {"persistent_floor_position_m": 0.15, "persistent_floor_roll_pitch_deg": 0.1,
+              "persistent_floor_yaw_deg": 0.15}
+    return CorrectionFilterConfig(persistent_model="adaptive", **{**floors, **kw})  # type: ignore[arg-type]
 
 
 def _fly_adaptive(
@@ -354,6 +357,8 @@ def test_adaptive_persistent_error_is_none_on_a_receiver_position():
         f.update(xi, R)
     v = f.persistent_variances()
     assert np.all(v[:3] == 0.0) and v[5] > 0.0
+    f.predict(2.0)  # the receiver's position error does not grow with the carry; the heading's does
+    assert np.allclose(f.covariance[:3, :3], R[:3, :3]) and f.covariance[5, 5] > R[5, 5]
     assert f.persistent_estimator.counts()[0] == 0  # no position innovation counted
     f.predict(0.3)
     f.update(xi + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), R + np.diag([0.5, 0.5, 0.5, 0, 0, 0]))
