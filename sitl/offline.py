@@ -22,7 +22,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,7 @@ import numpy as np
 from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, KeyframeOutput, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher, KeyframeVerdict
+from companion.app.runner import estimate_to_send
 from companion.app.telemetry_intake import TelemetryIntake
 from companion.core.frames import FloatArray, Pose
 from companion.core.health import HealthInputs, HealthStatus
@@ -326,20 +327,18 @@ def health_inputs(intake: TelemetryIntake, t_usec: int, visible: float) -> Healt
 def tick_estimate(
     intake: TelemetryIntake, publisher: EstimatePublisher, t_usec: int, last_sent_usec: int | None, rec: FlightRecord
 ) -> tuple[Estimate | None, PoseLookup | None]:
-    """One publish tick as ``companion run`` makes it: the intake's guard and the pose to publish, the publisher's
-    estimate of it, None when the guard stops it (counted in ``rec.estimates_guarded``), else with the doubt's
-    covariance inflation added. Returns (the estimate to send, the telemetry lookup it was made from)."""
+    """One publish tick as ``companion run`` makes it: the intake's guard and the pose to publish, then
+    ``companion run``'s own :func:`companion.app.runner.estimate_to_send` (the publisher's estimate, None when the
+    guard stops it, counted in ``rec.estimates_guarded``, else with the doubt's covariance inflation added; offline
+    there is one frame, never stale). Returns (the estimate to send, the telemetry lookup it was made from)."""
     decision = intake.guard(t_usec)
     lookup = intake.pose_to_publish(t_usec, last_sent_usec)
     if lookup is None or lookup.T_world_body is None:
         return None, lookup
-    est = publisher.estimate(lookup.time_usec, lookup.T_world_body)
-    if est is not None and not decision.send:
+    tick = estimate_to_send(publisher, decision, lookup.time_usec, lookup.T_world_body)
+    if tick.held is not None:
         rec.estimates_guarded += 1
-        return None, lookup
-    if est is not None and decision.inflation_6x6 is not None:
-        est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
-    return est, lookup
+    return tick.estimate, lookup
 
 
 def _after_health(status: HealthStatus, rec: FlightRecord) -> bool:

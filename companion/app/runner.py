@@ -41,7 +41,7 @@ from companion.app.perception import make_perception
 from companion.app.pipeline import FrameSkipped, LocalisationPipeline
 from companion.app.publisher import Estimate, EstimatePublisher
 from companion.app.session_log import attach_log_handler, detach_log_handler, log_frame, log_keyframe, log_reinit
-from companion.app.telemetry_intake import TelemetryIntake
+from companion.app.telemetry_intake import SendDecision, TelemetryIntake
 from companion.core.frames import GeodeticPoint, Pose, geodetic_to_ned
 from companion.core.gnss_anchor import GnssAnchor
 from companion.core.health import HealthInputs, HealthState, HealthStatus
@@ -80,6 +80,39 @@ class RunStats:
     send_errors: int = 0
     task_restarts: dict[str, int] = field(default_factory=dict)
     keyframe_latency_ms: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TickEstimate:
+    """What one publish tick sends (:func:`estimate_to_send`): ``estimate``, or None and why: ``suppressed`` (the
+    publisher has none: not locked, or health stops it) or ``held`` (the intake's guard stopped it: the first
+    word of its reason; or ``"origin"``: the EKF origin's frame is unknown or stale). ``inflated``: the guard's
+    covariance inflation for doubtful inputs was added to the estimate."""
+
+    estimate: Estimate | None
+    suppressed: bool = False
+    held: str | None = None
+    inflated: bool = False
+
+
+def estimate_to_send(
+    publisher: EstimatePublisher, decision: SendDecision, time_usec: int, T_world_body: Pose,
+    frame_current: bool = True,
+) -> TickEstimate:
+    """One publish tick's estimate from the telemetry pose to publish (``TelemetryIntake.pose_to_publish``) and the
+    intake's guard ``decision``: the publisher's estimate of it, held when the guard says not to send or when the
+    frame is not ``frame_current`` (checked in that order), else with the guard's inflation added. ``companion run``
+    and the simulator's offline flights (``sitl.offline.tick_estimate``) make each tick with it."""
+    est = publisher.estimate(time_usec, T_world_body)
+    if est is None:
+        return TickEstimate(None, suppressed=True)
+    if not decision.send:
+        return TickEstimate(None, held=decision.reason.split(" ")[0])
+    if not frame_current:
+        return TickEstimate(None, held="origin")
+    if decision.inflation_6x6 is not None:  # doubtful inputs: the covariance grows (TelemetryIntake)
+        return TickEstimate(replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6), inflated=True)
+    return TickEstimate(est)
 
 
 async def supervise(name: str, make: Callable[[], Awaitable[None]], stats: RunStats, backoff_s: float = 0.5) -> None:
@@ -503,21 +536,17 @@ class CompanionApp:
                 # channel's log times stay monotonic (issue 22)
                 self._telemetry_logged_usec = lookup.time_usec
                 self.recorder.log_pose(ls.TOPIC_POSE_TELEMETRY, lookup.time_usec, lookup.T_world_body)
-            est = self.publisher.estimate(lookup.time_usec, lookup.T_world_body)
-            if est is None:
-                self.stats.estimates_suppressed += 1
+            frame_current = self.origin.send_allowed and self.origin.epoch == self._epoch_applied
+            tick = estimate_to_send(self.publisher, decision, lookup.time_usec, lookup.T_world_body, frame_current)
+            if tick.estimate is None:
+                if tick.suppressed:
+                    self.stats.estimates_suppressed += 1
+                elif tick.held is not None:
+                    self.stats.estimates_guarded[tick.held] = self.stats.estimates_guarded.get(tick.held, 0) + 1
                 continue
-            if not decision.send:
-                key = decision.reason.split(" ")[0]
-                self.stats.estimates_guarded[key] = self.stats.estimates_guarded.get(key, 0) + 1
-                continue
-            if not self.origin.send_allowed or self.origin.epoch != self._epoch_applied:  # frame unknown or stale
-                self.stats.estimates_guarded["origin"] = self.stats.estimates_guarded.get("origin", 0) + 1
-                continue
-            if decision.inflation_6x6 is not None:  # doubtful inputs: the covariance grows (TelemetryIntake)
-                est = replace(est, covariance_6x6=est.covariance_6x6 + decision.inflation_6x6)
+            if tick.inflated:
                 self.stats.estimates_inflated += 1
-            await self._send(est)
+            await self._send(tick.estimate)
 
     async def _status_texts(self, texts: tuple[tuple[int, str], ...]) -> None:
         if not texts or not self.config.output.status_text:
