@@ -123,10 +123,10 @@ class CorrectionFilterConfig:
     persistent_model: str = "constant"
     persistent_window_s: float = 30.0
     persistent_min_pairs: int = 10
-    persistent_floor_position_m: float = 0.4
-    persistent_floor_roll_pitch_deg: float = 0.1
-    persistent_floor_yaw_deg: float = 0.4
-    persistent_ceiling_position_m: float = 1.0
+    persistent_floor_position_m: float = 0.6
+    persistent_floor_roll_pitch_deg: float = 0.18
+    persistent_floor_yaw_deg: float = 0.6
+    persistent_ceiling_position_m: float = 1.2
     persistent_ceiling_roll_pitch_deg: float = 0.5
     persistent_ceiling_yaw_deg: float = 1.5
 

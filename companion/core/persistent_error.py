@@ -27,8 +27,9 @@ the whole flight, or that changes only with the view) is in every keyframe of th
 the innovations. It is invisible to any estimate made from the corrections alone: the telemetry's own error drifts
 over the same time scales and the images are the only reference. The floor is there for it, below which the
 estimate never goes. On the SITL flights of ``results/nees.md`` the image error is strongly correlated (0.9-0.98
-from one keyframe to the next, still ~0.5 after 6 s), so this is not a corner case: there the floor carries most
-of the error and the estimate adds the fast part (re-locks, views the network reads inconsistently).
+from one keyframe to the next, still ~0.5 after 6 s), so this is not a corner case: there the floor carries the
+error and the estimate adds only a fast part above it, where there is one (re-locks, views the network reads
+inconsistently).
 
 A keyframe whose position is the telemetry's (the graph's RTK pass-through, ``image_position_floor_m``: the
 correction's position offset is then exactly zero) measures no image position error: it is left out of the
@@ -59,21 +60,23 @@ class PersistentErrorConfig:
     #: Innovations older than this (s) leave the estimate; a flight's view of the turbine changes over tens of
     #: seconds, so does the network's error.
     window_s: float = 30.0
-    #: Before this many innovation pairs in the window, the ceiling is sent (conservative start).
+    #: Before this many innovation pairs in the window, the floor is sent (the estimate has nothing to add yet).
     min_pairs: int = 10
     #: Floors: the part of the image error the innovations cannot show (module doc), a property of the network and
-    #: the camera, not of a flight. Measured with the shipped CNN v4 on the SITL matrix (``results/nees.md``): the
-    #: keyframes' position error is 0.2-0.45 m per axis, 0.9-1.0 correlated from one keyframe to the next, while
-    #: the innovations' spread is below the graph's own marginals; 0.4 m is the lowest floor that adds no estimate
-    #: beyond 3 sigma there. Yaw 0.4 deg on the same flights (3 pixels of the 640 px / 90 deg camera at the
-    #: turbine's extent); roll/pitch 0.1 deg (the gravity vector fixes them).
-    floor_position_m: float = 0.4
-    floor_roll_pitch_deg: float = 0.1
-    floor_yaw_deg: float = 0.4
+    #: the camera, not of a flight. On the SITL matrix with the shipped CNN v4 (``results/nees.md``) the keyframes'
+    #: position error is 0.2-0.45 m per axis and 0.9-0.98 correlated from one keyframe to the next, the innovations'
+    #: spread below the graph's own marginals, so the estimate stays at its floor; lower floors (0.4 m / 0.4 deg)
+    #: bring benign and realistic flights closer to honest but put more estimates beyond 3 sigma on ``harsh``
+    #: (hard_drift: 660 -> 977), where the estimator is wrong for long stretches without the innovations showing
+    #: it. So the floors are the figures measured with v1 on nine flights (the ``persistent_sigma_*`` defaults):
+    #: 0.6 m per axis, 0.18 deg roll/pitch, 0.6 deg yaw.
+    floor_position_m: float = 0.6
+    floor_roll_pitch_deg: float = 0.18
+    floor_yaw_deg: float = 0.6
     #: Ceilings: beyond these the keyframes disagree with each other so much that the images are not the issue
     #: (the telemetry jumped, or a wrong lock): the gate and health deal with that, not the sigma. Below health's
     #: ``max_carried_sigma_*`` (1.5 m, 3 deg) so that the ceiling alone never stops the stream.
-    ceiling_position_m: float = 1.0
+    ceiling_position_m: float = 1.2
     ceiling_roll_pitch_deg: float = 0.5
     ceiling_yaw_deg: float = 1.5
 
@@ -178,12 +181,12 @@ class PersistentErrorEstimator:
 
     def sigmas(self) -> FloatArray:
         """Per group (position m per axis, roll/pitch rad, yaw rad): the estimate within [floor, ceiling]; the
-        ceiling for a group with fewer than ``min_pairs`` pairs in the window."""
+        floor for a group with fewer than ``min_pairs`` pairs in the window."""
         c = self.config
         lo, hi = c.floors(), c.ceilings()
         n = self.counts()
         raw = self.raw_variances()
-        out = hi.copy()
+        out = lo.copy()
         for g in range(3):
             if n[g] >= c.min_pairs and math.isfinite(raw[g]):
                 out[g] = min(max(math.sqrt(raw[g]), lo[g]), hi[g])

@@ -329,20 +329,22 @@ def test_adaptive_persistent_sigma_cannot_see_an_error_every_keyframe_shares():
     assert np.linalg.norm(f.xi[:3] - TRUE_XI[:3]) > 0.4  # the correction does carry the bias
 
 
-def test_adaptive_persistent_sigma_starts_at_its_ceiling_and_skips_innovations_against_a_reset():
+def test_adaptive_persistent_sigma_starts_at_its_floor_and_skips_innovations_against_a_reset():
     cfg = _adaptive(persistent_min_pairs=10)
     f = CorrectionFilter(cfg)
-    ceil = cfg.persistent_config().ceilings()
+    floors = cfg.persistent_config().floors()
     f.reset(np.zeros(6), np.diag([9.0] * 3 + [0.01] * 3))  # the GPS/IMU prior
     f.predict(0.3)
     assert f.update(TRUE_XI + 0.5 * SIG, COV).accepted  # a large innovation against the prior: not an image error
     assert f.persistent_estimator.counts() == (0, 0, 0)
-    assert np.allclose(f.persistent_estimator.sigmas(), ceil)
-    for _ in range(10):
+    assert np.allclose(f.persistent_estimator.sigmas(), floors)
+    noisy = [TRUE_XI + (1.0 if k % 2 else -1.0) * np.array([0.8, 0.8, 0.8, 0.0, 0.0, 0.0]) for k in range(10)]
+    for k, z in enumerate(noisy):  # keyframes 1.6 m apart with a declared 0.5 m: an undeclared error
         f.predict(0.3)
-        f.update(TRUE_XI, COV)
+        assert f.update(z, COV * np.array([1.0] * 3 + [1.0] * 3)).accepted or k == 0
+        assert np.allclose(f.persistent_estimator.sigmas(), floors) or k == 9  # too few pairs: the floor
     assert f.persistent_estimator.counts() == (10, 10, 10)
-    assert np.allclose(f.persistent_estimator.sigmas(), cfg.persistent_config().floors())
+    assert f.persistent_estimator.sigmas()[0] > 0.8  # enough pairs: the estimate
 
 
 def test_adaptive_persistent_error_is_none_on_a_receiver_position():
