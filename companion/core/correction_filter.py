@@ -114,13 +114,15 @@ class CorrectionFilterConfig:
     persistent_sigma_position_m: float = 0.6
     persistent_sigma_roll_pitch_deg: float = 0.18
     persistent_sigma_yaw_deg: float = 0.6
-    #: Where that persistent error comes from: ``constant``, the ``persistent_sigma_*`` above in every flight;
+    #: Where that persistent error comes from (``results/nees.md``): ``constant``, the ``persistent_sigma_*`` above
+    #: in every flight;
     #: ``adaptive``, estimated in flight from the innovations of the accepted keyframes (covariance matching,
     #: :mod:`companion.core.persistent_error`: the window, floors and ceilings below), and none on the position
-    #: of a keyframe whose position is the receiver's (the graph's RTK pass-through: the receiver's sigma and
+    #: of a keyframe whose position is the receiver's and better than the images (the graph's RTK pass-through,
+    #: a declared position sigma below the position floor: the receiver's sigma and
     #: the graph's check are in its covariance already), whose position covariance then does not grow between
     #: keyframes either (the published position is the receiver's at every instant).
-    persistent_model: str = "constant"
+    persistent_model: str = "adaptive"
     persistent_window_s: float = 30.0
     persistent_min_pairs: int = 10
     persistent_floor_position_m: float = 0.6
@@ -376,6 +378,15 @@ class CorrectionFilter:
         pos = 0.0 if self._position_from_receiver else float(s[0])
         return np.array([pos, pos, pos, s[1], s[1], s[2]]) ** 2
 
+    def _from_receiver(self, z: FloatArray, R: FloatArray) -> bool:
+        """Whether a keyframe's position is the receiver's, vouched for better than the images: its correction has
+        no position offset (the graph's pass-through) and its declared position sigma is below the persistent
+        position floor (an RTK class, not a graph that kept the bare GPS/IMU pose of a standard receiver)."""
+        return bool(
+            np.max(np.abs(z[:3])) <= PASS_THROUGH_POSITION_M
+            and float(np.max(np.diag(R)[:3])) < self.config.persistent_floor_position_m**2
+        )
+
     @property
     def persistent_estimator(self) -> PersistentErrorEstimator:
         """The adaptive estimate (fed whatever ``persistent_model`` says; used only when ``adaptive``)."""
@@ -398,7 +409,7 @@ class CorrectionFilter:
         self._initialised = True
         self._consecutive = 0
         self._chain = False
-        self._position_from_receiver = bool(np.max(np.abs(z[:3])) <= PASS_THROUGH_POSITION_M)
+        self._position_from_receiver = False  # a prior or a forced restart; update() says when it is the receiver's
 
     def predict(self, dt_s: float) -> None:
         """Prediction over ``dt_s`` seconds: random walk of ``b``, Gauss-Markov decay of ``w`` (no-op before the
@@ -433,6 +444,7 @@ class CorrectionFilter:
         z, R = _check_measurement(correction_xi, cov)
         if not self._initialised:
             self.reset(z, R)
+            self._position_from_receiver = self._from_receiver(z, R)
             return self._result(GateOutcome.INITIALISED, float("nan"))
         x = self.xi
         # Innovation on the manifold for the rotation part, so large corrections subtract correctly.
@@ -450,16 +462,18 @@ class CorrectionFilter:
                 )
                 n = self._consecutive
                 self.reset(z, R)
+                self._position_from_receiver = self._from_receiver(z, R)
                 self.reinitialised_total += 1
                 return GateResult(GateOutcome.REINITIALISED, d2, n, self.rejected_total, self.reinitialised_total)
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
-        through = bool(np.max(np.abs(z[:3])) <= PASS_THROUGH_POSITION_M)
+        through = self._from_receiver(z, R)
         if self._chain:  # the prediction holds the previous accepted keyframe: an innovation of two keyframes
             self._persistent.add(self._time_s, y, S, position_measured=not (through or self._position_from_receiver))
         if not self.config.fuse_keyframes:
             self.reset(z, R)
             self._chain = True
+            self._position_from_receiver = through
             return self._result(GateOutcome.ACCEPTED, d2)
         self._chain = True
         self._position_from_receiver = through

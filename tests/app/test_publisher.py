@@ -17,7 +17,8 @@ C_TRUE = Pose(so3_exp([0.0, 0.0, np.radians(0.8)]), [1.5, 0.0, 0.0])
 COV = np.diag([0.05**2] * 3 + [np.radians(0.2) ** 2] * 3)
 #: the filter without the persistent-error floor: its covariance is then the keyframes' alone
 NO_FLOOR = CorrectionFilterConfig(
-    persistent_sigma_position_m=0.0, persistent_sigma_roll_pitch_deg=0.0, persistent_sigma_yaw_deg=0.0
+    persistent_sigma_position_m=0.0, persistent_sigma_roll_pitch_deg=0.0, persistent_sigma_yaw_deg=0.0,
+    persistent_model="constant",
 )
 #: Health that carries a correction without good keyframes for at most 4 s (``max_carry_s``; the default carries
 #: it while its sigma stays trusted, up to 30 s): these tests lose the turbine.
@@ -221,7 +222,8 @@ def test_correction_older_than_carry_over_loss_s_is_not_carried():
 
 def test_persistent_error_is_added_to_the_published_covariance_and_the_carried_seed():
     floors = CorrectionFilterConfig(
-        persistent_sigma_position_m=0.5, persistent_sigma_roll_pitch_deg=0.1, persistent_sigma_yaw_deg=0.4
+        persistent_sigma_position_m=0.5, persistent_sigma_roll_pitch_deg=0.1, persistent_sigma_yaw_deg=0.4,
+        persistent_model="constant",
     )
     pubs = []
     for cfg in (NO_FLOOR, floors):

@@ -288,7 +288,7 @@ def _fly_adaptive(
 
 
 def test_constant_persistent_error_is_the_configured_sigmas():
-    f = CorrectionFilter()
+    f = CorrectionFilter(CorrectionFilterConfig(persistent_model="constant"))
     f.update(TRUE_XI, COV)
     c = f.config
     rp, yw = np.radians(c.persistent_sigma_roll_pitch_deg), np.radians(c.persistent_sigma_yaw_deg)
@@ -365,6 +365,11 @@ def test_adaptive_persistent_error_is_none_on_a_receiver_position():
     f.predict(0.3)
     f.update(xi + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), R + np.diag([0.5, 0.5, 0.5, 0, 0, 0]))
     assert np.all(f.persistent_variances()[:3] > 0.0)  # an image position again (the check failed)
+    f.predict(0.3)  # the bare GPS/IMU position of a standard receiver (2.5 m): not vouched for, the floor stays
+    f.update(xi, np.diag([2.5**2] * 3 + [1e-6, 1e-6, 4e-6]))
+    assert np.all(f.persistent_variances()[:3] > 0.0)
+    f.reset(np.zeros(6), np.diag([9.0] * 3 + [1e-4] * 3))  # the GPS/IMU prior is no receiver measurement either
+    assert np.all(f.persistent_variances()[:3] > 0.0)
 
 
 def test_persistent_model_config_is_checked():
