@@ -124,6 +124,7 @@ class CorrectionFilterConfig:
     #: keyframes either (the published position is the receiver's at every instant).
     persistent_model: str = "adaptive"
     persistent_window_s: float = 30.0
+    persistent_lag_s: float = 6.0
     persistent_min_pairs: int = 10
     persistent_floor_position_m: float = 0.6
     persistent_floor_roll_pitch_deg: float = 0.18
@@ -175,6 +176,7 @@ class CorrectionFilterConfig:
         """The adaptive persistent-error estimate's settings (``persistent_model = "adaptive"``)."""
         return PersistentErrorConfig(
             window_s=self.persistent_window_s,
+            lag_s=self.persistent_lag_s,
             min_pairs=self.persistent_min_pairs,
             floor_position_m=self.persistent_floor_position_m,
             floor_roll_pitch_deg=self.persistent_floor_roll_pitch_deg,
@@ -316,10 +318,7 @@ class CorrectionFilter:
         self.rejected_total = 0
         self.reinitialised_total = 0
         self._time_s = 0.0  # the sum of predict()'s dt: the innovations' clock
-        self._persistent = PersistentErrorEstimator(
-            self.config.persistent_config(), 1.0 if self.config.fuse_keyframes else 2.0
-        )
-        self._chain = False  # the state holds an accepted keyframe (not a reset's prior or measurement)
+        self._persistent = PersistentErrorEstimator(self.config.persistent_config(), self.drift_variance)
         self._position_from_receiver = False  # ... whose position was the telemetry's (pass-through)
 
     # ---- state ------------------------------------------------------------------------------------
@@ -378,6 +377,16 @@ class CorrectionFilter:
         pos = 0.0 if self._position_from_receiver else float(s[0])
         return np.array([pos, pos, pos, s[1], s[1], s[2]]) ** 2
 
+    def drift_variance(self, dt_s: float) -> FloatArray:
+        """The variance (xi order) this filter's process model gives the change of the true offset over ``dt_s``:
+        the random walk's ``q dt`` plus the wander's ``2 sigma^2 (1 - exp(-dt / tau))``."""
+        c = self.config
+        rw_r = math.radians(c.random_walk_rotation_deg_per_sqrt_s)
+        q = np.array([c.random_walk_translation_m_per_sqrt_s] * 3 + [rw_r] * 3) ** 2
+        rp, yaw = math.radians(c.wander_sigma_roll_pitch_deg), math.radians(c.wander_sigma_yaw_deg)
+        s2 = np.array([c.wander_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
+        return q * dt_s + 2.0 * s2 * (1.0 - math.exp(-dt_s / c.wander_tau_s))
+
     def _from_receiver(self, z: FloatArray, R: FloatArray) -> bool:
         """Whether a keyframe's position is the receiver's, vouched for better than the images: its correction has
         no position offset (the graph's pass-through) and its declared position sigma is below the persistent
@@ -400,16 +409,19 @@ class CorrectionFilter:
     def reset(self, correction_xi: np.ndarray, cov: np.ndarray) -> None:
         """Start again from ``correction_xi`` with covariance ``cov`` (6x6, xi order): all of it in the constant
         part ``b``, the wander ``w`` at zero and known (``cov`` covers the sum; ``w``'s uncertainty grows from
-        there with its process noise)."""
+        there with its process noise). The persistent-error estimate pairs no keyframe across it."""
         z, R = _check_measurement(correction_xi, cov)
+        self._set_state(z, R)
+        self._persistent.break_chain()
+        self._position_from_receiver = False  # a prior or a forced restart; update() says when it is the receiver's
+
+    def _set_state(self, z: FloatArray, R: FloatArray) -> None:
         self._kf.x = np.concatenate([z, np.zeros(6)]).reshape(12, 1)
         P = np.zeros((12, 12))
         P[:6, :6] = R
         self._kf.P = P
         self._initialised = True
         self._consecutive = 0
-        self._chain = False
-        self._position_from_receiver = False  # a prior or a forced restart; update() says when it is the receiver's
 
     def predict(self, dt_s: float) -> None:
         """Prediction over ``dt_s`` seconds: random walk of ``b``, Gauss-Markov decay of ``w`` (no-op before the
@@ -445,6 +457,7 @@ class CorrectionFilter:
         if not self._initialised:
             self.reset(z, R)
             self._position_from_receiver = self._from_receiver(z, R)
+            self._persistent.add(self._time_s, z, R, position_measured=not self._position_from_receiver)
             return self._result(GateOutcome.INITIALISED, float("nan"))
         x = self.xi
         # Innovation on the manifold for the rotation part, so large corrections subtract correctly.
@@ -468,15 +481,11 @@ class CorrectionFilter:
             return self._result(GateOutcome.REJECTED, d2)
         self._consecutive = 0
         through = self._from_receiver(z, R)
-        if self._chain:  # the prediction holds the previous accepted keyframe: an innovation of two keyframes
-            self._persistent.add(self._time_s, y, S, position_measured=not (through or self._position_from_receiver))
-        if not self.config.fuse_keyframes:
-            self.reset(z, R)
-            self._chain = True
-            self._position_from_receiver = through
-            return self._result(GateOutcome.ACCEPTED, d2)
-        self._chain = True
+        self._persistent.add(self._time_s, z, R, position_measured=not through)
         self._position_from_receiver = through
+        if not self.config.fuse_keyframes:
+            self._set_state(z, R)  # adopt: the chain of keyframes goes on
+            return self._result(GateOutcome.ACCEPTED, d2)
         self._kf.update((x + y).reshape(6, 1), R=R)
         state = np.asarray(self._kf.x, dtype=np.float64).reshape(12)
         total = so3_log(so3_exp(state[3:6] + state[9:12]))  # keep the rotation vector canonical (|r| <= pi)

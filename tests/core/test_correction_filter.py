@@ -260,6 +260,12 @@ def _adaptive(**kw: object) -> CorrectionFilterConfig:
     return CorrectionFilterConfig(persistent_model="adaptive", **{**floors, **kw})  # type: ignore[arg-type]
 
 
+#: A drift model quieter than the shipped one (1 m, 2 deg wander): the estimate's scatter comes mostly from the drift
+#: it subtracts (pairs 6 s apart), and with the shipped model a 30 s window's yaw estimate scatters to ~0.4 deg on no
+#: undeclared error at all (below the shipped 0.6 deg floor).
+QUIET = {"wander_sigma_position_m": 0.3, "wander_sigma_yaw_deg": 0.5}
+
+
 def _fly_adaptive(
     cfg: CorrectionFilterConfig, unmodelled: np.ndarray, n: int = 600, dt: float = 0.3, seed: int = 7,
     bias: np.ndarray | None = None,
@@ -298,21 +304,22 @@ def test_constant_persistent_error_is_the_configured_sigmas():
 
 
 def test_adaptive_persistent_sigma_converges_to_the_unmodelled_error():
-    """Synthetic keyframes whose undeclared error is known (0.4 m per axis, 0.25 deg roll/pitch, 0.5 deg yaw, white):
-    the covariance-matching estimate over the last 30 s finds it within 15 %, where the constant says 0.6 m / 0.6 deg;
+    """Synthetic keyframes whose undeclared error is known (0.4 m per axis, 0.25 deg roll/pitch, 0.5 deg yaw, white),
+    on an offset that drifts as the filter's model says: the covariance-matching estimate (pairs 6 s apart, the last
+    120 s) finds it within 15 %, where the constant says 0.6 m / 0.6 deg;
     with no undeclared error it stays at its floors (0.15 m, 0.1 / 0.15 deg)."""
     true = np.array([0.4, 0.4, 0.4, np.radians(0.25), np.radians(0.25), np.radians(0.5)])
     # The gate tests a keyframe against the declared covariances only; opened here so that every innovation is
     # counted. In flight the estimate sees accepted innovations only: an undeclared error large enough to be refused
     # is underestimated (the refusals themselves, then health, deal with that).
-    cfg = _adaptive(gate_chi2=1e9)
+    cfg = _adaptive(gate_chi2=1e9, persistent_window_s=120.0, **QUIET)
     f = _fly_adaptive(cfg, true)
     s = f.persistent_estimator.sigmas()
     assert s[0] == pytest.approx(0.4, rel=0.15)
     assert np.degrees(s[1]) == pytest.approx(0.25, rel=0.15)
     assert np.degrees(s[2]) == pytest.approx(0.5, rel=0.15)
     assert np.allclose(f.persistent_variances(), np.array([s[0]] * 3 + [s[1], s[1], s[2]]) ** 2)
-    clean = _fly_adaptive(_adaptive(), np.zeros(6), seed=8).persistent_estimator
+    clean = _fly_adaptive(_adaptive(**QUIET), np.zeros(6), seed=8).persistent_estimator
     assert np.allclose(clean.sigmas(), cfg.persistent_config().floors())
     assert all(99 <= n <= 101 for n in clean.counts())  # 30 s of keyframes every 0.3 s
 
@@ -322,7 +329,7 @@ def test_adaptive_persistent_sigma_cannot_see_an_error_every_keyframe_shares():
     in the innovations, so the estimate stays at its floor: the floor, not the estimate, has to carry such an
     error (companion.core.persistent_error, "What it cannot see")."""
     bias = np.array([0.4, -0.4, 0.4, 0.0, 0.0, np.radians(0.5)])
-    cfg = _adaptive()
+    cfg = _adaptive(**QUIET)
     f = _fly_adaptive(cfg, np.zeros(6), bias=bias)
     assert f.rejected_total < 0.05 * 600  # the bias does not move the innovations: the 99 % gate refuses ~1 %
     assert np.allclose(f.persistent_estimator.sigmas(), cfg.persistent_config().floors())
@@ -330,7 +337,7 @@ def test_adaptive_persistent_sigma_cannot_see_an_error_every_keyframe_shares():
 
 
 def test_adaptive_persistent_sigma_starts_at_its_floor_and_skips_innovations_against_a_reset():
-    cfg = _adaptive(persistent_min_pairs=10)
+    cfg = _adaptive(persistent_min_pairs=10, persistent_lag_s=0.0)
     f = CorrectionFilter(cfg)
     floors = cfg.persistent_config().floors()
     f.reset(np.zeros(6), np.diag([9.0] * 3 + [0.01] * 3))  # the GPS/IMU prior
