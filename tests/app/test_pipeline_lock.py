@@ -26,6 +26,8 @@ from sitl.sim_camera import SimCamera
 OFFSET = Pose(so3_exp([0.0, 0.0, np.radians(3.0)]), [2.5, -2.5, 2.0])
 #: The default flight's stretch from the tower's top over the hub (hub and blades in view).
 T0_US, FPS = 26_000_000, 10
+#: ``[graph]``'s three estimator switches for real GNSS/INS errors (off by default: results/matrix/README.md).
+THREE_SWITCHES: dict[str, object] = {"telemetry_gauss_markov": True, "relock_from_images": True, "odom_cauchy_k": 2.0}
 
 
 def _setup(tmp_path: Path, **graph: object) -> tuple[LocalisationPipeline, EstimatePublisher, SimCamera]:
@@ -69,8 +71,9 @@ def _fly(pipe: LocalisationPipeline, pub: EstimatePublisher, cam: SimCamera, off
 
 
 @pytest.mark.slow
-def test_first_lock_from_4_m_and_3_deg(tmp_path: Path):
-    pipe, pub, cam = _setup(tmp_path)
+@pytest.mark.parametrize("graph", [{}, THREE_SWITCHES], ids=["defaults", "three-switches"])
+def test_first_lock_from_4_m_and_3_deg(tmp_path: Path, graph: dict[str, object]):
+    pipe, pub, cam = _setup(tmp_path, **graph)
     rows = _fly(pipe, pub, cam, lambda t: OFFSET, 8.0)
     sent = [r for r in rows if r[1] is not None]
     assert sent, "never locked"
@@ -83,20 +86,30 @@ def test_first_lock_from_4_m_and_3_deg(tmp_path: Path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("from_images", [False, True])
-def test_relock_after_a_2_m_step(tmp_path: Path, from_images: bool):
-    """A 2 m vertical step of the GPS/IMU position (satellites lost or gained) while tracking: the chain carries
-    it, the graph's gate then refuses the images that disagree with it, the pipeline restarts the graph
-    (``relock_after_refusals``) and the images place it again, within 3 s; nothing sent meanwhile claims more
-    than it knows (the sending may stop while the new graph's covariance is wider than a GNSS fix's)."""
+@pytest.mark.parametrize(
+    "graph",
+    [{}, {"relock_from_images": True}, THREE_SWITCHES],
+    ids=["defaults", "from-images", "three-switches"],
+)
+def test_relock_after_a_2_m_step(tmp_path: Path, graph: dict[str, object]):
+    """A 2 m vertical step of the GPS/IMU position (satellites lost or gained) while tracking. With a Gaussian
+    chain it carries the step, the graph's gate then refuses the images that disagree with it, the pipeline
+    restarts the graph (``relock_after_refusals``: at the bare GPS/IMU pose, or at the refused images'
+    correction) and the images place it again; with the Cauchy loss (``THREE_SWITCHES``) the images may break
+    the chain at the step instead (no re-lock needed). Either way within 0.3 m 3 s after the step, and nothing sent
+    meanwhile claims more than it knows (the sending may stop while the new graph's covariance is wider
+    than a GNSS fix's)."""
     small = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 0.2])
     stepped = Pose(small.R, small.t + np.array([0.0, 0.0, 2.0]))
     t_step = T0_US + 4_000_000
-    pipe, pub, cam = _setup(tmp_path, relock_from_images=from_images)
+    pipe, pub, cam = _setup(tmp_path, **graph)
     rows = _fly(pipe, pub, cam, lambda t: small if t < t_step else stepped, 7.5)
     before = [r for r in rows if r[0] < t_step and r[1] is not None]
     assert before and before[-1][1] < 0.3
-    assert pipe.relocks == 1
+    if pipe.graph_config.odom_cauchy_k is None:
+        assert pipe.relocks == 1
+    else:
+        assert pipe.relocks <= 1
     after = [r for r in rows if r[0] >= t_step + 3_000_000]
     assert after and all(r[1] is not None and r[1] < 0.3 for r in after), after
     sent = [r for r in rows if r[1] is not None]
@@ -104,16 +117,21 @@ def test_relock_after_a_2_m_step(tmp_path: Path, from_images: bool):
 
 
 @pytest.mark.slow
-def test_a_step_the_gate_accepts_breaks_the_chain_with_the_cauchy_relative_motion(tmp_path: Path):
+def test_a_step_the_gate_accepts_breaks_the_chain_with_the_cauchy_loss(tmp_path: Path):
     """A 2 m horizontal step (an EKF position reset) on a 2 m vertical first-fix offset: the gate accepts the
     images (the correction is within the prediction's covariance), so there is no re-lock; with a Gaussian
     relative motion the chain carried the step and the estimate stayed 1.3-2.5 m and ~1 deg off for 3 s
-    with a 0.2-0.4 m sigma (confidently wrong). With ``odom_cauchy_k`` the images break the chain at the
-    step: within 0.4 m 3 s after it, and never beyond 3 sigma per axis."""
+    with a 0.2-0.4 m sigma (confidently wrong); with the Cauchy loss on the relative motion alone but a
+    Gaussian Gauss-Markov factor, 1.0-1.1 m; with one loss on the relative motion's 6-D residual, the step's
+    keyframe took 1.7 deg of yaw. With ``THREE_SWITCHES`` (``odom_cauchy_k`` on the relative motion's
+    translation and rotation and on the Gauss-Markov transition) the images break the chain at the step:
+    within 0.4 m 3 s after it, and never beyond 3 sigma per axis."""
     base = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 2.0])
     stepped = Pose(base.R, base.t + np.array([1.4, 1.4, 0.0]))
     t_step = T0_US + 4_000_000
-    pipe, pub, cam = _setup(tmp_path, odom_cauchy_k=2.0)
+    pipe, pub, cam = _setup(tmp_path, **THREE_SWITCHES)
+    g = pipe.graph_config
+    assert g.odom_cauchy_k is not None and g.telemetry_gauss_markov and g.telemetry_sigma_translation_m
     rows = _fly(pipe, pub, cam, lambda t: base if t < t_step else stepped, 7.5)
     after = [r for r in rows if r[0] >= t_step + 3_000_000]
     assert after and all(r[1] is not None and r[1] < 0.4 for r in after), after

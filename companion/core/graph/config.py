@@ -64,19 +64,23 @@ class GraphConfig:
     #: few seconds (a weakly seen stretch of the inspection) dragged the chain along with it.
     odom_sigma_translation_m: float = 0.03  # beta^t, per keyframe step
     odom_sigma_rotation_rad: float = 0.002  # beta^q, per keyframe step
-    #: A Cauchy loss on the relative motion, in sigmas of its whitened 6-D residual (None: Gaussian). A GNSS
-    #: step or an EKF position/yaw reset (0.5-3 m, 2-4 deg: tens of sigmas of one step) is carried into the
-    #: chain as motion; with a Gaussian factor the images that contradict it could only pull the whole
-    #: history, and the estimate settled in between, metres and a degree off with a confident covariance
-    #: (``harsh``; tests/app/test_pipeline_lock.py). With the loss a step the images keep contradicting
-    #: breaks the chain there; within a few sigmas it is the Gaussian factor. Off by default: 2 sigmas with
-    #: ``telemetry_gauss_markov`` and ``relock_from_images`` was better on six matrix flights (hard_drift,
-    #: onshore_default x benign, realistic, harsh; results/matrix):
-    #: benign 0.713 -> 0.626 m and 0.375 -> 0.374 m, realistic 0.616 -> 0.578 m and 0.883 -> 0.861 m, harsh
-    #: 1.92 -> 1.33 m and 3.75 -> 1.61 m (position NEES 5.9 -> 3.1 and 18.2 -> 2.6), but with the Gaussian
-    #: Gauss-Markov factor the chain no longer breaks at a 2 m reset the gate accepts (the two factors carry
-    #: the same displacement; 1.0-1.1 m off 3 s after it, tests/app/test_pipeline_lock.py): that factor needs
-    #: the same loss before they become defaults.
+    #: A Cauchy loss (sigmas of the whitened residual; None: Gaussian) on the factors that carry the GPS/IMU
+    #: displacement between keyframes: the relative motion, as two factors (translation and rotation, 3-D
+    #: each, so a position step leaves the gyro's rotation its weight), and the Gauss-Markov transition
+    #: (``telemetry_gauss_markov``). A GNSS step (multipath or satellites near the tower: 0.5-3 m within an
+    #: epoch, no counter) or an EKF position/yaw reset (lane switch, after an outage: 1-2 m, 2-4 deg) is tens
+    #: of sigmas of one step (3 cm, 0.002 rad; ~0.2 m for the transition of a 2.5 m receiver 0.25 s apart); with
+    #: Gaussian factors the chain carries it as motion and the images that contradict it can only pull the
+    #: whole history: the estimate settles in between, metres and a degree off with a confident covariance
+    #: (``harsh``). With the loss a step the images keep contradicting breaks the chain there; within a few
+    #: sigmas it is the Gaussian factor. With 2 and the two switches below, tests/app/test_pipeline_lock.py's
+    #: 2 m reset the gate accepts is within 0.4 m 3 s after it (Gaussian: 2.2-2.5 m for 3 s; the Gaussian
+    #: Gauss-Markov factor: 1.0-1.1 m; one loss on the 6-D residual: 1.7 deg of yaw at the step). Off by
+    #: default: the three together on the matrix (results/matrix/README.md, 2026-12-20 06:30) were better on
+    #: hard_drift (benign 0.713 -> 0.653 m, realistic 0.620 -> 0.563 m, harsh 1.92 -> 1.66 m, NEES 5.9 -> 3.9)
+    #: and realistic offshore_large (1.27 -> 1.21 m) but worse on the worst flight, harsh offshore_large (9.97
+    #: -> 10.69 m, 2.1 -> 4.4 deg, NEES 111 -> 146, good corrections refused 20.9 -> 45 s) and benign
+    #: offshore_large (0.515 -> 0.535 m, +3.9 %).
     odom_cauchy_k: float | None = None
     #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
     #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
@@ -93,14 +97,18 @@ class GraphConfig:
     #: The frame of the relative motion's translation (see the module docstring).
     relative_motion_frame: RelativeMotionFrame = RelativeMotionFrame.WORLD
     #: The first keyframe's prior around its GPS/IMU pose (1 sigma per axis; None: the receiver's
-    #: ``telemetry_sigma_translation_m``, 1 m where that is unset too). The first GPS/IMU position is as far
-    #: off as the receiver's specification says (a standard GNSS: its origin offset, 2.5 m), so a tighter prior
-    #: claims what nobody knows: with the former fixed 1 m, ``harsh`` first locks started 3.6 m off with a
-    #: 1 m sigma, and on the 2 m vertical first-fix offset of tests/app/test_pipeline_lock.py the graph was
-    #: still 0.68 m off after 3.7 s (0.34 m from the receiver's 2.5 m). With ``telemetry_gauss_markov`` the
-    #: process's own ``N(0, sigma^2)`` on the first keyframe is that prior (not counted twice). Before the
-    #: images fix every direction (a tower-only view leaves the height along it) the covariance is then wider
-    #: than health's ``max_position_cov_trace_m2`` and nothing is sent: that is the truth of a 2.5 m receiver.
+    #: ``telemetry_sigma_translation_m``, 1 m where that is unset too; with ``telemetry_gauss_markov`` the
+    #: process's own ``N(0, sigma^2)`` on the first keyframe is then that prior, not counted twice). 1 m,
+    #: tighter than a standard receiver's 2.5 m: with 3 m (2026-12-19) or the receiver's 2.5 m (None, with the
+    #: three switches ``odom_cauchy_k``, ``telemetry_gauss_markov``, ``relock_from_images``, 2026-12-20) a
+    #: tower-only view leaves an axis wider than health's ``max_position_cov_trace_m2`` (4 m^2), so nothing is
+    #: sent until the rotor is seen: 81-83 % of the flight sent instead of 99 % (first estimate at ~23 s
+    #: instead of 1 s on hard_drift), and no better where it was sent against the same switches with 1 m:
+    #: hard_drift benign 0.678 vs 0.653 m, harsh 1.78-1.96 vs 1.66 m; offshore_large benign 0.580 vs 0.535 m
+    #: (its first lock sent 2.3 m off); realistic hard_drift 0.540 vs 0.563 m (results/matrix/README.md).
+    #: With 1 m a first lock from 4 m / 3 deg passes (tests/app/test_pipeline_lock.py: the gate's chi2 of a
+    #: 4 m correction against 1 m is 16, under ``innovation_gate_chi2``), but ``harsh`` first locks start
+    #: 3.6 m off with a 1 m sigma.
     prior_sigma_translation_m: float | None = 1.0
     prior_sigma_rotation_rad: float = 0.05
     #: Pixel precision of the shipped CNN's peaks (heatmap pixels; points median ~3.4 px, lines ~1 px).
@@ -135,8 +143,10 @@ class GraphConfig:
     #: relative motion's 3 cm a step, whatever the receiver: on ``rtk`` (0.05 m) the estimate wandered with the
     #: network's view-dependent errors, 0.09-0.35 m against the telemetry's 0.02-0.13 m (results/matrix). The
     #: process bounds that wander by the receiver's own accuracy, and for a standard receiver (2.5 m: 0.2 m a
-    #: step) changes little. The rotation keeps the inflated prior. False: the inflated priors (see
-    #: ``odom_cauchy_k`` for the flights measured with it).
+    #: step) changes little. The rotation keeps the inflated prior. A GNSS/INS error is such a process: the
+    #: receiver's error wanders with a time constant of tens of seconds to minutes (single-frequency GNSS,
+    #: ``[filter] wander_tau_s``), and the EKF follows it. With ``odom_cauchy_k`` its transition gives way to
+    #: a step. False (default): the inflated priors (see ``odom_cauchy_k`` for the matrix with it).
     telemetry_gauss_markov: bool = False
     #: How well the images fix the position at best (m, 1 sigma per axis; None: no floor): the shipped CNN's
     #: errors change with the view and do not average away over keyframes (``rtk`` flights, where the
@@ -224,6 +234,8 @@ class GraphConfig:
     #: keyframe's prior sigmas; False, at the bare GPS/IMU pose. From the bare pose a new graph has the whole
     #: GNSS origin offset and the survey error to find again through a 1 m prior (``harsh``: 3.4 m off after a
     #: 2 m EKF reset, and it locked 2-3 m off); the fit keeps what the old graph had found and moves by the step.
+    #: An EKF reset or a GNSS step moves the GPS/IMU pose, not the turbine: the images' correction after it is
+    #: the old one plus the step, which the refused fits measured (off: see ``odom_cauchy_k``).
     relock_from_images: bool = False
     #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
     max_correction_m: float = 20.0
@@ -372,6 +384,9 @@ PAPER_GRAPH = GraphConfig(
     point_body_sigma_hub_diameters=0.0,
     max_fit_rms_px=None,
     relative_motion_frame=RelativeMotionFrame.BODY,
+    odom_cauchy_k=None,
+    telemetry_gauss_markov=False,
+    relock_from_images=False,
 )
 
 
