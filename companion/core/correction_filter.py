@@ -132,6 +132,11 @@ class CorrectionFilterConfig:
     persistent_ceiling_position_m: float = 1.2
     persistent_ceiling_roll_pitch_deg: float = 0.5
     persistent_ceiling_yaw_deg: float = 1.5
+    #: A receiver position's own persistent error (m, per axis), added to the class sigma it brings: the turbine's
+    #: RTK survey and the reference point of its model, 2-3 cm (an RTK survey's 1-2 cm), which a receiver's
+    #: accuracy figure (ZED-F9P: 0.01 m + 1 ppm CEP) does not hold. Without it, offshore_large rtk sent 8 % of its
+    #: estimates beyond their 95 % bound (results/nees.md).
+    persistent_floor_receiver_position_m: float = 0.03
 
     def __post_init__(self) -> None:
         vals = [
@@ -156,6 +161,7 @@ class CorrectionFilterConfig:
             "persistent_sigma_position_m",
             "persistent_sigma_roll_pitch_deg",
             "persistent_sigma_yaw_deg",
+            "persistent_floor_receiver_position_m",
         ):
             v = getattr(self, name)
             require_finite(f"correction filter {name}", v)
@@ -374,7 +380,7 @@ class CorrectionFilter:
             rp, yaw = math.radians(c.persistent_sigma_roll_pitch_deg), math.radians(c.persistent_sigma_yaw_deg)
             return np.array([c.persistent_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
         s = self._persistent.sigmas()
-        pos = 0.0 if self._position_from_receiver else float(s[0])
+        pos = c.persistent_floor_receiver_position_m if self._position_from_receiver else float(s[0])
         return np.array([pos, pos, pos, s[1], s[1], s[2]]) ** 2
 
     def drift_variance(self, dt_s: float) -> FloatArray:

@@ -356,7 +356,8 @@ def test_adaptive_persistent_sigma_starts_at_its_floor_and_skips_innovations_aga
 
 def test_adaptive_persistent_error_is_none_on_a_receiver_position():
     """RTK pass-through: a keyframe whose position is the telemetry's (correction position exactly zero) carries the
-    receiver's sigma in its covariance, and no image position error; its yaw still gets the image's."""
+    receiver's sigma in its covariance, and no image position error (only the survey's few cm); its yaw still gets the
+    image's."""
     cfg = _adaptive()
     f = CorrectionFilter(cfg)
     xi = np.array([0.0, 0.0, 0.0, 0.001, -0.002, 0.01])
@@ -365,18 +366,18 @@ def test_adaptive_persistent_error_is_none_on_a_receiver_position():
         f.predict(0.3)
         f.update(xi, R)
     v = f.persistent_variances()
-    assert np.all(v[:3] == 0.0) and v[5] > 0.0
+    assert np.allclose(v[:3], cfg.persistent_floor_receiver_position_m**2) and v[5] > 0.0
     f.predict(2.0)  # the receiver's position error does not grow with the carry; the heading's does
     assert np.allclose(f.covariance[:3, :3], R[:3, :3]) and f.covariance[5, 5] > R[5, 5]
     assert f.persistent_estimator.counts()[0] == 0  # no position innovation counted
     f.predict(0.3)
     f.update(xi + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), R + np.diag([0.5, 0.5, 0.5, 0, 0, 0]))
-    assert np.all(f.persistent_variances()[:3] > 0.0)  # an image position again (the check failed)
+    assert np.all(f.persistent_variances()[:3] > 0.02)  # an image position again (the check failed)
     f.predict(0.3)  # the bare GPS/IMU position of a standard receiver (2.5 m): not vouched for, the floor stays
     f.update(xi, np.diag([2.5**2] * 3 + [1e-6, 1e-6, 4e-6]))
-    assert np.all(f.persistent_variances()[:3] > 0.0)
+    assert np.all(f.persistent_variances()[:3] > 0.02)
     f.reset(np.zeros(6), np.diag([9.0] * 3 + [1e-4] * 3))  # the GPS/IMU prior is no receiver measurement either
-    assert np.all(f.persistent_variances()[:3] > 0.0)
+    assert np.all(f.persistent_variances()[:3] > 0.02)
 
 
 def test_persistent_model_config_is_checked():
