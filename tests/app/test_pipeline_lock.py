@@ -26,8 +26,9 @@ from sitl.sim_camera import SimCamera
 OFFSET = Pose(so3_exp([0.0, 0.0, np.radians(3.0)]), [2.5, -2.5, 2.0])
 #: The default flight's stretch from the tower's top over the hub (hub and blades in view).
 T0_US, FPS = 26_000_000, 10
-#: ``[graph]``'s three estimator switches for real GNSS/INS errors (off by default: results/matrix/README.md).
-THREE_SWITCHES: dict[str, object] = {"telemetry_gauss_markov": True, "relock_from_images": True, "odom_cauchy_k": 2.0}
+#: ``[graph]`` without its three defaults for real GNSS/INS errors (``telemetry_gauss_markov``,
+#: ``relock_from_images``, ``odom_cauchy_k``; results/matrix/README.md): a Gaussian chain of inflated priors.
+GAUSSIAN: dict[str, object] = {"telemetry_gauss_markov": False, "relock_from_images": False, "odom_cauchy_k": "none"}
 
 
 def _setup(tmp_path: Path, **graph: object) -> tuple[LocalisationPipeline, EstimatePublisher, SimCamera]:
@@ -71,7 +72,7 @@ def _fly(pipe: LocalisationPipeline, pub: EstimatePublisher, cam: SimCamera, off
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("graph", [{}, THREE_SWITCHES], ids=["defaults", "three-switches"])
+@pytest.mark.parametrize("graph", [{}, GAUSSIAN], ids=["defaults", "gaussian"])
 def test_first_lock_from_4_m_and_3_deg(tmp_path: Path, graph: dict[str, object]):
     pipe, pub, cam = _setup(tmp_path, **graph)
     rows = _fly(pipe, pub, cam, lambda t: OFFSET, 8.0)
@@ -88,15 +89,15 @@ def test_first_lock_from_4_m_and_3_deg(tmp_path: Path, graph: dict[str, object])
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "graph",
-    [{}, {"relock_from_images": True}, THREE_SWITCHES],
-    ids=["defaults", "from-images", "three-switches"],
+    [GAUSSIAN, {**GAUSSIAN, "relock_from_images": True}, {}],
+    ids=["gaussian", "gaussian-from-images", "defaults"],
 )
 def test_relock_after_a_2_m_step(tmp_path: Path, graph: dict[str, object]):
     """A 2 m vertical step of the GPS/IMU position (satellites lost or gained) while tracking. With a Gaussian
     chain it carries the step, the graph's gate then refuses the images that disagree with it, the pipeline
     restarts the graph (``relock_after_refusals``: at the bare GPS/IMU pose, or at the refused images'
-    correction) and the images place it again; with the Cauchy loss (``THREE_SWITCHES``) the images may break
-    the chain at the step instead (no re-lock needed). Either way within 0.3 m 3 s after the step, and nothing sent
+    correction) and the images place it again; with the defaults' Cauchy loss the images may break the chain
+    at the step instead (no re-lock needed). Either way within 0.3 m 3 s after the step, and nothing sent
     meanwhile claims more than it knows (the sending may stop while the new graph's covariance is wider
     than a GNSS fix's)."""
     small = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 0.2])
@@ -123,13 +124,13 @@ def test_a_step_the_gate_accepts_breaks_the_chain_with_the_cauchy_loss(tmp_path:
     relative motion the chain carried the step and the estimate stayed 1.3-2.5 m and ~1 deg off for 3 s
     with a 0.2-0.4 m sigma (confidently wrong); with the Cauchy loss on the relative motion alone but a
     Gaussian Gauss-Markov factor, 1.0-1.1 m; with one loss on the relative motion's 6-D residual, the step's
-    keyframe took 1.7 deg of yaw. With ``THREE_SWITCHES`` (``odom_cauchy_k`` on the relative motion's
-    translation and rotation and on the Gauss-Markov transition) the images break the chain at the step:
-    within 0.4 m 3 s after it, and never beyond 3 sigma per axis."""
+    keyframe took 1.7 deg of yaw. With the defaults (``odom_cauchy_k`` on the relative motion's translation
+    and rotation and on the Gauss-Markov transition) the images break the chain at the step: within 0.4 m
+    3 s after it, and never beyond 3 sigma per axis."""
     base = Pose(so3_exp([0.0, 0.0, np.radians(0.5)]), [0.5, -0.3, 2.0])
     stepped = Pose(base.R, base.t + np.array([1.4, 1.4, 0.0]))
     t_step = T0_US + 4_000_000
-    pipe, pub, cam = _setup(tmp_path, **THREE_SWITCHES)
+    pipe, pub, cam = _setup(tmp_path)
     g = pipe.graph_config
     assert g.odom_cauchy_k is not None and g.telemetry_gauss_markov and g.telemetry_sigma_translation_m
     rows = _fly(pipe, pub, cam, lambda t: base if t < t_step else stepped, 7.5)

@@ -73,15 +73,15 @@ class GraphConfig:
     #: Gaussian factors the chain carries it as motion and the images that contradict it can only pull the
     #: whole history: the estimate settles in between, metres and a degree off with a confident covariance
     #: (``harsh``). With the loss a step the images keep contradicting breaks the chain there; within a few
-    #: sigmas it is the Gaussian factor. With 2 and the two switches below, tests/app/test_pipeline_lock.py's
-    #: 2 m reset the gate accepts is within 0.4 m 3 s after it (Gaussian: 2.2-2.5 m for 3 s; the Gaussian
-    #: Gauss-Markov factor: 1.0-1.1 m; one loss on the 6-D residual: 1.7 deg of yaw at the step). Off by
-    #: default: the three together on the matrix (results/matrix/README.md, 2026-12-20 06:30) were better on
-    #: hard_drift (benign 0.713 -> 0.653 m, realistic 0.620 -> 0.563 m, harsh 1.92 -> 1.66 m, NEES 5.9 -> 3.9)
-    #: and realistic offshore_large (1.27 -> 1.21 m) but worse on the worst flight, harsh offshore_large (9.97
-    #: -> 10.69 m, 2.1 -> 4.4 deg, NEES 111 -> 146, good corrections refused 20.9 -> 45 s) and benign
-    #: offshore_large (0.515 -> 0.535 m, +3.9 %).
-    odom_cauchy_k: float | None = None
+    #: sigmas it is the Gaussian factor. 2, with ``telemetry_gauss_markov`` and ``relock_from_images``: the
+    #: 2 m reset the gate accepts in tests/app/test_pipeline_lock.py is within 0.4 m 3 s after it (Gaussian:
+    #: 2.2-2.5 m for 3 s; a Gaussian Gauss-Markov factor: 1.0-1.1 m; one loss on the 6-D residual: 1.7 deg of
+    #: yaw at the step). The three together on the whole matrix (results/matrix/README.md, 2026-12-20 06:30,
+    #: geometric means): harsh 3.75 -> 2.97 m, position NEES 19.4 -> 11.7, beyond 3 sigma down on all four
+    #: flights (onshore_default 1115 -> 279, hard_drift 660 -> 339); realistic 0.949 -> 0.920 m; benign 0.532
+    #: -> 0.521 m. Worse: realistic onshore_default 0.885 -> 0.917 m, benign offshore_large 0.515 -> 0.535 m,
+    #: and harsh offshore_large (11 m telemetry error, 10 m off either way: NEES 111 -> 146).
+    odom_cauchy_k: float | None = 2.0
     #: How fast the rate of the GPS/IMU position error may change (m/s per sqrt(s); None: no drift-rate factor,
     #: the paper's graph). GNSS/INS position errors drift smoothly over tens of seconds, so the correction's rate
     #: seen over the last keyframes carries on (:func:`companion.core.factors.drift_rate_factor`): where the
@@ -146,8 +146,8 @@ class GraphConfig:
     #: step) changes little. The rotation keeps the inflated prior. A GNSS/INS error is such a process: the
     #: receiver's error wanders with a time constant of tens of seconds to minutes (single-frequency GNSS,
     #: ``[filter] wander_tau_s``), and the EKF follows it. With ``odom_cauchy_k`` its transition gives way to
-    #: a step. False (default): the inflated priors (see ``odom_cauchy_k`` for the matrix with it).
-    telemetry_gauss_markov: bool = False
+    #: a step (the matrix with it: see ``odom_cauchy_k``). False: the inflated priors.
+    telemetry_gauss_markov: bool = True
     #: How well the images fix the position at best (m, 1 sigma per axis; None: no floor): the shipped CNN's
     #: errors change with the view and do not average away over keyframes (``rtk`` flights, where the
     #: telemetry is 2-13 cm: the estimate's position error was 8-35 cm, 8-17 cm with the Gauss-Markov chain,
@@ -235,8 +235,8 @@ class GraphConfig:
     #: GNSS origin offset and the survey error to find again through a 1 m prior (``harsh``: 3.4 m off after a
     #: 2 m EKF reset, and it locked 2-3 m off); the fit keeps what the old graph had found and moves by the step.
     #: An EKF reset or a GNSS step moves the GPS/IMU pose, not the turbine: the images' correction after it is
-    #: the old one plus the step, which the refused fits measured (off: see ``odom_cauchy_k``).
-    relock_from_images: bool = False
+    #: the old one plus the step, which the refused fits measured (the matrix with it: see ``odom_cauchy_k``).
+    relock_from_images: bool = True
     #: ... and, whatever the covariance says, a correction larger than these (a sanity limit).
     max_correction_m: float = 20.0
     max_correction_rad: float = 0.6
