@@ -37,7 +37,15 @@ from companion.io.frame_source import Frame
 from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuffer
 from sitl.ekf_fusion import PX4_PROFILES, FusionConfig, VisionFusion
 from sitl.mock_autopilot import EstimateMessage, ReceivedEstimate, StreamRates, VehicleState
-from sitl.offline import FlightRecord, PosedSample, _after_health, frame_ticker, health_inputs, tick_estimate
+from sitl.offline import (
+    FlightRecord,
+    PosedSample,
+    _after_health,
+    frame_ticker,
+    gnss_fix_type,
+    health_inputs,
+    tick_estimate,
+)
 from sitl.scenario import Scenario
 from sitl.sim_camera import SimCamera
 
@@ -235,7 +243,7 @@ def run_closed_loop(
             if reinit:
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))
-            out = pipeline.process(frame, tel)
+            out = pipeline.process(frame, tel, gnss_fix_type(errors, traj, t))
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
         elif out is not None:

@@ -36,6 +36,7 @@ from companion.io.tum import make_trajectory, write_tum
 from companion.perception import SHIPPED_MODEL
 from companion.reporting import BASELINE_DEFINITIONS
 from sitl.companion_config import parse_companion_set, write_companion_config
+from sitl.gps_imu_error import RECEIVER_FIX_TYPE
 from sitl.offline import FlightRecord, PosedSample, run_offline
 from sitl.scenario import Scenario, load_scenario
 from sitl.scoring import ape_series, check_goals, covariance_consistency, plot_flight, score
@@ -349,6 +350,9 @@ async def _fly_live(scenario: Scenario, opts: FlyOptions) -> dict[str, Any]:
     fusion = None
     profile = fusion_profile(opts.fusion)
     ap_cfg = MockAutopilotConfig(port=ap_port, clock_rate=opts.clock_rate)
+    receiver = getattr(getattr(errors, "config", None), "receiver", "standard")
+    if receiver in RECEIVER_FIX_TYPE:  # GPS_RAW_INT fix_type as the receiver class reports it (rtk: 6, RTK fixed)
+        ap_cfg = replace(ap_cfg, gps=replace(ap_cfg.gps, fix_type=RECEIVER_FIX_TYPE[receiver]))
     if profile is not None:
         from sitl.closed_loop import fusion_for_profile
         from sitl.ekf_fusion import PX4_PROFILES

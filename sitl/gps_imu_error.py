@@ -93,6 +93,10 @@ _USEC = 1_000_000
 EKF_GNSS_LAG_S = 2.0
 #: The receiver classes a scenario may declare (``sitl.companion_config`` maps each to datasheet sigmas).
 RECEIVERS = ("standard", "rtk")
+#: GPS_RAW_INT ``fix_type`` (MAVLink GPS_FIX_TYPE) each receiver class reports with a fix: 3 (3D fix) for a
+#: single-frequency receiver, 6 (RTK fixed) for an RTK receiver with corrections (this model's ``rtk`` error
+#: is its fixed solution's; outages report 0, ``gnss_at``).
+RECEIVER_FIX_TYPE = {"standard": 3, "rtk": 6}
 #: The turbine survey classes a scenario may declare (``sitl.companion_config`` maps each to a nacelle yaw sigma).
 SURVEYS = ("exact", "standard")
 
@@ -439,12 +443,15 @@ class EkfStatus:
 
 @dataclass(frozen=True)
 class GnssSample:
-    """The raw GNSS solution (GPS_RAW_INT): position in the local NED frame (m), velocity, fix."""
+    """The raw GNSS solution (GPS_RAW_INT): position in the local NED frame (m), velocity, fix, and the
+    ``fix_type`` the receiver reports (GPS_FIX_TYPE): 0 in an outage, else 3 (3D fix) for the ``standard``
+    class and 6 (RTK fixed) for ``rtk`` (:data:`RECEIVER_FIX_TYPE`)."""
 
     time_usec: int
     pos_ned_m: FloatArray
     vel_ned_m_s: FloatArray
     fix: bool
+    fix_type: int = 3
 
 
 @dataclass(frozen=True)
@@ -682,7 +689,8 @@ class ErrorModel:
         pos = state.pos_ned_m + (drift + g + noise)[0]
         vel = state.vel_ned_m_s + (drift_rate + gr + c.vel_noise_m_s * self._vel(t))[0]
         _, _, inside = self._outage_terms(t)
-        return GnssSample(state.time_usec, pos, vel, not bool(inside[0]))
+        fix = not bool(inside[0])
+        return GnssSample(state.time_usec, pos, vel, fix, RECEIVER_FIX_TYPE[c.receiver] if fix else 0)
 
     def survey(self) -> TurbineSurveyError:
         """The turbine survey's error for this seed (added to the truth to give the surveyed turbine)."""

@@ -152,6 +152,16 @@ def frame_ticker(
     return tick, close
 
 
+def gnss_fix_type(errors: object, traj: object, t_usec: int) -> int:
+    """The GPS_RAW_INT ``fix_type`` the receiver reports at ``t_usec`` (what ``companion run`` passes each
+    keyframe): the error model's (``gnss_at``: 6 RTK fixed for the ``rtk`` class, 3 for ``standard``, 0 in an
+    outage), else 3, the mock autopilot's default (:class:`sitl.mock_types.GpsReport`)."""
+    gnss_at = getattr(errors, "gnss_at", None)
+    if gnss_at is None:
+        return 3
+    return int(gnss_at(traj.state_at(t_usec)).fix_type)  # type: ignore[attr-defined]
+
+
 def run_offline(
     scenario: Scenario,
     config: AppConfig,
@@ -213,7 +223,7 @@ def run_offline(
             if reinit:  # health asked for it since the last frame: before this one, as companion run does
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))
-            out = pipeline.process(frame, tel)
+            out = pipeline.process(frame, tel, gnss_fix_type(errors, traj, t))
             if session is not None:
                 session.frame(t, f.rgb, tel)
         if isinstance(out, FrameSkipped):

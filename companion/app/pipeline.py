@@ -203,8 +203,11 @@ class LocalisationPipeline:
         return float(np.sqrt(np.mean(r**2))) if len(r) else float("inf")
 
     # ---- per frame --------------------------------------------------------------------------------
-    def process(self, frame: Frame, T_world_body_telemetry: Pose) -> KeyframeOutput | FrameSkipped:
-        """Run one frame through the pipeline.
+    def process(
+        self, frame: Frame, T_world_body_telemetry: Pose, gnss_fix_type: int | None = None
+    ) -> KeyframeOutput | FrameSkipped:
+        """Run one frame through the pipeline. ``gnss_fix_type``: the receiver's latest recent GPS_RAW_INT
+        ``fix_type`` (None: none known); an RTK class's pass-through needs RTK fixed (``add_keyframe``).
 
         Raises:
             ValidationError: the frame's size differs from the calibrated camera's (a wrong size would give
@@ -293,7 +296,7 @@ class LocalisationPipeline:
             search_s[0] += time.perf_counter() - t_measure
             return c
 
-        result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure)
+        result = self.estimator.add_keyframe(frame.time_usec, T_world_body_telemetry, measure, gnss_fix_type)
         t_graph = time.perf_counter()
         reinit, self._reinit_pending = self._reinit_pending, False
         out = KeyframeOutput(

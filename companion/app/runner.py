@@ -62,6 +62,11 @@ from companion.io.telemetry import AttitudeSample, PositionSample, TelemetryBuff
 
 log = logging.getLogger(__name__)
 
+#: How old (s) the latest GPS_RAW_INT may be for its ``fix_type`` to vouch for a keyframe's RTK pass-through:
+#: PX4 streams GPS_RAW_INT at 1-10 Hz (5 Hz on the mock), so 2 s is several missed messages; older, the
+#: receiver's state is unknown and the graph's estimate is sent.
+GNSS_FIX_MAX_AGE_S = 2.0
+
 
 @dataclass
 class RunStats:
@@ -190,6 +195,7 @@ class CompanionApp:
         self._home: tuple[float, float, float] | None = None
         self._flight: tuple[bool, bool, str] | None = None
         self._gps_count = 0
+        self._gps_fix: tuple[int, int] | None = None  # (monotonic_usec received, GPS_RAW_INT fix_type)
         self._last_sent_usec: int | None = None  # time stamps sent increase strictly
         self._active: bool | None = None  # what our HEARTBEAT's system_status says (None: MAVSDK's UNINIT)
         site = config.site or TurbineSite(base_ned_m=config.turbine.base_ned_m, reference=config.home)
@@ -381,6 +387,7 @@ class CompanionApp:
 
     def _on_gps(self, g: Any) -> None:
         self._gps_count += 1
+        self._gps_fix = (monotonic_usec(), int(g.fix_type))
         # the anchor's GNSS fixes: a 3D fix within EKF2_REQ_EPH (3 m), the fix PX4 itself asks before it uses one
         # (without a fix a receiver still reports its last or a zero position: the anchor then holds its offset)
         origin = self.origin.origin if self.origin.send_allowed else None  # the local frame is about the EKF origin
@@ -394,6 +401,13 @@ class CompanionApp:
                 self.anchor.gnss(_ap_time(g), fix)
         if self._gps_count % 25 == 1:  # ~5 s at 5 Hz: GNSS quality for the log, not for the estimator
             self._diagnostics(g.time_usec, "gps", {"h_acc_m": g.h_acc_m, "v_acc_m": g.v_acc_m, "hdop": g.hdop})
+
+    def _fix_type(self) -> int | None:
+        """The latest GPS_RAW_INT ``fix_type`` if received within :data:`GNSS_FIX_MAX_AGE_S`, else None (an RTK
+        class then sends the graph's estimate, ``KeyframeEstimator.add_keyframe``)."""
+        if self._gps_fix is None or monotonic_usec() - self._gps_fix[0] > GNSS_FIX_MAX_AGE_S * 1e6:
+            return None
+        return self._gps_fix[1]
 
     def _on_flight(self, f: Any) -> None:
         state = (f.armed, f.in_air, f.flight_mode)
@@ -435,7 +449,7 @@ class CompanionApp:
                 if self.recorder is not None:
                     log_reinit(self.recorder, frame.time_usec, seed)
             try:
-                out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel)
+                out = await loop.run_in_executor(None, self.pipeline.process, frame, T_tel, self._fix_type())
             except ValidationError as exc:  # a bad frame is skipped, never turned into a pose
                 self.stats.frames_rejected += 1
                 if self.stats.frames_rejected == 1 or self.stats.frames_rejected % 100 == 0:

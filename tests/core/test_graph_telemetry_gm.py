@@ -9,11 +9,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from companion.core.correction_filter import (
+    CorrectionFilter,
+    CorrectionFilterConfig,
+    correction_from_poses,
+    xi_from_pose,
+)
 from companion.core.factors import telemetry_gauss_markov_factor, to_gtsam_pose
 from companion.core.frames import Pose, so3_exp
 from companion.core.graph import GraphConfig, KeyframeEstimator
+from companion.core.graph.estimator import GPS_FIX_TYPE_RTK_FIXED
 from companion.errors import ValidationError
-from tests.core.test_graph import CAM, MOUNT, _arc_path, _exact_measure, _run
+from tests.core.test_graph import CAM, DT_USEC, MOUNT, _arc_path, _exact_measure, _run
 
 
 def test_factor_residual_is_the_error_transition_and_its_jacobians_match_numerical_ones() -> None:
@@ -143,7 +150,8 @@ def test_rtk_telemetry_position_is_passed_through_with_the_graphs_attitude_and_c
     gps = [Pose(yaw_off @ T.R, T.t + rng.normal(0.0, 0.02, 3)) for T in gt]
     measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
     est = KeyframeEstimator(CAM, MOUNT.T_body_cam, replace(RTK, image_position_floor_m=0.15))
-    res = _run(est, gt, gps, measures)
+    fixed = GPS_FIX_TYPE_RTK_FIXED
+    res = [est.add_keyframe(i * DT_USEC, g, m, fixed) for i, (g, m) in enumerate(zip(gps, measures, strict=True))]
     for r, g, T in zip(res, gps, gt, strict=True):
         np.testing.assert_allclose(r.T_world_body.t, g.t)
         np.testing.assert_allclose(np.diag(r.covariance_6x6)[:3], 0.05**2)
@@ -151,8 +159,42 @@ def test_rtk_telemetry_position_is_passed_through_with_the_graphs_attitude_and_c
     graph = Pose(gt[-1].R, gt[-1].t)
     floated = Pose(gps[-1].R, gt[-1].t + [0.8, 0.0, 0.0])
     cov = np.diag([0.05**2] * 3 + [1e-4] * 3)
-    sent, sent_cov = est._pass_through(graph, cov, floated)
+    sent, sent_cov = est._pass_through(graph, cov, floated, GPS_FIX_TYPE_RTK_FIXED)
     assert sent is graph and sent_cov[0, 0] > 0.8**2
+
+
+@pytest.mark.parametrize("fix_type", [None, 3, 4, 5])
+def test_rtk_pass_through_needs_an_rtk_fixed_solution(fix_type: int | None) -> None:
+    """GPS_RAW_INT ``fix_type`` below RTK fixed (5 float, 4 DGPS, 3 3D fix) or none known: the receiver's position
+    is 0.2-3 m off, not the class's sigma, so the keyframe reports the graph's estimate (as for a standard receiver)
+    and the correction filter carries its image floor (>= 0.6 m), not the receiver's 0.058 m. With 6: pass-through.
+    The telemetry 0.8 m off from the last keyframe on (an RTK solution dropped to float)."""
+    n = 12
+    gt = _arc_path(n, radius_m=20.0)
+    rng = np.random.default_rng(2)
+    gps = [Pose(T.R, T.t + rng.normal(0.0, 0.02, 3)) for T in gt]
+    gps[-1] = Pose(gps[-1].R, gps[-1].t + np.array([0.8, 0.0, 0.0]))
+    measures = [_exact_measure(T, jitter_px=0.3, seed=i) for i, T in enumerate(gt)]
+    cfg = replace(RTK, image_position_floor_m=0.15)
+    carried = {}
+    for fix in (fix_type, GPS_FIX_TYPE_RTK_FIXED):
+        est = KeyframeEstimator(CAM, MOUNT.T_body_cam, cfg)
+        filt = CorrectionFilter(CorrectionFilterConfig(persistent_model="adaptive"))
+        for i, (g, m) in enumerate(zip(gps, measures, strict=True)):
+            r = est.add_keyframe(i * DT_USEC, g, m, fix if i == n - 1 else GPS_FIX_TYPE_RTK_FIXED)
+            xi = xi_from_pose(correction_from_poses(r.T_world_body, g))
+            filt.predict(DT_USEC * 1e-6)
+            filt.update(xi, r.covariance_6x6)
+        graph = est.estimates()[n - 1]
+        if fix == GPS_FIX_TYPE_RTK_FIXED:
+            np.testing.assert_allclose(r.T_world_body.t, gps[-1].t)  # as before: the telemetry's position
+        else:
+            np.testing.assert_allclose(r.T_world_body.t, graph.t)  # the graph's own estimate
+            # not the telemetry's (the graph's own chain holds the RTK class's sigma too, so it stays near it)
+            assert np.linalg.norm(r.T_world_body.t - gps[-1].t) > 1e-6
+        carried[fix] = filt.carried_sigmas()[0]
+    assert carried[fix_type] >= CorrectionFilterConfig().persistent_floor_position_m
+    assert carried[GPS_FIX_TYPE_RTK_FIXED] < 0.15
 
 
 def test_cauchy_gauss_markov_factor_gives_way_to_a_step_and_is_validated() -> None:

@@ -154,7 +154,9 @@ class GraphConfig:
     #: results/matrix). Where the receiver's ``telemetry_sigma_translation_m`` is below it (RTK), a keyframe's
     #: position is the telemetry's, with that sigma, and the graph's position is its check: when the two
     #: disagree beyond chi2 11.34 (3 DoF, 99 %) against both sigmas, the graph's estimate is sent with the
-    #: disagreement added to its covariance (the RTK solution may have dropped to float). The attitude is
+    #: disagreement added to its covariance (the RTK solution may have dropped to float). Only while the
+    #: receiver reports RTK fixed (GPS_RAW_INT ``fix_type`` 6, ``add_keyframe``'s ``gnss_fix_type``): float
+    #: (0.2-1 m), DGPS or a 3D fix (1-3 m), or no fix type known, send the graph's estimate. The attitude is
     #: always the graph's (the compass heading is no better with RTK).
     image_position_floor_m: float | None = 0.15
     #: White jitter (m, per axis) of the autopilot's position output between keyframes, on top of the

@@ -64,6 +64,11 @@ log = logging.getLogger(__name__)
 #: chi2 99 % quantile, 3 DoF: the images' check of a passed-through telemetry position.
 _PASS_THROUGH_CHI2 = 11.345
 
+#: MAVLink GPS_FIX_TYPE_RTK_FIXED (GPS_RAW_INT ``fix_type`` 6): the only receiver state whose position is the
+#: RTK class's few centimetres. RTK float (5) is 0.2-1 m, DGPS (4) and a 3D fix (3) 1-3 m (u-blox ZED-F9P
+#: integration manual): below 6 a keyframe reports the graph's estimate, as for a standard receiver.
+GPS_FIX_TYPE_RTK_FIXED = 6
+
 
 def _measured_as_turned(measure: MeasureFn, nacelle: NacelleYaw) -> MeasureFn:
     """``measure`` of the turbine description as it is seen: at the pose from which the description looks as
@@ -116,6 +121,8 @@ class _PoseGraphEstimator:
         self._last_marginal: FloatArray | None = None
         self._online: list[Pose] = []  # each keyframe's estimate when it was added (recovery initial values)
         self._solver_failures = 0
+        self._warned_no_fix = False  # the RTK pass-through without a fix type: logged once
+        self._last_fix_type: int | None = GPS_FIX_TYPE_RTK_FIXED  # a drop from RTK fixed is logged once
         #: Covariance (GTSAM tangent ``[omega, v]``) of the predicted pose of the keyframe being added, set
         #: before its first ``measure()`` call: a measure function may size its search windows from it.
         self.prediction_covariance: FloatArray | None = None
@@ -401,8 +408,13 @@ class _PoseGraphEstimator:
             return exc, time.perf_counter() - t
 
     # ---- the keyframe step -------------------------------------------------------------------------
-    def add_keyframe(self, time_usec: int, T_world_body_gps: Pose, measure: MeasureFn) -> KeyframeResult:
+    def add_keyframe(
+        self, time_usec: int, T_world_body_gps: Pose, measure: MeasureFn, gnss_fix_type: int | None = None
+    ) -> KeyframeResult:
         """Add one keyframe with its GPS/IMU pose; ``measure(T_world_body)`` associates at a pose estimate.
+
+        ``gnss_fix_type``: the receiver's latest recent GPS_RAW_INT ``fix_type`` (GPS_FIX_TYPE; None: none
+        known). The RTK pass-through (``GraphConfig.image_position_floor_m``) applies only at RTK fixed (6).
 
         Each association is first fitted to this keyframe alone against its prediction (:meth:`local_fit`):
         if the correction is implausible (chi2 above ``innovation_gate_chi2``) the measurements are refused
@@ -594,7 +606,9 @@ class _PoseGraphEstimator:
         self._refresh_nacelle(sigma=True)
         condition = self.image_condition(self._as_seen(used), estimate) if used is not None else float("inf")
         degenerate = used is None or condition > cfg.max_image_condition
-        sent, covariance = self._pass_through(estimate, px4_pose_covariance(estimate, marginal), T_world_body_gps)
+        sent, covariance = self._pass_through(
+            estimate, px4_pose_covariance(estimate, marginal), T_world_body_gps, gnss_fix_type
+        )
         solve_time = time.perf_counter() - t_start - measure_time
         return KeyframeResult(
             index=k,
@@ -617,13 +631,27 @@ class _PoseGraphEstimator:
             nacelle_yaw_sigma_rad=None if nac is None else nac.sigma_rad,
         )
 
-    def _pass_through(self, estimate: Pose, cov: FloatArray, T_world_body_gps: Pose) -> tuple[Pose, FloatArray]:
+    def _pass_through(
+        self, estimate: Pose, cov: FloatArray, T_world_body_gps: Pose, gnss_fix_type: int | None = None
+    ) -> tuple[Pose, FloatArray]:
         """What a keyframe reports: the graph's estimate, or, for a receiver better than the images
-        (``GraphConfig.image_position_floor_m``), the telemetry's position with the graph's attitude, checked
-        against the graph's position."""
+        (``GraphConfig.image_position_floor_m``) that reports RTK fixed (``gnss_fix_type`` 6,
+        :data:`GPS_FIX_TYPE_RTK_FIXED`), the telemetry's position with the graph's attitude, checked against the
+        graph's position. Any other fix type, or none known, reports the graph's estimate: an RTK receiver that
+        dropped to float, DGPS or a 3D fix is 0.2-3 m off, not its class's sigma."""
         floor, st = self.config.image_position_floor_m, self.config.telemetry_sigma_translation_m
         if floor is None or st is None or not st < floor:
             return estimate, cov
+        if gnss_fix_type != GPS_FIX_TYPE_RTK_FIXED:
+            if gnss_fix_type is None and not self._warned_no_fix:
+                self._warned_no_fix = True
+                log.warning("RTK receiver class but no recent GPS_RAW_INT fix type: the graph's estimate is sent")
+            elif gnss_fix_type is not None and gnss_fix_type != self._last_fix_type:
+                log.info("keyframe %d: GNSS fix type %d, not RTK fixed: the graph's estimate is sent",
+                         self._n - 1, gnss_fix_type)
+            self._last_fix_type = gnss_fix_type
+            return estimate, cov
+        self._last_fix_type = gnss_fix_type
         d = estimate.t - T_world_body_gps.t
         S = cov[:3, :3] + (floor**2 + st**2) * np.eye(3)
         chi2 = float(d @ np.linalg.solve(S, d))
