@@ -284,6 +284,11 @@ def test_gnss_outage_dead_reckons_then_resets() -> None:
     assert e.outage is not None and list(e.outage) == [False, True, True, False]
     mid = _still(np.array([int((a + 2.0) * 1e6)])).state(0)
     assert not em.gnss_at(mid).fix and not em.status_at(mid.time_usec).gnss_fix
+    # GPS_RAW_INT fix_type as each receiver class reports it: 0 in the outage, else 3 (standard) / 6 (rtk, fixed)
+    before = _still(np.array([int((a - 0.1) * 1e6)])).state(0)
+    assert em.gnss_at(mid).fix_type == 0 and em.gnss_at(before).fix_type == 3
+    rtk = ErrorModel(replace(cfg, receiver="rtk"), seed=6)
+    assert rtk.gnss_at(before).fix_type == 6 and rtk.gnss_at(mid).fix_type == 0
     assert np.linalg.norm(em.corrupt(mid).vel_ned_m_s) == pytest.approx(0.2, rel=1e-3)  # a t
     st = em.status_at(int((b + 0.01) * 1e6))
     assert st.gnss_fix and st.xy_reset_counter == 1
