@@ -247,7 +247,7 @@ class MavsdkLink(_LinkStreams):
         # Called on the event loop, not through an executor as ``MocapAsync`` does: the C call only packs the
         # message and queues it for MAVSDK's own sender thread (the gate's ``_send_from_mavsdk`` runs there), and
         # ctypes releases the GIL meanwhile. The executor hop cost a thread wake-up, two GIL hand-overs and a
-        # loop wake-up per estimate at 30 Hz, beside the keyframe (results/latency.md).
+        # loop wake-up per estimate at 30 Hz, beside the keyframe (results/latency/README.md).
         try:
             self._mocap.set_vision_position_estimate(msg)
         except MocapError as exc:

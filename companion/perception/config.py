@@ -32,7 +32,7 @@ class PerceptionConfig:
     ``threads`` intra-op threads for inference; ``heatmap_width_px``/``heatmap_height_px`` the
     resolution of the oracle's heatmaps (the CNN uses its own input size).
 
-    ``threads`` defaults to 2, the target's core count, measured against 1 (results/latency.md,
+    ``threads`` defaults to 2, the target's core count, measured against 1 (results/latency/README.md,
     ``python -m companion.tools.bench_ort``, one process, interleaved, 2 shared cores): alone, one thread is 1.40x
     slower at p50 (1.23x at p99) for 0.94x the CPU; beside a busy thread it was 0.81x / 0.92x for 0.89x the CPU;
     live (60 s flights, load 31-44: two with one thread, three with two) p50 / p99 65-90 / 389-446 ms against

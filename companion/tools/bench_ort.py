@@ -7,7 +7,7 @@ the wall time p50 / p99 and the process CPU time per run (every thread: ONNX Run
 both as ratios to the baseline. Optionally a busy Python thread beside (``--busy``): the live app's event loop and
 recorder hold a core part of the time, and a 2-thread parallel region then waits for its slower thread.
 
-    python -m companion.tools.bench_ort --runs 200 --out results/latency_bench_ort.json [--busy]
+    python -m companion.tools.bench_ort --runs 200 --out results/latency/latency_bench_ort.json [--busy]
 """
 
 from __future__ import annotations

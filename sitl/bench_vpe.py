@@ -1,4 +1,5 @@
-"""A/B of the vision-estimate send path beside a keyframe-like worker, in one process (issue 23, results/latency.md).
+"""A/B of the vision-estimate send path beside a keyframe-like worker, in one process (issue 23,
+results/latency/README.md).
 
 Real MAVSDK (``MavsdkLink``, the gate on loopback UDP) against the mock autopilot in a child process. The event
 loop sends VISION_POSITION_ESTIMATE at 30 Hz, in alternating blocks, either
@@ -10,7 +11,7 @@ while a worker thread of the default executor runs the shipped CNN (ONNX Runtime
 back to back, as the keyframe loop does. Per block: the CNN's wall p50/p99, the process's CPU per second, the
 send call's duration on the loop, and how many estimates the mock received. JSON to ``--out``.
 
-    .venv/bin/python results/latency_bench_vpe.py --blocks 6 --block-s 10 --out results/latency_bench_vpe.json
+    .venv/bin/python -m sitl.bench_vpe --blocks 6 --block-s 10 --out results/latency/latency_bench_vpe.json
 """
 
 from __future__ import annotations
@@ -84,8 +85,10 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             senders[name] = senders.get(name, 0) + 1
             gate_send(data)
 
-        link._mavsdk._mavsdk.unsubscribe_raw_bytes_to_be_sent(link.gate._raw_handle)  # type: ignore[union-attr]
-        link.gate._raw_handle = link._mavsdk._mavsdk.subscribe_raw_bytes_to_be_sent(counting_send)
+        gate = link.gate
+        assert gate is not None  # the gate exists once the link is connected
+        link._mavsdk._mavsdk.unsubscribe_raw_bytes_to_be_sent(gate._raw_handle)
+        gate._raw_handle = link._mavsdk._mavsdk.subscribe_raw_bytes_to_be_sent(counting_send)
         for b in range(args.blocks):
             mode = ("executor", "direct")[b % 2] if args.first == "executor" else ("direct", "executor")[b % 2]
             cnn_ms.clear()
