@@ -80,8 +80,11 @@ alt_m = {TURBINE_GEO.alt_m!r}
     return p
 
 
-def perfect_vision(self: LocalisationPipeline, frame: Frame, T_tel: Pose) -> KeyframeOutput:
-    """The true pose relative to the turbine, placed about the turbine base this pipeline holds."""
+def perfect_vision(
+    self: LocalisationPipeline, frame: Frame, T_tel: Pose, gnss_fix_type: int | None = None
+) -> KeyframeOutput:
+    """The true pose relative to the turbine, placed about the turbine base this pipeline holds (the signature of
+    ``LocalisationPipeline.process``)."""
     t = np.asarray(self.turbine.base_ned_m) + (TRUE_POS - TURBINE_HOME_NED)
     n = self.n_keyframes
     self.n_keyframes += 1
