@@ -243,7 +243,7 @@ def run_closed_loop(
             if reinit:
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))
-            out = pipeline.process(frame, tel, gnss_fix_type(errors, traj, t))
+            out = pipeline.process(frame, tel, gnss_fix_type(errors, t))
         if isinstance(out, FrameSkipped):
             visible = out.prior_visible_fraction
         elif out is not None:

@@ -688,9 +688,14 @@ class ErrorModel:
         noise = c.gps_noise_m * self._gps(t) + c.raw_gnss_noise_m * self._raw(t)
         pos = state.pos_ned_m + (drift + g + noise)[0]
         vel = state.vel_ned_m_s + (drift_rate + gr + c.vel_noise_m_s * self._vel(t))[0]
-        _, _, inside = self._outage_terms(t)
-        fix = not bool(inside[0])
-        return GnssSample(state.time_usec, pos, vel, fix, RECEIVER_FIX_TYPE[c.receiver] if fix else 0)
+        fix_type = self.fix_type_at(state.time_usec)
+        return GnssSample(state.time_usec, pos, vel, fix_type != 0, fix_type)
+
+    def fix_type_at(self, time_usec: int) -> int:
+        """The GPS_RAW_INT ``fix_type`` the receiver reports at ``time_usec``: its class's
+        (:data:`RECEIVER_FIX_TYPE`: 3 for ``standard``, 6 RTK fixed for ``rtk``), 0 during an outage."""
+        _, _, inside = self._outage_terms(np.array([max(time_usec / _USEC, 0.0)]))
+        return 0 if bool(inside[0]) else RECEIVER_FIX_TYPE[self.config.receiver]
 
     def survey(self) -> TurbineSurveyError:
         """The turbine survey's error for this seed (added to the truth to give the surveyed turbine)."""

@@ -39,6 +39,7 @@ from companion.io.config import AppConfig
 from companion.io.frame_source import Frame
 from companion.io.telemetry import AttitudeSample, PoseLookup, PositionSample, TelemetryBuffer
 from companion.progress import progress
+from sitl.gps_imu_error import ErrorModel
 from sitl.mock_autopilot import StreamRates
 from sitl.scenario import Scenario
 from sitl.session_record import OfflineSession
@@ -152,14 +153,11 @@ def frame_ticker(
     return tick, close
 
 
-def gnss_fix_type(errors: object, traj: object, t_usec: int) -> int:
+def gnss_fix_type(errors: ErrorModel, t_usec: int) -> int:
     """The GPS_RAW_INT ``fix_type`` the receiver reports at ``t_usec`` (what ``companion run`` passes each
-    keyframe): the error model's (``gnss_at``: 6 RTK fixed for the ``rtk`` class, 3 for ``standard``, 0 in an
-    outage), else 3, the mock autopilot's default (:class:`sitl.mock_types.GpsReport`)."""
-    gnss_at = getattr(errors, "gnss_at", None)
-    if gnss_at is None:
-        return 3
-    return int(gnss_at(traj.state_at(t_usec)).fix_type)  # type: ignore[attr-defined]
+    keyframe): :meth:`ErrorModel.fix_type_at` (6 RTK fixed for the ``rtk`` class, 3 for ``standard``, 0 in an
+    outage)."""
+    return errors.fix_type_at(t_usec)
 
 
 def run_offline(
@@ -223,7 +221,7 @@ def run_offline(
             if reinit:  # health asked for it since the last frame: before this one, as companion run does
                 reinit = False
                 pipeline.reinitialise(publisher.reinit_seed(t, tel))
-            out = pipeline.process(frame, tel, gnss_fix_type(errors, traj, t))
+            out = pipeline.process(frame, tel, gnss_fix_type(errors, t))
             if session is not None:
                 session.frame(t, f.rgb, tel)
         if isinstance(out, FrameSkipped):
