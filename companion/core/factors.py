@@ -137,6 +137,11 @@ def from_gtsam_pose(P: gtsam.Pose3) -> Pose:
 
 
 # ---- built-in factors -----------------------------------------------------------------------------
+#: Sigma of a factor or prior axis left free (metres or rad): a million times looser than anything the graph
+#: measures.
+UNCONSTRAINED_SIGMA = 1e6
+
+
 def pose_sigmas(sigma_translation_m: float, sigma_rotation_rad: float) -> FloatArray:
     """GTSAM Pose3 sigma vector ``[rot x3 (rad), trans x3 (m)]``."""
     require_finite("pose sigmas", [sigma_translation_m, sigma_rotation_rad])
@@ -186,11 +191,9 @@ def relative_motion_factors(
     rotation as good as ever, and a yaw reset (2-4 deg) the translation."""
     if cauchy_k is None:
         return [relative_motion_factor(key_prev, key, T_prev_cur, sigma_translation_m, sigma_rotation_rad)]
-    from companion.core.graph.wiring import _UNCONSTRAINED
-
     return [
-        relative_motion_factor(key_prev, key, T_prev_cur, sigma_translation_m, _UNCONSTRAINED, cauchy_k),
-        relative_motion_factor(key_prev, key, T_prev_cur, _UNCONSTRAINED, sigma_rotation_rad, cauchy_k),
+        relative_motion_factor(key_prev, key, T_prev_cur, sigma_translation_m, UNCONSTRAINED_SIGMA, cauchy_k),
+        relative_motion_factor(key_prev, key, T_prev_cur, UNCONSTRAINED_SIGMA, sigma_rotation_rad, cauchy_k),
     ]
 
 

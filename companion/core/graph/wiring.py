@@ -10,7 +10,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.factors import ImageMeasurements, LineResidual, reprojection_errors
+from companion.core.factors import UNCONSTRAINED_SIGMA, ImageMeasurements, LineResidual, reprojection_errors
 from companion.core.frames import FloatArray, Pose, euler_rpy_from_rotation
 from companion.core.graph.config import RelativeMotionFrame
 from companion.core.search import Correspondences
@@ -18,8 +18,8 @@ from companion.errors import ValidationError
 
 #: Keyframe ``i`` is the GTSAM variable ``Symbol('x', i)``.
 _KEY_CHAR = "x"
-#: Sigma of a prior axis left free (metres or rad): a million times looser than anything the graph measures.
-_UNCONSTRAINED = 1e6
+#: Sigma of a prior axis left free (metres or rad): :data:`companion.core.factors.UNCONSTRAINED_SIGMA`.
+_UNCONSTRAINED = UNCONSTRAINED_SIGMA
 
 
 #: Skeleton points and lines of which a turbine has exactly one (base, top, hub; tower, tower top to hub).
