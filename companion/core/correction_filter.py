@@ -386,12 +386,20 @@ class CorrectionFilter:
     def drift_variance(self, dt_s: float) -> FloatArray:
         """The variance (xi order) this filter's process model gives the change of the true offset over ``dt_s``:
         the random walk's ``q dt`` plus the wander's ``2 sigma^2 (1 - exp(-dt / tau))``."""
+        q, s2 = self._process_variances()
+        return q * dt_s + 2.0 * s2 * (1.0 - math.exp(-dt_s / self.config.wander_tau_s))
+
+    def _process_variances(self) -> tuple[FloatArray, FloatArray]:
+        """(xi order) the random walk's variance per second of ``b`` and the wander's stationary variance of ``w``."""
         c = self.config
-        rw_r = math.radians(c.random_walk_rotation_deg_per_sqrt_s)
-        q = np.array([c.random_walk_translation_m_per_sqrt_s] * 3 + [rw_r] * 3) ** 2
+        q = np.concatenate(
+            [
+                np.full(3, c.random_walk_translation_m_per_sqrt_s**2),
+                np.full(3, np.radians(c.random_walk_rotation_deg_per_sqrt_s) ** 2),
+            ]
+        )
         rp, yaw = math.radians(c.wander_sigma_roll_pitch_deg), math.radians(c.wander_sigma_yaw_deg)
-        s2 = np.array([c.wander_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
-        return q * dt_s + 2.0 * s2 * (1.0 - math.exp(-dt_s / c.wander_tau_s))
+        return q, np.array([c.wander_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
 
     def _from_receiver(self, z: FloatArray, R: FloatArray) -> bool:
         """Whether a keyframe's position is the receiver's, vouched for better than the images: its correction has
@@ -439,14 +447,7 @@ class CorrectionFilter:
         if not self._initialised or dt_s == 0.0:
             return
         c = self.config
-        q = np.concatenate(
-            [
-                np.full(3, c.random_walk_translation_m_per_sqrt_s**2),
-                np.full(3, np.radians(c.random_walk_rotation_deg_per_sqrt_s) ** 2),
-            ]
-        )
-        rp, yaw = math.radians(c.wander_sigma_roll_pitch_deg), math.radians(c.wander_sigma_yaw_deg)
-        s2 = np.array([c.wander_sigma_position_m] * 3 + [rp, rp, yaw]) ** 2
+        q, s2 = self._process_variances()
         phi = math.exp(-dt_s / c.wander_tau_s)
         F = np.eye(12)
         F[6:, 6:] *= phi

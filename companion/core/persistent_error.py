@@ -162,11 +162,13 @@ class PersistentErrorEstimator:
         self._drift = drift_variance
         self._keyframes: deque[_Keyframe] = deque()
         self._pairs: deque[_Pair] = deque()
+        self._sigmas: FloatArray | None = None  # sigmas() of the current window (None: to compute)
 
     def clear(self) -> None:
         """Forget everything (a new graph)."""
         self._keyframes.clear()
         self._pairs.clear()
+        self._sigmas = None
 
     def break_chain(self) -> None:
         """The correction restarted (a prior, a forced re-initialisation): no pair across this point."""
@@ -200,6 +202,7 @@ class PersistentErrorEstimator:
             self._keyframes.popleft()
         while self._pairs and self._pairs[0].time_s < t - self.config.window_s:
             self._pairs.popleft()
+        self._sigmas = None
 
     def counts(self) -> tuple[int, int, int]:
         """Pairs in the window per group."""
@@ -223,7 +226,13 @@ class PersistentErrorEstimator:
 
     def sigmas(self) -> FloatArray:
         """Per group (position m per axis, roll/pitch rad, yaw rad): the estimate within [floor, ceiling]; the
-        floor for a group with fewer than ``min_pairs`` pairs in the window."""
+        floor for a group with fewer than ``min_pairs`` pairs in the window. Computed once per change of the window
+        (a keyframe), not per published estimate."""
+        if self._sigmas is None:
+            self._sigmas = self._window_sigmas()
+        return self._sigmas.copy()
+
+    def _window_sigmas(self) -> FloatArray:
         c = self.config
         lo, hi = c.floors(), c.ceilings()
         n = self.counts()
